@@ -26,3 +26,18 @@ def main() -> None:
 
 
 # Commands are defined below, one per sub-command; each only parses arguments and calls latentwam code.
+
+
+@main.command("model-summary")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), required=True, help="Experiment YAML.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override, e.g. model.encoder.backbone=vits14.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object of integer parameter counts.")
+def model_summary(config_path: str, overrides: tuple[str, ...], as_json: bool) -> None:
+    """Parameters per module of the configured model (built on the meta device: instant, no weights)."""
+    import json
+
+    from latentwam.config import load_experiment
+    from latentwam.model.summary import format_summary, summarize
+
+    summary = summarize(load_experiment(config_path, overrides).model)
+    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))

@@ -6,6 +6,7 @@ Library errors (all rooted in builtin exception types) become one clear line on 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
 
@@ -27,3 +28,151 @@ def main() -> None:
 
 
 # Commands are defined below, one per sub-command; each only parses arguments and calls pipeline/cache code.
+
+
+# ---- build / finalize / inspect / verify (the cache) ---------------------------------------------------------
+def _parse_teacher_options(values: tuple[str, ...]) -> dict:
+    import yaml
+
+    options = {}
+    for item in values:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise click.BadParameter(f"expected key=value, got {item!r}", param_hint="--teacher-option")
+        options[key] = yaml.safe_load(raw)  # 64 -> int, 0.5 -> float, true -> bool, else str
+    return options
+
+
+def _parse_size(value: str | None):
+    if value is None:
+        return None
+    w, sep, h = value.lower().partition("x")
+    if not sep or not w.isdigit() or not h.isdigit():
+        raise click.BadParameter(f"expected WIDTHxHEIGHT, e.g. 1920x1080, got {value!r}")
+    return (int(w), int(h))
+
+
+@main.command("build")
+@click.option("--split", help="NAVSIM split name (navtrain, navtest, ...), read from the devkit checkout.")
+@click.option("--split-file", type=click.Path(dir_okay=False), help="A scene-filter YAML instead of --split.")
+@click.option("--data-split", help="navsim_logs/ subfolder for --split-file (default: inferred from its logs).")
+@click.option("--data-root", type=click.Path(file_okay=False), help="OpenScene data root (default $OPENSCENE_DATA_ROOT).")
+@click.option("--devkit-root", type=click.Path(file_okay=False), help="NAVSIM devkit checkout (default $NAVSIM_DEVKIT_ROOT).")
+@click.option("--out", type=click.Path(), help="Output store (default caches/<split>_<teacher>.zarr).")
+@click.option("--teacher", default="worldmirror", show_default=True, help="Registered teacher: worldmirror, vggt, tiny.")
+@click.option("--teacher-weights", type=click.Path(), help="Local checkpoint (file or folder) of the teacher.")
+@click.option("--teacher-option", "teacher_options", multiple=True, metavar="KEY=VALUE",
+              help="Teacher constructor option, repeatable (e.g. feature_dim=64 for tiny).")
+@click.option("--device", default="cpu", show_default=True, help="Teacher device: cpu or cuda.")
+@click.option("--batch-size", default=8, show_default=True, type=int, help="Frames per teacher call.")
+@click.option("--workers", default=None, type=int, help="Decode worker processes (default: CPUs - 1, at most 8).")
+@click.option("--num-shards", default=1, show_default=True, type=int,
+              help="Number of cooperating build processes (e.g. a Slurm array's size).")
+@click.option("--shard-index", default=0, show_default=True, type=int,
+              help="This process's index: it fills the store's shards k with k %% num-shards == shard-index.")
+@click.option("--strict", is_flag=True, help="Fail on the first bad input frame instead of recording it invalid.")
+@click.option("--frames-per-shard", default=32, show_default=True, type=int, help="Frames per Zarr shard.")
+@click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "float32"]))
+@click.option("--source-size", default=None, help="WxH of the camera images (default 1920x1080).")
+def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
+              device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,
+              source_size) -> None:
+    """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done."""
+    import os
+    from pathlib import Path
+
+    from pipeline.build import BuildConfig, run_build
+    from pipeline.geometry import PreprocessConfig
+
+    if out is None:
+        name = split or Path(split_file or "split").stem
+        out = str(Path("caches") / f"{name}_{teacher}.zarr")
+    if workers is None:
+        workers = max(1, min(8, (os.cpu_count() or 2) - 1))
+    pp = PreprocessConfig() if source_size is None else PreprocessConfig(source_size=_parse_size(source_size))
+    cfg = BuildConfig(
+        out=out, split=split, split_file=split_file, data_split=data_split, data_root=data_root,
+        devkit_root=devkit_root, teacher=teacher, teacher_weights=teacher_weights,
+        teacher_options=_parse_teacher_options(teacher_options), device=device, batch_size=batch_size,
+        workers=workers, num_shards=num_shards, shard_index=shard_index, strict=strict,
+        frames_per_shard=frames_per_shard, feature_dtype=feature_dtype, preprocess=pp,
+    )
+    run_build(cfg, log=lambda s: click.echo(s, err=True))
+
+
+@main.command("finalize")
+@click.argument("path", type=click.Path())
+def finalize_cmd(path) -> None:
+    """Check every shard is done, write the index and build report, consolidate metadata, write the manifest."""
+    from cache.writer import finalize
+
+    m = finalize(path)
+    click.echo(f"finalized {path}: {m['num_samples']} samples, {m['num_frames']} frames, {m['num_shards']} shards")
+
+
+@main.command("inspect")
+@click.argument("path", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the summary.")
+@click.option("--render", "render", metavar="SAMPLE", help="Draw this sample (token or index) to --out.")
+@click.option("--out", type=click.Path(dir_okay=False), help="PNG file for --render.")
+def inspect_cmd(path, as_json, render, out) -> None:
+    """What a cache holds: samples, frames, invalid frames, shards, arrays, teacher provenance."""
+    from cache.summary import describe, describe_json, format_summary
+
+    if render is not None:
+        from cache.render import render_sample
+
+        if out is None:
+            raise click.BadParameter("--render needs --out FILE.png", param_hint="--out")
+        info = render_sample(path, render, out)
+        click.echo(f"rendered sample {info['sample']} ({info['token']}) to {info['out']}: "
+                   f"{info['trajectory_points_in_view']} trajectory points in {info['front_camera']}", err=True)
+        return
+    click.echo(describe_json(path) if as_json else format_summary(describe(path)))
+
+
+@main.command("verify")
+@click.argument("path", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+def verify_cmd(path, as_json) -> None:
+    """Check shard checksums, finite features and index consistency; exit 1 on any problem."""
+    import json
+
+    from cache.verify import verify_cache
+
+    report = verify_cache(path)
+    click.echo(json.dumps(report.to_dict(), indent=1) if as_json else report.summary())
+    if not report.ok:
+        sys.exit(1)
+
+
+@main.command("demo-data")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--logs", "num_logs", type=click.IntRange(min=2), default=4, show_default=True, help="Number of logs.")
+@click.option("--frames-per-log", type=click.IntRange(min=14), default=40, show_default=True, help="Frames per log (2 Hz).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed; the data is a pure function of it.")
+@click.option("--image-size", default="1920x1080", show_default=True, help="Rendered image size WxH.")
+@click.option("--workers", type=click.IntRange(min=1), default=None, help="Processes (default: CPU count, at most --logs).")
+def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_size: str, workers: int | None) -> None:
+    """Write a synthetic dataset in NAVSIM/OpenScene's exact layout to OUT (logs, 8-camera images, split files)."""
+    import os
+    import time
+
+    from .demo_world import write_demo_dataset
+
+    try:
+        w, h = (int(v) for v in image_size.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WxH such as 1920x1080, got {image_size!r}", param_hint="--image-size")
+    if workers is None:
+        workers = max(1, min(os.cpu_count() or 1, num_logs))
+    start = time.perf_counter()
+    ds = write_demo_dataset(out, num_logs=num_logs, frames_per_log=frames_per_log, seed=seed, image_size=(w, h),
+                            workers=workers, progress=True)
+    elapsed = time.perf_counter() - start
+    images = num_logs * frames_per_log * len(ds.image_cameras)
+    click.echo(f"wrote {num_logs} logs x {frames_per_log} frames, {images} images ({w}x{h}) to {ds.root} "
+               f"in {elapsed:.1f} s")
+    click.echo(f"splits: {ds.train_split} ({len(ds.train_logs)} logs), {ds.test_split} ({len(ds.test_logs)} logs), "
+               f"data split {ds.data_split!r}")
+    click.echo(f"use it with: export OPENSCENE_DATA_ROOT={ds.root.resolve()} NAVSIM_DEVKIT_ROOT={ds.devkit_root.resolve()}")

@@ -1,0 +1,17 @@
+"""The Latent-WAM model (paper §3): ``LatentWAM(ModelConfig)`` with ``forward(batch)`` and ``plan(batch)``."""
+
+from .config import ModelConfig
+from .errors import ModelInputError
+from .latentwam import LatentWAM, build_model, ema_momentum
+from .summary import format_summary, parameter_summary, summarize
+
+__all__ = [
+    "LatentWAM",
+    "ModelConfig",
+    "ModelInputError",
+    "build_model",
+    "ema_momentum",
+    "format_summary",
+    "parameter_summary",
+    "summarize",
+]

@@ -1,0 +1,58 @@
+"""Opening a cache store and reading its layout; shared by writer, reader, verify and inspect."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import zarr
+
+from cache import schema
+from cache.errors import CacheError, CacheNotFoundError, CacheVersionError
+
+
+def open_root(path: str | Path, mode: str = "r") -> zarr.Group:
+    """Open the root group of the store at ``path`` (``mode`` "r" or "r+"), checking format and version."""
+    path = Path(path)
+    if not (path / "zarr.json").is_file():
+        what = "no such directory" if not path.exists() else "not a Zarr store (no zarr.json)"
+        raise CacheNotFoundError(f"no cache here: {what}", path=path)
+    with warnings.catch_warnings():
+        # index/ and _done/ are not Zarr nodes; zarr warns about them when it lists the group.
+        warnings.simplefilter("ignore", category=UserWarning)
+        group = zarr.open_group(str(path), mode=mode)
+    check_attrs(group.attrs.asdict(), path)
+    return group
+
+
+def check_attrs(attrs: dict[str, Any], path: str | Path) -> None:
+    missing = [k for k in schema.REQUIRED_ATTRS if k not in attrs]
+    if attrs.get(schema.ATTR_FORMAT) != schema.FORMAT_NAME or missing:
+        raise CacheError(
+            f"not a {schema.FORMAT_NAME} store (missing attributes {missing})",
+            path=path,
+            expected=schema.FORMAT_NAME,
+            actual=attrs.get(schema.ATTR_FORMAT),
+        )
+    if attrs[schema.ATTR_SCHEMA_VERSION] != schema.SCHEMA_VERSION:
+        raise CacheVersionError(
+            "cache schema version is not supported by this code; rebuild the cache or use matching code",
+            path=path,
+            expected=schema.SCHEMA_VERSION,
+            actual=attrs[schema.ATTR_SCHEMA_VERSION],
+        )
+
+
+def read_layout(group: zarr.Group) -> schema.CacheLayout:
+    return schema.CacheLayout.from_dict(group.attrs[schema.ATTR_LAYOUT])
+
+
+def open_array(group: zarr.Group, name: str, path: str | Path) -> zarr.Array:
+    try:
+        arr = group[name]
+    except KeyError:
+        raise CacheError(f"array {name!r} missing from the store", path=path) from None
+    if not isinstance(arr, zarr.Array):
+        raise CacheError(f"{name!r} is not an array", path=path)
+    return arr

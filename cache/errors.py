@@ -1,0 +1,54 @@
+"""Typed errors of the cache format. All are ``ValueError``s (some also ``FileNotFoundError``) so callers
+can catch them with builtins; each carries the path of the store or file and, where it applies, what was
+expected and what was found.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+
+class CacheError(ValueError):
+    """Something about a cache on disk is wrong. ``path`` names the store or file."""
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | Path | None = None,
+        expected: Any = None,
+        actual: Any = None,
+    ):
+        self.path = str(path) if path is not None else None
+        self.expected = expected
+        self.actual = actual
+        parts = [f"{self.path}: {message}" if self.path else message]
+        if expected is not None or actual is not None:
+            parts.append(f"(expected {expected!r}, got {actual!r})")
+        super().__init__(" ".join(parts))
+
+
+class CacheNotFoundError(CacheError, FileNotFoundError):
+    """No cache (or no file the cache needs) exists at ``path``."""
+
+
+class CacheIncompleteError(CacheError):
+    """The cache exists but is not finalized (``manifest.json`` missing) or has shards not yet done."""
+
+
+class CacheVersionError(CacheError):
+    """The cache was written with a schema version this code cannot read."""
+
+
+class CachePlanMismatchError(CacheError):
+    """A store already exists at the path but was created from a different plan (other frames, teacher,
+    preprocessing or layout); the message names the differing fields."""
+
+
+class CacheWriteError(CacheError, OSError):
+    """The output location cannot be written (permissions, not a directory, disk full)."""
+
+
+class CacheLayoutError(CacheError):
+    """Data handed to the writer does not match the store's layout (shape, dtype, shard range)."""

@@ -1,0 +1,179 @@
+"""Reading a finished cache: ``CacheReader``.
+
+Opens lazily (the first access in each process opens the Zarr group), so a reader can be pickled into
+DataLoader workers started with spawn or forkserver; zarr's I/O thread and event loop are never shared
+across processes. The small per-frame arrays (calibration, ego status, validity, sample references and
+targets) are loaded whole into RAM on first use; images and features are read per batch: the union of the
+frames a batch needs is grouped into contiguous runs and each run is read with one slice per array.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from cache import schema
+from cache._io import read_json
+from cache._store import open_array, open_root, read_layout
+from cache.errors import CacheIncompleteError
+from cache.index import read_frames_table, read_samples_table
+
+
+def contiguous_runs(sorted_unique: np.ndarray, max_gap: int = 0) -> list[tuple[int, int]]:
+    """Split sorted unique frame indices into ``[start, stop)`` runs; runs separated by at most ``max_gap``
+    unneeded frames are merged (reading a few extra frames can be cheaper than another request)."""
+    if len(sorted_unique) == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(sorted_unique) > max_gap + 1)
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [len(sorted_unique) - 1]])
+    return [(int(sorted_unique[a]), int(sorted_unique[b]) + 1) for a, b in zip(starts, ends)]
+
+
+class CacheReader:
+    """Read-only access to a finished cache.
+
+    ``reader[i]`` / ``reader.get_batch(indices)`` return dicts of numpy arrays (see docs/design.md "Reader"):
+    ``images`` (T, M, H, W, 3) uint8, ``features`` (T, M, S, D), ``intrinsics``, ``cam2ego``, ``ego_status``,
+    ``frame_mask`` (T,), ``trajectory`` (8, 3), ``trajectory_valid`` (), ``command``, ``current_index``,
+    ``sample_index``; batches add a leading (B,) axis. ``images=False`` / ``features=False`` leave those keys
+    out and never touch their arrays. ``max_gap`` merges runs separated by at most that many frames.
+    """
+
+    def __init__(self, path: str | Path, *, images: bool = True, features: bool = True, max_gap: int = 0):
+        self.path = Path(path)
+        self.load_images = images
+        self.load_features = features
+        self.max_gap = max_gap
+        self._state: dict[str, Any] | None = None
+        self.storage_reads = 0  # slices issued against images/features (for tests and benchmarks)
+
+    # -- lazy open ---------------------------------------------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        d = self.__dict__.copy()
+        d["_state"] = None  # never ship zarr handles or loaded arrays to another process
+        return d
+
+    def _open(self) -> dict[str, Any]:
+        if self._state is not None:
+            return self._state
+        if not (self.path / schema.MANIFEST).is_file():
+            open_root(self.path)  # raises a clear error if there is no cache at all
+            raise CacheIncompleteError(
+                f"cache is not finalized ({schema.MANIFEST} missing); finish the build or run "
+                "`wam-cache finalize`",
+                path=self.path,
+            )
+        group = open_root(self.path, mode="r")
+        layout = read_layout(group)
+        st: dict[str, Any] = {"group": group, "layout": layout, "attrs": group.attrs.asdict()}
+        for name in schema.PLAN_ARRAYS + (schema.FRAME_VALID,):
+            st[name] = open_array(group, name, self.path)[...]
+        st["frame_valid_np"] = np.asarray(st[schema.FRAME_VALID], bool)
+        st["images"] = open_array(group, schema.IMAGES, self.path) if self.load_images else None
+        st["features"] = open_array(group, schema.FEATURES, self.path) if self.load_features else None
+        self._state = st
+        return st
+
+    # -- metadata ------------------------------------------------------------------------------------------
+    @property
+    def layout(self) -> schema.CacheLayout:
+        return self._open()["layout"]
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """Root group attributes: provenance (teacher, preprocessing, cameras, offsets, code version...)."""
+        return self._open()["attrs"]
+
+    @property
+    def manifest(self) -> dict[str, Any]:
+        return read_json(self.path / schema.MANIFEST)
+
+    @property
+    def tokens(self) -> list[str]:
+        """Sample tokens (the current frame's NAVSIM token), in sample order."""
+        st = self._open()
+        if "tokens" not in st:
+            st["tokens"] = read_samples_table(self.path).token
+        return st["tokens"]
+
+    @property
+    def frame_tokens(self) -> list[str]:
+        st = self._open()
+        if "frame_tokens" not in st:
+            st["frame_tokens"] = read_frames_table(self.path).token
+        return st["frame_tokens"]
+
+    def index_of(self, token: str) -> int:
+        st = self._open()
+        if "token_index" not in st:
+            st["token_index"] = {t: i for i, t in enumerate(self.tokens)}
+        try:
+            return st["token_index"][token]
+        except KeyError:
+            raise KeyError(f"{self.path}: no sample with token {token!r}") from None
+
+    def __len__(self) -> int:
+        return self.layout.num_samples
+
+    # -- data ----------------------------------------------------------------------------------------------
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        batch = self.get_batch([index])
+        return {k: v[0] for k, v in batch.items()}
+
+    def _read_runs(self, array, needed: np.ndarray, fr: np.ndarray, out: np.ndarray) -> None:
+        """Fill ``out[b, t]`` with ``array[fr[b, t]]`` for every ``fr >= 0``, one slice per contiguous run."""
+        pos = fr >= 0
+        for a, b in contiguous_runs(needed, self.max_gap):
+            block = array[a:b]  # one storage call per run: (b - a, ...)
+            self.storage_reads += 1
+            sel = pos & (fr >= a) & (fr < b)
+            out[sel] = block[fr[sel] - a]
+
+    def get_batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+        st = self._open()
+        L: schema.CacheLayout = st["layout"]
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        N = L.num_samples
+        if idx.size and (idx.min() < -N or idx.max() >= N):
+            raise IndexError(f"{self.path}: sample index out of range [0, {N}): {idx.tolist()[:8]}")
+        idx = np.where(idx < 0, idx + N, idx)
+        B, T, M = len(idx), L.num_offsets, L.num_cameras
+        fr = np.asarray(st[schema.SAMPLE_FRAMES][idx], np.int64)  # (B, T), -1 missing
+        exists = fr >= 0
+        safe = np.where(exists, fr, 0)
+        mask = exists & st["frame_valid_np"][safe]  # (B, T)
+        traj = np.asarray(st[schema.SAMPLE_TRAJECTORY][idx], np.float32)  # (B, 8, 3)
+        traj_ok = np.isfinite(traj).all(axis=(1, 2))
+
+        def per_frame(name: str, dtype) -> np.ndarray:
+            v = np.asarray(st[name], dtype)[safe]  # (B, T, ...)
+            v[~exists] = 0
+            return np.nan_to_num(v, nan=0.0) if np.issubdtype(v.dtype, np.floating) else v
+
+        out: dict[str, np.ndarray] = {}
+        needed = np.unique(fr[exists])
+        if self.load_images:
+            H, W = L.image_hw
+            images = np.zeros((B, T, M, H, W, 3), np.uint8)
+            self._read_runs(st["images"], needed, fr, images)
+            out["images"] = images
+        if self.load_features:
+            feats = np.zeros((B, T, M, L.num_patches, L.feature_dim), L.feature_dtype)
+            # Runs over all needed frames (an invalid frame inside a run costs less than a second call);
+            # invalid frames are stored as NaN and handed out as zeros with frame_mask False.
+            self._read_runs(st["features"], needed, fr, feats)
+            feats[~mask] = 0
+            out["features"] = feats
+        out["intrinsics"] = per_frame(schema.INTRINSICS, np.float32)
+        out["cam2ego"] = per_frame(schema.CAM2EGO, np.float32)
+        out["ego_status"] = per_frame(schema.EGO_STATUS, np.float32)
+        out["frame_mask"] = mask
+        out["trajectory"] = np.where(traj_ok[:, None, None], np.nan_to_num(traj, nan=0.0), 0.0).astype(np.float32)
+        out["trajectory_valid"] = traj_ok
+        out["command"] = np.asarray(st[schema.SAMPLE_COMMAND][idx], np.int64)
+        out["current_index"] = np.full(B, L.current_offset_index, np.int64)
+        out["sample_index"] = idx
+        return out

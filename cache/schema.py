@@ -1,0 +1,257 @@
+"""The cache format: the one owner of every name, dtype, chunk/shard rule, codec and attribute key.
+
+A cache is one Zarr v3 group (a directory). Frames are stored once, in (log, timestamp) order, and samples
+reference them by frame index; see docs/design.md "Cache layout" for the table a plain zarr-python user reads.
+
+Two kinds of arrays:
+
+* **shard-owned** (``images``, ``features``, ``frame_valid``): written by the one process that owns the shard,
+  one whole shard per assignment. Their shard (or, for ``frame_valid``, their chunk) is exactly
+  ``frames_per_shard`` frames, so shard ``k`` covers frames ``[k * P, min((k + 1) * P, F))``.
+* **plan-owned** (calibration, ego status, poses, timestamps, sample references and targets): known from the
+  logs before any image is decoded and written once, when the store is created, from the plan.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+FORMAT_NAME = "latent-wam-cache"
+SCHEMA_VERSION = 1
+"""Bump when an array, attribute or file changes meaning; readers refuse other versions."""
+
+# ---- arrays ---------------------------------------------------------------------------------------------
+IMAGES = "images"  # (F, M, H, W, 3) uint8: the exact crops the teacher saw
+FEATURES = "features"  # (F, M, S, D) float16/float32: teacher patch features, NaN where not computed
+FRAME_VALID = "frame_valid"  # (F,) bool: teacher features present
+INTRINSICS = "intrinsics"  # (F, M, 3, 3) float32: K' in pixels of the crop
+CAM2EGO = "cam2ego"  # (F, M, 4, 4) float32: camera -> ego (NAVSIM sensor2lidar), OpenCV camera axes
+EGO_STATUS = "ego_status"  # (F, 8) float32: command one-hot(4), vx, vy, ax, ay (own ego frame)
+GLOBAL_POSE = "global_pose"  # (F, 3) float64: x, y, yaw (pyquaternion yaw), rear axle
+TIMESTAMP = "timestamp"  # (F,) int64 microseconds
+SAMPLE_FRAMES = "sample_frames"  # (N, T) int32: frame index per offset, -1 missing
+SAMPLE_TRAJECTORY = "sample_trajectory"  # (N, 8, 3) float32: target poses (x, y, heading) relative to current
+SAMPLE_COMMAND = "sample_command"  # (N,) int8: index of the current frame's driving command
+
+SHARD_ARRAYS = (IMAGES, FEATURES, FRAME_VALID)
+FRAME_PLAN_ARRAYS = (INTRINSICS, CAM2EGO, EGO_STATUS, GLOBAL_POSE, TIMESTAMP)
+SAMPLE_PLAN_ARRAYS = (SAMPLE_FRAMES, SAMPLE_TRAJECTORY, SAMPLE_COMMAND)
+PLAN_ARRAYS = FRAME_PLAN_ARRAYS + SAMPLE_PLAN_ARRAYS
+ALL_ARRAYS = SHARD_ARRAYS + PLAN_ARRAYS
+
+# ---- files inside the store (not Zarr nodes) --------------------------------------------------------------
+MANIFEST = "manifest.json"  # written last by finalize: the completion marker
+BUILD_REPORT = "build_report.json"  # invalid frames and why, frames without images, counts
+DONE_DIR = "_done"  # one marker per finished shard
+INDEX_DIR = "index"
+FRAMES_TABLE = f"{INDEX_DIR}/frames.parquet"
+SAMPLES_TABLE = f"{INDEX_DIR}/samples.parquet"
+
+
+def done_marker_name(shard: int) -> str:
+    return f"{DONE_DIR}/shard_{shard:05d}.json"
+
+
+# ---- root group attributes (provenance) -----------------------------------------------------------------
+ATTR_FORMAT = "format"
+ATTR_SCHEMA_VERSION = "schema_version"
+ATTR_LAYOUT = "layout"  # CacheLayout.to_dict()
+ATTR_PREPROCESS = "preprocess"  # resize / crop parameters of the crops
+ATTR_TEACHER = "teacher"  # pipeline.teachers.base.TeacherInfo.to_dict()
+ATTR_BUILD_CONFIG = "build_config"  # resolved build configuration
+ATTR_SOURCE = "source"  # data root, data split, split name or split file
+ATTR_CODE_VERSION = "code_version"  # git describe, else package version
+ATTR_PLAN_SHA256 = "plan_sha256"  # fingerprint of the plan; a store refuses writers with another plan
+ATTR_PLAN_FIELDS = "plan_fields"  # per-field digests, so a mismatch can name what differs
+REQUIRED_ATTRS = (ATTR_FORMAT, ATTR_SCHEMA_VERSION, ATTR_LAYOUT, ATTR_TEACHER, ATTR_PLAN_SHA256)
+
+# ---- per-frame status reasons (frames table column ``reason``) ------------------------------------------
+REASON_OK = "ok"
+REASON_NO_IMAGES = "no_images"  # expected: NAVSIM ships images only for history + current frames
+REASON_MISSING_IMAGE = "missing_image"
+REASON_CORRUPT_IMAGE = "corrupt_image"
+REASON_MISSING_CAMERA = "missing_camera"
+REASON_NONFINITE_POSE = "nonfinite_pose"
+REASON_NONFINITE_FEATURES = "nonfinite_features"
+REASON_BAD_FRAME = "bad_frame"  # any other unusable log entry (bad calibration, missing key)
+EXPECTED_REASONS = (REASON_OK, REASON_NO_IMAGES)
+"""Reasons that are not bad input (``--strict`` does not fail on them)."""
+ERROR_REASONS = (
+    REASON_MISSING_IMAGE,
+    REASON_CORRUPT_IMAGE,
+    REASON_MISSING_CAMERA,
+    REASON_NONFINITE_POSE,
+    REASON_NONFINITE_FEATURES,
+    REASON_BAD_FRAME,
+)
+
+# ---- codecs and chunking ----------------------------------------------------------------------------------
+IMAGE_ZSTD_LEVEL = 3
+"""Lossless zstd for the crops: level 3 is zstd's default trade-off; decode cost is small next to features."""
+PLAN_ZSTD_LEVEL = 3
+PLAN_CHUNK_ROWS = 16384
+"""Plan-owned arrays are small (< 400 B per frame) and loaded whole by readers; big chunks, few files."""
+FEATURE_DTYPES = ("float16", "float32")
+"""float16 by default: the teacher runs in bf16, fp16 keeps its precision at this range (storage.md §0)."""
+DEFAULT_FRAMES_PER_SHARD = 32
+NUM_EGO_STATUS = 8
+NUM_TRAJECTORY_POSES = 8
+
+
+@dataclass(frozen=True)
+class CacheLayout:
+    """Shapes of one cache. Everything the arrays' metadata depends on, and nothing else."""
+
+    num_frames: int
+    num_samples: int
+    cameras: tuple[str, ...]
+    image_hw: tuple[int, int]
+    num_patches: int
+    feature_dim: int
+    frame_offsets: tuple[int, ...]
+    frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD
+    feature_dtype: str = "float16"
+
+    def __post_init__(self) -> None:
+        if self.frames_per_shard < 1:
+            raise ValueError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
+        if self.feature_dtype not in FEATURE_DTYPES:
+            raise ValueError(f"feature_dtype must be one of {FEATURE_DTYPES}, got {self.feature_dtype!r}")
+        if 0 not in self.frame_offsets:
+            raise ValueError(f"frame_offsets {self.frame_offsets} must contain 0 (the current frame)")
+        if self.num_frames < 0 or self.num_samples < 0:
+            raise ValueError("num_frames and num_samples must be >= 0")
+        if not self.cameras:
+            raise ValueError("cameras must not be empty")
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.cameras)
+
+    @property
+    def num_offsets(self) -> int:
+        return len(self.frame_offsets)
+
+    @property
+    def current_offset_index(self) -> int:
+        return self.frame_offsets.index(0)
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.num_frames / self.frames_per_shard) if self.num_frames else 0
+
+    def shard_range(self, shard: int) -> tuple[int, int]:
+        if not 0 <= shard < self.num_shards:
+            raise IndexError(f"shard {shard} out of range [0, {self.num_shards})")
+        start = shard * self.frames_per_shard
+        return start, min(start + self.frames_per_shard, self.num_frames)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "num_frames": self.num_frames,
+            "num_samples": self.num_samples,
+            "cameras": list(self.cameras),
+            "image_hw": list(self.image_hw),
+            "num_patches": self.num_patches,
+            "feature_dim": self.feature_dim,
+            "frame_offsets": list(self.frame_offsets),
+            "frames_per_shard": self.frames_per_shard,
+            "feature_dtype": self.feature_dtype,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "CacheLayout":
+        return cls(
+            num_frames=int(d["num_frames"]),
+            num_samples=int(d["num_samples"]),
+            cameras=tuple(d["cameras"]),
+            image_hw=(int(d["image_hw"][0]), int(d["image_hw"][1])),
+            num_patches=int(d["num_patches"]),
+            feature_dim=int(d["feature_dim"]),
+            frame_offsets=tuple(int(o) for o in d["frame_offsets"]),
+            frames_per_shard=int(d["frames_per_shard"]),
+            feature_dtype=str(d["feature_dtype"]),
+        )
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """How one array is created. ``chunks`` is the read unit; ``shards`` the stored object (None: unsharded)."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
+    chunks: tuple[int, ...]
+    shards: tuple[int, ...] | None
+    compressor: str  # "none" or "zstd"
+    zstd_level: int | None
+    fill_value: Any
+    dimension_names: tuple[str, ...]
+    owner: str  # "shard" or "plan"
+
+    @property
+    def itemsize(self) -> int:
+        return np.dtype(self.dtype).itemsize
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64)) * self.itemsize
+
+    def codec_description(self) -> str:
+        return "none" if self.compressor == "none" else f"zstd(level={self.zstd_level})"
+
+
+def array_specs(layout: CacheLayout) -> dict[str, ArraySpec]:
+    """The arrays of a cache with this layout, in creation order."""
+    F, N, M = layout.num_frames, layout.num_samples, layout.num_cameras
+    H, W = layout.image_hw
+    S, D, T, P = layout.num_patches, layout.feature_dim, layout.num_offsets, layout.frames_per_shard
+    rows = max(1, min(PLAN_CHUNK_ROWS, F))
+    srows = max(1, min(PLAN_CHUNK_ROWS, N))
+    p = P  # the last shard may extend past the last frame (it is then partial)
+
+    def plan(name, shape, dtype, dims, fill, chunk_rows):
+        return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims, "plan")
+
+    specs = [
+        # One inner chunk = one frame (all cameras): a frame is one contiguous byte range in its shard.
+        ArraySpec(IMAGES, (F, M, H, W, 3), "uint8", (1, M, H, W, 3), (p, M, H, W, 3), "zstd", IMAGE_ZSTD_LEVEL,
+                  0, ("frame", "camera", "y", "x", "rgb"), "shard"),
+        # Features uncompressed: fp16 features compress ~1.1x at ~1 GB/s/core decode (storage.md §0.1, §4).
+        ArraySpec(FEATURES, (F, M, S, D), layout.feature_dtype, (1, M, S, D), (p, M, S, D), "none", None,
+                  float("nan"), ("frame", "camera", "patch", "channel"), "shard"),
+        # Chunk = one shard's frames, so the shard's owner owns the whole chunk.
+        ArraySpec(FRAME_VALID, (F,), "bool", (p,), None, "zstd", PLAN_ZSTD_LEVEL, False, ("frame",), "shard"),
+        plan(INTRINSICS, (F, M, 3, 3), "float32", ("frame", "camera", "row", "col"), float("nan"), rows),
+        plan(CAM2EGO, (F, M, 4, 4), "float32", ("frame", "camera", "row", "col"), float("nan"), rows),
+        plan(EGO_STATUS, (F, NUM_EGO_STATUS), "float32", ("frame", "field"), float("nan"), rows),
+        plan(GLOBAL_POSE, (F, 3), "float64", ("frame", "xyyaw"), float("nan"), rows),
+        plan(TIMESTAMP, (F,), "int64", ("frame",), 0, rows),
+        plan(SAMPLE_FRAMES, (N, T), "int32", ("sample", "offset"), -1, srows),
+        plan(SAMPLE_TRAJECTORY, (N, NUM_TRAJECTORY_POSES, 3), "float32", ("sample", "pose", "xyheading"),
+             float("nan"), srows),
+        plan(SAMPLE_COMMAND, (N,), "int8", ("sample",), -1, srows),
+    ]
+    return {s.name: s for s in specs}
+
+
+def shard_chunk_key(spec: ArraySpec, shard: int) -> str:
+    """Store key (relative to the group) of shard ``shard`` of a shard-owned array (default v3 chunk keys)."""
+    assert spec.owner == "shard", spec.name
+    tail = "/".join(["0"] * (len(spec.shape) - 1))
+    return f"{spec.name}/c/{shard}" + (f"/{tail}" if tail else "")
+
+
+def canonical_json(obj: Any) -> bytes:
+    """JSON with sorted keys and no whitespace variation: the same bytes from any process."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True).encode()
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()

@@ -1,0 +1,146 @@
+"""What a cache holds (``wam-cache inspect``), as a dict (``describe``) or a human summary (``format_summary``).
+
+Works on unfinished stores too (it reports shards done/total), so it is the tool to look at a build in
+progress.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from cache import schema
+from cache._io import read_json
+from cache._store import open_array, open_root, read_layout
+from cache.index import read_frames_table
+from cache.writer import PENDING, load_marker
+
+
+def _dir_bytes(path: Path) -> int:
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            if not f.endswith(".partial") and f != "zarr.json":
+                total += os.path.getsize(os.path.join(root, f))
+    return total
+
+
+def describe(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    group = open_root(path, mode="r")
+    attrs = group.attrs.asdict()
+    layout = read_layout(group)
+    specs = schema.array_specs(layout)
+    plan_sha = attrs[schema.ATTR_PLAN_SHA256]
+    done = [k for k in range(layout.num_shards) if load_marker(path, k, plan_sha) is not None]
+
+    arrays: dict[str, Any] = {}
+    for name, spec in specs.items():
+        arr = open_array(group, name, path)
+        compressors = [type(c).__name__ for c in arr.compressors]
+        arrays[name] = {
+            "shape": list(arr.shape),
+            "dtype": str(arr.dtype),
+            "chunks": list(arr.chunks),
+            "shards": list(arr.shards) if arr.shards is not None else None,
+            "codec": spec.codec_description() if compressors else "none",
+            "compressors": compressors,
+            "bytes_stored": _dir_bytes(path / name),
+            "bytes_raw": spec.nbytes,
+        }
+
+    frames = read_frames_table(path)
+    reasons: dict[str, int] = {}
+    for r in frames.reason:
+        reasons[r] = reasons.get(r, 0) + 1
+    finalized = (path / schema.MANIFEST).is_file()
+    report = read_json(path / schema.BUILD_REPORT) if (path / schema.BUILD_REPORT).is_file() else None
+    if report is None:
+        # Not finalized yet: gather statuses from the done markers.
+        reasons = {}
+        for k in done:
+            for r in load_marker(path, k, plan_sha)["reason"]:
+                reasons[r] = reasons.get(r, 0) + 1
+        pending = layout.num_frames - sum(reasons.values())
+        if pending:
+            reasons[PENDING] = pending
+    num_invalid = sum(v for r, v in reasons.items() if r not in (schema.REASON_OK, PENDING))
+    source = attrs.get(schema.ATTR_SOURCE, {})
+    teacher = attrs.get(schema.ATTR_TEACHER, {})
+    return {
+        "path": str(path),
+        "format": attrs.get(schema.ATTR_FORMAT),
+        "schema_version": attrs.get(schema.ATTR_SCHEMA_VERSION),
+        "finalized": finalized,
+        "split": source.get("split") or source.get("split_file"),
+        "source": source,
+        "num_samples": layout.num_samples,
+        "num_frames": layout.num_frames,
+        "num_logs": len(set(frames.log)),
+        "num_invalid_frames": num_invalid,
+        "num_frames_without_images": reasons.get(schema.REASON_NO_IMAGES, 0),
+        "frames_by_reason": dict(sorted(reasons.items())),
+        "bad_input_frames": (report or {}).get("bad_input_frames", [])[:20],
+        "num_samples_with_masked_frames": (report or {}).get("num_samples_with_masked_frames"),
+        "shards_done": len(done),
+        "shards_total": layout.num_shards,
+        "frames_per_shard": layout.frames_per_shard,
+        "cameras": list(layout.cameras),
+        "frame_offsets": list(layout.frame_offsets),
+        "image_hw": list(layout.image_hw),
+        "num_patches": layout.num_patches,
+        "feature_dim": layout.feature_dim,
+        "feature_dtype": layout.feature_dtype,
+        "teacher": teacher,
+        "preprocess": attrs.get(schema.ATTR_PREPROCESS, {}),
+        "code_version": attrs.get(schema.ATTR_CODE_VERSION),
+        "plan_sha256": plan_sha,
+        "arrays": arrays,
+        "bytes_stored": sum(a["bytes_stored"] for a in arrays.values()),
+        "bytes_raw": sum(a["bytes_raw"] for a in arrays.values()),
+    }
+
+
+def _human_bytes(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if abs(n) < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    raise AssertionError
+
+
+def format_summary(d: dict[str, Any]) -> str:
+    t = d["teacher"]
+    lines = [
+        f"cache {d['path']}  ({d['format']} v{d['schema_version']}, {'finalized' if d['finalized'] else 'NOT finalized'})",
+        f"  split: {d['split']}  (data split {d['source'].get('data_split')}, data root {d['source'].get('data_root')})",
+        f"  samples: {d['num_samples']}   frames: {d['num_frames']}   logs: {d['num_logs']}",
+        f"  shards done: {d['shards_done']}/{d['shards_total']}  ({d['frames_per_shard']} frames per shard)",
+        f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   crop (H, W): {tuple(d['image_hw'])}",
+        f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']})",
+        f"  invalid frames: {d['num_invalid_frames']}   frames without images (expected, NAVSIM ships none for "
+        f"future frames): {d['num_frames_without_images']}",
+    ]
+    for reason, n in d["frames_by_reason"].items():
+        lines.append(f"    {reason:>20}: {n}")
+    for f in d["bad_input_frames"][:10]:
+        lines.append(f"    bad input: frame {f['frame']} token {f['token']} ({f['log']}): {f['reason']} {f['detail']}")
+    lines.append(f"  teacher: {t.get('name')}  source {t.get('source')}  D={t.get('feature_dim')}  layer {t.get('layer')}")
+    lines.append(f"    license: {t.get('license_name')}   weights sha256: {t.get('weights_sha256')}")
+    lines.append(f"  code version: {d['code_version']}")
+    lines.append(f"  arrays ({_human_bytes(d['bytes_stored'])} stored, {_human_bytes(d['bytes_raw'])} raw):")
+    lines.append(f"    {'name':<18} {'shape':<28} {'dtype':<8} {'chunks':<24} {'shards':<24} {'codec':<14} {'stored':>10} {'raw':>10}")
+    for name, a in d["arrays"].items():
+        lines.append(
+            f"    {name:<18} {str(tuple(a['shape'])):<28} {a['dtype']:<8} {str(tuple(a['chunks'])):<24} "
+            f"{str(tuple(a['shards'])) if a['shards'] else '-':<24} {a['codec']:<14} "
+            f"{_human_bytes(a['bytes_stored']):>10} {_human_bytes(a['bytes_raw']):>10}"
+        )
+    return "\n".join(lines)
+
+
+def describe_json(path: str | Path) -> str:
+    return json.dumps(describe(path), indent=1, sort_keys=False, default=str)
+

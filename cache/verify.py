@@ -1,0 +1,209 @@
+"""``verify``: is a cache whole and self-consistent?
+
+Checks, each reported with the shard/frame/sample it concerns:
+
+* the store opens, has the expected schema version and is finalized (``manifest.json``);
+* every shard has its done marker and the sha256 of every stored shard object matches the marker;
+* features are finite on every frame marked valid, and ``frame_valid`` agrees with the markers and the
+  frame table;
+* index consistency: the frame table has one row per frame, in (log, timestamp) order, with the tokens the
+  markers recorded and the timestamps of the ``timestamp`` array; the sample table matches the
+  ``sample_frames`` / ``sample_trajectory`` / ``sample_command`` arrays; every sample frame reference is in
+  range, lies in the sample's own log, and offset 0 is the sample's own token.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cache import schema
+from cache._io import sha256_file
+from cache._store import open_array, open_root, read_layout
+from cache.errors import CacheError
+from cache.index import read_frames_table, read_samples_table
+from cache.writer import load_marker
+
+
+@dataclass
+class Problem:
+    check: str  # "store", "shard", "features", "frames", "samples"
+    message: str
+
+    def __str__(self) -> str:
+        return f"[{self.check}] {self.message}"
+
+
+@dataclass
+class VerifyReport:
+    path: str
+    problems: list[Problem] = field(default_factory=list)
+    shards_total: int = 0
+    shards_checked: int = 0
+    frames_checked: int = 0
+    samples_checked: int = 0
+    finalized: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def add(self, check: str, message: str) -> None:
+        self.problems.append(Problem(check, message))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": self.path,
+            "ok": self.ok,
+            "finalized": self.finalized,
+            "shards_total": self.shards_total,
+            "shards_checked": self.shards_checked,
+            "frames_checked": self.frames_checked,
+            "samples_checked": self.samples_checked,
+            "problems": [{"check": p.check, "message": p.message} for p in self.problems],
+        }
+
+    def summary(self, max_problems: int = 50) -> str:
+        head = (f"{self.path}: {'OK' if self.ok else 'FAILED'} — {self.shards_checked}/{self.shards_total} shards, "
+                f"{self.frames_checked} frames, {self.samples_checked} samples checked")
+        lines = [head]
+        for p in self.problems[:max_problems]:
+            lines.append(f"  {p}")
+        if len(self.problems) > max_problems:
+            lines.append(f"  ... and {len(self.problems) - max_problems} more problems")
+        return "\n".join(lines)
+
+
+def verify_cache(path: str | Path, *, check_features: bool = True,
+                 on_shard: Callable[[int], None] | None = None) -> VerifyReport:
+    """Run every check and return the report (never raises for a problem in the data; raises CacheError only
+    if there is no cache at ``path`` at all)."""
+    path = Path(path)
+    report = VerifyReport(str(path))
+    group = open_root(path, mode="r")  # no cache / wrong version -> CacheError, nothing else to check
+    layout = read_layout(group)
+    plan_sha = group.attrs[schema.ATTR_PLAN_SHA256]
+    report.shards_total = layout.num_shards
+    report.finalized = (path / schema.MANIFEST).is_file()
+    if not report.finalized:
+        report.add("store", f"not finalized: {schema.MANIFEST} is missing")
+
+    arrays = {}
+    for name in schema.ALL_ARRAYS:
+        try:
+            arrays[name] = open_array(group, name, path)
+        except CacheError as exc:
+            report.add("store", str(exc))
+    specs = schema.array_specs(layout)
+    for name, arr in arrays.items():
+        if tuple(arr.shape) != specs[name].shape:
+            report.add("store", f"array {name} has shape {tuple(arr.shape)}, layout says {specs[name].shape}")
+    if len(arrays) != len(schema.ALL_ARRAYS) or any(tuple(a.shape) != specs[n].shape for n, a in arrays.items()):
+        return report  # the checks below index these arrays by the layout
+
+    try:
+        frames = read_frames_table(path)
+    except CacheError as exc:
+        report.add("frames", str(exc))
+        frames = None
+    try:
+        samples = read_samples_table(path)
+    except CacheError as exc:
+        report.add("samples", str(exc))
+        samples = None
+
+    F, P = layout.num_frames, layout.frames_per_shard
+    frame_valid = np.asarray(arrays[schema.FRAME_VALID][...], bool)
+
+    # -- shards ----------------------------------------------------------------------------------------
+    for k in range(layout.num_shards):
+        a, b = layout.shard_range(k)
+        marker = load_marker(path, k, plan_sha)
+        if marker is None:
+            report.add("shard", f"shard {k} (frames {a}-{b - 1}): no valid done marker")
+            continue
+        report.shards_checked += 1
+        for name, f in marker.get("files", {}).items():
+            p = path / f["key"]
+            if not p.is_file():
+                report.add("shard", f"shard {k}: {name} object {f['key']} is missing")
+            elif sha256_file(p) != f["sha256"]:
+                report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
+                                    "after the shard was marked done)")
+        mvalid = np.asarray(marker.get("valid", []), bool)
+        if mvalid.shape != (b - a,) or (mvalid != frame_valid[a:b]).any():
+            report.add("shard", f"shard {k}: frame_valid array disagrees with the done marker")
+        if frames is not None and marker.get("tokens") != frames.token[a:b]:
+            report.add("frames", f"shard {k}: frame tokens in the marker differ from index/frames.parquet")
+        if check_features and mvalid.shape == (b - a,):
+            try:
+                feats = arrays[schema.FEATURES][a:b]  # (n, M, S, D)
+            except Exception as exc:  # noqa: BLE001 - a corrupt shard can fail in the codec in many ways
+                report.add("features", f"shard {k}: cannot decode features ({type(exc).__name__}: {exc})")
+            else:
+                finite = np.isfinite(feats.reshape(b - a, -1)).all(axis=1)
+                bad = np.flatnonzero(mvalid & ~finite)
+                if bad.size:
+                    report.add("features", f"shard {k}: non-finite features on valid frames {(bad + a).tolist()[:10]}")
+                report.frames_checked += b - a
+        if on_shard is not None:
+            on_shard(k)
+
+    # -- frame table -----------------------------------------------------------------------------------
+    if frames is not None:
+        if len(frames) != F:
+            report.add("frames", f"index/frames.parquet has {len(frames)} rows, the arrays have {F} frames")
+        else:
+            ts = np.asarray(arrays[schema.TIMESTAMP][...], np.int64)
+            if (frames.timestamp != ts).any():
+                n = int((frames.timestamp != ts).sum())
+                report.add("frames", f"{n} frame timestamps in index/frames.parquet differ from the timestamp array")
+            order = list(zip(frames.log, frames.timestamp.tolist()))
+            if any(order[i] >= order[i + 1] for i in range(len(order) - 1)):
+                report.add("frames", "frames are not in strictly increasing (log, timestamp) order")
+            if (frames.shard != np.arange(F) // P).any():
+                report.add("frames", "frame table shard column does not match frames_per_shard")
+            if report.finalized and (frames.valid != frame_valid).any():
+                report.add("frames", "frame table 'valid' column disagrees with the frame_valid array")
+            if len(set(frames.token)) != F:
+                report.add("frames", "frame tokens are not unique")
+
+    # -- samples ---------------------------------------------------------------------------------------
+    if samples is not None:
+        N = layout.num_samples
+        sf = np.asarray(arrays[schema.SAMPLE_FRAMES][...], np.int64)
+        if len(samples) != N:
+            report.add("samples", f"index/samples.parquet has {len(samples)} rows, the arrays have {N} samples")
+        else:
+            report.samples_checked = N
+            if (samples.frame_indices != sf).any():
+                rows = np.flatnonzero((samples.frame_indices != sf).any(axis=1))
+                report.add("samples", f"sample_frames array differs from index/samples.parquet in samples {rows.tolist()[:10]}")
+            traj = np.asarray(arrays[schema.SAMPLE_TRAJECTORY][...], np.float32)
+            if not np.array_equal(traj, samples.trajectory, equal_nan=True):
+                report.add("samples", "sample_trajectory array differs from index/samples.parquet")
+            if (np.asarray(arrays[schema.SAMPLE_COMMAND][...]) != samples.command).any():
+                report.add("samples", "sample_command array differs from index/samples.parquet")
+        out_of_range = np.flatnonzero(((sf < -1) | (sf >= F)).any(axis=1))
+        if out_of_range.size:
+            report.add("samples", f"samples {out_of_range.tolist()[:10]} reference frames outside [-1, {F})")
+        cur = sf[:, layout.current_offset_index]
+        if (cur < 0).any():
+            report.add("samples", f"samples {np.flatnonzero(cur < 0).tolist()[:10]} have no current frame")
+        if frames is not None and len(frames) == F and len(samples) == N and not out_of_range.size:
+            flog = np.asarray(frames.log, object)
+            slog = np.asarray(samples.log, object)
+            exists = sf >= 0
+            cross = np.flatnonzero((exists & (flog[np.where(exists, sf, 0)] != slog[:, None])).any(axis=1))
+            if cross.size:
+                report.add("samples", f"samples {cross.tolist()[:10]} reference frames of another log")
+            ftok = np.asarray(frames.token, object)
+            wrong_cur = np.flatnonzero((cur >= 0) & (ftok[np.where(cur >= 0, cur, 0)] != np.asarray(samples.token, object)))
+            if wrong_cur.size:
+                report.add("samples", f"samples {wrong_cur.tolist()[:10]}: offset-0 frame token is not the sample token")
+            if (samples.current_frame != cur).any():
+                report.add("samples", "samples.parquet current_frame differs from the offset-0 column of sample_frames")
+    return report

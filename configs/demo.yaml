@@ -1,0 +1,48 @@
+# Tiny Latent-WAM for the synthetic world, the demo and the tests: same architecture as configs/paper.yaml,
+# small widths (a training step on a batch of 4 samples takes about 0.6 s on 2 CPU cores).
+# The cache for this config must be built with the tiny teacher at feature size 64 (or set
+# model.geometry.teacher_feature_dim to the cache's size).
+name: latentwam-demo
+
+model:
+  latent_dim: 64
+  num_cameras: 3
+  encoder:
+    backbone: vits14
+    depth: 2
+    embed_dim: 64
+    num_heads: 2
+    mlp_ratio: 2.0
+    image_size_hw: [224, 448]
+    compression: true
+    num_scene_queries: 4
+    projection_hidden_dim: 64
+  geometry:
+    mode: distill
+    teacher_feature_dim: 64
+    projector_hidden_dim: 64
+    projector_depth: 2
+  world_model:
+    enabled: true
+    frame_offsets: [-3, 0, 4, 8]
+    num_layers: 2
+    num_heads: 2                  # head dim 32 -> RoPE split 10|10|12 as in the paper model
+    ffn_dim: 128
+  ego:
+    supervision: true
+    decoder_hidden_dim: 64
+  trajectory:
+    num_layers: 2
+    num_heads: 2
+    ffn_dim: 128
+    head_hidden_dim: 64
+  ema:
+    momentum_start: 0.99          # short runs: a faster-moving target than the paper's 0.996
+    momentum_end: 1.0
+    schedule: cosine
+
+loss:
+  traj_weight: 1.0
+  align_weight: 0.1
+  wm_weight: 0.2
+  ego_weight: 0.1

@@ -1,0 +1,68 @@
+# Latent-WAM at the paper's configuration (arXiv 2603.24581, §3, §4.1, App. B-C).
+# Values the paper states cite their section; "silent:" marks our choice where the paper says nothing.
+# Parameters (wam-train model-summary): encoder 86.9M, trainable 104.6M, with EMA 191.5M (paper 86.6/104/191M).
+name: latentwam-paper
+
+model:
+  latent_dim: 256                 # D_l (§4.1)
+  num_cameras: 3                  # CAM_L0, CAM_F0, CAM_R0 (§4.1)
+  encoder:
+    backbone: vitb14              # DINOv2-Base, D_e 768, 86.6M (§4.1); Table 5 ablation: vits14
+    pretrained_weights: null      # path to dinov2_vitb14_pretrain.pth or facebook/dinov2-base model.safetensors
+    depth: null                   # the variant's own (12)
+    embed_dim: null               # the variant's own (768)
+    num_heads: null               # the variant's own (12)
+    mlp_ratio: null               # the variant's own (4)
+    image_size_hw: [224, 448]     # App. B.1; pos-embed interpolated to 16x32
+    compression: true             # scene queries (Table 3)
+    num_scene_queries: 16         # N per camera (§4.1)
+    projection_hidden_dim: 256    # silent: D_e -> D_l MLP as LLaVA-1.5's 2-layer GELU projector (hidden = D_l)
+    shared_projection: true       # §3.2 "an MLP" projects both query and patch outputs
+    lora_rank: 0                  # full fine-tuning (Table 5: LoRA hurts); >0 enables the LoRA ablation
+    lora_alpha: 16.0              # silent (LoRA ablation only): PEFT's default scale numerator
+    lora_targets: [qkv, proj]     # silent (LoRA ablation only): attention projections, as in the LoRA paper
+  geometry:
+    mode: distill                 # §3.2 distillation (Table 4: concat / off are the ablations)
+    teacher_feature_dim: 2048     # D_g of WorldMirror (App. B.4); must equal the cache's
+    projector_hidden_dim: 2048    # silent: phi shaped like REPA's alignment projector (hidden 2048)
+    projector_depth: 3            # silent: REPA's 3 linear layers with SiLU
+  world_model:
+    enabled: true                 # Table 3
+    frame_offsets: [-3, 0, 4, 8]  # T = 4, stride 4 (Table 6); must equal the cache's
+    num_layers: 4                 # §4.1
+    num_heads: 8                  # §4.1
+    ffn_dim: 1024                 # §4.1
+    dropout: 0.0                  # silent: none
+    norm_first: true              # silent ("standard Transformer decoder"): pre-norm
+    rope_bases: [50.0, 10.0, 100.0]   # §3.3: time, camera, token
+    rope_dims: null               # silent: head dim 32 split t|m|n = 10|10|12 (even parts, none unrotated)
+    query_time_index: target      # silent: a future query carries the time index of the frame it predicts
+  ego:
+    status_dim: 8                 # command one-hot 4 + velocity 2 + acceleration 2 (§3.3)
+    num_commands: 4               # left, forward, right, unknown
+    activation: gelu              # silent ("single-layer MLP"): GELU
+    supervision: true             # Table 3 "Ego Status"
+    decoder_hidden_dim: 256       # silent: each ego decoder is a 2-layer MLP with hidden D_l
+  trajectory:
+    num_candidates: 4             # K, one per command (§3.4)
+    num_poses: 8                  # n_p, 0.5 s to 4 s
+    num_layers: 4                 # §4.1
+    num_heads: 8                  # §4.1
+    ffn_dim: 1024                 # §4.1
+    dropout: 0.0                  # silent: none
+    norm_first: true              # silent: pre-norm
+    head_hidden_dim: 256          # silent ("a lightweight MLP"): 2 layers, hidden D_l
+  ema:
+    momentum_start: 0.996         # silent on values: BYOL / I-JEPA start
+    momentum_end: 1.0             # reached at the last step
+    schedule: cosine              # silent: BYOL cosine ramp
+
+loss:
+  traj_weight: 1.0                # §3.5
+  align_weight: 0.1               # alpha (§3.5)
+  wm_weight: 0.2                  # beta (§3.5)
+  ego_weight: 0.1                 # gamma (§3.5)
+  ego_command_weight: 1.0         # L_ego = L_cmd + L_v + L_a (§3.5)
+  ego_velocity_weight: 1.0
+  ego_acceleration_weight: 1.0
+  wm_target_layernorm: false      # silent: plain MSE to the EMA world status, as written

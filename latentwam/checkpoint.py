@@ -1,0 +1,210 @@
+"""Training checkpoints: one file per saved step, written atomically, pruned to the latest k.
+
+Layout under a run directory::
+
+    <out>/checkpoints/step-00001000.pt     # torch.save of one dict, see below
+    <out>/checkpoints/step-00002000.pt
+
+A file is written to a temporary name in the same directory, fsynced and renamed into place, so a crash
+mid-save never leaves a truncated ``step-*.pt`` and never touches an older checkpoint: the name itself is
+the completion marker (cf. torchtitan's ``.metadata``).
+
+The dict holds everything an exact continuation needs: ``format_version``, ``step``, ``model`` (the
+unwrapped module's state dict, EMA target included where the model owns it), ``optimizer``, ``schedule``
+(the LR schedule's parameters and position), ``sampler`` (epoch and samples consumed per rank), ``rng``
+(Python, numpy, torch CPU and CUDA states of every rank), ``world_size``, ``config`` (the resolved
+experiment config) and ``code_version``.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT_VERSION = 1
+_STEP_RE = re.compile(r"^step-(\d{8})\.pt$")
+REQUIRED_KEYS = ("format_version", "step", "model", "config")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, of another format version, or incompatible with the run."""
+
+
+def code_version() -> dict[str, Any]:
+    """The package version and, when run from a git checkout, the commit and whether the tree is dirty."""
+    from importlib import metadata
+
+    try:
+        package = metadata.version("latent-wam")
+    except metadata.PackageNotFoundError:
+        package = None
+    root = Path(__file__).resolve().parents[1]
+    info: dict[str, Any] = {"package": package, "git_commit": None, "git_dirty": None}
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        if sha.returncode == 0:
+            info["git_commit"] = sha.stdout.strip()
+            dirty = subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                cwd=root, capture_output=True, text=True, timeout=10,
+            )
+            info["git_dirty"] = bool(dirty.stdout.strip()) if dirty.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return info
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """This process's RNG states (Python, numpy, torch CPU, and CUDA when initialised)."""
+    state = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def checkpoint_path(directory: str | Path, step: int) -> Path:
+    return Path(directory) / f"step-{step:08d}.pt"
+
+
+def list_checkpoints(directory: str | Path) -> list[tuple[int, Path]]:
+    """(step, path) of the complete checkpoints in ``directory``, oldest first."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    found = []
+    for p in directory.iterdir():
+        m = _STEP_RE.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file, or the latest one in a checkpoint directory or a run directory (``<out>``)."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    for directory in (path / "checkpoints", path):
+        found = list_checkpoints(directory)
+        if found:
+            return found[-1][1]
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint file or directory")
+    raise CheckpointError(f"{path}: no step-NNNNNNNN.pt checkpoint in it or in its checkpoints/ folder")
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
+    """Write ``state`` to ``path`` atomically (temp file in the same directory, fsync, rename)."""
+    path = Path(path)
+    for key in REQUIRED_KEYS:
+        assert key in state, f"checkpoint state lacks {key!r}"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    try:  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint`; errors name the file and the problem."""
+    path = resolve_checkpoint(path)
+    try:
+        # weights_only=False: the state holds RNG tuples and numpy RNG state, written by this project.
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:  # torch raises several unrelated types for a corrupt file
+        raise CheckpointError(f"{path}: cannot read checkpoint: {exc}") from exc
+    if not isinstance(state, dict) or any(k not in state for k in REQUIRED_KEYS):
+        raise CheckpointError(f"{path}: not a Latent-WAM checkpoint (expected keys {list(REQUIRED_KEYS)})")
+    if state["format_version"] != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format_version {state['format_version']} is not the supported {FORMAT_VERSION}"
+        )
+    state["path"] = str(path)
+    return state
+
+
+class CheckpointManager:
+    """Owns the checkpoint policy: save every ``every`` steps and at the end, keep the latest ``keep``."""
+
+    def __init__(self, directory: str | Path, *, every: int, keep: int):
+        self.directory = Path(directory)
+        self.every = every
+        self.keep = keep
+
+    def due(self, step: int, *, last: bool = False) -> bool:
+        return last or (self.every > 0 and step % self.every == 0)
+
+    def save(self, step: int, state: dict[str, Any]) -> Path:
+        path = save_checkpoint(checkpoint_path(self.directory, step), state)
+        self._prune()
+        return path
+
+    def latest(self) -> Path | None:
+        found = list_checkpoints(self.directory)
+        return found[-1][1] if found else None
+
+    def _prune(self) -> None:
+        if self.keep <= 0:
+            return
+        for _, old in list_checkpoints(self.directory)[: -self.keep]:
+            try:
+                old.unlink()
+            except OSError:
+                pass  # a checkpoint we fail to delete costs disk space, never the run
+
+
+def load_trained_model(path: str | Path, *, device: str | torch.device = "cpu"):
+    """(model in eval mode on ``device``, its ``ExperimentConfig``, the checkpoint dict without tensors) from
+    a training checkpoint. The architecture comes from the checkpoint's recorded config, never from the CLI."""
+    from wamcore.config import from_dict
+
+    from latentwam.config import ExperimentConfig
+    from latentwam.model import build_model
+
+    state = load_checkpoint(path, map_location="cpu")
+    try:
+        experiment = from_dict(ExperimentConfig, state["config"])
+    except ValueError as exc:
+        raise CheckpointError(f"{state['path']}: its recorded config no longer loads: {exc}") from exc
+    model = build_model(experiment.model, load_weights=False)  # the checkpoint holds the trained weights
+    missing, unexpected = model.load_state_dict(state["model"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{state['path']}: model weights do not fit the recorded config: missing "
+                              f"{missing[:5]}, unexpected {unexpected[:5]}")
+    model.to(device).eval()
+    info = {k: v for k, v in state.items() if k not in ("model", "optimizer", "rng")}
+    return model, experiment, info

@@ -1,0 +1,262 @@
+"""Streaming a wam-cache into the trainer: the map-style dataset, the per-rank sampler and the DataLoader.
+
+* ``CacheDataset`` keeps only the store path and its sample subset; the ``CacheReader`` is opened lazily in
+  the process that reads (a spawn/forkserver DataLoader worker, or the main process), never pickled.
+  ``__getitems__`` reads a whole micro-batch with one ``get_batch`` call, so the reader can fetch all frames
+  of the batch with few storage calls (storage.md §5.3).
+* ``EpochSampler`` gives each rank a disjoint share of one permutation per epoch (seed + epoch), and can
+  start mid-epoch: the trainer saves (epoch, position) in the checkpoint and a resumed run continues with
+  exactly the samples the interrupted one would have read next.
+* Validation is carved out of the training cache by log, as NAVSIM carves its validation logs out of
+  navtrain (navsim.md §2.3): either listed log names or a deterministic fraction of the logs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any, Iterator, Literal, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from wamcore.config import ConfigError
+
+DEFAULT_CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
+
+
+@dataclass
+class DataConfig:
+    """The ``data:`` section: what the trainer expects of the cache and how it streams it."""
+
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    """Camera order the model was built for (paper §4.1: left, front, right); the cache must match."""
+    resize_hw: tuple[int, int] = (256, 455)
+    """Resize of the 1080x1920 source before cropping (App. B.1); the cache's preprocessing must match."""
+    crop_hw: tuple[int, int] = (224, 448)
+    """Centre crop fed to the encoder (App. B.1); must equal model.encoder.image_size_hw."""
+    interpolation: str = "area"
+    """Resize filter the cache must have been built with (the pipeline's default, cv2 INTER_AREA)."""
+    val_logs: tuple[str, ...] = ()
+    """Logs held out for validation (e.g. NAVSIM's val_logs); takes precedence over val_fraction."""
+    val_fraction: float = 0.0
+    """Fraction of the cache's logs held out when val_logs is empty, picked by sha256 of the log name."""
+    num_workers: int = 4
+    """DataLoader worker processes per rank (storage.md §5.5: 4-8 per GPU); 0 reads in the main process."""
+    prefetch_factor: int = 2
+    """Micro-batches each worker keeps in flight."""
+    start_method: Literal["spawn", "forkserver"] = "forkserver"
+    """Worker start method; fork is unsafe with zarr's event-loop thread (storage.md §5.1)."""
+    pin_memory: bool = True
+    """Page-locked host batches for asynchronous copies; only used on CUDA."""
+    persistent_workers: bool = True
+    """Keep workers (and their open store) across epochs."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"must be in [0, 1), got {self.val_fraction}", key="data.val_fraction")
+        if self.num_workers < 0:
+            raise ConfigError(f"must be >= 0, got {self.num_workers}", key="data.num_workers")
+        if self.prefetch_factor < 1:
+            raise ConfigError(f"must be >= 1, got {self.prefetch_factor}", key="data.prefetch_factor")
+        if len(set(self.cameras)) != len(self.cameras) or not self.cameras:
+            raise ConfigError(f"must be a non-empty list of distinct cameras, got {list(self.cameras)}",
+                              key="data.cameras")
+        (rh, rw), (ch, cw) = self.resize_hw, self.crop_hw
+        if ch > rh or cw > rw:
+            raise ConfigError(f"crop_hw {self.crop_hw} must fit inside resize_hw {self.resize_hw}", key="data.crop_hw")
+
+
+class CacheMismatchError(ValueError):
+    """The cache was built for another model/config; ``fields`` lists (config field, config value, cache value)."""
+
+    def __init__(self, path: str, fields: list[tuple[str, Any, Any]]):
+        self.path = path
+        self.fields = fields
+        lines = "; ".join(f"{name}: config {want!r}, cache {got!r}" for name, want, got in fields)
+        super().__init__(
+            f"{path}: the cache does not match the config ({lines}); rebuild the cache with matching settings "
+            f"or set these config fields to the cache's values")
+
+
+def check_cache_compatible(path: str, layout: Any, attrs: dict[str, Any], data: DataConfig, model: Any) -> None:
+    """Refuse a cache whose preprocessing, camera order, frame offsets or teacher feature size differ from the
+    config; the error names every differing field. ``layout`` is a ``cache.schema.CacheLayout``, ``attrs``
+    the store's root attributes, ``model`` a ``ModelConfig``."""
+    diffs: list[tuple[str, Any, Any]] = []
+
+    def check(name: str, want: Any, got: Any) -> None:
+        if want != got:
+            diffs.append((name, want, got))
+
+    check("data.cameras", list(data.cameras), list(layout.cameras))
+    check("model.num_cameras", model.num_cameras, len(layout.cameras))
+    check("model.world_model.frame_offsets", list(model.world_model.frame_offsets), list(layout.frame_offsets))
+    if model.geometry.mode != "off":
+        check("model.geometry.teacher_feature_dim", model.geometry.teacher_feature_dim, layout.feature_dim)
+    check("model.encoder.image_size_hw", list(model.encoder.image_size_hw), list(layout.image_hw))
+    pre = attrs.get("preprocess") or {}
+    wh = lambda v: None if v is None else [int(v[1]), int(v[0])]  # noqa: E731  (W, H) in the cache -> (H, W)
+    check("data.resize_hw", list(data.resize_hw), wh(pre.get("resize_size_wh")))
+    check("data.crop_hw", list(data.crop_hw), wh(pre.get("crop_size_wh")))
+    check("data.interpolation", data.interpolation, pre.get("interpolation"))
+    if diffs:
+        raise CacheMismatchError(str(path), diffs)
+
+
+def check_config_consistent(data: DataConfig, model: Any) -> None:
+    """Cross-section checks of the config itself, before any cache is opened."""
+    if tuple(data.crop_hw) != tuple(model.encoder.image_size_hw):
+        raise ConfigError(f"data.crop_hw {list(data.crop_hw)} differs from model.encoder.image_size_hw "
+                          f"{list(model.encoder.image_size_hw)}; set both to the crop the cache holds",
+                          key="data.crop_hw")
+    if len(data.cameras) != model.num_cameras:
+        raise ConfigError(f"data.cameras lists {len(data.cameras)} cameras but model.num_cameras is "
+                          f"{model.num_cameras}; make them agree", key="model.num_cameras")
+
+
+class CacheDataset(Dataset):
+    """Samples ``indices`` of the cache at ``path``, as dicts of numpy arrays (docs/design.md "Reader")."""
+
+    def __init__(self, path: str, indices: Sequence[int] | np.ndarray | None = None, *, features: bool = True):
+        self.path = str(path)
+        self.features = features
+        if indices is None:
+            indices = np.arange(len(self.reader), dtype=np.int64)
+            self._reader = None
+        self.indices = np.asarray(indices, np.int64)
+        self._reader = None  # opened lazily in the reading process
+
+    @property
+    def reader(self):
+        if getattr(self, "_reader", None) is None:
+            from cache.reader import CacheReader
+
+            # features=False (geometry off) never touches the 2048-d feature array, the bulk of the bytes.
+            self._reader = CacheReader(self.path, features=self.features)
+        return self._reader
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        return self.reader[int(self.indices[i])]
+
+    def __getitems__(self, items: Sequence[int]) -> dict[str, np.ndarray]:
+        # One batch read per micro-batch; the DataLoader hands the result to `collate` as is.
+        return self.reader.get_batch(self.indices[np.asarray(items, np.int64)])
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_reader"] = None  # workers open their own reader (storage.md §5.2)
+        return state
+
+
+def collate(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """numpy batch (from ``__getitems__``) -> tensors, zero-copy."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+
+
+class EpochSampler(Sampler[int]):
+    """This rank's share of a per-epoch permutation of ``num_samples`` indices, resumable mid-epoch.
+
+    Epoch e draws one permutation with seed (seed, e) (identity when ``shuffle`` is off), cuts it to
+    ``epoch_length * world_size`` (every rank gets the same count, so DDP steps stay in lock-step), and
+    gives rank r the slice ``[r::world_size]``: the ranks' shares are disjoint. Iteration starts at
+    ``position`` (samples of this epoch already consumed by the trainer).
+    """
+
+    def __init__(self, num_samples: int, *, rank: int = 0, world_size: int = 1, seed: int = 0,
+                 shuffle: bool = True, epoch_length: int | None = None):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} not in [0, {world_size})")
+        per_rank = num_samples // world_size
+        if epoch_length is None:
+            epoch_length = per_rank
+        if epoch_length > per_rank:
+            raise ValueError(f"epoch_length {epoch_length} exceeds the {per_rank} samples per rank")
+        self.num_samples, self.rank, self.world_size = num_samples, rank, world_size
+        self.seed, self.shuffle, self.epoch_length = seed, shuffle, epoch_length
+        self.epoch = 0
+        self.position = 0
+
+    def epoch_indices(self, epoch: int) -> np.ndarray:
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, epoch]).permutation(self.num_samples)
+        else:
+            order = np.arange(self.num_samples)
+        return order[: self.epoch_length * self.world_size][self.rank :: self.world_size]
+
+    def set_state(self, epoch: int, position: int) -> None:
+        if not 0 <= position <= self.epoch_length:
+            raise ValueError(f"sampler position {position} not in [0, {self.epoch_length}]")
+        self.epoch, self.position = epoch, position
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.epoch_indices(self.epoch)[self.position :].tolist())
+
+    def __len__(self) -> int:
+        return self.epoch_length - self.position
+
+
+def split_by_log(logs: Sequence[str], cfg: DataConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) sample indices given each sample's log name; validation logs never enter training."""
+    logs = np.asarray(logs, dtype=object)
+    unique = sorted(set(logs.tolist()))
+    if cfg.val_logs:
+        val = set(cfg.val_logs) & set(unique)
+        if not val:
+            raise ConfigError(f"none of the {len(cfg.val_logs)} val_logs is in the cache (its logs: "
+                              f"{unique[:5]}{'...' if len(unique) > 5 else ''})", key="data.val_logs")
+    elif cfg.val_fraction > 0:
+        ranked = sorted(unique, key=lambda s: hashlib.sha256(s.encode()).hexdigest())
+        n_val = max(1, round(cfg.val_fraction * len(unique)))
+        if n_val >= len(unique):
+            raise ConfigError(f"val_fraction {cfg.val_fraction} leaves no training log out of {len(unique)}",
+                              key="data.val_fraction")
+        val = set(ranked[:n_val])
+    else:
+        val = set()
+    is_val = np.array([log in val for log in logs.tolist()], dtype=bool)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def build_loader(dataset: CacheDataset, sampler: Sampler | None, *, batch_size: int, cfg: DataConfig,
+                 device: torch.device, seed: int = 0, drop_last: bool = True) -> DataLoader:
+    """The DataLoader with the configured workers, start method, pinning and prefetch.
+
+    The loader gets its own generator so that creating an iterator never draws from the global torch RNG
+    (the base seed of the workers would otherwise consume it and break bit-exact resume).
+    """
+    workers = cfg.num_workers
+    kwargs: dict[str, Any] = {}
+    if workers > 0:
+        kwargs = dict(multiprocessing_context=cfg.start_method, prefetch_factor=cfg.prefetch_factor,
+                      persistent_workers=cfg.persistent_workers)
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        shuffle=False,
+        drop_last=drop_last,
+        num_workers=workers,
+        collate_fn=collate,
+        pin_memory=cfg.pin_memory and device.type == "cuda",
+        generator=torch.Generator().manual_seed(seed),
+        **kwargs,
+    )
+
+
+def batch_bytes(batch: dict[str, torch.Tensor]) -> int:
+    return sum(v.numel() * v.element_size() for v in batch.values())
+
+
+def steps_per_epoch(num_train_samples: int, world_size: int, samples_per_rank_step: int) -> int:
+    """Optimiser steps per epoch when each rank consumes ``samples_per_rank_step`` samples per step."""
+    return (num_train_samples // world_size) // samples_per_rank_step
+
+
+__all__ = [
+    "DataConfig", "CacheDataset", "EpochSampler", "build_loader", "collate", "split_by_log", "steps_per_epoch",
+]

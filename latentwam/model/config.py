@@ -1,0 +1,262 @@
+"""Typed configuration of the Latent-WAM model (the ``model:`` section of an experiment YAML).
+
+One dataclass per component; each component receives only its own section plus the shared sizes
+(``latent_dim``, number of cameras) from its builder. Values the paper states are cited by section; values
+where the paper is silent carry a one-line note here and in configs/paper.yaml. Cross-field checks live in
+``__post_init__`` and name the field and the fix.
+
+Paper: Latent-WAM (arXiv 2603.24581), §3 method, §4.1 implementation details, Tables 3-6 ablations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from wamcore.config import ConfigError
+
+BackboneName = Literal["vits14", "vitb14", "vitl14", "vits14_reg4", "vitb14_reg4", "vitl14_reg4"]
+
+
+@dataclass
+class EncoderConfig:
+    """Spatial-Aware Compressive World Encoder (SCWE, paper §3.2)."""
+
+    backbone: BackboneName = "vitb14"
+    """DINOv2 variant (§4.1: DINOv2-Base, D_e 768; Table 5 ablates "vits14")."""
+    pretrained_weights: str | None = None
+    """Local DINOv2 checkpoint (original ``dinov2_vit*14*_pretrain.pth`` or HF ``facebook/dinov2-*`` safetensors)."""
+    depth: int | None = None
+    """Override of the backbone depth (tiny models only; None = the variant's own)."""
+    embed_dim: int | None = None
+    """Override of the backbone width (tiny models only)."""
+    num_heads: int | None = None
+    """Override of the backbone heads (tiny models only)."""
+    mlp_ratio: float | None = None
+    """Override of the backbone MLP ratio (tiny models only)."""
+    image_size_hw: tuple[int, ...] = (224, 448)
+    """Input crop (App. B.1: 1920x1080 -> 455x256 -> centre crop 448x224); 16x32 patches at /14."""
+    compression: bool = True
+    """Scene queries on (Table 3 'Compression'); off = the projected patch tokens go straight to the decoder."""
+    num_scene_queries: int = 16
+    """N learnable queries per camera (§4.1), not shared between cameras, shared over time."""
+    projection_hidden_dim: int = 256
+    """Hidden width of the D_e -> D_l MLP; paper silent: LLaVA-1.5's 2-layer GELU projector, hidden = output."""
+    shared_projection: bool = True
+    """One MLP for query and patch outputs (§3.2: 'an MLP that projects to D_l'); False = one MLP each."""
+    lora_rank: int = 0
+    """0 = full fine-tuning (the paper's choice); > 0 = LoRA on the backbone (Table 5 'LoRA'), base frozen."""
+    lora_alpha: float = 16.0
+    """LoRA scale numerator (scale = alpha / rank); paper silent: the common default of the PEFT library."""
+    lora_targets: tuple[str, ...] = ("qkv", "proj")
+    """Backbone linears that get LoRA; paper silent: attention projections as in the LoRA paper."""
+
+    def __post_init__(self) -> None:
+        if len(self.image_size_hw) != 2:
+            raise ConfigError(f"expected [height, width], got {list(self.image_size_hw)}", key="model.encoder.image_size_hw")
+        h, w = self.image_size_hw
+        if h % 14 or w % 14:
+            raise ConfigError(f"image_size_hw {self.image_size_hw} must be multiples of the patch size 14",
+                              key="model.encoder.image_size_hw")
+        if self.compression and self.num_scene_queries < 1:
+            raise ConfigError("num_scene_queries must be >= 1 (or set compression: false)",
+                              key="model.encoder.num_scene_queries")
+        if self.lora_rank < 0:
+            raise ConfigError(f"lora_rank must be >= 0, got {self.lora_rank}", key="model.encoder.lora_rank")
+        allowed = {"qkv", "proj", "fc1", "fc2"}
+        bad = sorted(set(self.lora_targets) - allowed)
+        if bad:
+            raise ConfigError(f"unknown LoRA targets {bad}; allowed: {sorted(allowed)}",
+                              key="model.encoder.lora_targets")
+
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        return self.image_size_hw[0] // 14, self.image_size_hw[1] // 14
+
+    def backbone_overrides(self) -> dict:
+        names = ("depth", "embed_dim", "num_heads", "mlp_ratio")
+        return {n: getattr(self, n) for n in names if getattr(self, n) is not None}
+
+
+@dataclass
+class GeometryConfig:
+    """How the frozen geometry teacher's features are used (§3.2 'Geometric Alignment', Table 4)."""
+
+    mode: Literal["distill", "concat", "off"] = "distill"
+    """distill: L_align through the projector phi (the paper); concat: frozen features as extra key/value of
+    the trajectory decoder (Table 4 'Concatenation'); off: no teacher features (Table 4 'w/o')."""
+    teacher_feature_dim: int = 2048
+    """D_g of the cached teacher features (App. B.4: WorldMirror, 2048); checked against every batch."""
+    projector_hidden_dim: int = 2048
+    """Width of phi's hidden layers; paper silent: REPA's alignment projector (hidden 2048)."""
+    projector_depth: int = 3
+    """Linear layers in phi (D_l -> hidden -> ... -> D_g, SiLU); paper silent: REPA's 3-layer projector."""
+
+    def __post_init__(self) -> None:
+        if self.teacher_feature_dim < 1:
+            raise ConfigError("teacher_feature_dim must be >= 1", key="model.geometry.teacher_feature_dim")
+        if self.projector_depth < 1:
+            raise ConfigError("projector_depth must be >= 1", key="model.geometry.projector_depth")
+
+
+@dataclass
+class DecoderConfig:
+    """A stack of transformer decoder layers (self-attention, cross-attention, FFN)."""
+
+    num_layers: int = 4
+    """§4.1: 4 layers for both the DLWM and the trajectory decoder."""
+    num_heads: int = 8
+    """§4.1: 8 heads; width is the latent dim D_l = 256."""
+    ffn_dim: int = 1024
+    """§4.1: FFN dimension 1024."""
+    dropout: float = 0.0
+    """Paper silent; no dropout (the EMA target and the L1 imitation loss are the regularisers)."""
+    norm_first: bool = True
+    """Paper silent ('standard Transformer decoder'); pre-norm, the stable default of modern decoders."""
+
+
+@dataclass
+class WorldModelConfig(DecoderConfig):
+    """Dynamic Latent World Model (DLWM, §3.3)."""
+
+    enabled: bool = True
+    """Table 3 'World Model'; off = no DLWM, no EMA target, only the current frame is encoded."""
+    frame_offsets: tuple[int, ...] = (-3, 0, 4, 8)
+    """Frames of a sample in 0.5 s steps (§4.1: T = 4; Table 6 ablates (0, 8) and (-3,-2,-1,0,2,4,6,8)).
+    Must equal the cache's offsets; the frame with offset 0 is the current frame."""
+    rope_bases: tuple[float, ...] = (50.0, 10.0, 100.0)
+    """§3.3: 3D-RoPE frequencies (bases) for time t, camera m, token n."""
+    rope_dims: tuple[int, ...] | None = None
+    """Head-dim split (t, m, n), each even, summing to the head dim; None = 2*floor(Dh/6) for t and m, the rest
+    for n (Dh 32 -> 10, 10, 12: no dimension left un-rotated, the widest part on the axis with most positions)."""
+    query_time_index: Literal["target", "context"] = "target"
+    """Time index of the future queries of block i; paper silent: 'target' = i + 1, the frame it predicts
+    (so every visible key is at least one step earlier); 'context' = i, its newest visible frame."""
+
+    def __post_init__(self) -> None:
+        # (fixed-length tuples are declared tuple[X, ...] and checked here)
+        if len(self.rope_bases) != 3 or any(b <= 1.0 for b in self.rope_bases):
+            raise ConfigError(f"expected 3 bases > 1 for (t, m, n), got {list(self.rope_bases)}",
+                              key="model.world_model.rope_bases")
+        if self.rope_dims is not None and len(self.rope_dims) != 3:
+            raise ConfigError(f"expected 3 sizes for (t, m, n), got {list(self.rope_dims)}",
+                              key="model.world_model.rope_dims")
+
+
+@dataclass
+class EgoConfig:
+    """Ego status encoder (§3.3 'World latent status aggregation') and ego decoders (§3.3 'Ego status supervision')."""
+
+    status_dim: int = 8
+    """[command one-hot (4), vx, vy, ax, ay] (docs/design.md)."""
+    num_commands: int = 4
+    """left, forward, right, unknown (NAVSIM driving_command)."""
+    activation: Literal["gelu", "relu", "silu"] = "gelu"
+    """Activation of the one-layer ego encoder; paper silent ('a single-layer MLP'): GELU as in the backbone."""
+    supervision: bool = True
+    """Table 3 'Ego Status': command/velocity/acceleration decoders on the predicted ego tokens (L_ego)."""
+    decoder_hidden_dim: int = 256
+    """Hidden width of each 2-layer ego decoder MLP; paper silent: D_l."""
+
+
+@dataclass
+class TrajectoryConfig(DecoderConfig):
+    """Trajectory decoder (§3.4)."""
+
+    num_candidates: int = 4
+    """K, one candidate per driving command (§3.4); the current command's candidate is the plan."""
+    num_poses: int = 8
+    """n_p poses (x, y, heading) at 0.5 s steps over 4 s (§3.4, NAVSIM)."""
+    head_hidden_dim: int = 256
+    """Hidden width of the pose MLP ('a lightweight MLP'); paper silent: D_l."""
+
+
+@dataclass
+class EmaConfig:
+    """EMA target encoder (§3.3 'Causal world model prediction')."""
+
+    momentum_start: float = 0.996
+    """Paper silent on values; I-JEPA / BYOL start value."""
+    momentum_end: float = 1.0
+    """Reached at the last training step."""
+    schedule: Literal["cosine", "linear", "constant"] = "cosine"
+    """BYOL cosine ramp 1 - (1 - m0)(cos(pi k/K) + 1)/2; 'linear' is I-JEPA's."""
+
+    def __post_init__(self) -> None:
+        for name in ("momentum_start", "momentum_end"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"must be in [0, 1], got {v}", key=f"model.ema.{name}")
+
+
+@dataclass
+class ModelConfig:
+    """The whole Latent-WAM model."""
+
+    latent_dim: int = 256
+    """D_l (§4.1), the width of scene tokens, ego token, DLWM and trajectory decoder."""
+    num_cameras: int = 3
+    """M: CAM_L0, CAM_F0, CAM_R0 in the cache's camera order (§4.1)."""
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    ego: EgoConfig = field(default_factory=EgoConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    ema: EmaConfig = field(default_factory=EmaConfig)
+
+    def __post_init__(self) -> None:
+        wm = self.world_model
+        offsets = wm.frame_offsets
+        if 0 not in offsets:
+            raise ConfigError(f"frame_offsets {list(offsets)} must contain 0 (the current frame)",
+                              key="model.world_model.frame_offsets")
+        if list(offsets) != sorted(set(offsets)):
+            raise ConfigError(f"frame_offsets {list(offsets)} must be strictly increasing",
+                              key="model.world_model.frame_offsets")
+        if wm.enabled and len(offsets) < 2:
+            raise ConfigError("the world model needs at least 2 frames; add offsets or set "
+                              "model.world_model.enabled=false", key="model.world_model.frame_offsets")
+        if wm.enabled and not self.encoder.compression:
+            raise ConfigError("the world model predicts compressed scene tokens (paper §3.3); set "
+                              "model.world_model.enabled=false or model.encoder.compression=true",
+                              key="model.world_model.enabled")
+        if self.ego.supervision and not wm.enabled:
+            raise ConfigError("ego supervision decodes the world model's predicted ego tokens; set "
+                              "model.ego.supervision=false or model.world_model.enabled=true",
+                              key="model.ego.supervision")
+        for name, dec in (("world_model", wm), ("trajectory", self.trajectory)):
+            if self.latent_dim % dec.num_heads:
+                raise ConfigError(f"latent_dim {self.latent_dim} is not divisible by num_heads {dec.num_heads}",
+                                  key=f"model.{name}.num_heads")
+        head_dim = self.latent_dim // wm.num_heads
+        dims = self.rope_dims()
+        if sum(dims) != head_dim or any(d % 2 or d < 2 for d in dims):
+            raise ConfigError(f"rope_dims {list(dims)} must be three even sizes >= 2 summing to the head dim "
+                              f"{head_dim} (latent_dim / num_heads)", key="model.world_model.rope_dims")
+        if self.trajectory.num_candidates != self.ego.num_commands:
+            raise ConfigError(f"num_candidates {self.trajectory.num_candidates} must equal the number of driving "
+                              f"commands {self.ego.num_commands} (one candidate per command, §3.4)",
+                              key="model.trajectory.num_candidates")
+
+    @property
+    def current_index(self) -> int:
+        """Index of offset 0 within the sample's frames."""
+        return self.world_model.frame_offsets.index(0)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.world_model.frame_offsets)
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """World status length: M x N scene tokens + 1 ego token (§3.3), or M x S patches + 1 uncompressed."""
+        h, w = self.encoder.grid_hw
+        per_cam = self.encoder.num_scene_queries if self.encoder.compression else h * w
+        return self.num_cameras * per_cam + 1
+
+    def rope_dims(self) -> tuple[int, int, int]:
+        if self.world_model.rope_dims is not None:
+            return tuple(self.world_model.rope_dims)
+        head_dim = self.latent_dim // self.world_model.num_heads
+        part = 2 * (head_dim // 6)
+        return part, part, head_dim - 2 * part

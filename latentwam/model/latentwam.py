@@ -1,0 +1,244 @@
+"""The Latent-WAM model (paper §3): SCWE encoder, world status, DLWM with an EMA target, ego decoders and the
+command-selected trajectory decoder.
+
+Input: the batch of ``cache.reader.CacheReader.get_batch`` (docs/design.md) as torch tensors on the model's
+device: ``images`` uint8 (B, T, M, 224, 448, 3), ``features`` float16 (B, T, M, S, D_g), ``ego_status``
+(B, T, 8), ``frame_mask`` bool (B, T), ``command`` long (B,), ``current_index`` long (B,) (and, for the losses,
+``trajectory`` (B, 8, 3)). Frames are 0-based; with the paper's offsets (-3, 0, +4, +8) the current frame is
+index 1, the DLWM reads frames 0..2 and predicts frames 1..3.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from itertools import chain
+
+import torch
+from torch import nn
+
+from .blocks import MLP
+from .config import EmaConfig, ModelConfig
+from .encoder import SceneEncoder
+from .errors import ModelInputError
+from .trajectory import TrajectoryDecoder
+from .world_model import DynamicLatentWorldModel, EgoDecoders, EgoEncoder
+
+
+class LatentWAM(nn.Module):
+    """Latent-WAM. ``forward(batch)`` for training, ``plan(batch)`` for inference (current frame only)."""
+
+    def __init__(self, config: ModelConfig, *, load_weights: bool = True):
+        super().__init__()
+        self.config = config
+        d = config.latent_dim
+        self.encoder = SceneEncoder(
+            config.encoder, latent_dim=d, num_cameras=config.num_cameras,
+            patch_outputs=config.geometry.mode == "distill", load_weights=load_weights,
+        )
+        self.ego_encoder = EgoEncoder(config.ego, latent_dim=d)
+        geo = config.geometry
+        self.geometric_projector = (
+            MLP(d, geo.projector_hidden_dim, geo.teacher_feature_dim, depth=geo.projector_depth, act="silu")
+            if geo.mode == "distill" else None
+        )
+        # Table 4 "Concatenation": frozen teacher features of the current frame, projected to D_l, as extra
+        # key/value tokens of the trajectory decoder (paper silent on where; the planner is what they feed).
+        self.geometry_kv = nn.Linear(geo.teacher_feature_dim, d) if geo.mode == "concat" else None
+        self.world_model = None
+        self.ego_decoders = None
+        self.target_encoder = None
+        self.target_ego_encoder = None
+        if config.world_model.enabled:
+            self.world_model = DynamicLatentWorldModel(
+                config.world_model, latent_dim=d, num_cameras=config.num_cameras,
+                tokens_per_camera=self.encoder.num_scene_queries, rope_dims=config.rope_dims(),
+            )
+            if config.ego.supervision:
+                self.ego_decoders = EgoDecoders(config.ego, latent_dim=d)
+            # EMA target (§3.3): same architecture as the online SCWE + ego encoder, no gradients.
+            self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+            self.target_ego_encoder = copy.deepcopy(self.ego_encoder).requires_grad_(False)
+        self.trajectory_decoder = TrajectoryDecoder(config.trajectory, latent_dim=d)
+
+    # ------------------------------------------------------------------------------------------------ input
+
+    def _check_batch(self, batch: dict, *, need_features: bool) -> None:
+        cfg = self.config
+        for key in ("images", "ego_status", "command", "current_index", "frame_mask"):
+            if key not in batch:
+                raise ModelInputError(key, "present", "missing")
+        images = batch["images"]
+        if images.ndim != 6:
+            raise ModelInputError("images", "(B, T, M, H, W, 3)", str(tuple(images.shape)))
+        b, t = images.shape[:2]
+        if t != cfg.num_frames:
+            raise ModelInputError("images", f"T = {cfg.num_frames} frames (offsets {list(cfg.world_model.frame_offsets)})",
+                                  f"T = {t}", "set model.world_model.frame_offsets to the cache's offsets")
+        if tuple(batch["ego_status"].shape) != (b, t, cfg.ego.status_dim):
+            raise ModelInputError("ego_status", str((b, t, cfg.ego.status_dim)), str(tuple(batch["ego_status"].shape)))
+        if tuple(batch["frame_mask"].shape) != (b, t):
+            raise ModelInputError("frame_mask", str((b, t)), str(tuple(batch["frame_mask"].shape)))
+        ci = batch["current_index"]
+        if not bool((ci == cfg.current_index).all()):
+            raise ModelInputError("current_index", f"{cfg.current_index} (offset 0 in {list(cfg.world_model.frame_offsets)})",
+                                  str(ci.tolist()), "set model.world_model.frame_offsets to the cache's offsets")
+        if need_features:
+            if "features" not in batch:
+                raise ModelInputError("features", "present (geometry mode needs teacher features)", "missing")
+            f = batch["features"]
+            gh, gw = cfg.encoder.grid_hw
+            want = (b, t, cfg.num_cameras, gh * gw, cfg.geometry.teacher_feature_dim)
+            if tuple(f.shape) != want:
+                raise ModelInputError("features", f"{want} (B, T, M, S, D_g)", str(tuple(f.shape)),
+                                      "set model.geometry.teacher_feature_dim to the cache's teacher feature size")
+
+    def _world_status(self, enc: dict, ego_status: torch.Tensor, ego_encoder: nn.Module) -> torch.Tensor:
+        """Encoder outputs of B*T' frames + ego status (B, T', 8) -> world status (B, T', L, D_l)."""
+        b, t = ego_status.shape[:2]
+        scene = enc["scene_tokens"] if "scene_tokens" in enc else enc["patch_tokens"]  # (B*T', M, N, D)
+        scene = scene.reshape(b, t, -1, scene.shape[-1])  # (B, T', M*N, D), camera-major
+        ego = ego_encoder(ego_status.to(ego_encoder.proj.weight.dtype))  # (B, T', D)
+        return torch.cat([scene, ego.to(scene.dtype).unsqueeze(2)], dim=2)  # ego token last
+
+    def _planner_memory(self, world_status_now: torch.Tensor, batch: dict) -> torch.Tensor:
+        """(B, L, D_l) current world status, plus projected frozen teacher tokens in 'concat' mode."""
+        if self.geometry_kv is None:
+            return world_status_now
+        feats = batch["features"][:, self.config.current_index]  # (B, M, S, D_g)
+        geo = self.geometry_kv(feats.flatten(1, 2).to(self.geometry_kv.weight.dtype))  # (B, M*S, D_l)
+        return torch.cat([world_status_now, geo.to(world_status_now.dtype)], dim=1)
+
+    # ---------------------------------------------------------------------------------------------- forward
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Training forward.
+
+        Returns a dict with
+            ``trajectory`` (B, n_p, 3): candidate of the current command; ``trajectory_candidates`` (B, K, n_p, 3);
+            ``geometry_pred`` (B, T', M, S, D_g) = phi(X) and ``geometry_frames`` (T',) long, the frames it
+            covers (distill mode);
+            ``world_pred`` (B, T-1, L, D_l) predictions of frames 1..T-1, ``world_target`` (same, EMA, no grad),
+            ``world_valid`` (B, T-1) bool (world model on);
+            ``ego_command_logits`` (B, T-1, 4), ``ego_velocity`` (B, T-1, 2), ``ego_acceleration`` (B, T-1, 2)
+            (ego supervision on).
+        With the world model off only the current frame is encoded (T' = 1); otherwise all T frames (T' = T).
+        """
+        self._check_batch(batch, need_features=self.config.geometry.mode != "off")
+        images, ego_status = batch["images"], batch["ego_status"]
+        b, t, m = images.shape[:3]
+        cur = self.config.current_index
+        first = 0 if self.world_model is not None else cur
+        last = t if self.world_model is not None else cur + 1
+        frames = images[:, first:last]  # (B, T', M, H, W, 3)
+        enc = self.encoder(frames.flatten(0, 1), return_patches=self.geometric_projector is not None)
+        world = self._world_status(enc, ego_status[:, first:last], self.ego_encoder)  # (B, T', L, D)
+
+        out: dict[str, torch.Tensor] = {}
+        candidates, plan = self.trajectory_decoder(self._planner_memory(world[:, cur - first], batch), batch["command"])
+        out["trajectory"] = plan
+        out["trajectory_candidates"] = candidates
+        if self.geometric_projector is not None:
+            patches = enc["patch_tokens"]  # (B*T', M, S, D_l)
+            out["geometry_pred"] = self.geometric_projector(patches).view(b, last - first, m, patches.shape[2], -1)
+            out["geometry_frames"] = torch.arange(first, last, device=images.device)
+        if self.world_model is not None:
+            pred, valid = self.world_model(world, batch["frame_mask"].bool())
+            out["world_pred"] = pred
+            out["world_valid"] = valid
+            with torch.no_grad():
+                tgt = self.target_encoder(images[:, 1:].flatten(0, 1), return_patches=False)
+                out["world_target"] = self._world_status(tgt, ego_status[:, 1:], self.target_ego_encoder).detach()
+            if self.ego_decoders is not None:
+                out.update(self.ego_decoders(pred[:, :, -1]))  # predicted ego tokens of frames 1..T-1
+        return out
+
+    def plan(self, batch: dict, *, attention_layers: int = 0) -> dict[str, torch.Tensor]:
+        """Inference: SCWE on the current frame's M views + ego encoder + trajectory decoder only.
+
+        Returns ``trajectory`` (B, n_p, 3), ``trajectory_candidates`` (B, K, n_p, 3) and, with
+        ``attention_layers = k > 0``, ``attention`` (B, M, k, heads, N, h, w): scene-query -> patch attention of
+        the last k encoder blocks of the current frame (paper Fig. 4); the trajectory is the same either way.
+        """
+        self._check_batch(batch, need_features=self.geometry_kv is not None)
+        cur = self.config.current_index
+        enc = self.encoder(batch["images"][:, cur], attention_layers=attention_layers, return_patches=False)
+        world = self._world_status(enc, batch["ego_status"][:, cur : cur + 1], self.ego_encoder)  # (B, 1, L, D)
+        candidates, plan = self.trajectory_decoder(self._planner_memory(world[:, 0], batch), batch["command"])
+        out = {"trajectory": plan, "trajectory_candidates": candidates}
+        if attention_layers:
+            out["attention"] = enc["attention"]
+        return out
+
+    @torch.no_grad()
+    def attention_maps(self, batch: dict, *, num_layers: int = 1, all_frames: bool = False) -> torch.Tensor:
+        """Scene-query -> patch attention (B, T', M, k, heads, N, h, w) of the last k encoder blocks, for the
+        current frame (T' = 1) or all frames (paper App. D.2 shows consecutive frames)."""
+        self._check_batch(batch, need_features=False)
+        images = batch["images"]
+        cur = self.config.current_index
+        frames = images if all_frames else images[:, cur : cur + 1]
+        enc = self.encoder(frames.flatten(0, 1), attention_layers=num_layers, return_patches=False)
+        return enc["attention"].unflatten(0, frames.shape[:2])
+
+    # ------------------------------------------------------------------------------------------------- EMA
+
+    def _ema_pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        online = list(chain(self.encoder.parameters(), self.ego_encoder.parameters()))
+        target = list(chain(self.target_encoder.parameters(), self.target_ego_encoder.parameters()))
+        return target, online
+
+    @torch.no_grad()
+    def update_ema(self, momentum: float) -> None:
+        """target <- momentum * target + (1 - momentum) * online, for the SCWE and the ego encoder.
+
+        Call after each optimiser step; a no-op without world model (there is no target)."""
+        if self.target_encoder is None:
+            return
+        if not 0.0 <= momentum <= 1.0:
+            raise ValueError(f"EMA momentum must be in [0, 1], got {momentum}")
+        target, online = self._ema_pairs()
+        torch._foreach_lerp_(target, online, 1.0 - momentum)
+
+    @torch.no_grad()
+    def reset_target(self) -> None:
+        """Copy the online encoder into the target (e.g. after loading backbone weights into the online one)."""
+        if self.target_encoder is None:
+            return
+        target, online = self._ema_pairs()
+        torch._foreach_copy_(target, online)
+
+    # ----------------------------------------------------------------------------------------- optimisation
+
+    def optimizer_param_groups(self, weight_decay: float) -> list[dict]:
+        """Trainable parameters in two AdamW groups: matrices decayed; biases, norms, position embedding and
+        learnable tokens/queries not decayed (the usual ViT / DINOv2 practice)."""
+        decay, no_decay = [], []
+        for name, p in self.named_parameters():
+            if not p.requires_grad:
+                continue
+            tokenish = any(s in name for s in ("pos_embed", "cls_token", "register_tokens", "queries"))
+            (no_decay if p.ndim < 2 or tokenish else decay).append(p)
+        return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def ema_momentum(step: int, total_steps: int, config: EmaConfig) -> float:
+    """EMA momentum at optimiser step ``step`` of ``total_steps``: from momentum_start (step 0) to
+    momentum_end (last step), cosine (BYOL), linear (I-JEPA) or constant."""
+    m0, m1 = config.momentum_start, config.momentum_end
+    if config.schedule == "constant" or total_steps <= 0:
+        return m0
+    frac = min(max(step / total_steps, 0.0), 1.0)
+    if config.schedule == "linear":
+        return m0 + (m1 - m0) * frac
+    return m1 - (m1 - m0) * (math.cos(math.pi * frac) + 1.0) / 2.0
+
+
+def build_model(config: ModelConfig, *, device: str | torch.device | None = None, load_weights: bool = True) -> LatentWAM:
+    """Build the model on ``device`` ("meta" builds instantly without memory or weights, for summaries)."""
+    if device is not None and torch.device(device).type == "meta":
+        load_weights = False
+    if device is None:
+        return LatentWAM(config, load_weights=load_weights)
+    with torch.device(device):
+        return LatentWAM(config, load_weights=load_weights)

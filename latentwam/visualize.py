@@ -1,0 +1,149 @@
+"""Pictures: scene-query attention maps over the camera crops (paper Fig. 4) and loss curves from the
+metrics log. Drawn with OpenCV only (no matplotlib dependency).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import cv2
+import numpy as np
+
+# Distinct BGR colours (Tableau 10) for the curves.
+_PALETTE = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140),
+            (194, 119, 227), (127, 127, 127), (34, 189, 188), (207, 190, 23)]
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+class PlotError(ValueError):
+    """The metrics log cannot be plotted (missing, unreadable, or without the requested series)."""
+
+
+def read_metrics(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a metrics JSONL file; a torn last line (a run killed mid-write) is ignored."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise PlotError(f"{path}: cannot read metrics log ({exc.strerror})") from exc
+    records = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                continue
+            raise PlotError(f"{path}:{i + 1}: not a JSON line") from None
+    return records
+
+
+def loss_series(records: Iterable[dict[str, Any]], keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """name -> (n, 2) array of (step, value); by default every ``loss*`` key of the step records and every
+    ``val/loss*`` key of the validation records."""
+    series: dict[str, list[tuple[float, float]]] = {}
+    for r in records:
+        if "step" not in r:
+            continue
+        for k, v in r.items():
+            wanted = (k in keys) if keys else (k.startswith("loss") or k.startswith("val/loss"))
+            if wanted and isinstance(v, (int, float)) and math.isfinite(v):
+                series.setdefault(k, []).append((float(r["step"]), float(v)))
+    return {k: np.asarray(v, np.float64) for k, v in series.items()}
+
+
+def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    if hi <= lo:
+        return [lo]
+    raw = (hi - lo) / n
+    mag = 10 ** math.floor(math.log10(raw))
+    step = min((m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=raw)
+    first = math.ceil(lo / step) * step
+    return [first + i * step for i in range(int((hi - first) / step) + 1)]
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.2e}"
+
+
+def plot_curves(series: dict[str, np.ndarray], out: str | Path, *, title: str = "loss",
+                size_wh: tuple[int, int] = (1100, 650), log_y: bool | None = None) -> Path:
+    """Draw the series to a PNG: one polyline each, axes with ticks, a legend. Log-scaled y when all values
+    are positive and span more than a factor of 20 (unless ``log_y`` says otherwise)."""
+    series = {k: v for k, v in series.items() if len(v)}
+    if not series:
+        raise PlotError("nothing to plot: no loss values in the metrics log")
+    W, H = size_wh
+    left, right, top, bottom = 80, 250, 45, 55
+    img = np.full((H, W, 3), 255, np.uint8)
+    allv = np.concatenate([v[:, 1] for v in series.values()])
+    alls = np.concatenate([v[:, 0] for v in series.values()])
+    if log_y is None:
+        log_y = bool(allv.min() > 0 and allv.max() / allv.min() > 20)
+    ty = np.log10 if log_y else (lambda x: x)
+    y_lo, y_hi = float(ty(allv.min())), float(ty(allv.max()))
+    if y_hi - y_lo < 1e-12:
+        y_lo, y_hi = y_lo - 0.5, y_hi + 0.5
+    pad = 0.05 * (y_hi - y_lo)
+    y_lo, y_hi = y_lo - pad, y_hi + pad
+    x_lo, x_hi = float(alls.min()), float(alls.max())
+    if x_hi <= x_lo:
+        x_hi = x_lo + 1
+    pw, ph = W - left - right, H - top - bottom
+
+    def px(s, v):
+        x = left + (np.asarray(s) - x_lo) / (x_hi - x_lo) * pw
+        y = top + (y_hi - ty(np.asarray(v))) / (y_hi - y_lo) * ph
+        return np.stack([x, y], -1)
+
+    # grid and ticks
+    if log_y:
+        yt = [m * 10.0**e for e in range(math.floor(y_lo), math.ceil(y_hi) + 1) for m in (1, 2, 5)
+              if y_lo <= math.log10(m * 10.0**e) <= y_hi]
+        if len(yt) < 2:  # less than a decade visible: ticks evenly spaced in log space
+            yt = [10.0**e for e in np.linspace(y_lo, y_hi, 5)[1:-1]]
+    else:
+        yt = _nice_ticks(y_lo, y_hi)
+    for v in yt:
+        y = int(round(top + (y_hi - ty(v)) / (y_hi - y_lo) * ph))
+        cv2.line(img, (left, y), (left + pw, y), (225, 225, 225), 1)
+        cv2.putText(img, _fmt(v), (5, y + 4), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    for s in _nice_ticks(x_lo, x_hi, 6):
+        x = int(round(left + (s - x_lo) / (x_hi - x_lo) * pw))
+        cv2.line(img, (x, top), (x, top + ph), (225, 225, 225), 1)
+        cv2.putText(img, _fmt(s), (x - 15, top + ph + 20), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
+    cv2.putText(img, "step", (left + pw // 2 - 15, H - 12), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, title + (" (log scale)" if log_y else ""), (left, 28), _FONT, 0.65, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, (name, v) in enumerate(sorted(series.items())):
+        colour = _PALETTE[i % len(_PALETTE)]
+        pts = np.round(px(v[:, 0], v[:, 1])).astype(np.int32)
+        if len(pts) == 1:
+            cv2.circle(img, tuple(int(c) for c in pts[0]), 3, colour, -1, cv2.LINE_AA)
+        else:
+            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colour, 2 if name == "loss" else 1, cv2.LINE_AA)
+        ly = top + 18 + 20 * i
+        cv2.line(img, (left + pw + 15, ly - 4), (left + pw + 40, ly - 4), colour, 2)
+        cv2.putText(img, name, (left + pw + 46, ly), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), img):
+        raise PlotError(f"{out}: cannot write PNG")
+    return out
+
+
+def plot_metrics(metrics_path: str | Path, out: str | Path, keys: Sequence[str] | None = None) -> Path:
+    """Loss curves of a training run's ``metrics.jsonl`` (a file or the run directory) to ``out``."""
+    metrics_path = Path(metrics_path)
+    if metrics_path.is_dir():
+        metrics_path = metrics_path / "metrics.jsonl"
+    series = loss_series(read_metrics(metrics_path), keys)
+    if keys:
+        missing = [k for k in keys if k not in series]
+        if missing:
+            raise PlotError(f"{metrics_path}: no values for {missing}")
+    return plot_curves(series, out, title=f"loss curves: {metrics_path.parent.name}")

@@ -1,0 +1,71 @@
+"""Typed errors of the cache pipeline's input side (data root, split files, log pickles, frames, images).
+
+Every error is a ``ValueError`` (so the CLI turns it into one line and a non-zero exit) and carries the
+file and, where there is one, the frame token, so a build can report exactly which input is bad and a
+caller can tell the cases apart by type:
+
+* ``DataRootError``  the OpenSCENE data root (or a folder inside it) is missing
+* ``SplitError``     an unknown split, a missing devkit checkout, a bad split / scene-filter YAML
+* ``LogReadError``   a log pickle that is truncated, unreadable or not a list of frame dicts
+* ``FrameError``     a frame that lacks a configured camera or a key, has a non-finite pose or
+                     calibration, or a K that is not 3x3
+* ``ImageError``     a camera image that is missing, unreadable or of the wrong size
+* ``SampleError``    a sample whose trajectory frames are not in the log
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class PipelineError(ValueError):
+    """Base of the pipeline's input errors. ``path`` and ``token`` say where; the message says what."""
+
+    def __init__(self, message: str, *, path: str | Path | None = None, token: str | None = None):
+        parts = []
+        if path is not None:
+            parts.append(str(path))
+        if token is not None:
+            parts.append(f"token {token}")
+        where = ", ".join(parts) + ": " if parts else ""
+        super().__init__(f"{where}{message}")
+        self.path = str(path) if path is not None else None
+        self.token = token
+        self.detail = message
+
+
+class DataRootError(PipelineError):
+    """The data root (``--data-root`` / ``$OPENSCENE_DATA_ROOT``) or a folder inside it does not exist."""
+
+
+class SplitError(PipelineError):
+    """A split cannot be resolved: unknown name, no devkit checkout, bad YAML, unknown filter keys."""
+
+
+class LogReadError(PipelineError):
+    """A ``navsim_logs`` pickle cannot be read (truncated, unreadable, not a list of frame dicts)."""
+
+
+class FrameError(PipelineError):
+    """One frame dict of a log is unusable; ``camera`` names the camera when the problem is one."""
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | Path | None = None,
+        token: str | None = None,
+        camera: str | None = None,
+    ):
+        if camera is not None:
+            message = f"camera {camera}: {message}"
+        super().__init__(message, path=path, token=token)
+        self.camera = camera
+
+
+class ImageError(PipelineError):
+    """A camera image is missing, cannot be decoded, or has an unexpected size."""
+
+
+class SampleError(PipelineError):
+    """A Latent-WAM sample cannot be built from its log (its trajectory frames are past the log's end)."""

@@ -1,0 +1,318 @@
+"""Reader of NAVSIM / OpenScene logs: ``navsim_logs/<data_split>/<log>.pkl`` and ``sensor_blobs/<data_split>/``.
+
+A log pickle is a plain list of per-frame dicts at 2 Hz in temporal order (reference navsim.md §1.2).
+:func:`load_log` returns those raw dicts; :func:`parse_frame` validates one and turns it into a typed
+:class:`FrameRecord` holding what the pipeline uses: the global pose (x, y, pyquaternion yaw), the ego
+dynamics in the frame's own ego frame, the driving command, the route and, per configured camera, the
+image path and calibration. Every problem raises a typed error from :mod:`pipeline.errors` naming the
+file, the token and (for calibration) the camera.
+
+Like NAVSIM, this unpickles the log files: only read logs from sources you trust.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from .errors import DataRootError, FrameError, ImageError, LogReadError
+from .geometry import quaternion_yaw
+
+#: The cameras Latent-WAM uses, in its view order (left, front, right; paper §4.1).
+DEFAULT_CAMERAS: tuple[str, ...] = ("CAM_L0", "CAM_F0", "CAM_R0")
+#: The 8 OpenScene camera channels, in the order OpenScene writes them.
+ALL_CAMERAS: tuple[str, ...] = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
+#: Seconds between consecutive frames of a log (OpenScene keeps every 10th 20 Hz lidar sweep).
+LOG_FRAME_INTERVAL_S = 0.5
+#: Driving-command one-hot order (OpenScene ``driving_command``).
+COMMAND_NAMES: tuple[str, ...] = ("left", "forward", "right", "unknown")
+
+DATA_ROOT_ENV = "OPENSCENE_DATA_ROOT"
+
+
+# ---------------------------------------------------------------------------------------------------
+# Paths
+
+
+def resolve_data_root(data_root: str | Path | None) -> Path:
+    """The OpenScene data root: ``data_root`` if given, else ``$OPENSCENE_DATA_ROOT``; must be a folder."""
+    if data_root is None or str(data_root) == "":
+        env = os.environ.get(DATA_ROOT_ENV)
+        if not env:
+            raise DataRootError(
+                f"no data root given: pass --data-root or set ${DATA_ROOT_ENV} to the folder that holds "
+                "navsim_logs/ and sensor_blobs/"
+            )
+        data_root = env
+    root = Path(data_root).expanduser()
+    if not root.is_dir():
+        raise DataRootError("data root does not exist or is not a folder", path=root)
+    return root
+
+
+def _list_subfolders(folder: Path) -> list[str]:
+    try:
+        return sorted(p.name for p in folder.iterdir() if p.is_dir())
+    except OSError:
+        return []
+
+
+def logs_dir(data_root: str | Path, data_split: str, *, must_exist: bool = True) -> Path:
+    """``<data_root>/navsim_logs/<data_split>``; a DataRootError naming the available splits if missing."""
+    path = Path(data_root) / "navsim_logs" / data_split
+    if must_exist and not path.is_dir():
+        have = _list_subfolders(Path(data_root) / "navsim_logs")
+        raise DataRootError(f"no log folder for data split {data_split!r} (navsim_logs/ has: {have})", path=path)
+    return path
+
+
+def sensor_root(data_root: str | Path, data_split: str, *, must_exist: bool = True) -> Path:
+    """``<data_root>/sensor_blobs/<data_split>``, the folder camera ``data_path`` values are relative to."""
+    path = Path(data_root) / "sensor_blobs" / data_split
+    if must_exist and not path.is_dir():
+        have = _list_subfolders(Path(data_root) / "sensor_blobs")
+        raise DataRootError(
+            f"no sensor folder for data split {data_split!r} (sensor_blobs/ has: {have})", path=path
+        )
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------
+# Log pickles
+
+
+def load_log(pkl_path: str | Path) -> list[dict[str, Any]]:
+    """The raw frame dicts of one log pickle, in file (temporal) order."""
+    pkl_path = Path(pkl_path)
+    try:
+        with open(pkl_path, "rb") as f:
+            frames = pickle.load(f)
+    except FileNotFoundError as exc:
+        raise LogReadError("log pickle not found", path=pkl_path) from exc
+    except OSError as exc:
+        raise LogReadError(f"cannot read log pickle: {exc.strerror or exc}", path=pkl_path) from exc
+    except EOFError as exc:
+        raise LogReadError("log pickle is truncated (unexpected end of file)", path=pkl_path) from exc
+    except Exception as exc:  # noqa: BLE001 - unpickling can raise almost anything on a corrupt file
+        raise LogReadError(
+            f"log pickle is corrupt or not a NAVSIM log ({type(exc).__name__}: {exc})", path=pkl_path
+        ) from exc
+    if not isinstance(frames, list):
+        raise LogReadError(f"expected a list of frame dicts, got {type(frames).__name__}", path=pkl_path)
+    for i, frame in enumerate(frames):
+        if not isinstance(frame, dict):
+            raise LogReadError(f"frame {i} is a {type(frame).__name__}, expected a dict", path=pkl_path)
+    return frames
+
+
+# ---------------------------------------------------------------------------------------------------
+# Typed frames
+
+
+@dataclass(frozen=True)
+class CameraRecord:
+    """One camera of one frame: image path (relative to the sensor root) and calibration."""
+
+    name: str
+    data_path: str
+    intrinsic: np.ndarray  # (3, 3) float64, K of the full-resolution image
+    sensor2lidar_rotation: np.ndarray  # (3, 3) float64, camera -> ego rotation
+    sensor2lidar_translation: np.ndarray  # (3,) float64, camera -> ego translation [m]
+    distortion: np.ndarray  # (5,) float64 (k1, k2, p1, p2, k3), kept as metadata, never applied (as NAVSIM)
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One validated log frame."""
+
+    token: str
+    log_name: str
+    timestamp: int  # microseconds
+    pose: np.ndarray  # (3,) float64 global (x, y, yaw) of the rear axle, yaw as pyquaternion
+    velocity: np.ndarray  # (2,) float64 (vx, vy) m/s in this frame's ego frame
+    acceleration: np.ndarray  # (2,) float64 (ax, ay) m/s^2 in this frame's ego frame
+    driving_command: np.ndarray  # (4,) int64 one-hot (left, forward, right, unknown)
+    roadblock_ids: tuple[str, ...]
+    cameras: dict[str, CameraRecord] = field(default_factory=dict)
+
+    @property
+    def command(self) -> int:
+        """Index of the driving command in (left, forward, right, unknown)."""
+        return int(np.argmax(self.driving_command))
+
+    @property
+    def has_route(self) -> bool:
+        return len(self.roadblock_ids) > 0
+
+    @property
+    def ego_status(self) -> np.ndarray:
+        """(8,) float32 [command one-hot (4), vx, vy, ax, ay] (NAVSIM EgoStatus / TransFuser order)."""
+        return np.concatenate(
+            [self.driving_command.astype(np.float32), self.velocity.astype(np.float32), self.acceleration.astype(np.float32)]
+        )
+
+
+def _as_array(value: Any, shape: tuple[int, ...], what: str, *, path, token, camera=None) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise FrameError(f"{what} is not numeric: {value!r}", path=path, token=token, camera=camera) from exc
+    if arr.shape != shape:
+        raise FrameError(
+            f"expected {what} of shape {shape}, got {arr.shape}", path=path, token=token, camera=camera
+        )
+    if not np.all(np.isfinite(arr)):
+        raise FrameError(f"non-finite {what}: {arr.tolist()}", path=path, token=token, camera=camera)
+    return arr
+
+
+def _parse_camera(name: str, raw: Any, *, path, token) -> CameraRecord:
+    if not isinstance(raw, dict):
+        raise FrameError(f"expected a dict of calibration, got {type(raw).__name__}", path=path, token=token, camera=name)
+    for key in ("data_path", "cam_intrinsic", "sensor2lidar_rotation", "sensor2lidar_translation", "distortion"):
+        if key not in raw:
+            raise FrameError(f"missing key {key!r}", path=path, token=token, camera=name)
+    data_path = raw["data_path"]
+    if not isinstance(data_path, str) or not data_path:
+        raise FrameError(f"data_path must be a non-empty string, got {data_path!r}", path=path, token=token, camera=name)
+    k = _as_array(raw["cam_intrinsic"], (3, 3), "K (cam_intrinsic)", path=path, token=token, camera=name)
+    if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], [0.0, 0.0, 1.0]):
+        raise FrameError(
+            f"K (cam_intrinsic) is not a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0: {k.tolist()}",
+            path=path, token=token, camera=name,
+        )
+    rot = _as_array(raw["sensor2lidar_rotation"], (3, 3), "sensor2lidar_rotation", path=path, token=token, camera=name)
+    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+        raise FrameError(f"sensor2lidar_rotation is not a rotation matrix: {rot.tolist()}", path=path, token=token, camera=name)
+    trans = _as_array(raw["sensor2lidar_translation"], (3,), "sensor2lidar_translation", path=path, token=token, camera=name)
+    dist = _as_array(raw["distortion"], (5,), "distortion", path=path, token=token, camera=name)
+    return CameraRecord(name, data_path, k, rot, trans, dist)
+
+
+_REQUIRED_KEYS = (
+    "token", "timestamp", "log_name", "ego2global_translation", "ego2global_rotation",
+    "ego_dynamic_state", "driving_command", "roadblock_ids", "cams",
+)
+
+
+def parse_frame(
+    raw: dict[str, Any],
+    *,
+    log_path: str | Path,
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    index: int | None = None,
+) -> FrameRecord:
+    """Validate one raw frame dict and convert it to a :class:`FrameRecord` with ``cameras`` (in order).
+
+    ``index`` (the frame's position in its log) only makes error messages more precise.
+    """
+    path = log_path
+    token = raw.get("token") if isinstance(raw, dict) else None
+    if not isinstance(raw, dict):
+        raise FrameError(f"frame {index} is a {type(raw).__name__}, expected a dict", path=path)
+    if not isinstance(token, str) or not token:
+        where = f"frame {index}: " if index is not None else ""
+        raise FrameError(f"{where}missing or invalid 'token': {token!r}", path=path)
+    for key in _REQUIRED_KEYS:
+        if key not in raw:
+            raise FrameError(f"missing key {key!r}", path=path, token=token)
+
+    timestamp = raw["timestamp"]
+    if isinstance(timestamp, bool) or not isinstance(timestamp, (int, np.integer)):
+        raise FrameError(f"timestamp must be an integer (microseconds), got {timestamp!r}", path=path, token=token)
+    translation = _as_array(raw["ego2global_translation"], (3,), "pose (ego2global_translation)", path=path, token=token)
+    quat = _as_array(raw["ego2global_rotation"], (4,), "pose (ego2global_rotation [qw,qx,qy,qz])", path=path, token=token)
+    if np.dot(quat, quat) < 1e-12:
+        raise FrameError(f"pose (ego2global_rotation) is a zero quaternion: {quat.tolist()}", path=path, token=token)
+    pose = np.array([translation[0], translation[1], quaternion_yaw(quat)], dtype=np.float64)
+    dyn = _as_array(raw["ego_dynamic_state"], (4,), "ego_dynamic_state [vx, vy, ax, ay]", path=path, token=token)
+
+    try:
+        command = np.asarray(raw["driving_command"])
+        valid_command = command.shape == (4,) and np.all((command == 0) | (command == 1)) and int(command.sum()) == 1
+    except (TypeError, ValueError):
+        valid_command = False
+    if not valid_command:
+        raise FrameError(
+            f"driving_command must be a one-hot of 4 (left, forward, right, unknown), got {raw['driving_command']!r}",
+            path=path, token=token,
+        )
+    roadblocks = raw["roadblock_ids"]
+    if roadblocks is None or isinstance(roadblocks, str) or not hasattr(roadblocks, "__len__"):
+        raise FrameError(f"roadblock_ids must be a list of ids, got {roadblocks!r}", path=path, token=token)
+
+    cams_raw = raw["cams"]
+    if not isinstance(cams_raw, dict):
+        raise FrameError(f"'cams' must be a dict of cameras, got {type(cams_raw).__name__}", path=path, token=token)
+    cams: dict[str, CameraRecord] = {}
+    for name in cameras:
+        if name not in cams_raw:
+            raise FrameError(
+                f"frame has no camera {name} (it has: {sorted(cams_raw)})", path=path, token=token, camera=name
+            )
+        cams[name] = _parse_camera(name, cams_raw[name], path=path, token=token)
+
+    log_name = raw["log_name"]
+    return FrameRecord(
+        token=token,
+        log_name=str(log_name),
+        timestamp=int(timestamp),
+        pose=pose,
+        velocity=dyn[:2].copy(),
+        acceleration=dyn[2:].copy(),
+        driving_command=command.astype(np.int64),
+        roadblock_ids=tuple(str(r) for r in roadblocks),
+        cameras=cams,
+    )
+
+
+def read_log(pkl_path: str | Path, *, cameras: Sequence[str] = DEFAULT_CAMERAS) -> list[FrameRecord]:
+    """:func:`load_log` + :func:`parse_frame` for every frame: the typed frames of one log."""
+    raw_frames = load_log(pkl_path)
+    return [parse_frame(raw, log_path=pkl_path, cameras=cameras, index=i) for i, raw in enumerate(raw_frames)]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Images
+
+_JPEG_SOI = b"\xff\xd8"
+_JPEG_EOI = b"\xff\xd9"
+
+
+def load_image(
+    sensor_root: str | Path,
+    data_path: str,
+    *,
+    token: str | None = None,
+    expected_size: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """Decode ``sensor_root / data_path`` to a (H, W, 3) uint8 RGB array (as NAVSIM's PIL load).
+
+    Raises ImageError (naming the path and token) when the file is missing, truncated (a JPEG without
+    its end marker: decoders would silently fill the rest with grey), undecodable, or not of
+    ``expected_size`` (W, H) when that is given.
+    """
+    path = Path(sensor_root) / data_path
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as exc:
+        raise ImageError("image not found", path=path, token=token) from exc
+    except OSError as exc:
+        raise ImageError(f"cannot read image: {exc.strerror or exc}", path=path, token=token) from exc
+    if data[:2] == _JPEG_SOI and _JPEG_EOI not in data[-64:]:
+        raise ImageError(f"JPEG is truncated (no end-of-image marker; {len(data)} bytes)", path=path, token=token)
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
+    if bgr is None:
+        raise ImageError(f"cannot decode image ({len(data)} bytes)", path=path, token=token)
+    if expected_size is not None and (bgr.shape[1], bgr.shape[0]) != tuple(expected_size):
+        raise ImageError(
+            f"expected a {expected_size[0]}x{expected_size[1]} image, got {bgr.shape[1]}x{bgr.shape[0]}",
+            path=path, token=token,
+        )
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

@@ -1,0 +1,452 @@
+"""Splits, NAVSIM scene windows and Latent-WAM samples.
+
+* :func:`resolve_split` reads NAVSIM's own split files from a devkit checkout
+  (``navsim/planning/script/config/common/train_test_split/NAME.yaml`` for ``data_split`` and the
+  ``defaults: - scene_filter: X`` entry, ``.../train_test_split/scene_filter/X.yaml`` for the filter);
+  :func:`resolve_split_file` takes a scene-filter YAML directly.
+* :func:`filter_scenes` reproduces ``navsim.common.dataloader.filter_scenes`` (reference navsim.md §2.2):
+  windows ``frames[i:i+num_frames]`` for i = 0, frame_interval, ...; drop short windows; drop windows
+  whose current frame (index num_history_frames-1) has no roadblock_ids when ``has_route``; keep only
+  listed current-frame tokens when ``tokens`` is set; a dict keyed by token; stop at ``max_scenes``.
+  It returns frame *indices* into the log instead of the frame dicts, so memory stays small.
+  Two deliberate differences, both only visible in corner cases: logs are taken in sorted file-name
+  order (NAVSIM uses ``Path.iterdir()`` order, which depends on the file system and so changes which
+  scenes ``max_scenes`` keeps), and only ``*.pkl`` files are read (NAVSIM would try to unpickle any file).
+* :func:`build_sample` turns a scene's current frame into a Latent-WAM sample: frames at the offsets
+  (-3, 0, +4, +8) x 0.5 s and the 8-pose trajectory target at 0.5 .. 4.0 s (NAVSIM SE(2) math).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import yaml
+
+from .errors import DataRootError, FrameError, SampleError, SplitError
+from .geometry import absolute_to_relative_se2
+from .navsim_logs import ALL_CAMERAS, DEFAULT_CAMERAS, LOG_FRAME_INTERVAL_S, FrameRecord, load_log, logs_dir
+
+DEVKIT_ROOT_ENV = "NAVSIM_DEVKIT_ROOT"
+#: Where a NAVSIM devkit checkout keeps its split files.
+SPLIT_CONFIG_DIR = Path("navsim/planning/script/config/common/train_test_split")
+#: Keys Hydra reads itself; they are not SceneFilter fields.
+_HYDRA_KEYS = frozenset({"_target_", "_convert_", "_recursive_", "_partial_", "_args_"})
+
+
+# ---------------------------------------------------------------------------------------------------
+# SceneFilter
+
+
+@dataclass
+class SceneFilter:
+    """NAVSIM's SceneFilter (navsim/common/dataclasses.py), field for field.
+
+    ``frame_interval=None`` becomes ``num_frames`` (non-overlapping windows), as in NAVSIM. The
+    synthetic-scene fields of NAVSIM v2 are accepted and kept, but only original (first-stage) scenes are
+    loaded from ``navsim_logs``.
+    """
+
+    num_history_frames: int = 4
+    """Past + current frames; the current frame is window index num_history_frames - 1."""
+    num_future_frames: int = 10
+    frame_interval: int | None = None
+    """Stride between window starts; None -> num_frames."""
+    has_route: bool = True
+    """Drop windows whose current frame has empty roadblock_ids."""
+    max_scenes: int | None = None
+    log_names: list[str] | None = None
+    tokens: list[str] | None = None
+    include_synthetic_scenes: bool = False
+    all_mapping: Any = None
+    synthetic_scene_tokens: list[str] | None = None
+    reactive_synthetic_initial_tokens: list[str] | None = None
+    non_reactive_synthetic_initial_tokens: list[str] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("num_history_frames", "num_future_frames"):
+            if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
+                raise SplitError(f"{name} must be an integer, got {getattr(self, name)!r}")
+        if self.frame_interval is None:
+            self.frame_interval = self.num_frames
+        if isinstance(self.frame_interval, bool) or not isinstance(self.frame_interval, int):
+            raise SplitError(f"frame_interval must be an integer or null, got {self.frame_interval!r}")
+        if self.num_history_frames < 1:
+            raise SplitError(f"num_history_frames must be >= 1, got {self.num_history_frames}")
+        if self.num_future_frames < 0:
+            raise SplitError(f"num_future_frames must be >= 0, got {self.num_future_frames}")
+        if self.frame_interval < 1:
+            raise SplitError(f"frame_interval must be >= 1, got {self.frame_interval}")
+        if not isinstance(self.has_route, bool):
+            raise SplitError(f"has_route must be true or false, got {self.has_route!r}")
+        if self.max_scenes is not None and (
+            isinstance(self.max_scenes, bool) or not isinstance(self.max_scenes, int) or self.max_scenes < 1
+        ):
+            raise SplitError(f"max_scenes must be null or an integer >= 1, got {self.max_scenes!r}")
+        for name in ("log_names", "tokens", "synthetic_scene_tokens",
+                     "reactive_synthetic_initial_tokens", "non_reactive_synthetic_initial_tokens"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, str) or not isinstance(value, (list, tuple)):
+                raise SplitError(f"{name} must be a list or null, got {type(value).__name__}")
+            bad = [v for v in value if not isinstance(v, str)]
+            if bad:
+                raise SplitError(
+                    f"{name} must hold strings; got {bad[0]!r} ({type(bad[0]).__name__}): quote it in the YAML "
+                    "(an unquoted all-digit token is read as a number)"
+                )
+            setattr(self, name, list(value))
+
+    @property
+    def num_frames(self) -> int:
+        return self.num_history_frames + self.num_future_frames
+
+    @property
+    def current_window_index(self) -> int:
+        return self.num_history_frames - 1
+
+
+def _read_yaml_mapping(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError as exc:
+        raise SplitError("split file not found", path=path) from exc
+    except OSError as exc:
+        raise SplitError(f"cannot read split file: {exc.strerror or exc}", path=path) from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise SplitError(f"invalid YAML: {exc}", path=path) from exc
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise SplitError(f"expected a mapping at the top level, got {type(data).__name__}", path=path)
+    return data
+
+
+def load_scene_filter(yaml_path: str | Path) -> SceneFilter:
+    """A SceneFilter from NAVSIM's scene-filter YAML; Hydra keys are ignored, unknown keys are errors."""
+    path = Path(yaml_path)
+    data = _read_yaml_mapping(path)
+    target = data.get("_target_")
+    if target is not None and not str(target).endswith("SceneFilter"):
+        raise SplitError(f"not a scene filter: _target_ is {target!r}, expected navsim.common.dataclasses.SceneFilter", path=path)
+    known = {f.name for f in fields(SceneFilter)}
+    values = {k: v for k, v in data.items() if k not in _HYDRA_KEYS}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise SplitError(f"unknown scene filter key(s) {unknown}; allowed: {sorted(known)}", path=path)
+    try:
+        return SceneFilter(**values)
+    except SplitError as exc:
+        raise SplitError(exc.detail, path=path) from exc
+
+
+# ---------------------------------------------------------------------------------------------------
+# Split resolution
+
+
+def resolve_devkit_root(devkit_root: str | Path | None = None) -> Path:
+    """The NAVSIM devkit checkout: ``devkit_root`` or ``$NAVSIM_DEVKIT_ROOT``; must hold the split files."""
+    if devkit_root is None or str(devkit_root) == "":
+        env = os.environ.get(DEVKIT_ROOT_ENV)
+        if not env:
+            raise SplitError(
+                f"no NAVSIM devkit checkout: set ${DEVKIT_ROOT_ENV} (a clone of autonomousvision/navsim) "
+                "or pass --devkit-root, or give a scene filter YAML with --split-file"
+            )
+        devkit_root = env
+    root = Path(devkit_root).expanduser()
+    if not root.is_dir():
+        raise SplitError("NAVSIM devkit checkout does not exist", path=root)
+    if not (root / SPLIT_CONFIG_DIR).is_dir():
+        raise SplitError(f"not a NAVSIM devkit checkout: no {SPLIT_CONFIG_DIR}/ inside", path=root)
+    return root
+
+
+def available_splits(devkit_root: str | Path | None = None) -> list[str]:
+    split_dir = resolve_devkit_root(devkit_root) / SPLIT_CONFIG_DIR
+    return sorted(p.stem for p in split_dir.glob("*.yaml"))
+
+
+def _scene_filter_name(defaults: Any, path: Path) -> str:
+    entries = defaults if isinstance(defaults, list) else [defaults]
+    for entry in entries:
+        if isinstance(entry, dict) and "scene_filter" in entry:
+            name = entry["scene_filter"]
+            if not isinstance(name, str) or not name:
+                break
+            return name
+    raise SplitError("split file has no 'defaults: - scene_filter: NAME' entry", path=path)
+
+
+def resolve_split(name: str, devkit_root: str | Path | None = None) -> tuple[str, SceneFilter]:
+    """(data_split, SceneFilter) of NAVSIM split ``name`` (e.g. navtrain -> ("trainval", ...))."""
+    root = resolve_devkit_root(devkit_root)
+    split_dir = root / SPLIT_CONFIG_DIR
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        raise SplitError(f"invalid split name {name!r}", path=split_dir)
+    split_path = split_dir / f"{name}.yaml"
+    if not split_path.is_file():
+        raise SplitError(f"unknown split {name!r}; available: {available_splits(root)}", path=split_dir)
+    data = _read_yaml_mapping(split_path)
+    data_split = data.get("data_split")
+    if not isinstance(data_split, str) or not data_split:
+        raise SplitError(f"split file has no data_split string (got {data_split!r})", path=split_path)
+    filter_name = _scene_filter_name(data.get("defaults"), split_path)
+    filter_path = split_dir / "scene_filter" / f"{filter_name}.yaml"
+    if not filter_path.is_file():
+        raise SplitError(f"split {name!r} names scene filter {filter_name!r}, which does not exist", path=filter_path)
+    return data_split, load_scene_filter(filter_path)
+
+
+def find_data_split(data_root: str | Path, log_names: Sequence[str] | None) -> str:
+    """The ``navsim_logs`` subfolder holding all of ``log_names`` (for a split file given without --data-split)."""
+    logs_root = Path(data_root) / "navsim_logs"
+    if not logs_root.is_dir():
+        raise DataRootError("not an OpenScene data root: no navsim_logs/ folder", path=data_root)
+    if not log_names:
+        raise SplitError("the scene filter lists no log_names, so the data split cannot be inferred: pass --data-split")
+    candidates = []
+    for sub in sorted(p for p in logs_root.iterdir() if p.is_dir()):
+        if all((sub / f"{log}.pkl").is_file() for log in log_names):
+            candidates.append(sub.name)
+    if len(candidates) == 1:
+        return candidates[0]
+    if len(candidates) > 1:
+        raise SplitError(f"the listed logs are in several data splits {candidates}: pass --data-split", path=logs_root)
+    missing = [log for log in log_names if not any((s / f"{log}.pkl").is_file() for s in logs_root.iterdir() if s.is_dir())]
+    if missing:
+        raise SplitError(
+            f"{len(missing)} listed log(s) are in no navsim_logs/ subfolder, e.g. {missing[:3]}", path=logs_root
+        )
+    raise SplitError("the listed logs are spread over several data splits: pass --data-split", path=logs_root)
+
+
+def resolve_split_file(
+    split_file: str | Path, data_root: str | Path, data_split: str | None = None
+) -> tuple[str, SceneFilter]:
+    """(data_split, SceneFilter) for a scene-filter YAML given directly (``--split-file``)."""
+    scene_filter = load_scene_filter(split_file)
+    if data_split is None:
+        data_split = find_data_split(data_root, scene_filter.log_names)
+    return data_split, scene_filter
+
+
+# ---------------------------------------------------------------------------------------------------
+# Scene windows
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One NAVSIM scene: a window of one log, keyed by its current frame's token."""
+
+    token: str
+    log_name: str
+    log_path: Path
+    frame_indices: tuple[int, ...]  # window indices into the log's frame list
+    current_index: int  # log index of the current frame (frame_indices[num_history_frames - 1])
+    data_split: str | None = None
+
+
+def filter_scenes(
+    logs_dir: str | Path,
+    scene_filter: SceneFilter,
+    *,
+    data_split: str | None = None,
+    progress: bool = False,
+) -> list[Scene]:
+    """NAVSIM's ``filter_scenes`` over ``logs_dir`` (= navsim_logs/<data_split>), as Scene index windows.
+
+    ``data_split`` is recorded in every Scene. Raises DataRootError for a missing folder, LogReadError for
+    a bad pickle and FrameError for a frame without ``token`` / ``roadblock_ids``.
+    """
+    logs_dir = Path(logs_dir)
+    if not logs_dir.is_dir():
+        raise DataRootError("log folder does not exist", path=logs_dir)
+    log_files = sorted(p for p in logs_dir.iterdir() if p.name.endswith(".pkl") and p.is_file())
+    if scene_filter.log_names is not None:
+        wanted = set(scene_filter.log_names)
+        log_files = [p for p in log_files if p.name.replace(".pkl", "") in wanted]
+    tokens = set(scene_filter.tokens) if scene_filter.tokens is not None else None
+    num_frames = scene_filter.num_frames
+    cur = scene_filter.current_window_index
+    interval = scene_filter.frame_interval
+
+    scenes: dict[str, Scene] = {}
+    bar = None
+    if progress:
+        from wamcore.progress import Progress
+
+        bar = Progress(len(log_files), "scan logs", unit="logs")
+    try:
+        for log_path in log_files:
+            frames = load_log(log_path)
+            log_name = log_path.name.replace(".pkl", "")
+            stop = False
+            for start in range(0, len(frames), interval):
+                if start + num_frames > len(frames):
+                    continue  # window shorter than num_frames
+                current = frames[start + cur]
+                try:
+                    # NAVSIM reads roadblock_ids only when has_route is set, then the token.
+                    if scene_filter.has_route and len(current["roadblock_ids"]) == 0:
+                        continue
+                    token = current["token"]
+                except KeyError as exc:
+                    raise FrameError(
+                        f"frame {start + cur} has no {exc.args[0]!r}", path=log_path, token=current.get("token")
+                    ) from exc
+                if tokens is not None and token not in tokens:
+                    continue
+                scenes[token] = Scene(
+                    token=token,
+                    log_name=log_name,
+                    log_path=log_path,
+                    frame_indices=tuple(range(start, start + num_frames)),
+                    current_index=start + cur,
+                    data_split=data_split,
+                )
+                if scene_filter.max_scenes is not None and len(scenes) >= scene_filter.max_scenes:
+                    stop = True
+                    break
+            if bar is not None:
+                bar.update(1)
+            if stop:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    return list(scenes.values())
+
+
+def resolve_scenes(
+    data_root: str | Path,
+    *,
+    split: str | None = None,
+    split_file: str | Path | None = None,
+    data_split: str | None = None,
+    devkit_root: str | Path | None = None,
+    progress: bool = False,
+) -> tuple[str, SceneFilter, list[Scene]]:
+    """``--split NAME`` or ``--split-file PATH [--data-split S]`` -> (data_split, filter, scenes)."""
+    if (split is None) == (split_file is None):
+        raise SplitError("give exactly one of --split NAME and --split-file PATH")
+    if split is not None:
+        resolved_split, scene_filter = resolve_split(split, devkit_root)
+        if data_split is not None and data_split != resolved_split:
+            raise SplitError(f"split {split!r} reads data split {resolved_split!r}, not --data-split {data_split!r}")
+        data_split = resolved_split
+    else:
+        data_split, scene_filter = resolve_split_file(split_file, data_root, data_split)
+    scenes = filter_scenes(logs_dir(data_root, data_split), scene_filter, data_split=data_split, progress=progress)
+    return data_split, scene_filter, scenes
+
+
+# ---------------------------------------------------------------------------------------------------
+# Latent-WAM samples
+
+
+def _steps(seconds: float, name: str) -> int:
+    steps = seconds / LOG_FRAME_INTERVAL_S
+    if seconds <= 0 or abs(steps - round(steps)) > 1e-9:
+        raise SplitError(f"{name} must be a positive multiple of the log's {LOG_FRAME_INTERVAL_S} s frame interval, got {seconds}")
+    return int(round(steps))
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """Which frames form a Latent-WAM sample and what its target is."""
+
+    frame_offsets: tuple[int, ...] = (-3, 0, 4, 8)
+    """Frame offsets from the current frame, in units of frame_interval_s (T = 4 frames, paper §4.1)."""
+    num_trajectory_poses: int = 8
+    """Target poses (NAVSIM: 8 poses over 4 s)."""
+    trajectory_interval_s: float = 0.5
+    frame_interval_s: float = 0.5
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    """View order of every sample (paper: left, front, right)."""
+
+    def __post_init__(self) -> None:
+        offsets = tuple(int(o) for o in self.frame_offsets)
+        if not offsets or 0 not in offsets or any(b <= a for a, b in zip(offsets, offsets[1:])):
+            raise SplitError(f"frame_offsets must be strictly increasing and contain 0, got {self.frame_offsets}")
+        object.__setattr__(self, "frame_offsets", offsets)
+        if self.num_trajectory_poses < 1:
+            raise SplitError(f"num_trajectory_poses must be >= 1, got {self.num_trajectory_poses}")
+        _steps(self.trajectory_interval_s, "trajectory_interval_s")
+        _steps(self.frame_interval_s, "frame_interval_s")
+        cams = tuple(self.cameras)
+        unknown = [c for c in cams if c not in ALL_CAMERAS]
+        if not cams or unknown or len(set(cams)) != len(cams):
+            raise SplitError(f"cameras must be distinct names from {ALL_CAMERAS}, got {self.cameras}")
+        object.__setattr__(self, "cameras", cams)
+
+    @property
+    def frame_step(self) -> int:
+        """Log frames per unit of frame_offsets."""
+        return _steps(self.frame_interval_s, "frame_interval_s")
+
+    @property
+    def trajectory_step(self) -> int:
+        return _steps(self.trajectory_interval_s, "trajectory_interval_s")
+
+    @property
+    def current_position(self) -> int:
+        """Index t of offset 0 within the sample's T frames."""
+        return self.frame_offsets.index(0)
+
+    @property
+    def future_frames_needed(self) -> int:
+        """Log frames after the current one that the trajectory target needs."""
+        return self.num_trajectory_poses * self.trajectory_step
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """One Latent-WAM sample: which log frames it uses and its target."""
+
+    token: str
+    log_name: str
+    current_log_index: int
+    frame_log_indices: tuple[int, ...]  # per offset; -1 where the offset falls outside the log
+    trajectory: np.ndarray  # (num_trajectory_poses, 3) float64 (x, y, heading) relative to the current pose
+    command: int  # index of the current frame's driving command (left, forward, right, unknown)
+
+
+def build_sample(frames: Sequence[FrameRecord], current_index: int, cfg: SampleConfig = SampleConfig()) -> SampleSpec:
+    """The Latent-WAM sample whose current frame is ``frames[current_index]`` (``frames`` = the whole log).
+
+    Offsets outside the log get index -1 (the cache stores them as missing frames). The trajectory frames
+    current+step .. current+N*step must exist: NAVSIM windows (num_future_frames >= 8) always contain
+    them; otherwise a SampleError is raised rather than a target with holes.
+    """
+    n = len(frames)
+    if not 0 <= current_index < n:
+        raise SampleError(f"current index {current_index} outside the log's {n} frames")
+    current = frames[current_index]
+    step = cfg.frame_step
+    frame_log_indices = tuple(
+        idx if 0 <= (idx := current_index + off * step) < n else -1 for off in cfg.frame_offsets
+    )
+    traj_idx = [current_index + (k + 1) * cfg.trajectory_step for k in range(cfg.num_trajectory_poses)]
+    if traj_idx[-1] >= n:
+        raise SampleError(
+            f"log {current.log_name} has {n - 1 - current_index} frames after this one; the trajectory target "
+            f"needs {cfg.future_frames_needed}",
+            token=current.token,
+        )
+    future = np.stack([frames[i].pose for i in traj_idx])  # (N, 3) global
+    trajectory = absolute_to_relative_se2(future, current.pose)  # (N, 3) local
+    return SampleSpec(
+        token=current.token,
+        log_name=current.log_name,
+        current_log_index=current_index,
+        frame_log_indices=frame_log_indices,
+        trajectory=trajectory,
+        command=current.command,
+    )

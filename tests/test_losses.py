@@ -1,0 +1,157 @@
+"""Latent-WAM losses (paper §3.5): weights, each term's math, and masking of invalid frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from latentwam.config import load_experiment
+from latentwam.losses import LossConfig, compute_losses
+from wamcore.config import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+B, T, M, S, DG, L, D = 2, 4, 3, 6, 8, 5, 4
+
+
+def fake(seed: int = 0, *, b: int = B) -> tuple[dict, dict]:
+    """Model outputs and a batch with the shapes LatentWAM.forward / CacheReader.get_batch produce."""
+    g = torch.Generator().manual_seed(seed)
+    ego = torch.randn(b, T, 8, generator=g)
+    cmd = torch.randint(0, 4, (b, T), generator=g)
+    ego[..., :4] = F.one_hot(cmd, 4).float()
+    batch = {
+        "features": torch.randn(b, T, M, S, DG, generator=g).half(),
+        "ego_status": ego,
+        "frame_mask": torch.ones(b, T, dtype=torch.bool),
+        "trajectory": torch.randn(b, 8, 3, generator=g),
+        "command": cmd[:, 1].clone(),
+    }
+    cands = torch.randn(b, 4, 8, 3, generator=g, requires_grad=True)
+    outputs = {
+        "trajectory_candidates": cands,
+        "trajectory": cands[torch.arange(b), batch["command"]],
+        "geometry_pred": torch.randn(b, T, M, S, DG, generator=g, requires_grad=True),
+        "geometry_frames": torch.arange(T),
+        "world_pred": torch.randn(b, T - 1, L, D, generator=g, requires_grad=True),
+        "world_target": torch.randn(b, T - 1, L, D, generator=g),
+        "world_valid": torch.ones(b, T - 1, dtype=torch.bool),
+        "ego_command_logits": torch.randn(b, T - 1, 4, generator=g, requires_grad=True),
+        "ego_velocity": torch.randn(b, T - 1, 2, generator=g, requires_grad=True),
+        "ego_acceleration": torch.randn(b, T - 1, 2, generator=g, requires_grad=True),
+    }
+    return outputs, batch
+
+
+def test_paper_weights_and_total():
+    cfg = load_experiment(ROOT / "configs" / "paper.yaml").loss
+    assert (cfg.traj_weight, cfg.align_weight, cfg.wm_weight, cfg.ego_weight) == (1.0, 0.1, 0.2, 0.1)
+    assert LossConfig() == cfg
+    out, batch = fake()
+    terms = compute_losses(out, batch, cfg)
+    assert set(terms) == {"traj", "align", "wm", "ego", "ego_command", "ego_velocity", "ego_acceleration", "total"}
+    torch.testing.assert_close(terms["ego"], terms["ego_command"] + terms["ego_velocity"] + terms["ego_acceleration"])
+    expected = terms["traj"] + 0.1 * terms["align"] + 0.2 * terms["wm"] + 0.1 * terms["ego"]
+    torch.testing.assert_close(terms["total"], expected)
+    # weights act linearly: doubling one weight adds exactly that term once more
+    doubled = compute_losses(out, batch, LossConfig(wm_weight=0.4))
+    torch.testing.assert_close(doubled["total"] - terms["total"], 0.2 * terms["wm"])
+    zero = compute_losses(out, batch, LossConfig(align_weight=0.0, wm_weight=0.0, ego_weight=0.0))
+    torch.testing.assert_close(zero["total"], terms["traj"])
+    with pytest.raises(ConfigError, match="loss.wm_weight"):
+        LossConfig(wm_weight=-1.0)
+
+
+def test_trajectory_l1_uses_only_the_selected_candidate():
+    out, batch = fake(1)
+    terms = compute_losses(out, batch, LossConfig())
+    torch.testing.assert_close(terms["traj"], (out["trajectory"] - batch["trajectory"]).abs().mean())
+    terms["traj"].backward()
+    grad = out["trajectory_candidates"].grad  # (B, K, 8, 3)
+    for b in range(B):
+        for k in range(4):
+            assert (grad[b, k].abs().sum() > 0) == (k == int(batch["command"][b]))
+
+
+def test_alignment_is_one_minus_cosine_of_layernormed_features():
+    out, batch = fake(2)
+    teacher = batch["features"].float()
+    out["geometry_pred"] = teacher.clone().requires_grad_(True)
+    assert compute_losses(out, batch, LossConfig())["align"].item() == pytest.approx(0.0, abs=1e-5)
+    # LayerNorm (no affine) per token: a per-token scale and shift of the prediction changes nothing
+    out["geometry_pred"] = (3.0 * teacher + 2.0).requires_grad_(True)
+    assert compute_losses(out, batch, LossConfig())["align"].item() == pytest.approx(0.0, abs=1e-5)
+    out["geometry_pred"] = (-teacher).requires_grad_(True)
+    assert compute_losses(out, batch, LossConfig())["align"].item() == pytest.approx(2.0, abs=1e-5)
+    # reference: mean over every patch of 1 - cos(LN(x), LN(y))
+    out, batch = fake(3)
+    pred, tea = out["geometry_pred"], batch["features"].float()
+    ref = 1 - F.cosine_similarity(F.layer_norm(pred, (DG,)), F.layer_norm(tea, (DG,)), dim=-1)
+    torch.testing.assert_close(compute_losses(out, batch, LossConfig())["align"], ref.mean())
+
+
+def test_invalid_frames_are_masked_everywhere():
+    out, batch = fake(4)
+    base = compute_losses(out, batch, LossConfig())
+    # Frame 3 (offset +8) of sample 0 is missing: its features are NaN (never written) and its predictions
+    # garbage. The world model marks predictions of that frame invalid (world_valid[:, 2]).
+    batch["frame_mask"][0, 3] = False
+    out["world_valid"] = batch["frame_mask"][:, 1:].clone()
+    batch["features"][0, 3] = float("nan")
+    terms = compute_losses(out, batch, LossConfig())
+    assert all(torch.isfinite(v) for v in terms.values())
+    pred, tea = out["geometry_pred"], batch["features"].float()
+    cos = F.cosine_similarity(F.layer_norm(pred, (DG,)), F.layer_norm(tea, (DG,)), dim=-1)  # (B, T, M, S)
+    valid = batch["frame_mask"][:, :, None, None].expand_as(cos)
+    torch.testing.assert_close(terms["align"], (1 - cos)[valid].mean())
+    err = (out["world_pred"] - out["world_target"]).pow(2).mean(dim=(-2, -1))  # (B, T-1)
+    torch.testing.assert_close(terms["wm"], err[out["world_valid"]].mean())
+    vel = (out["ego_velocity"] - batch["ego_status"][:, 1:, 4:6]).pow(2).mean(-1)
+    torch.testing.assert_close(terms["ego_velocity"], vel[out["world_valid"]].mean())
+    assert terms["traj"] == base["traj"]  # the trajectory target is always present
+    # masked entries receive no gradient and cannot make gradients NaN
+    terms["total"].backward()
+    for name in ("geometry_pred", "world_pred", "ego_velocity", "ego_command_logits"):
+        g = out[name].grad
+        assert torch.isfinite(g).all(), name
+    assert out["geometry_pred"].grad[0, 3].abs().sum() == 0
+    assert out["world_pred"].grad[0, 2].abs().sum() == 0
+    assert out["ego_velocity"].grad[0, 2].abs().sum() == 0
+    # changing masked predictions does not change the loss
+    with torch.no_grad():
+        out["world_pred"][0, 2] += 100.0
+        out["geometry_pred"][0, 3] *= -1
+    again = compute_losses(out, batch, LossConfig())
+    torch.testing.assert_close(again["total"], terms["total"])
+
+
+def test_ego_command_cross_entropy_and_missing_commands():
+    out, batch = fake(5)
+    cmd = batch["ego_status"][:, 1:, :4].argmax(-1)
+    ref = F.cross_entropy(out["ego_command_logits"].flatten(0, 1), cmd.flatten())
+    terms = compute_losses(out, batch, LossConfig())
+    torch.testing.assert_close(terms["ego_command"], ref)
+    # a frame whose one-hot is all zero (no command recorded) is left out of the CE only
+    batch["ego_status"][1, 2, :4] = 0
+    keep = torch.ones(B, T - 1, dtype=torch.bool)
+    keep[1, 1] = False
+    ce = F.cross_entropy(out["ego_command_logits"].flatten(0, 1), cmd.flatten(), reduction="none").view(B, T - 1)
+    torch.testing.assert_close(compute_losses(out, batch, LossConfig())["ego_command"], ce[keep].mean())
+
+
+def test_absent_heads_are_absent_terms():
+    out, batch = fake(6)
+    for key in ("geometry_pred", "world_pred", "ego_command_logits"):
+        out.pop(key)
+    terms = compute_losses(out, batch, LossConfig())
+    assert set(terms) == {"traj", "total"}
+    torch.testing.assert_close(terms["total"], terms["traj"])
+
+
+def test_wm_target_layernorm_option():
+    out, batch = fake(7)
+    terms = compute_losses(out, batch, LossConfig(wm_target_layernorm=True))
+    tgt = F.layer_norm(out["world_target"], (D,))
+    torch.testing.assert_close(terms["wm"], (out["world_pred"] - tgt).pow(2).mean())
