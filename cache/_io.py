@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import uuid
 from pathlib import Path
 from typing import Any
+
+import google_crc32c
 
 from cache.errors import CacheError, CacheNotFoundError
 
@@ -45,9 +46,12 @@ def read_json(path: str | Path) -> Any:
         raise CacheError(f"not valid JSON ({exc})", path=path) from None
 
 
-def sha256_file(path: str | Path, block: int = 1 << 24) -> str:
-    h = hashlib.sha256()
+def crc32c_file(path: str | Path, block: int = 1 << 24) -> str:
+    """CRC-32C of a file as 8 hex digits. The shard checksum: it detects corruption (as zarr's own shard
+    index checksum does), runs at several GB/s (hardware instruction) and google-crc32c is a zarr
+    dependency; sha256 would cost ~5x more of the write stage."""
+    crc = 0
     with open(path, "rb") as f:
         while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
+            crc = google_crc32c.extend(crc, chunk)
+    return f"{crc:08x}"

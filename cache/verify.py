@@ -3,7 +3,7 @@
 Checks, each reported with the shard/frame/sample it concerns:
 
 * the store opens, has the expected schema version and is finalized (``manifest.json``);
-* every shard has its done marker and the sha256 of every stored shard object matches the marker;
+* every shard has its done marker and the CRC-32C of every stored shard object matches the marker;
 * features are finite on every frame marked valid, and ``frame_valid`` agrees with the markers and the
   frame table;
 * index consistency: the frame table has one row per frame, in (log, timestamp) order, with the tokens the
@@ -21,11 +21,11 @@ from typing import Any, Callable
 import numpy as np
 
 from cache import schema
-from cache._io import sha256_file
+from cache._io import crc32c_file
 from cache._store import open_array, open_root, read_layout
 from cache.errors import CacheError
 from cache.index import read_frames_table, read_samples_table
-from cache.writer import load_marker
+from cache.writer import finite_frames, load_marker
 
 
 @dataclass
@@ -130,7 +130,7 @@ def verify_cache(path: str | Path, *, check_features: bool = True,
             p = path / f["key"]
             if not p.is_file():
                 report.add("shard", f"shard {k}: {name} object {f['key']} is missing")
-            elif sha256_file(p) != f["sha256"]:
+            elif crc32c_file(p) != f.get("crc32c"):
                 report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
                                     "after the shard was marked done)")
         mvalid = np.asarray(marker.get("valid", []), bool)
@@ -144,7 +144,7 @@ def verify_cache(path: str | Path, *, check_features: bool = True,
             except Exception as exc:  # noqa: BLE001 - a corrupt shard can fail in the codec in many ways
                 report.add("features", f"shard {k}: cannot decode features ({type(exc).__name__}: {exc})")
             else:
-                finite = np.isfinite(feats.reshape(b - a, -1)).all(axis=1)
+                finite = finite_frames(feats)
                 bad = np.flatnonzero(mvalid & ~finite)
                 if bad.size:
                     report.add("features", f"shard {k}: non-finite features on valid frames {(bad + a).tolist()[:10]}")

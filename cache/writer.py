@@ -33,7 +33,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from cache import schema
-from cache._io import atomic_write_json, read_json, sha256_file
+from cache._io import atomic_write_json, crc32c_file, read_json
 from cache._store import open_array, open_root, read_layout
 from cache.errors import (
     CacheError,
@@ -194,9 +194,7 @@ def _create_array(group: zarr.Group, spec: schema.ArraySpec) -> zarr.Array:
         compressors=compressors,
         fill_value=spec.fill_value,
         dimension_names=spec.dimension_names,
-        # Dense data: skip zarr's per-chunk "all fill value?" test and always store, so every shard object
-        # exists once written (its checksum is then always defined).
-        config={"write_empty_chunks": True},
+        config={"write_empty_chunks": True},  # (runtime only; CacheWriter sets it again when it opens)
     )
 
 
@@ -286,6 +284,16 @@ def create_store(path: str | Path, plan: CachePlan) -> bool:
 
 
 # ---- shards -------------------------------------------------------------------------------------------------
+def finite_frames(features: np.ndarray) -> np.ndarray:
+    """(n,) bool: frame i of ``features`` (n, ...) has no NaN/inf. float16 via the exponent bits (an all-ones
+    exponent is inf or NaN), ~3x faster than np.isfinite, which converts every value."""
+    n = len(features)
+    if features.dtype == np.float16:
+        bits = np.ascontiguousarray(features).view(np.uint16).reshape(n, -1)
+        return ((bits & 0x7C00) != 0x7C00).all(axis=1)
+    return np.isfinite(features.reshape(n, -1)).all(axis=1)
+
+
 def load_marker(path: str | Path, shard: int, plan_sha256: str) -> dict[str, Any] | None:
     """Shard ``shard``'s done marker, or None if the shard is not done (no marker, or one written for
     another plan)."""
@@ -310,7 +318,10 @@ class CacheWriter:
         self.layout = read_layout(self.group)
         self.specs = schema.array_specs(self.layout)
         self.plan_sha256 = self.group.attrs[schema.ATTR_PLAN_SHA256]
-        self._arrays = {name: open_array(self.group, name, self.path) for name in schema.SHARD_ARRAYS}
+        # write_empty_chunks is a runtime setting, not stored metadata: set it on every open. Every inner
+        # chunk is then stored, even a frame that is all fill value, so a shard object always exists.
+        self._arrays = {name: open_array(self.group, name, self.path).with_config({"write_empty_chunks": True})
+                        for name in schema.SHARD_ARRAYS}
         self._tokens: list[str] | None = None
 
     @property
@@ -345,9 +356,11 @@ class CacheWriter:
         features: np.ndarray,  # (n, M, S, D)
         statuses: list[FrameStatus],
         writer_info: dict[str, Any] | None = None,
+        check_finite: bool = True,
     ) -> dict[str, Any]:
         """Write shard ``shard`` whole (one assignment per array), then its done marker. Features of invalid
-        frames are stored as NaN; valid frames must have finite features."""
+        frames are stored as NaN; valid frames must have finite features (``check_finite=False`` skips the
+        test for callers that just made it on these very arrays)."""
         start, stop = self.layout.shard_range(shard)
         n = stop - start
         L = self.layout
@@ -368,10 +381,11 @@ class CacheWriter:
         if (~valid).any():
             feats = feats.copy() if feats is features else feats
             feats[~valid] = np.nan
-        bad = [start + i for i in np.flatnonzero(valid) if not np.isfinite(feats[i]).all()]
-        if bad:
-            raise CacheLayoutError(f"shard {shard}: frames marked valid have non-finite features", path=self.path,
-                                   expected="finite", actual=f"frames {bad[:5]}")
+        if check_finite:
+            bad = [start + i for i in np.flatnonzero(valid & ~finite_frames(feats))]
+            if bad:
+                raise CacheLayoutError(f"shard {shard}: frames marked valid have non-finite features",
+                                       path=self.path, expected="finite", actual=f"frames {bad[:5]}")
         # A marker left from an earlier write would vouch for data we are about to replace.
         self.marker_path(shard).unlink(missing_ok=True)
         # zarr 3.1.6 merges every sharded write into the existing shard object (it reads and decodes it
@@ -384,7 +398,7 @@ class CacheWriter:
         self._arrays[schema.FRAME_VALID][start:stop] = valid
         files = {}
         for name, p in self.shard_files(shard).items():
-            files[name] = {"key": p.relative_to(self.path).as_posix(), "sha256": sha256_file(p),
+            files[name] = {"key": p.relative_to(self.path).as_posix(), "crc32c": crc32c_file(p),
                            "bytes": p.stat().st_size}
         marker = {
             "schema_version": schema.SCHEMA_VERSION,
@@ -482,7 +496,7 @@ def finalize(path: str | Path) -> dict[str, Any]:
         "num_valid_frames": report["num_valid_frames"],
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "finalized_on": socket.gethostname(),
-        "shards": {str(k): {n: f["sha256"] for n, f in m["files"].items()} for k, m in markers.items()},
+        "shards": {str(k): {n: f["crc32c"] for n, f in m["files"].items()} for k, m in markers.items()},
     }
     atomic_write_json(w.path / schema.MANIFEST, manifest)
     return manifest

@@ -46,3 +46,34 @@ loss:
   align_weight: 0.1
   wm_weight: 0.2
   ego_weight: 0.1
+
+data:
+  cameras: [CAM_L0, CAM_F0, CAM_R0]
+  resize_hw: [256, 455]
+  crop_hw: [224, 448]
+  interpolation: area
+  val_logs: []
+  val_fraction: 0.0                   # the demo evaluates on the held-out test split's own cache
+  num_workers: 1                      # 2 shared cores: one reader beside the training process
+  prefetch_factor: 2
+  start_method: forkserver
+  pin_memory: false
+  persistent_workers: true
+
+train:
+  global_batch_size: 8
+  micro_batch_size: 4
+  epochs: 100
+  max_steps: 300                      # a few minutes on 2 CPU cores
+  lr: 1.0e-3                          # a tiny model and a short schedule: a higher peak than the paper's 2e-4
+  min_lr: 1.0e-6
+  warmup_fraction: 0.1
+  weight_decay: 0.05
+  grad_clip: 1.0
+  precision: bf16                     # bf16 autocast only on CUDA (bf16_on_cpu: false)
+  seed: 0
+  device: auto
+  checkpoint_every: 100
+  keep_checkpoints: 2
+  log_every: 1
+  val_every: null

@@ -66,3 +66,40 @@ loss:
   ego_velocity_weight: 1.0
   ego_acceleration_weight: 1.0
   wm_target_layernorm: false      # silent: plain MSE to the EMA world status, as written
+
+data:
+  cameras: [CAM_L0, CAM_F0, CAM_R0]   # §4.1 left, front, right; must equal the cache's camera order
+  resize_hw: [256, 455]               # App. B.1 (H, W); must equal the cache's preprocessing
+  crop_hw: [224, 448]                 # App. B.1 (H, W); = model.encoder.image_size_hw
+  interpolation: area                 # the cache builder's resize filter (paper silent)
+  val_logs: []                        # e.g. NAVSIM's val_logs (214 of navtrain's 1,192 logs) to hold out
+  val_fraction: 0.0                   # silent: the paper trains on all of navtrain and tests on navtest
+  num_workers: 8                      # per rank (storage.md §5.5: 4-8 per GPU)
+  prefetch_factor: 2                  # micro-batches in flight per worker
+  start_method: forkserver            # never fork with zarr's I/O thread (storage.md §5.1)
+  pin_memory: true
+  persistent_workers: true
+
+train:
+  global_batch_size: 512              # §4.1
+  micro_batch_size: 16                # §4.1: 512 over 32 A100s; fewer GPUs accumulate (512 / (ranks x 16))
+  epochs: 100                         # §4.1
+  max_steps: null                     # set to stop earlier; the schedules then span max_steps
+  lr: 2.0e-4                          # §4.1 AdamW
+  min_lr: 1.0e-6                      # §4.1 cosine end
+  warmup_fraction: 0.1                # §4.1 linear warm-up over the first 10% of steps
+  weight_decay: 0.05                  # §4.1
+  betas: [0.9, 0.999]                 # silent: PyTorch defaults
+  decay_norms_and_biases: false       # silent: no decay on biases, norms, tokens, queries (DINOv2 practice)
+  grad_clip: 1.0                      # silent: global-norm clipping at 1.0 (DINOv2 / ViT recipes)
+  precision: bf16                     # §4.1 BF16 mixed precision (autocast on CUDA)
+  bf16_on_cpu: false
+  seed: 0
+  device: auto
+  checkpoint_every: 1000              # optimiser steps (100 epochs of navtrain = 20,100 steps)
+  keep_checkpoints: 3
+  log_every: 10
+  val_every: 2000                     # only when data.val_logs / val_fraction hold logs out
+  val_batches: null
+  find_unused_parameters: false
+  trace_samples: false

@@ -14,7 +14,7 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except (ValueError, OSError, KeyError, RuntimeError) as exc:
-            if isinstance(exc, click.ClickException):
+            if isinstance(exc, (click.ClickException, click.exceptions.Exit)):  # Exit (--help) is a RuntimeError
                 raise
             click.echo(f"wam-train: error: {exc}", err=True)
             sys.exit(2)
@@ -41,3 +41,122 @@ def model_summary(config_path: str, overrides: tuple[str, ...], as_json: bool) -
 
     summary = summarize(load_experiment(config_path, overrides).model)
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
+
+
+# ---- training, evaluation, export, pictures (latentwam.train / evaluate / submission / visualize) ---------------
+
+
+@main.command("run")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Experiment YAML (with --resume: "
+              "optional, must match the checkpoint's config except runtime fields).")
+@click.option("--cache", required=True, type=click.Path(), help="wam-cache store to train on.")
+@click.option("--out", default=None, type=click.Path(), help="Run directory (default runs/<config name>).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override, e.g. train.max_steps=100.")
+@click.option("--resume", is_flag=True, help="Continue exactly from the latest checkpoint in --out.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def run_cmd(config_path, cache, out, overrides, resume, quiet) -> None:
+    """Train Latent-WAM on a cache (one process, or one rank of torchrun: `torchrun --nproc_per_node N -m
+    latentwam.cli run ...`). Checkpoints and metrics.jsonl go to --out."""
+    from pathlib import Path
+
+    from latentwam.checkpoint import load_checkpoint
+    from latentwam.config import ExperimentConfig, load_experiment
+    from wamcore.config import apply_overrides, from_dict
+
+    if config_path is None:
+        if not (resume and out):
+            raise click.UsageError("--config is required (it may be left out only with --resume and --out)")
+        recorded = load_checkpoint(Path(out) / "checkpoints")["config"]
+        experiment = from_dict(ExperimentConfig, apply_overrides(recorded, overrides))
+    else:
+        experiment = load_experiment(config_path, overrides)
+    from latentwam.train import run
+
+    out = out or str(Path("runs") / experiment.name)
+    result = run(experiment, cache, out, resume=resume, progress=not quiet)
+    if result.checkpoint:
+        state = "finished" if result.finished else f"stopped at step {result.step}; continue with --resume"
+        click.echo(f"{state}: {result.step}/{result.total_steps} steps, checkpoint {result.checkpoint}", err=True)
+        if result.val:
+            click.echo("validation: " + ", ".join(f"{k.removeprefix('val/')} {v:.4g}" for k, v in result.val.items()),
+                       err=True)
+
+
+@main.command("eval")
+@click.option("--checkpoint", required=True, type=click.Path(), help="Checkpoint file or run directory (latest).")
+@click.option("--cache", required=True, type=click.Path(), help="Cache to evaluate on (e.g. the held-out logs).")
+@click.option("--subset", type=click.Choice(["all", "val", "train"]), default="all", show_default=True,
+              help="all samples, or the held-out (val) / training logs of the checkpoint's data config.")
+@click.option("--batch-size", default=8, show_default=True, type=int)
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--workers", default=0, show_default=True, type=int, help="DataLoader workers.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, num_samples).")
+def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json) -> None:
+    """Open-loop L2 at 1-4 s, ADE/FDE, heading error, per command and ego-status decoder accuracy, beside the
+    constant-velocity baseline on the same samples."""
+    import json
+
+    from latentwam.evaluate import evaluate, format_report
+
+    r = evaluate(checkpoint, cache, subset=subset, batch_size=batch_size, device=device, num_workers=workers)
+    click.echo(json.dumps(r, indent=1) if as_json else format_report(r))
+
+
+@main.command("predict")
+@click.option("--checkpoint", required=True, type=click.Path(), help="Checkpoint file or run directory (latest).")
+@click.option("--cache", required=True, type=click.Path(), help="Cache of the first-stage (original) scenes.")
+@click.option("--second-stage-cache", type=click.Path(), help="Cache of the synthetic (stage-two) scenes, if any.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output pickle (NAVSIM expects submission.pkl).")
+@click.option("--team-name", default="Latent-WAM", show_default=True)
+@click.option("--authors", default="", help="Comma-separated author names.")
+@click.option("--email", default="")
+@click.option("--institution", default="")
+@click.option("--country", "country_region", default="", help='Value of the "country / region" field.')
+@click.option("--batch-size", default=8, show_default=True, type=int)
+@click.option("--device", default="cpu", show_default=True)
+def predict_cmd(checkpoint, cache, second_stage_cache, out, team_name, authors, email, institution, country_region,
+                batch_size, device) -> None:
+    """Write a NAVSIM v2 submission pickle of the planner's trajectories (loadable with numpy 1.x)."""
+    from pathlib import Path
+
+    from latentwam.evaluate import predict
+    from latentwam.submission import write_submission
+
+    first = predict(checkpoint, cache, batch_size=batch_size, device=device)
+    second = predict(checkpoint, second_stage_cache, batch_size=batch_size, device=device) if second_stage_cache else {}
+    names = [a.strip() for a in authors.split(",") if a.strip()]
+    path = write_submission(out, first, second, team_name=team_name, authors=names, email=email,
+                            institution=institution, country_region=country_region)
+    click.echo(f"wrote {path}: {len(first)} first-stage and {len(second)} second-stage trajectories", err=True)
+    if Path(out).name != "submission.pkl":
+        click.echo("note: NAVSIM's leaderboard expects the file to be named submission.pkl", err=True)
+
+
+@main.command("visualize")
+@click.option("--checkpoint", required=True, type=click.Path(), help="Checkpoint file or run directory (latest).")
+@click.option("--cache", required=True, type=click.Path())
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file.")
+@click.option("--sample", "samples", multiple=True, help="Sample index or token (repeatable; default: one per command).")
+@click.option("--layers", default=1, show_default=True, type=int, help="Average over the last N encoder blocks.")
+@click.option("--device", default="cpu", show_default=True)
+def visualize_cmd(checkpoint, cache, out, samples, layers, device) -> None:
+    """Scene-query attention maps over the camera crops (paper Fig. 4) as a PNG."""
+    from latentwam.visualize import render_attention
+
+    path = render_attention(checkpoint, cache, out, samples=samples or None, num_layers=layers, device=device)
+    click.echo(f"wrote {path}", err=True)
+
+
+@main.command("plot")
+@click.argument("metrics", type=click.Path())
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file.")
+@click.option("--key", "keys", multiple=True, help="Series to draw (default: every loss term and val loss).")
+def plot_cmd(metrics, out, keys) -> None:
+    """Loss curves of a run (its metrics.jsonl, or the run directory) to a PNG."""
+    from latentwam.visualize import plot_metrics
+
+    click.echo(f"wrote {plot_metrics(metrics, out, keys or None)}", err=True)
+
+
+if __name__ == "__main__":  # `python -m latentwam.cli` / `torchrun -m latentwam.cli` (keep this block last)
+    main()

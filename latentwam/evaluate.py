@@ -142,9 +142,20 @@ def _loader(cache: str, indices, experiment, batch_size: int, device, num_worker
     return build_loader(ds, None, batch_size=batch_size, cfg=dcfg, device=torch.device(device), drop_last=False)
 
 
-def _plan_batch(model, batch: dict) -> Any:
-    """The model's ``plan`` input: the geometry 'concat' ablation is the only mode that reads features."""
-    return batch
+def _model_batch(batch: dict, experiment, device) -> dict:
+    """The batch on ``device`` for ``plan`` / the eval forward. Neither reads teacher features in 'distill'
+    mode (only the training loss does), but the model's input check asks for their shape: a stride-0 zero
+    view satisfies it without reading 2048-d features from the cache or allocating them."""
+    import torch
+
+    out = {k: v.to(device) for k, v in batch.items()}
+    mcfg = experiment.model
+    if mcfg.geometry.mode == "distill" and "features" not in out:
+        b, t = out["images"].shape[:2]
+        gh, gw = mcfg.encoder.grid_hw
+        out["features"] = torch.zeros((), dtype=torch.float16, device=device).expand(
+            b, t, mcfg.num_cameras, gh * gw, mcfg.geometry.teacher_feature_dim)
+    return out
 
 
 def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: int = 8, device: str = "cpu",
@@ -174,7 +185,7 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
         for batch in loader:
             valid = batch["trajectory_valid"].numpy().astype(bool)
             b = len(valid)
-            batch_d = {k: v.to(device) for k, v in batch.items()}
+            batch_d = _model_batch(batch, experiment, device)
             plan = model.plan(batch_d)["trajectory"].float().cpu().numpy()  # (B, 8, 3) the inference path
             cur = batch["current_index"].numpy()
             status_now = batch["ego_status"].numpy()[np.arange(b), cur]  # (B, 8)
@@ -253,7 +264,7 @@ def predict(checkpoint: str, cache: str, *, batch_size: int = 8, device: str = "
     out: dict[str, np.ndarray] = {}
     with torch.no_grad(), Progress(len(tokens), "predict", unit="samples") as bar:
         for batch in loader:
-            plan = model.plan({k: v.to(device) for k, v in batch.items()})["trajectory"].float().cpu().numpy()
+            plan = model.plan(_model_batch(batch, experiment, device))["trajectory"].float().cpu().numpy()
             for i, p in zip(batch["sample_index"].tolist(), plan):
                 out[tokens[i]] = p
             bar.update(len(plan))

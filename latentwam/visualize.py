@@ -147,3 +147,75 @@ def plot_metrics(metrics_path: str | Path, out: str | Path, keys: Sequence[str] 
         if missing:
             raise PlotError(f"{metrics_path}: no values for {missing}")
     return plot_curves(series, out, title=f"loss curves: {metrics_path.parent.name}")
+
+
+# ----------------------------------------------------------------------------------------------- attention
+
+
+def attention_overlay(image: np.ndarray, attn_hw: np.ndarray, alpha: float = 0.5) -> np.ndarray:
+    """(H, W, 3) RGB uint8 crop + (h, w) attention over its patches -> (H, W, 3) BGR uint8 heat-map overlay.
+
+    The map is normalised to [0, 1] per view (Fig. 4 compares where attention goes, not its scale) and
+    upsampled with bicubic interpolation from the patch grid to the pixels."""
+    H, W = image.shape[:2]
+    a = attn_hw.astype(np.float32)
+    a = (a - a.min()) / max(float(a.max() - a.min()), 1e-12)
+    heat = cv2.resize(a, (W, H), interpolation=cv2.INTER_CUBIC).clip(0, 1)
+    heat = cv2.applyColorMap((heat * 255).astype(np.uint8), cv2.COLORMAP_JET)
+    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    return cv2.addWeighted(bgr, 1 - alpha, heat, alpha, 0)
+
+
+def pick_samples_by_command(commands: np.ndarray, order: Sequence[int] = (1, 2, 0)) -> list[int]:
+    """One sample index per command, in Fig. 4's order (straight, right, left), for the commands present."""
+    picks = []
+    for c in order:
+        hits = np.flatnonzero(commands == c)
+        if len(hits):
+            picks.append(int(hits[len(hits) // 2]))
+    return picks
+
+
+def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path, *,
+                     samples: Sequence[int | str] | None = None, num_layers: int = 1, device: str = "cpu") -> Path:
+    """Scene-query -> patch attention of the last ``num_layers`` encoder blocks over the current frame's
+    camera crops (paper Fig. 4): one row per sample, the views side by side, averaged over the layers, heads
+    and the N scene queries of each view. By default one sample per driving command (straight, right, left).
+    """
+    import torch
+
+    from cache.reader import CacheReader
+    from latentwam.checkpoint import load_trained_model
+    from latentwam.evaluate import COMMAND_NAMES, _model_batch
+
+    model, experiment, _ = load_trained_model(checkpoint, device=device)
+    if not experiment.model.encoder.compression:
+        raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.compression is false")
+    reader = CacheReader(cache, features=False)
+    if samples:
+        idx = [reader.index_of(s) if isinstance(s, str) and not s.isdigit() else int(s) for s in samples]
+    else:
+        import cache.index as cache_index
+
+        idx = pick_samples_by_command(cache_index.read_samples_table(cache).command) or [0]
+    batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader.get_batch(idx).items()}
+    with torch.no_grad():
+        attn = model.attention_maps(_model_batch(batch, experiment, device), num_layers=num_layers)
+    attn = attn[:, 0].float().mean(dim=(2, 3, 4)).cpu().numpy()  # (B, M, h, w): mean over layers, heads, queries
+    cur = int(batch["current_index"][0])
+    images = batch["images"][:, cur].numpy()  # (B, M, H, W, 3)
+    cameras = reader.layout.cameras
+    rows = []
+    for b, sample in enumerate(idx):
+        tiles = [attention_overlay(images[b, m], attn[b, m]) for m in range(images.shape[1])]
+        row = np.concatenate(tiles, axis=1)
+        cmd = COMMAND_NAMES[int(batch["command"][b])]
+        label = f"sample {sample} {reader.tokens[sample]}  command: {cmd}   views: {' | '.join(cameras)}"
+        band = np.full((26, row.shape[1], 3), 255, np.uint8)
+        cv2.putText(band, label, (6, 18), _FONT, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        rows.append(np.concatenate([band, row], axis=0))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), np.concatenate(rows, axis=0)):
+        raise PlotError(f"{out}: cannot write PNG")
+    return out

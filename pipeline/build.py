@@ -48,6 +48,7 @@ from cache.writer import (
     check_output_writable,
     create_store,
     finalize,
+    finite_frames,
     shards_for_process,
 )
 from wamcore.progress import Progress
@@ -531,7 +532,8 @@ class _ShardWriterThread:
             k, images, features, statuses = item
             t0 = time.perf_counter()
             try:
-                self.writer.write_shard(k, images, features, statuses, self.info)
+                # Features were cast to the storage dtype and tested finite frame by frame already.
+                self.writer.write_shard(k, images, features, statuses, self.info, check_finite=False)
                 self.written.append(k)
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 self.error = exc
@@ -666,8 +668,9 @@ def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shar
                     g = [a + j for j in sel]
                     t0 = time.perf_counter()
                     out = run_teacher(teacher, images[sel], cp.intrinsics[g], cp.cam2ego[g])  # (b, M, S, D)
+                    out = out.astype(L.feature_dtype, copy=False)  # cast first: fp16 overflow shows up as inf
                     times.teacher_s += time.perf_counter() - t0
-                    finite = np.isfinite(out.reshape(len(sel), -1)).all(axis=1)
+                    finite = finite_frames(out)
                     for j, ok, o in zip(sel, finite, out):
                         if ok:
                             feats[j] = o
@@ -698,7 +701,12 @@ def _stderr(msg: str) -> None:
 def build_teacher_for(cfg: BuildConfig):
     from .teachers.base import build_teacher
 
-    return build_teacher(cfg.teacher, weights=cfg.teacher_weights, device=cfg.device, **cfg.teacher_options)
+    try:
+        return build_teacher(cfg.teacher, weights=cfg.teacher_weights, device=cfg.device, **cfg.teacher_options)
+    except TypeError as exc:
+        if "unexpected keyword argument" not in str(exc):
+            raise
+        raise PipelineError(f"teacher {cfg.teacher!r} does not take --teacher-option {str(exc).split('argument ')[-1]}") from None
 
 
 def num_patches_for(teacher_info: dict[str, Any], crop_size_wh: tuple[int, int]) -> int:

@@ -165,7 +165,8 @@ def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_si
     except ValueError:
         raise click.BadParameter(f"expected WxH such as 1920x1080, got {image_size!r}", param_hint="--image-size")
     if workers is None:
-        workers = max(1, min(os.cpu_count() or 1, num_logs))
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = max(1, min(cpus, num_logs))
     start = time.perf_counter()
     ds = write_demo_dataset(out, num_logs=num_logs, frames_per_log=frames_per_log, seed=seed, image_size=(w, h),
                             workers=workers, progress=True)

@@ -48,7 +48,13 @@ import numpy as np
 import yaml
 
 from .errors import PipelineError
-from .geometry import PreprocessConfig, cam2ego_matrix, quaternion_from_yaw_pitch_roll, quaternion_to_rotation, rigid_inverse
+from .geometry import (
+    PreprocessConfig,
+    cam2ego_matrix,
+    quaternion_from_yaw_pitch_roll,
+    quaternion_to_rotation,
+    rigid_inverse,
+)
 from .navsim_logs import ALL_CAMERAS, LOG_FRAME_INTERVAL_S
 from .splits import SPLIT_CONFIG_DIR
 
@@ -130,7 +136,11 @@ def navsim_like_rig(image_size: tuple[int, int] = (1920, 1080)) -> dict[str, Rig
         roll = math.radians(0.3 * ((i % 3) - 1))  # a slightly imperfect mount, as real rigs are
         rot = _rot_z(math.radians(yaw_deg)) @ _rot_y(_CAM_PITCH_DOWN_RAD) @ _rot_x(roll) @ _CV_TO_FORWARD
         k = np.array(
-            [[_FOCAL_PX_1920 * sx, 0.0, w / 2 + dcx * sx], [0.0, _FOCAL_PX_1920 * sy, h / 2 + dcy * sy], [0.0, 0.0, 1.0]]
+            [
+                [_FOCAL_PX_1920 * sx, 0.0, w / 2 + dcx * sx],
+                [0.0, _FOCAL_PX_1920 * sy, h / 2 + dcy * sy],
+                [0.0, 0.0, 1.0],
+            ]
         )
         rig[name] = RigCamera(name, k, rot, np.array([x, y, z], dtype=np.float64), np.zeros(5))
     return rig
@@ -231,6 +241,10 @@ class _Vehicle:
             return self.s0 - self.speed * t
         return self.s0
 
+    def on_road(self, t: float, road: _Road, ego_sigma: float) -> bool:
+        """False once an oncoming vehicle has driven off the generated stretch of road."""
+        return 0.0 <= self.s_at(t, road, ego_sigma) <= road.s[-1]
+
     def pose_at(self, t: float, road: _Road, ego_sigma: float) -> tuple[np.ndarray, float]:
         s = self.s_at(t, road, ego_sigma)
         xy, th = road.at(s, self.offset)
@@ -238,7 +252,9 @@ class _Vehicle:
         return np.array([xy[0], xy[1], self.size[2] / 2]), yaw
 
 
-_VEHICLE_COLOURS = [(180, 30, 30), (30, 60, 150), (220, 220, 215), (35, 35, 38), (150, 150, 155), (200, 160, 40), (40, 110, 60)]
+_VEHICLE_COLOURS = [
+    (180, 30, 30), (30, 60, 150), (220, 220, 215), (35, 35, 38), (150, 150, 155), (200, 160, 40), (40, 110, 60)
+]
 _BUILDING_COLOURS = [(190, 170, 140), (160, 95, 70), (200, 195, 185), (120, 120, 130), (175, 150, 115)]
 
 
@@ -271,7 +287,9 @@ class _World:
 
 
 def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) -> _World:
-    speed = _Speed(v0=rng.uniform(6.0, 9.0), a=rng.uniform(1.0, 2.5), p=rng.uniform(8.0, 16.0), phi=rng.uniform(0, 2 * np.pi))
+    speed = _Speed(
+        v0=rng.uniform(6.0, 9.0), a=rng.uniform(1.0, 2.5), p=rng.uniform(8.0, 16.0), phi=rng.uniform(0, 2 * np.pi)
+    )
     duration = (num_frames - 1) * LOG_FRAME_INTERVAL_S
     travel = float(speed.dist(duration))
     length = _START_S + travel + 260.0  # lookahead, lead vehicle and visible road ahead
@@ -321,10 +339,12 @@ def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) ->
             _Vehicle("lead", EGO_LANE_OFFSET_M, 0.0, 0.0, vehicle_size(), colour(), rng.bytes(8).hex(),
                      gap=(rng.uniform(22.0, 35.0), rng.uniform(2.0, 5.0), rng.uniform(8.0, 14.0)))
         )
-    for _ in range(int(rng.integers(3, 6))):
+    oncoming_speed = rng.uniform(5.0, 12.0)  # one speed per log: oncoming vehicles never drive through each other
+    s_oncoming = _START_S + 30.0 + np.cumsum(rng.uniform(25.0, 80.0, int(rng.integers(3, 7))))
+    for s0 in s_oncoming[s_oncoming < length]:
         vehicles.append(
-            _Vehicle("oncoming", -EGO_LANE_OFFSET_M, rng.uniform(_START_S + 30, length), rng.uniform(5.0, 12.0),
-                     vehicle_size(), colour(), rng.bytes(8).hex())
+            _Vehicle("oncoming", -EGO_LANE_OFFSET_M, float(s0), oncoming_speed, vehicle_size(), colour(),
+                     rng.bytes(8).hex())
         )
     for _ in range(int(rng.integers(2, 5))):
         side = rng.choice([-1.0, 1.0])
@@ -408,11 +428,15 @@ class _Canvas:
 
     def fill(self, poly_world: np.ndarray, rgb: tuple[int, int, int]) -> None:
         p = poly_world @ self.r.T + self.t  # (N, 3) camera coordinates
-        if (p[:, 2] < 0.2).all():
-            return
-        p = _clip(p, self.planes)
-        if len(p) < 3:
-            return
+        dist = p @ self.planes[:, :3].T + self.planes[:, 3]  # (N, 5) signed plane distances
+        outside = dist < 0
+        if outside.all(axis=0).any():
+            return  # entirely outside one plane of the view frustum
+        crossed = outside.any(axis=0)
+        if crossed.any():
+            p = _clip(p, self.planes[crossed])
+            if len(p) < 3:
+                return
         uv = p[:, :2] / p[:, 2:3] * [self.k[0, 0], self.k[1, 1]] + [self.k[0, 2], self.k[1, 2]]
         # Corner convention -> cv2's drawing coordinates (pixel centres on integers), in 1/16 px.
         pts = np.round((uv - 0.5) * (1 << self._SHIFT)).astype(np.int32)
@@ -434,7 +458,9 @@ class _Canvas:
                     continue  # back face
                 a, b = [i for i in range(3) if i != axis]
                 ua, ub = axes[a] * half[a], axes[b] * half[b]
-                quad = np.stack([face_centre + ua + ub, face_centre - ua + ub, face_centre - ua - ub, face_centre + ua - ub])
+                quad = np.stack(
+                    [face_centre + ua + ub, face_centre - ua + ub, face_centre - ua - ub, face_centre + ua - ub]
+                )
                 shade = 0.6 + 0.4 * max(0.0, float(np.dot(normal, sun)))
                 self.fill(quad, tuple(int(min(255, v * shade)) for v in box.colour))
 
@@ -479,6 +505,8 @@ def _render_frame_views(world: _World, ego_s: float, ego_to_world: np.ndarray, t
 
     boxes = [b for b in world.static_boxes if np.linalg.norm(b.centre[:2] - ego_xy) < 250.0]
     for veh in world.vehicles:
+        if not veh.on_road(t, road, ego_sigma):
+            continue
         centre, yaw = veh.pose_at(t, road, ego_sigma)
         if np.linalg.norm(centre[:2] - ego_xy) < 200.0:
             boxes.append(_Box(centre, yaw, veh.size, veh.colour))
@@ -633,6 +661,8 @@ def _write_log(args) -> DemoLog:
         # Vehicle annotations in the ego frame (OpenScene anns), within 80 m.
         boxes, velocities, track_tokens = [], [], []
         for veh in world.vehicles:
+            if not veh.on_road(t, road, sigma):
+                continue
             centre, yaw = veh.pose_at(t, road, sigma)
             if np.linalg.norm(centre[:2] - xy) > 80.0:
                 continue
@@ -717,7 +747,8 @@ def _write_log(args) -> DemoLog:
 
 
 def _split_yaml(scene_filter_name: str, data_split: str) -> str:
-    return yaml.safe_dump({"defaults": [{"scene_filter": scene_filter_name}], "data_split": data_split}, sort_keys=False)
+    body = {"defaults": [{"scene_filter": scene_filter_name}], "data_split": data_split}
+    return yaml.safe_dump(body, sort_keys=False)
 
 
 def _scene_filter_yaml(log_names: list[str]) -> str:

@@ -124,7 +124,7 @@ def quaternion_to_rotation(q_wxyz: np.ndarray) -> np.ndarray:
 
 
 def cam2ego_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    """Camera -> ego 4x4 ``[[R, t], [0, 1]]`` from NAVSIM's sensor2lidar_rotation (..., 3, 3) / _translation (..., 3)."""
+    """Camera -> ego 4x4 ``[[R, t], [0, 1]]`` from sensor2lidar_rotation (..., 3, 3) and _translation (..., 3)."""
     rotation = np.asarray(rotation, dtype=np.float64)
     translation = np.asarray(translation, dtype=np.float64)
     out = np.zeros(rotation.shape[:-2] + (4, 4), dtype=np.float64)  # (..., 4, 4)
@@ -164,7 +164,9 @@ def relative_cam2world(cam2ego: np.ndarray) -> np.ndarray:
     return rigid_inverse(cam2ego[0])[None] @ cam2ego  # (M, 4, 4)
 
 
-def project_points(intrinsics: np.ndarray, ego2cam: np.ndarray, points_ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_points(
+    intrinsics: np.ndarray, ego2cam: np.ndarray, points_ego: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Project ego-frame points (N, 3) with K (3, 3) and ego->camera (4, 4).
 
     Returns ``(uv (N, 2), depth (N,))`` in the corner pixel convention of this module; points with

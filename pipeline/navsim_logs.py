@@ -154,7 +154,11 @@ class FrameRecord:
     def ego_status(self) -> np.ndarray:
         """(8,) float32 [command one-hot (4), vx, vy, ax, ay] (NAVSIM EgoStatus / TransFuser order)."""
         return np.concatenate(
-            [self.driving_command.astype(np.float32), self.velocity.astype(np.float32), self.acceleration.astype(np.float32)]
+            [
+                self.driving_command.astype(np.float32),
+                self.velocity.astype(np.float32),
+                self.acceleration.astype(np.float32),
+            ]
         )
 
 
@@ -174,13 +178,17 @@ def _as_array(value: Any, shape: tuple[int, ...], what: str, *, path, token, cam
 
 def _parse_camera(name: str, raw: Any, *, path, token) -> CameraRecord:
     if not isinstance(raw, dict):
-        raise FrameError(f"expected a dict of calibration, got {type(raw).__name__}", path=path, token=token, camera=name)
+        raise FrameError(
+            f"expected a dict of calibration, got {type(raw).__name__}", path=path, token=token, camera=name
+        )
     for key in ("data_path", "cam_intrinsic", "sensor2lidar_rotation", "sensor2lidar_translation", "distortion"):
         if key not in raw:
             raise FrameError(f"missing key {key!r}", path=path, token=token, camera=name)
     data_path = raw["data_path"]
     if not isinstance(data_path, str) or not data_path:
-        raise FrameError(f"data_path must be a non-empty string, got {data_path!r}", path=path, token=token, camera=name)
+        raise FrameError(
+            f"data_path must be a non-empty string, got {data_path!r}", path=path, token=token, camera=name
+        )
     k = _as_array(raw["cam_intrinsic"], (3, 3), "K (cam_intrinsic)", path=path, token=token, camera=name)
     if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], [0.0, 0.0, 1.0]):
         raise FrameError(
@@ -189,8 +197,12 @@ def _parse_camera(name: str, raw: Any, *, path, token) -> CameraRecord:
         )
     rot = _as_array(raw["sensor2lidar_rotation"], (3, 3), "sensor2lidar_rotation", path=path, token=token, camera=name)
     if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
-        raise FrameError(f"sensor2lidar_rotation is not a rotation matrix: {rot.tolist()}", path=path, token=token, camera=name)
-    trans = _as_array(raw["sensor2lidar_translation"], (3,), "sensor2lidar_translation", path=path, token=token, camera=name)
+        raise FrameError(
+            f"sensor2lidar_rotation is not a rotation matrix: {rot.tolist()}", path=path, token=token, camera=name
+        )
+    trans = _as_array(
+        raw["sensor2lidar_translation"], (3,), "sensor2lidar_translation", path=path, token=token, camera=name
+    )
     dist = _as_array(raw["distortion"], (5,), "distortion", path=path, token=token, camera=name)
     return CameraRecord(name, data_path, k, rot, trans, dist)
 
@@ -226,8 +238,12 @@ def parse_frame(
     timestamp = raw["timestamp"]
     if isinstance(timestamp, bool) or not isinstance(timestamp, (int, np.integer)):
         raise FrameError(f"timestamp must be an integer (microseconds), got {timestamp!r}", path=path, token=token)
-    translation = _as_array(raw["ego2global_translation"], (3,), "pose (ego2global_translation)", path=path, token=token)
-    quat = _as_array(raw["ego2global_rotation"], (4,), "pose (ego2global_rotation [qw,qx,qy,qz])", path=path, token=token)
+    translation = _as_array(
+        raw["ego2global_translation"], (3,), "pose (ego2global_translation)", path=path, token=token
+    )
+    quat = _as_array(
+        raw["ego2global_rotation"], (4,), "pose (ego2global_rotation [qw,qx,qy,qz])", path=path, token=token
+    )
     if np.dot(quat, quat) < 1e-12:
         raise FrameError(f"pose (ego2global_rotation) is a zero quaternion: {quat.tolist()}", path=path, token=token)
     pose = np.array([translation[0], translation[1], quaternion_yaw(quat)], dtype=np.float64)

@@ -134,7 +134,9 @@ def load_scene_filter(yaml_path: str | Path) -> SceneFilter:
     data = _read_yaml_mapping(path)
     target = data.get("_target_")
     if target is not None and not str(target).endswith("SceneFilter"):
-        raise SplitError(f"not a scene filter: _target_ is {target!r}, expected navsim.common.dataclasses.SceneFilter", path=path)
+        raise SplitError(
+            f"not a scene filter: _target_ is {target!r}, expected navsim.common.dataclasses.SceneFilter", path=path
+        )
     known = {f.name for f in fields(SceneFilter)}
     values = {k: v for k, v in data.items() if k not in _HYDRA_KEYS}
     unknown = sorted(set(values) - known)
@@ -219,7 +221,8 @@ def find_data_split(data_root: str | Path, log_names: Sequence[str] | None) -> s
         return candidates[0]
     if len(candidates) > 1:
         raise SplitError(f"the listed logs are in several data splits {candidates}: pass --data-split", path=logs_root)
-    missing = [log for log in log_names if not any((s / f"{log}.pkl").is_file() for s in logs_root.iterdir() if s.is_dir())]
+    subfolders = [s for s in logs_root.iterdir() if s.is_dir()]
+    missing = [log for log in log_names if not any((s / f"{log}.pkl").is_file() for s in subfolders)]
     if missing:
         raise SplitError(
             f"{len(missing)} listed log(s) are in no navsim_logs/ subfolder, e.g. {missing[:3]}", path=logs_root
@@ -354,7 +357,9 @@ def resolve_scenes(
 def _steps(seconds: float, name: str) -> int:
     steps = seconds / LOG_FRAME_INTERVAL_S
     if seconds <= 0 or abs(steps - round(steps)) > 1e-9:
-        raise SplitError(f"{name} must be a positive multiple of the log's {LOG_FRAME_INTERVAL_S} s frame interval, got {seconds}")
+        raise SplitError(
+            f"{name} must be a positive multiple of the log's {LOG_FRAME_INTERVAL_S} s frame interval, got {seconds}"
+        )
     return int(round(steps))
 
 

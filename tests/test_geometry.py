@@ -160,13 +160,8 @@ def test_preprocess_config_validation():
         PreprocessConfig(source_size=(1920, 0))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="wamcore.config._coerce swaps (type, value) for fixed-length tuples: "
-    "`for i, (v, a) in enumerate(zip(args, value))` must read `(a, v)`; remove this mark with that fix",
-)
 def test_preprocess_config_loads_from_yaml_data():
-    # Loads from YAML-style data through the project's strict config loader.
+    # Loads from YAML-style data through the project's strict config loader (lists become (W, H) tuples).
     cfg = from_dict(PreprocessConfig, {"source_size": [480, 270], "crop_size": [448, 224]})
     assert cfg.source_size == (480, 270) and cfg.resize_size == (455, 256)
     with pytest.raises(ConfigError, match="crop_size"):

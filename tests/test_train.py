@@ -1,0 +1,204 @@
+"""The trainer end to end on a tiny cache built with the real build path: LR schedule, batch arithmetic,
+bit-exact resume, two gloo ranks under torchrun, and the eval / predict / visualize / plot commands."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from _trainer_cache import FAST, ensure_trainer_cache
+from cache.reader import CacheReader
+from latentwam.checkpoint import list_checkpoints, load_checkpoint
+from latentwam.cli import main as cli
+from latentwam.config import load_experiment
+from latentwam.data import CacheMismatchError
+from latentwam.evaluate import constant_velocity_trajectory, trajectory_metrics
+from latentwam.submission import pickle_globals
+from latentwam.train import TrainConfig, lr_at, run
+from wamcore.config import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cache(demo_dataset, tmp_path_factory):
+    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
+
+
+def _experiment(test_logs, *extra):
+    # Hold the test log out by name, as NAVSIM holds its val_logs out of navtrain.
+    return load_experiment(REPO / "configs/demo.yaml",
+                           [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=5", *extra])
+
+
+def test_lr_schedule_warmup_then_cosine_to_min():
+    cfg = TrainConfig(lr=2e-4, min_lr=1e-6, warmup_fraction=0.1)
+    total = 100
+    assert lr_at(0, total, cfg) == pytest.approx(2e-4 / 10)  # warm-up over the first 10 steps
+    assert lr_at(4, total, cfg) == pytest.approx(2e-4 * 5 / 10)
+    assert lr_at(9, total, cfg) == pytest.approx(2e-4)  # peak at the end of warm-up
+    assert lr_at(10, total, cfg) == pytest.approx(2e-4)  # cosine starts at the peak
+    mid = 10 + (total - 10 - 1) / 2
+    assert lr_at(int(mid), total, cfg) == pytest.approx(1e-6 + 0.5 * (2e-4 - 1e-6) * (1 + math.cos(math.pi * 44 / 89)))
+    assert lr_at(total - 1, total, cfg) == pytest.approx(1e-6)  # last step at min_lr
+    lrs = [lr_at(s, total, cfg) for s in range(10, total)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+
+
+def test_global_batch_split_names_the_field_and_fix():
+    cfg = TrainConfig(global_batch_size=512, micro_batch_size=16)
+    assert cfg.grad_accum_steps(32) == 1 and cfg.grad_accum_steps(8) == 4 and cfg.grad_accum_steps(1) == 32
+    with pytest.raises(ConfigError, match=r"train\.micro_batch_size.*world_size 3"):
+        cfg.grad_accum_steps(3)
+    with pytest.raises(ConfigError, match=r"train\.micro_batch_size"):
+        TrainConfig(global_batch_size=512, micro_batch_size=48)
+
+
+def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
+    path, _, test_logs = cache
+    # 14 training samples / 4 per step = 3 steps per epoch: stopping at step 2 is mid-epoch, 5 crosses an epoch.
+    whole = run(_experiment(test_logs), path, tmp_path / "whole", progress=False)
+    assert whole.finished and whole.step == 5
+    part = run(_experiment(test_logs, "train.stop_at_step=2"), path, tmp_path / "part", progress=False)
+    assert not part.finished and part.step == 2
+    assert [s for s, _ in list_checkpoints(tmp_path / "part" / "checkpoints")] == [2]
+    resumed = run(_experiment(test_logs), path, tmp_path / "part", resume=True, progress=False)
+    assert resumed.finished and resumed.step == 5
+    a, b = load_checkpoint(whole.checkpoint), load_checkpoint(resumed.checkpoint)
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k  # EMA target included
+    for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert a["sampler"] == b["sampler"]
+    # The metrics log of the resumed run has each step once, with the same losses as the whole run.
+    steps = lambda p: [r for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines()) if "loss" in r]  # noqa: E731
+    ra, rb = steps(tmp_path / "whole"), steps(tmp_path / "part")
+    assert [r["step"] for r in rb] == [1, 2, 3, 4, 5]
+    assert [r["loss"] for r in ra] == [r["loss"] for r in rb]
+    for key in ("loss/traj", "loss/align", "loss/wm", "loss/ego", "lr", "samples_per_s", "data_wait_frac"):
+        assert key in ra[0]
+    # Validation on the held-out log ran at the end.
+    assert whole.val["val/num_samples"] == 7 and whole.val["val/l2_4s"] > 0
+
+
+def test_resume_refuses_a_changed_config_naming_the_field(cache, tmp_path):
+    path, _, test_logs = cache
+    run(_experiment(test_logs, "train.stop_at_step=1", "train.max_steps=2"), path, tmp_path / "r", progress=False)
+    with pytest.raises(RuntimeError, match=r"train\.lr"):
+        run(_experiment(test_logs, "train.max_steps=2", "train.lr=0.5"), path, tmp_path / "r", resume=True,
+            progress=False)
+
+
+def test_trainer_refuses_a_mismatching_cache_naming_the_field(cache, tmp_path):
+    path, _, test_logs = cache
+    with pytest.raises(CacheMismatchError, match=r"model\.geometry\.teacher_feature_dim: config 2048, cache 64"):
+        run(_experiment(test_logs, "model.geometry.teacher_feature_dim=2048"), path, tmp_path / "x", progress=False)
+    assert not (tmp_path / "x" / "checkpoints").exists()  # refused before anything was written
+
+
+def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(cache, tmp_path):
+    path, _, test_logs = cache
+    out = tmp_path / "ddp"
+    args = ["run", "--config", str(REPO / "configs/demo.yaml"), "--cache", str(path), "--out", str(out), "--quiet"]
+    for s in [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3", "train.trace_samples=true"]:
+        args += ["--set", s]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "0",
+         "-m", "latentwam.cli", *args],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = {}
+    for r in (0, 1):
+        lines = (out / "trace" / f"rank_{r}.txt").read_text().splitlines()
+        seen[r] = [int(i) for line in lines for i in line.split()[1:]]
+        assert len(seen[r]) == 3 * 2  # 3 steps x micro-batch 2 (global 4 = 2 ranks x 2, no accumulation)
+    assert not set(seen[0]) & set(seen[1])
+    tokens_logs = CacheReader(path).tokens  # all seen samples are training samples (not the held-out log)
+    from cache.index import read_samples_table
+
+    logs = read_samples_table(path).log
+    assert all(logs[i] not in test_logs for i in seen[0] + seen[1]) and len(tokens_logs) == len(logs)
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    digests = next(r["param_sha256"] for r in records if r.get("event") == "replicas")
+    assert len(digests) == 2 and digests[0] == digests[1]
+    start = next(r for r in records if r.get("event") == "start")
+    assert start["world_size"] == 2 and start["grad_accum_steps"] == 1
+
+
+@pytest.fixture(scope="module")
+def trained(cache, tmp_path_factory):
+    path, _, test_logs = cache
+    out = tmp_path_factory.mktemp("trained")
+    run(_experiment(test_logs, "train.max_steps=2"), path, out, progress=False)
+    return out
+
+
+def test_eval_json_reports_model_and_constant_velocity_on_the_same_samples(cache, trained):
+    path, _, test_logs = cache
+    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val",
+                                   "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    assert r["num_samples"] == 7
+    for side in ("model", "constant_velocity"):
+        for key in ("l2_1s", "l2_2s", "l2_3s", "l2_4s", "ade", "fde", "heading_error", "per_command"):
+            assert key in r[side], (side, key)
+    assert 0 < r["model"]["ego_status"]["command_accuracy"] <= 1 or r["model"]["ego_status"]["command_accuracy"] == 0
+    # The baseline is recomputed here from the cache's own arrays: same samples, NAVSIM's CV agent.
+    from cache.index import read_samples_table
+
+    logs = read_samples_table(path).log
+    idx = [i for i, log in enumerate(logs) if log in test_logs]
+    b = CacheReader(path, images=False, features=False).get_batch(idx)
+    status_now = b["ego_status"][np.arange(len(idx)), b["current_index"]]
+    expect = trajectory_metrics(constant_velocity_trajectory(status_now), b["trajectory"])
+    for key in ("l2_1s", "l2_4s", "ade", "fde"):
+        assert r["constant_velocity"][key] == pytest.approx(expect[key], rel=1e-9)
+    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val"])
+    assert text.exit_code == 0 and "constant velocity" in text.stdout and "L2@4s" in text.stdout
+
+
+def test_predict_writes_a_submission_for_every_token(cache, trained, tmp_path):
+    path, _, _ = cache
+    out = tmp_path / "submission.pkl"
+    res = CliRunner().invoke(cli, ["predict", "--checkpoint", str(trained), "--cache", str(path), "--out", str(out),
+                                   "--team-name", "t", "--country", "Germany"])
+    assert res.exit_code == 0, res.output
+    data = out.read_bytes()
+    assert b"numpy._core" not in data
+    assert ("navsim.common.dataclasses", "Trajectory") in pickle_globals(data)
+    tokens = CacheReader(path).tokens
+    for t in tokens:  # every token is a key of the first-stage dict
+        assert t.encode() in data
+
+
+def test_visualize_and_plot_write_pictures(cache, trained, tmp_path):
+    path, _, _ = cache
+    att = tmp_path / "attention.png"
+    res = CliRunner().invoke(cli, ["visualize", "--checkpoint", str(trained), "--cache", str(path), "--out", str(att)])
+    assert res.exit_code == 0, res.output
+    img = cv2.imread(str(att))
+    n_rows = len({int(c) for c in CacheReader(path, images=False, features=False).get_batch(range(3))["command"]})
+    assert img.shape[1] == 3 * 448 and img.shape[0] % (224 + 26) == 0 and img.shape[0] // (224 + 26) >= 1
+    assert img[26:, :].std() > 10  # real crops under a heat map, not a blank canvas
+    curve = tmp_path / "loss.png"
+    res = CliRunner().invoke(cli, ["plot", str(trained), "--out", str(curve)])
+    assert res.exit_code == 0, res.output
+    plot = cv2.imread(str(curve))
+    blue = np.all(plot == np.array([180, 119, 31], np.uint8), axis=-1)  # the first series' colour
+    assert blue.sum() > 20 and n_rows >= 1
+    bad = CliRunner().invoke(cli, ["plot", str(tmp_path / "nothing.jsonl"), "--out", str(curve)])
+    assert bad.exit_code == 2 and "cannot read metrics log" in bad.output
