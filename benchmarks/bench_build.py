@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -71,7 +72,7 @@ def machine() -> str:
             f"torch threads {torch.get_num_threads()}")
 
 
-def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> dict[str, float]:
+def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> tuple[dict[str, float], dict[str, float]]:
     """Each stage alone over the build's frames: decode+preprocess (same pool), teacher, write."""
     teacher = build_teacher_for(cfg)
     info = teacher.info.to_dict()
@@ -81,14 +82,15 @@ def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> dict[str, fl
              for i, f in enumerate(plan.frames)]
     t0 = time.perf_counter()
     dec = _Decoder(tasks, plan.sensor_root, cfg.preprocess, cfg.workers,
-                   cfg.prefetch_frames or max(2 * cfg.batch_size, 4 * cfg.workers), cfg.mp_context)
+                   cfg.prefetch_frames or max(4 * cfg.batch_size, 4 * cfg.workers), cfg.mp_context)
+    parts = np.zeros(2)
     for _ in tasks:
-        dec.next()
+        d = dec.next()
+        parts += (d.decode_s, d.preprocess_s)
     dec.close()
     t_decode = time.perf_counter() - t0  # includes starting the pool, as the build does
 
-    g = CacheReader(store)._open()
-    images = g["images"][...]
+    images = zarr.open_group(str(store), mode="r")[schema.IMAGES][...]
     cp = plan.cache_plan
     t0 = time.perf_counter()
     feats = []
@@ -96,7 +98,8 @@ def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> dict[str, fl
         a, b = L.shard_range(k)
         for s0 in range(a, b, cfg.batch_size):
             sel = list(range(s0, min(s0 + cfg.batch_size, b)))
-            feats.append(run_teacher(teacher, images[sel], cp.intrinsics[sel], cp.cam2ego[sel]).astype(L.feature_dtype))
+            feats.append(run_teacher(teacher, images[sel], cp.intrinsics[sel], cp.cam2ego[sel], cfg.device)
+                         .astype(L.feature_dtype))
     t_teacher = time.perf_counter() - t0
     feats = np.concatenate(feats)
 
@@ -110,7 +113,26 @@ def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> dict[str, fl
         w.write_shard(k, images[a:b], feats[a:b], [FrameStatus(True)] * (b - a), check_finite=False)
     t_write = time.perf_counter() - t0
     shutil.rmtree(scratch, ignore_errors=True)
-    return {f"decode+preprocess ({cfg.workers} workers)": t_decode, "teacher": t_teacher, "write": t_write}
+    split = {"decode_summed_over_workers": float(parts[0]), "preprocess_summed_over_workers": float(parts[1])}
+    return {f"decode+preprocess ({cfg.workers} workers)": t_decode, "teacher": t_teacher, "write": t_write}, split
+
+
+def read_benchmark(store: Path, batch_size: int, batches: int = 12) -> dict:
+    """Random training batches through CacheReader.get_batch: samples/s, MB/s delivered, storage calls."""
+    r = CacheReader(store)
+    rng = np.random.default_rng(0)
+    r.get_batch(rng.choice(len(r), batch_size, replace=False))  # open + load the small arrays
+    r.storage_reads = 0
+    nbytes, t0 = 0, time.perf_counter()
+    for _ in range(batches):
+        b = r.get_batch(rng.choice(len(r), batch_size, replace=False))
+        nbytes += b["features"].nbytes + b["images"].nbytes
+    dt = time.perf_counter() - t0
+    frames = batches * batch_size * len(r.layout.frame_offsets)
+    return {"batch_size": batch_size, "samples_per_s": round(batches * batch_size / dt, 1),
+            "MB_per_s_delivered": round(nbytes / dt / 1e6, 1),
+            "storage_calls_per_batch": round(r.storage_reads / batches, 1),
+            "frame_reads_per_batch_if_per_sample": round(2 * frames / batches, 1)}
 
 
 def main() -> None:
@@ -143,11 +165,25 @@ def main() -> None:
     cfg = BuildConfig(out=str(out), split_file=str(split_file), data_split=ds.data_split, data_root=str(ds.root),
                       teacher="tiny", teacher_options={"feature_dim": args.feature_dim}, device=args.device,
                       batch_size=args.batch_size, workers=args.workers, frames_per_shard=args.frames_per_shard,
-                      preprocess=PreprocessConfig(source_size=ds.image_size), progress=False)
+                      preprocess=PreprocessConfig(source_size=ds.image_size), progress=False,
+                      mp_context="spawn")  # spawn: the decode workers are our children, so rusage counts them
+    import resource
+
+    def cpu_s() -> float:
+        a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime  # children: the decode pool, once it exits
+
+    c0, l0 = cpu_s(), os.getloadavg()[0]
     res = run_build(cfg, log=lambda s: None)
+    build_cpu = cpu_s() - c0  # includes planning (small) besides shard processing
     st = res.stages
-    standalone = standalone_stages(cfg, out, work)
+    standalone, standalone_split = standalone_stages(cfg, out, work)
     slowest_name, slowest = max(standalone.items(), key=lambda kv: kv[1])
+    # With fewer cores than busy stages, the stages cannot all run at full speed at once: the wall time
+    # can be no lower than the total standalone work spread over the cores.
+    cores = os.cpu_count() or 1
+    lower_bound = max(slowest, sum(standalone.values()) / cores) if args.device == "cpu" else slowest
+    read = read_benchmark(out, args.batch_size)
 
     d = describe(out)
     F, N = d["num_frames"], d["num_samples"]
@@ -155,7 +191,7 @@ def main() -> None:
     per_frame_names = [n for n in arrays if n not in schema.SAMPLE_PLAN_ARRAYS]
     stored = sum(arrays[n]["bytes_stored"] for n in per_frame_names)
     raw = sum(arrays[n]["bytes_raw"] for n in per_frame_names)
-    sample_refs = int((np.asarray(__import__("zarr").open_group(str(out), mode="r")[schema.SAMPLE_FRAMES][...]) >= 0).sum())
+    sample_refs = int((zarr.open_group(str(out), mode="r")[schema.SAMPLE_FRAMES][...] >= 0).sum())
     per_sample = stored / F * sample_refs  # each sample storing its own copies of its frames
     results = {
         "machine": machine(),
@@ -166,7 +202,7 @@ def main() -> None:
         "frames": F, "samples": N, "frame_references": sample_refs,
         "frames_per_s": round(res.frames_per_s, 2),
         "process_wall_s": round(res.process_s, 2),
-        "stage_s_standalone": {k: round(v, 2) for k, v in standalone.items()},
+        "stage_s_standalone": {k: round(v, 2) for k, v in {**standalone, **standalone_split}.items()},
         "stage_s_in_build": {"decode_summed": round(st["decode_s"], 2), "preprocess_summed": round(st["preprocess_s"], 2),
                              "decode+preprocess_per_worker": round(st["decode_pool_s"], 2),
                              "teacher": round(st["teacher_s"], 2), "write": round(st["write_s"], 2),
@@ -174,6 +210,12 @@ def main() -> None:
                              "main_waiting_for_writer": round(st["wait_write_s"], 2)},
         "slowest_stage": slowest_name,
         "wall_over_slowest_stage": round(res.process_s / slowest, 3) if slowest > 0 else None,
+        "cpu_bound_lower_bound_s": round(lower_bound, 2),
+        "wall_over_lower_bound": round(res.process_s / lower_bound, 3) if lower_bound > 0 else None,
+        "build_cpu_s": round(build_cpu, 2),
+        "build_mean_busy_cores": round(build_cpu / res.wall_s, 2),
+        "load_average_before": round(l0, 2),
+        "read": read,
         "bytes_per_frame_stored": round(stored / F),
         "bytes_per_frame_raw": round(raw / F),
         "stored_over_raw": round(stored / raw, 4),

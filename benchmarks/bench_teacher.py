@@ -181,7 +181,8 @@ def markdown(res: dict) -> str:
         SECTION,
         "",
         f"`benchmarks/bench_teacher.py`, {res['date']}. Machine: {m['nproc']} CPUs ({m['cpu']}), torch {m['torch']}, "
-        f"{m['torch_threads']} torch threads" + (f"; GPU {res['gpu']['device']}" if res.get("gpu") else "; no GPU in this run") + ".",
+        f"{m['torch_threads']} torch threads, load average {m['load_average_at_start']:.1f} at the start (shared machine: "
+        "times are the best of the repeats)" + (f"; GPU {res['gpu']['device']}" if res.get("gpu") else "; no GPU in this run") + ".",
         "Random weights (throughput does not depend on them); the whole teacher path is timed: uint8 crops + K' + "
         "cam2world -> priors -> geometry transformer -> last block's concat(frame, global) patch tokens.",
         "",
@@ -264,7 +265,8 @@ def main(argv=None) -> dict:
     res = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": {"nproc": os.cpu_count(), "cpu": cpu_model(), "torch": torch.__version__,
-                    "torch_threads": torch.get_num_threads()},
+                    "torch_threads": torch.get_num_threads(),
+                    "load_average_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
         "flops": {"counted_tflop": count_flops(FULL) / 1e12, "analytic_tflop": analytic_flops(FULL)["total"] / 1e12,
                   "analytic_parts_tflop": {k: v / 1e12 for k, v in analytic_flops(FULL).items()},
                   "quoted_tflop": QUOTED_TFLOP},

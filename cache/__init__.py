@@ -1,0 +1,26 @@
+"""The Latent-WAM feature cache format: one Zarr v3 group of deduplicated frames plus Parquet indexes.
+
+Imports only wamcore and third-party libraries; ``pipeline`` writes caches, ``latentwam`` reads them.
+See docs/design.md ("Cache layout", "Reader") for the layout a plain zarr-python user reads.
+"""
+
+from cache import schema
+from cache.errors import CacheError, CacheIncompleteError, CacheNotFoundError
+from cache.reader import CacheReader
+from cache.verify import VerifyReport, verify_cache
+from cache.writer import CachePlan, CacheWriter, FrameStatus, create_store, finalize
+
+__all__ = [
+    "schema",
+    "CacheReader",
+    "CachePlan",
+    "CacheWriter",
+    "FrameStatus",
+    "create_store",
+    "finalize",
+    "verify_cache",
+    "VerifyReport",
+    "CacheError",
+    "CacheIncompleteError",
+    "CacheNotFoundError",
+]

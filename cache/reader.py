@@ -83,6 +83,11 @@ class CacheReader:
         return self._open()["layout"]
 
     @property
+    def group(self):
+        """The opened root ``zarr.Group`` (read-only), for direct array access."""
+        return self._open()["group"]
+
+    @property
     def attrs(self) -> dict[str, Any]:
         """Root group attributes: provenance (teacher, preprocessing, cameras, offsets, code version...)."""
         return self._open()["attrs"]

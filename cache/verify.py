@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from cache._store import open_array, open_root, read_layout
 from cache.errors import CacheError
 from cache.index import read_frames_table, read_samples_table
 from cache.writer import finite_frames, load_marker
+from wamcore.progress import Progress
 
 
 @dataclass
@@ -77,10 +78,10 @@ class VerifyReport:
         return "\n".join(lines)
 
 
-def verify_cache(path: str | Path, *, check_features: bool = True,
-                 on_shard: Callable[[int], None] | None = None) -> VerifyReport:
+def verify_cache(path: str | Path, *, check_features: bool = True, progress: bool = False) -> VerifyReport:
     """Run every check and return the report (never raises for a problem in the data; raises CacheError only
-    if there is no cache at ``path`` at all)."""
+    if there is no cache at ``path`` at all). ``check_features=False`` skips decoding the features (the
+    checksums still cover their bytes); ``progress`` shows shards/s and ETA on stderr."""
     path = Path(path)
     report = VerifyReport(str(path))
     group = open_root(path, mode="r")  # no cache / wrong version -> CacheError, nothing else to check
@@ -119,6 +120,7 @@ def verify_cache(path: str | Path, *, check_features: bool = True,
     frame_valid = np.asarray(arrays[schema.FRAME_VALID][...], bool)
 
     # -- shards ----------------------------------------------------------------------------------------
+    bar = Progress(layout.num_shards, "verify", unit="shards", enabled=progress)
     for k in range(layout.num_shards):
         a, b = layout.shard_range(k)
         marker = load_marker(path, k, plan_sha)
@@ -149,8 +151,8 @@ def verify_cache(path: str | Path, *, check_features: bool = True,
                 if bad.size:
                     report.add("features", f"shard {k}: non-finite features on valid frames {(bad + a).tolist()[:10]}")
                 report.frames_checked += b - a
-        if on_shard is not None:
-            on_shard(k)
+        bar.update(1)
+    bar.close()
 
     # -- frame table -----------------------------------------------------------------------------------
     if frames is not None:

@@ -26,7 +26,7 @@ import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import zarr
@@ -446,11 +446,14 @@ def _build_report(frames: FrameTable, samples: SampleTable, frame_valid: np.ndar
     }
 
 
-def _remove_stale_partials(path: Path) -> None:
-    # zarr's LocalStore writes "<key>.<uuid>.partial" then renames; a killed writer leaves the temp file.
+def _remove_stale_temporaries(path: Path) -> None:
+    """Leftovers of killed processes (only safe once every shard is done: no writer is active).
+    zarr's LocalStore writes "<key>.<uuid>.partial" then renames; a killed creator leaves its temp store."""
     for name in schema.SHARD_ARRAYS:
         for p in (path / name).rglob("*.partial"):
             p.unlink(missing_ok=True)
+    for p in path.parent.glob(f".{path.name}.creating-*"):
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def finalize(path: str | Path) -> dict[str, Any]:
@@ -480,7 +483,7 @@ def finalize(path: str | Path) -> dict[str, Any]:
     write_frames_table(w.path, frames)
     report = _build_report(frames, samples, valid)
     atomic_write_json(w.path / schema.BUILD_REPORT, report)
-    _remove_stale_partials(w.path)
+    _remove_stale_temporaries(w.path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", category=UserWarning)  # "consolidated metadata is not in the v3 spec"
         zarr.consolidate_metadata(str(w.path))

@@ -376,8 +376,8 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
 
     from cache.index import read_samples_table
     from cache.reader import CacheReader
-    from latentwam.checkpoint import (CheckpointManager, capture_rng_state, code_version, load_checkpoint,
-                                      restore_rng_state)
+    from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, code_version,
+                                      load_checkpoint, restore_rng_state)
     from latentwam.config import to_dict
     from latentwam.data import CacheDataset, EpochSampler, build_loader, check_cache_compatible, split_by_log
     from latentwam.losses import compute_losses
@@ -393,6 +393,9 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
     ckpt_dir = out / "checkpoints"
     manager = CheckpointManager(ckpt_dir, every=cfg.checkpoint_every, keep=cfg.keep_checkpoints)
     state = None
+    if not resume and manager.latest() is not None:
+        raise TrainingError(f"{out} already holds checkpoints (latest {manager.latest().name}); continue it with "
+                            "--resume, or train into another --out")
     if resume:
         latest = manager.latest()
         if latest is None:
@@ -480,10 +483,10 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
                    "world_size": dist.world_size, "grad_accum_steps": accum, "train_samples": len(train_idx),
                    "val_samples": len(val_idx), "device": str(dist.device), "resumed": resume})
 
-    def checkpoint_state() -> dict[str, Any]:
-        rng = _all_gather_objects(capture_rng_state(), dist)  # every rank's stream, for exact resume
+    def checkpoint_state(rng: list[Any]) -> dict[str, Any]:
         ep, pos = (epoch + 1, 0) if position >= sampler.epoch_length else (epoch, position)
-        return {"format_version": 1, "step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        return {"format_version": FORMAT_VERSION, "step": step, "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
                 "schedule": {"total_steps": total_steps, "warmup_fraction": cfg.warmup_fraction, "lr": cfg.lr,
                              "min_lr": cfg.min_lr},
                 "sampler": {"epoch": ep, "position": pos, "seed": cfg.seed}, "rng": rng,
@@ -491,8 +494,8 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
                 "cache": cache}
 
     def save() -> str | None:
-        st = checkpoint_state()
-        path = str(manager.save(step, st)) if dist.is_main else None
+        rng = _all_gather_objects(capture_rng_state(), dist)  # every rank's streams, for exact resume
+        path = str(manager.save(step, checkpoint_state(rng))) if dist.is_main else None
         if dist.enabled:
             import torch.distributed as tdist
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import multiprocessing as mp
-import os
 import queue
 import subprocess
 import sys
@@ -49,6 +48,7 @@ from cache.writer import (
     create_store,
     finalize,
     finite_frames,
+    is_finalized,
     shards_for_process,
 )
 from wamcore.progress import Progress
@@ -105,7 +105,8 @@ class BuildConfig:
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     sample: SampleConfig = field(default_factory=SampleConfig)
     prefetch_frames: int | None = None
-    """Bound on decoded frames waiting for the teacher; None -> max(2 * batch_size, 4 * workers)."""
+    """Bound on frames being decoded or waiting for the teacher (~0.9 MB each); None -> max(4 * batch_size,
+    4 * workers)."""
     mp_context: str = "forkserver"
     """Start method of the decode pool: forkserver or spawn (never fork: see storage.md §0.5)."""
     progress: bool = True
@@ -132,9 +133,15 @@ class BuildConfig:
 
     def plan_config(self) -> dict[str, Any]:
         """The fields that determine the stored bytes (recorded as the ``build_config`` attribute)."""
+        split_file = None
+        if self.split_file:  # by name and content, not path: every machine of a Slurm array must agree
+            import hashlib
+
+            p = Path(self.split_file)
+            split_file = {"name": p.name, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()}
         return {
             "split": self.split,
-            "split_file": str(self.split_file) if self.split_file else None,
+            "split_file": split_file,
             "data_split": self.data_split,
             "teacher": self.teacher,
             "teacher_options": dict(sorted(self.teacher_options.items())),
@@ -189,7 +196,8 @@ def _nan_record(raw: dict, log_name: str, index: int) -> FrameRecord:
     )
 
 
-def _classify_frame_error(raw: dict, cameras: Sequence[str], exc: FrameError) -> str:
+def _classify_frame_error(raw: dict, cameras: Sequence[str]) -> str:
+    """Why parse_frame refused a log entry, as a frame-table reason."""
     cams = raw.get("cams")
     if not isinstance(cams, dict) or any(c not in cams for c in cameras):
         return schema.REASON_MISSING_CAMERA
@@ -213,7 +221,7 @@ def _parse_log(log_path: Path, cameras: Sequence[str]) -> tuple[list[FrameRecord
             records.append(parse_frame(raw, log_path=log_path, cameras=cameras, index=i))
         except FrameError as exc:
             records.append(_nan_record(raw, log_name, i))
-            bad[i] = (_classify_frame_error(raw, cameras, exc), str(exc))
+            bad[i] = (_classify_frame_error(raw, cameras), str(exc))
     return records, bad
 
 
@@ -342,7 +350,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
                     "crop_size_wh": list(pp.crop_size), "interpolation": pp.interpolation,
                     "crop": "centre, integer offsets (resize - crop) // 2", "normalization": "none (uint8 RGB)",
                     "teacher_pose_input": "camera-to-world relative to view 0 (OpenCV axes)"},
-        build_config=cfg.plan_config(),
+        build_config={**cfg.plan_config(), "data_split": data_split},
         source={"data_root": str(data_root), "data_split": data_split, "split": cfg.split,
                 "split_file": str(cfg.split_file) if cfg.split_file else None, "sensor_root": str(sensors)},
         code_version=code_version(),
@@ -600,13 +608,16 @@ def _to_torch_inputs(crops: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndar
             torch.from_numpy(c2w))
 
 
-def run_teacher(teacher, crops: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarray) -> np.ndarray:
+def run_teacher(teacher, crops: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarray,
+                device: str = "cpu") -> np.ndarray:
     """Teacher on B frames: crops (B, M, H, W, 3) uint8, K' (B, M, 3, 3), cam2ego (B, M, 4, 4) ->
-    (B, M, S, D) float32 numpy. Eval mode and no grad; the teacher applies bf16 autocast on CUDA."""
+    (B, M, S, D) float32 numpy. No grad (teachers are built in eval mode); bf16 autocast on CUDA, as the
+    official models compute on GPU (teacher_backbone.md §1.6)."""
     import torch
 
     images, k, c2w = _to_torch_inputs(crops, intrinsics, cam2ego)
-    with torch.inference_mode():
+    cuda = str(device).startswith("cuda")
+    with torch.inference_mode(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
         out = teacher(images, k, c2w)  # (B, M, S, D)
     return out.float().cpu().numpy()
 
@@ -616,8 +627,8 @@ def _strict_error(f: PlannedFrame, st: FrameStatus) -> BuildInputError:
     return BuildInputError(f"--strict: bad input frame ({st.reason}): {st.detail or f.log_name}", token=f.token)
 
 
-def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shards: list[int], teacher,
-                    log: Callable[[str], None]) -> tuple[int, StageTimes, Counter]:
+def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shards: list[int],
+                    teacher) -> tuple[int, StageTimes, Counter]:
     L = writer.layout
     cp = plan.cache_plan
     times = StageTimes(workers=max(1, cfg.workers))
@@ -629,7 +640,7 @@ def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shar
             f = plan.frames[i]
             if f.record is not None:
                 tasks.append(DecodeTask(i, f.token, tuple(f.record.cameras[c].data_path for c in L.cameras)))
-    window = cfg.prefetch_frames or max(2 * cfg.batch_size, 4 * cfg.workers)
+    window = cfg.prefetch_frames or max(4 * cfg.batch_size, 4 * cfg.workers)
     info = {"device": cfg.device, "teacher_batch_size": cfg.batch_size, "code_version": cp.code_version}
     total = sum(L.shard_range(k)[1] - L.shard_range(k)[0] for k in shards)
     decoder = _Decoder(tasks, plan.sensor_root, cfg.preprocess, cfg.workers, window, cfg.mp_context)
@@ -644,6 +655,26 @@ def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shar
                 images = np.zeros((n, L.num_cameras, H, W, 3), np.uint8)
                 feats = np.full((n, L.num_cameras, L.num_patches, L.feature_dim), np.nan, L.feature_dtype)
                 sts: list[FrameStatus] = []
+                pending: list[int] = []  # shard-local indices of decoded valid frames awaiting the teacher
+
+                def run_batch() -> None:
+                    # Batches are consecutive valid frames of one shard, batch_size at a time: the same
+                    # batches whichever process builds the shard, or whether it is a resume.
+                    g = [a + j for j in pending]
+                    t0 = time.perf_counter()
+                    out = run_teacher(teacher, images[pending], cp.intrinsics[g], cp.cam2ego[g], cfg.device)  # (b, M, S, D)
+                    out = out.astype(L.feature_dtype, copy=False)  # cast first: fp16 overflow shows up as inf
+                    times.teacher_s += time.perf_counter() - t0
+                    for j, ok, o in zip(pending, finite_frames(out), out):
+                        if ok:
+                            feats[j] = o
+                        else:
+                            sts[j] = FrameStatus(False, schema.REASON_NONFINITE_FEATURES, "teacher returned NaN/inf")
+                            if cfg.strict:
+                                raise _strict_error(plan.frames[a + j], sts[j])
+                    bar.update(len(pending))
+                    pending.clear()
+
                 for i in range(a, b):
                     f = plan.frames[i]
                     if f.record is None:
@@ -661,25 +692,14 @@ def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shar
                     if cfg.strict and st.reason in schema.ERROR_REASONS:
                         raise _strict_error(f, st)
                     sts.append(st)
-                # Teacher over the shard's valid frames in fixed-size batches (deterministic per shard).
-                valid_local = [j for j, st in enumerate(sts) if st.valid]
-                for s0 in range(0, len(valid_local), cfg.batch_size):
-                    sel = valid_local[s0 : s0 + cfg.batch_size]
-                    g = [a + j for j in sel]
-                    t0 = time.perf_counter()
-                    out = run_teacher(teacher, images[sel], cp.intrinsics[g], cp.cam2ego[g])  # (b, M, S, D)
-                    out = out.astype(L.feature_dtype, copy=False)  # cast first: fp16 overflow shows up as inf
-                    times.teacher_s += time.perf_counter() - t0
-                    finite = finite_frames(out)
-                    for j, ok, o in zip(sel, finite, out):
-                        if ok:
-                            feats[j] = o
-                        else:
-                            sts[j] = FrameStatus(False, schema.REASON_NONFINITE_FEATURES, "teacher returned NaN/inf")
-                            if cfg.strict:
-                                raise _strict_error(plan.frames[a + j], sts[j])
-                    bar.update(len(sel))
-                bar.update(n - len(valid_local))
+                    if st.valid:
+                        pending.append(i - a)
+                        if len(pending) == cfg.batch_size:
+                            run_batch()  # while the pool keeps decoding the next frames
+                    else:
+                        bar.update(1)
+                if pending:
+                    run_batch()
                 statuses_count.update(st.reason for st in sts)
                 wthread.put((k, images, feats, sts))
                 frames_done += n
@@ -740,12 +760,13 @@ def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> Buil
     log(f"store {'created' if created else 'exists'}: {len(owned)} shards owned by this process "
         f"({cfg.shard_index}/{cfg.num_shards}), {len(owned) - len(todo)} already done, {len(todo)} to write")
     t_proc = time.perf_counter()
-    frames_done, times, counts = _process_shards(cfg, plan, writer, todo, teacher, log) if todo else (0, StageTimes(), Counter())
+    frames_done, times, counts = _process_shards(cfg, plan, writer, todo, teacher) if todo else (0, StageTimes(), Counter())
     process_s = time.perf_counter() - t_proc
     done = writer.done_shards()
     finalized = False
     if cfg.finalize and len(done) == L.num_shards:
-        finalize(out)
+        if todo or not is_finalized(out):  # a re-run over a finished cache leaves its manifest alone
+            finalize(out)
         finalized = True
     result = BuildResult(
         out=str(out), created=created, shards_total=L.num_shards, shards_owned=len(owned),

@@ -134,13 +134,14 @@ def inspect_cmd(path, as_json, render, out) -> None:
 @main.command("verify")
 @click.argument("path", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-def verify_cmd(path, as_json) -> None:
+@click.option("--skip-features", is_flag=True, help="Do not decode features (checksums still cover them).")
+def verify_cmd(path, as_json, skip_features) -> None:
     """Check shard checksums, finite features and index consistency; exit 1 on any problem."""
     import json
 
     from cache.verify import verify_cache
 
-    report = verify_cache(path)
+    report = verify_cache(path, check_features=not skip_features, progress=True)
     click.echo(json.dumps(report.to_dict(), indent=1) if as_json else report.summary())
     if not report.ok:
         sys.exit(1)

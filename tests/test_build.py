@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
 
 from cache import schema
 from cache.index import read_frames_table, read_samples_table
@@ -107,7 +108,7 @@ def test_build_stores_teacher_features_of_the_stored_crops(demo_dataset, tmp_pat
     pp = ds.preprocess_config()
     f = 4
     log = ds.logs[frames.log[f]]
-    stored = CacheReader(out)._open()
+    stored = zarr.open_group(str(out), mode="r")  # plain zarr: what a user of the cache sees
     for m, cam in enumerate(r.layout.cameras):
         img = load_image(ds.sensor_root, log.data_paths[cam][frames.log_index[f]])
         np.testing.assert_array_equal(stored["images"][f, m], preprocess_image(img, pp))
@@ -218,7 +219,7 @@ def test_bad_input_is_recorded_and_strict_fails_naming_it(demo_dataset, tmp_path
     # Samples keep the frames masked; a trajectory through the NaN pose is flagged, not handed out as NaN.
     r = CacheReader(out)
     b = r.get_batch(range(len(r)))
-    sf = np.asarray(r._open()[schema.SAMPLE_FRAMES])
+    sf = read_samples_table(out).frame_indices
     for li in (4, 6, 12, 17):
         uses = sf == where[li]
         assert uses.any() and not b["frame_mask"][uses].any()

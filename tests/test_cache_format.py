@@ -292,6 +292,22 @@ def test_incomplete_store_refuses_readers_and_finalize(tmp_path):
     assert not report.ok and any("shard 1" in p.message for p in report.problems)
 
 
+def test_shard_of_only_invalid_frames_is_stored_and_verifies(tmp_path):
+    # Frames 4-7 (shard 1) all without images: every object still exists, reads back masked, verifies.
+    plan, images, feats, status = make_world(no_image_frames=(4, 5, 6, 7))
+    path = tmp_path / "c.zarr"
+    w = write_all(path, plan, images, feats, status)
+    assert all(p.is_file() for p in w.shard_files(1).values())
+    finalize(path)
+    assert verify_cache(path).ok
+    r = CacheReader(path, max_gap=2)
+    users = np.flatnonzero(np.isin(plan.samples.frame_indices, [4, 5, 6, 7]).any(axis=1))
+    b = r.get_batch(users)
+    hit = np.isin(plan.samples.frame_indices[users], [4, 5, 6, 7])
+    assert not b["frame_mask"][hit].any() and b["frame_mask"][~hit & (plan.samples.frame_indices[users] >= 0)].all()
+    assert not b["features"][hit].any()
+
+
 def test_verify_passes_clean_and_finds_corruption_and_bad_index(built):
     path, plan, *_ = built
     assert verify_cache(path).ok

@@ -11,8 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from safetensors.torch import save_file
 
-from pipeline.teachers.base import TeacherError, available_teachers, build_teacher
+from pipeline.teachers.base import TeacherError, available_teachers, build_teacher, sha256_file
+from pipeline.teachers.geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
+from pipeline.teachers.priors import intrinsics_prior, normalize_depth, pose_prior, rotation_to_quaternion_xyzw
+from wamcore.nn.rope import Rope2D, grid_positions
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 224, 448
@@ -113,23 +119,17 @@ def test_teacher_input_errors_name_the_problem():
 
 
 # ------------------------------------------------------------------------------------------------- priors
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from pipeline.teachers.priors import intrinsics_prior, pose_prior, rotation_to_quaternion_xyzw
-
-
 def test_pose_prior_worked_example():
     c2w = torch.eye(4).expand(1, 2, 4, 4).clone()
     c2w[0, 1, 2, 3] = 1.5  # second camera 1.5 m ahead (OpenCV z forward)
     got = pose_prior(c2w)  # (1, 2, 7): normalised translation + xyzw quaternion
     want = torch.tensor([[[0.5, 0.5, 0.1, 0, 0, 0, 1], [0.5, 0.5, 0.9, 0, 0, 0, 1]]])
     assert torch.allclose(got, want, atol=1e-6)
-    # Scale of the rig is discarded, per batch element; more than 10 views use the 5/95 % quantiles.
-    assert torch.allclose(pose_prior(torch.cat([c2w, c2w * torch.tensor([1, 1, 1, 1.0])], 0)), want.expand(2, 2, 7), atol=1e-6)
-    scaled = c2w.clone()
-    scaled[0, 1, 2, 3] = 150.0
-    assert torch.allclose(pose_prior(scaled), want, atol=1e-6)
+    # The rig's scale and offset are discarded, per batch element; more than 10 views use the 5/95 % quantiles.
+    other = c2w.clone()
+    other[0, :, :3, 3] += torch.tensor([4.0, -2.0, 7.0])
+    other[0, 1, 2, 3] += 148.5  # the same rig 100x larger, elsewhere
+    assert torch.allclose(pose_prior(torch.cat([c2w, other], 0)), want.expand(2, 2, 7), atol=1e-6)
     many = torch.eye(4).expand(1, 12, 4, 4).clone()
     many[0, :, 0, 3] = torch.arange(12.0)
     many[0, 11, 0, 3] = 1000.0  # an outlier beyond the 95 % quantile is clamped to the cube
@@ -165,9 +165,6 @@ def test_quaternion_is_xyzw_scalar_last_and_round_trips(axis, angle):
 
 
 # ------------------------------------------------------------------------------------------------- RoPE
-from wamcore.nn.rope import Rope2D, grid_positions
-
-
 def test_rope_convention_rows_then_columns_rotate_half():
     head_dim = 8
     pos = torch.tensor([[3, 5]])  # (row, col)
@@ -196,11 +193,6 @@ def test_rope_convention_rows_then_columns_rotate_half():
 
 
 # ------------------------------------------------------------------------------------- WorldMirror / VGGT
-from safetensors.torch import save_file
-
-from pipeline.teachers.geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
-from pipeline.teachers.priors import intrinsics_prior as _ip
-
 REDUCED = dict(embed_dim=64, depth=2, num_heads=4, dino_depth=1, dino_num_heads=4)
 WM_CONFIG_JSON = {  # the released config.json's keys (huggingface_hub mixin) + this project's size fields
     "img_size": 518, "patch_size": 14, "embed_dim": 64, "gs_dim": 256, "enable_cond": True, "enable_cam": True,
@@ -244,12 +236,11 @@ def test_worldmirror_loads_through_the_real_path_and_matches(tmp_path):
     assert got.shape == (2, 3, 512, 128)  # (B, M, S, 2 * width)
     x = images.permute(0, 1, 4, 2, 3).float() / 255.0
     with torch.no_grad():
-        ref = model.patch_features(x, pose=pose_prior(c2w), rays=_ip(k, H, W), cond_flags=(1, 0, 1))
+        ref = model.patch_features(x, pose=pose_prior(c2w), rays=intrinsics_prior(k, H, W), cond_flags=(1, 0, 1))
     assert torch.equal(got, ref)
     info = teacher.info
     assert info.patch_start_idx == 7 and info.feature_dim == 128 and info.config["cond_flags"] == [1, 0, 1]
     assert info.config["head_tensors_skipped"] == 3 and info.license_name.startswith("Tencent HunyuanWorld-Mirror")
-    from pipeline.teachers.base import sha256_file
     assert info.weights_sha256 == sha256_file(folder / "model.safetensors")
     # The priors reach the tokens: flags [0, 0, 0] give other features; the file alone works too.
     no_prior = build_teacher("worldmirror", weights=folder / "model.safetensors", cond_flags=(0, 0, 0), compute_sha256=False)
@@ -264,7 +255,7 @@ def test_worldmirror_token_layout():
     model = _random_model(enable_cond=True)
     images, k, c2w = _frame_inputs(b=1)
     x = images.permute(0, 1, 4, 2, 3).float() / 255.0
-    pose, rays = pose_prior(c2w), _ip(k, H, W)
+    pose, rays = pose_prior(c2w), intrinsics_prior(k, H, W)
     with torch.no_grad():
         tok = model.build_tokens(x, pose=pose, rays=rays, cond_flags=(1, 0, 1))  # (B*S, 519, C)
         assert tok.shape == (3, 7 + 512, 64)
@@ -359,8 +350,6 @@ def test_full_configuration_matches_the_released_parameter_counts():
 
 
 def test_depth_prior_is_normalised_per_view_and_added_to_patches():
-    from pipeline.teachers.priors import normalize_depth
-
     depth = torch.zeros(2, 28, 28)
     depth[0] = torch.linspace(1.0, 80.0, 28 * 28).reshape(28, 28)
     depth[0, :2] = 0.0  # invalid pixels stay 0

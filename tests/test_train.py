@@ -115,7 +115,7 @@ def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(cache, tmp_path):
         args += ["--set", s]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "0",
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
          "-m", "latentwam.cli", *args],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
     )

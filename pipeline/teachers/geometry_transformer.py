@@ -20,6 +20,7 @@ Parameter names follow WorldMirror's ``VisualGeometryTransformer`` (``patch_embe
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import asdict, dataclass, fields
 
 import torch
@@ -124,6 +125,13 @@ class _Mlp(nn.Module):
 def _mlp_token_embed(in_dim: int, dim: int) -> nn.Sequential:
     # Linear -> SiLU -> Linear; indices 0 and 2 are the checkpoint names.
     return nn.Sequential(nn.Linear(in_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+
+def _autocast_off(device: torch.device):
+    """Disable autocast for a region (a no-op context on devices without autocast, e.g. meta)."""
+    if device.type in ("cuda", "cpu", "xpu", "mps"):
+        return torch.autocast(device_type=device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 def _view_tokens(param: torch.Tensor, b: int, s: int) -> torch.Tensor:
@@ -231,7 +239,7 @@ class VisualGeometryTransformer(nn.Module):
             raise ValueError(f"cond_flags must be three 0/1 values in the order {COND_ORDER}, got {cond_flags}")
         zero_tok = patches.new_zeros(n, 1, c)
         # WorldMirror embeds the priors outside its bf16 autocast regions: keep them in float32 here too.
-        with torch.autocast(device_type=patches.device.type, enabled=False):
+        with _autocast_off(patches.device):
             if flags[0]:
                 if pose is None:
                     raise ValueError("cond_flags[0] (pose) is 1 but no pose prior was given")

@@ -1,0 +1,352 @@
+"""Benchmark of the trainer's data path, and (on a GPU) of the model at the paper's size.
+
+Loader throughput, measured in one run with the real DataLoader settings (``latentwam.data.build_loader``:
+workers, start method, prefetch, persistent workers, ``__getitems__`` batch reads), on three stores holding
+the same per-sample tensors:
+
+* ``zarr``: the wam-cache built by the real build path (``pipeline.build.run_build``) from the synthetic world
+  with the tiny teacher at the real feature size (S = 512, D = 2048, fp16) — frames stored once;
+* ``raw``: the same bytes with no format at all: one flat file per frame (images, then features), a sample
+  reads its T frame files with ``np.fromfile`` (the reference the cache must approach: target >= 0.8x);
+* ``gzip-pickle``: NAVSIM's cache layout (navsim.md §6.2): one ``gzip.open(compresslevel=1)`` pickle of the
+  sample's torch tensors per sample (target: the cache >= 5x faster).
+
+Each store is read ``--epochs`` times; "cold" runs first evict the store's files from the page cache with
+posix_fadvise(DONTNEED), "warm" runs read them from memory. Reported: samples/s and GB/s of delivered tensor
+bytes, and the ratios zarr/raw and zarr/gzip-pickle.
+
+Data-wait fraction: a short training run of configs/demo.yaml on the demo cache, from its metrics.jsonl.
+
+GPU (only with CUDA): per-module inference latency of the paper configuration at batch 1 in bf16 (3 warm-up
+passes, mean of 10, as paper App. C) and training samples/s per GPU with synthetic inputs of the paper's shapes.
+
+    .venv/bin/python benchmarks/bench_loader.py [--logs 4] [--frames-per-log 40] [--workers 2] [--batch 4]
+                                                [--epochs 2] [--train-steps 30] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import os
+import pickle
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from cache.reader import CacheReader  # noqa: E402
+from latentwam.data import CacheDataset, DataConfig, EpochSampler, batch_bytes, build_loader  # noqa: E402
+
+PER_FRAME = ("images", "features")
+
+
+def machine() -> str:
+    cpu = platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (f"{os.cpu_count()} CPUs ({cpu}), {mem:.0f} GiB RAM, {gpu}, torch {torch.__version__}, "
+            f"numpy {np.__version__}, Python {platform.python_version()}")
+
+
+# ---------------------------------------------------------------------------------------------- the stores
+
+
+def build_zarr_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int) -> Path:
+    from pipeline.build import BuildConfig, run_build
+    from pipeline.demo_world import write_demo_dataset
+
+    ds = write_demo_dataset(work / "data", num_logs=logs, frames_per_log=frames_per_log, seed=0,
+                            image_cameras=("CAM_L0", "CAM_F0", "CAM_R0"), workers=2)
+    split = work / "all_logs.yaml"
+    split.write_text(yaml.safe_dump({"num_history_frames": 4, "num_future_frames": 10, "frame_interval": 1,
+                                     "has_route": True, "log_names": ds.train_logs + ds.test_logs}))
+    out = work / "cache.zarr"
+    run_build(BuildConfig(out=str(out), split_file=str(split), data_split=ds.data_split, data_root=str(ds.root),
+                          teacher="tiny", teacher_options={"feature_dim": feature_dim}, workers=1,
+                          preprocess=ds.preprocess_config(), progress=False), log=lambda s: None)
+    return out
+
+
+def write_raw_and_gzip(cache: Path, work: Path) -> tuple[Path, Path]:
+    """The same tensors as flat per-frame files and as NAVSIM-style per-sample gzip-1 pickles."""
+    from cache import schema
+
+    reader = CacheReader(cache)
+    L = reader.layout
+    group = reader._open()["group"]
+    raw = work / "raw"
+    raw.mkdir()
+    for f in range(L.num_frames):
+        with open(raw / f"{f:06d}.bin", "wb") as fh:
+            for name in PER_FRAME:
+                fh.write(np.ascontiguousarray(group[name][f]).tobytes())
+    gz = work / "gzip_pickle"
+    gz.mkdir()
+    for i in range(len(reader)):
+        sample = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader[i].items()}
+        with gzip.open(gz / f"{i:06d}.gz", "wb", compresslevel=1) as fh:
+            pickle.dump(sample, fh)
+    meta = {"frames": np.asarray(group[schema.SAMPLE_FRAMES][...]).tolist(), "image_shape": [L.num_cameras, *L.image_hw, 3],
+            "feature_shape": [L.num_cameras, L.num_patches, L.feature_dim], "feature_dtype": L.feature_dtype}
+    (raw / "meta.json").write_text(json.dumps(meta))
+    return raw, gz
+
+
+class RawFrames(torch.utils.data.Dataset):
+    """Reads a sample's T frame files (images + features, raw bytes) with np.fromfile; missing frames zero."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        meta = json.loads((root / "meta.json").read_text())
+        self.frames = np.asarray(meta["frames"])
+        self.img_shape, self.feat_shape = tuple(meta["image_shape"]), tuple(meta["feature_shape"])
+        self.dtype = np.dtype(meta["feature_dtype"])
+        self.img_bytes = int(np.prod(self.img_shape))
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def _frame(self, f: int) -> tuple[np.ndarray, np.ndarray]:
+        buf = np.fromfile(self.root / f"{f:06d}.bin", dtype=np.uint8)
+        return (buf[: self.img_bytes].reshape(self.img_shape),
+                buf[self.img_bytes :].view(self.dtype).reshape(self.feat_shape))
+
+    def __getitems__(self, items):
+        T = self.frames.shape[1]
+        images = np.zeros((len(items), T, *self.img_shape), np.uint8)
+        feats = np.zeros((len(items), T, *self.feat_shape), self.dtype)
+        for b, i in enumerate(items):
+            for t, f in enumerate(self.frames[i]):
+                if f >= 0:
+                    images[b, t], feats[b, t] = self._frame(int(f))
+        return {"images": images, "features": feats, "sample_index": np.asarray(items)}
+
+
+class GzipPickles(torch.utils.data.Dataset):
+    """NAVSIM's CacheOnlyDataset access pattern: gunzip + unpickle one file per sample."""
+
+    def __init__(self, root: Path):
+        self.files = sorted(root.glob("*.gz"))
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitems__(self, items):
+        samples = []
+        for i in items:
+            with gzip.open(self.files[i], "rb") as fh:
+                samples.append(pickle.load(fh))
+        return {k: np.stack([s[k].numpy() for s in samples]) for k in samples[0]}
+
+
+# ---------------------------------------------------------------------------------------------- timing
+
+
+def evict(path: Path) -> None:
+    """Drop a store's files from the page cache (clean pages only; no root needed)."""
+    files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
+    for p in files:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def time_loader(dataset, store: Path, *, batch: int, cfg: DataConfig, epochs: int, cold: bool) -> dict:
+    sampler = EpochSampler(len(dataset), seed=0, epoch_length=(len(dataset) // batch) * batch)
+    loader = build_loader(dataset, sampler, batch_size=batch, cfg=cfg, device=torch.device("cpu"))
+    it = iter(loader)  # start the workers outside the timed region (a persistent-worker training run does too)
+    next(it)
+    del it
+    results = []
+    for e in range(epochs):
+        if cold:
+            evict(store)
+        sampler.set_state(e + 1, 0)
+        n = nbytes = 0
+        t0 = time.perf_counter()
+        for b in loader:
+            n += int(b["images"].shape[0])
+            nbytes += batch_bytes({k: v for k, v in b.items() if k in PER_FRAME})
+        dt = time.perf_counter() - t0
+        results.append((n / dt, nbytes / dt / 1e9))
+    best = max(results)
+    return {"samples_per_s": best[0], "gb_per_s": best[1], "epochs": results}
+
+
+def loader_benchmark(work: Path, cache: Path, args) -> dict:
+    raw, gz = write_raw_and_gzip(cache, work)
+    cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
+    stores = {
+        "zarr": (CacheDataset(str(cache)), cache),
+        "raw": (RawFrames(raw), raw),
+        "gzip-pickle": (GzipPickles(gz), gz),
+    }
+    sizes = {k: sum(p.stat().st_size for p in s.rglob("*") if p.is_file()) for k, (_, s) in stores.items()}
+    out = {"store_bytes": sizes, "num_samples": len(stores["zarr"][0])}
+    for mode in ("cold", "warm"):
+        out[mode] = {name: time_loader(ds, store, batch=args.batch, cfg=cfg, epochs=args.epochs, cold=mode == "cold")
+                     for name, (ds, store) in stores.items()}
+        r = out[mode]
+        out[mode]["ratio_zarr_vs_raw"] = r["zarr"]["samples_per_s"] / r["raw"]["samples_per_s"]
+        out[mode]["ratio_zarr_vs_gzip_pickle"] = r["zarr"]["samples_per_s"] / r["gzip-pickle"]["samples_per_s"]
+    return out
+
+
+def data_wait_benchmark(work: Path, steps: int) -> dict:
+    """A demo-config training run (the demo world's cache at feature size 64), data-wait from metrics.jsonl."""
+    from latentwam.config import load_experiment
+    from latentwam.train import run
+
+    cache = build_zarr_cache(work / "demo", logs=3, frames_per_log=30, feature_dim=64)
+    exp = load_experiment(REPO / "configs/demo.yaml", [f"train.max_steps={steps}", "train.checkpoint_every=100000"])
+    run(exp, cache, work / "demo_run", progress=False)
+    recs = [json.loads(x) for x in (work / "demo_run" / "metrics.jsonl").read_text().splitlines()]
+    steps_recs = [r for r in recs if "data_wait_frac" in r][1:]  # step 1 includes the workers' first batch
+    waits = np.array([r["data_wait_frac"] for r in steps_recs])
+    return {"steps": len(steps_recs), "data_wait_frac_mean": float(waits.mean()),
+            "data_wait_frac_p90": float(np.percentile(waits, 90)),
+            "samples_per_s": float(np.mean([r["samples_per_s"] for r in steps_recs])),
+            "workers": exp.data.num_workers, "global_batch": exp.train.global_batch_size}
+
+
+# ---------------------------------------------------------------------------------------------- GPU
+
+
+def gpu_benchmark(train_batch: int, train_steps: int) -> dict:
+    """Paper configuration on CUDA: per-module latency (batch 1, bf16) and training samples/s per GPU."""
+    from latentwam.config import load_experiment
+    from latentwam.losses import compute_losses
+    from latentwam.model import build_model
+
+    exp = load_experiment(REPO / "configs/paper.yaml")
+    dev = torch.device("cuda")
+    torch.manual_seed(0)
+    model = build_model(exp.model).to(dev)
+    T, M = exp.model.num_frames, exp.model.num_cameras
+    H, W = exp.model.encoder.image_size_hw
+    gh, gw = exp.model.encoder.grid_hw
+
+    def batch(b: int) -> dict:
+        status = torch.zeros(b, T, 8, device=dev)
+        status[..., 1] = 1
+        status[..., 4] = 8.0
+        return {"images": torch.randint(0, 256, (b, T, M, H, W, 3), dtype=torch.uint8, device=dev),
+                "features": torch.randn(b, T, M, gh * gw, exp.model.geometry.teacher_feature_dim, device=dev).half(),
+                "ego_status": status, "frame_mask": torch.ones(b, T, dtype=torch.bool, device=dev),
+                "command": torch.ones(b, dtype=torch.long, device=dev),
+                "current_index": torch.full((b,), exp.model.current_index, dtype=torch.long, device=dev),
+                "trajectory": torch.randn(b, 8, 3, device=dev)}
+
+    def timed(fn, warmup=3, reps=10) -> float:
+        for _ in range(warmup):
+            fn()
+        torch.cuda.synchronize()
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        for _ in range(reps):
+            fn()
+        end.record()
+        torch.cuda.synchronize()
+        return start.elapsed_time(end) / reps
+
+    model.eval()
+    b1 = batch(1)
+    cur = exp.model.current_index
+    res: dict = {"device": torch.cuda.get_device_name(0)}
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+        enc = lambda: model.encoder(b1["images"][:, cur])  # noqa: E731
+        res["encoder_ms"] = timed(enc)
+        e = model.encoder(b1["images"][:, cur])
+        world = model._world_status(e, b1["ego_status"][:, cur : cur + 1], model.ego_encoder)[:, 0]
+        res["trajectory_decoder_ms"] = timed(lambda: model.trajectory_decoder(world, b1["command"]))
+        torch.cuda.reset_peak_memory_stats()
+        res["plan_total_ms"] = timed(lambda: model.plan(b1))
+        res["plan_peak_memory_gb"] = torch.cuda.max_memory_allocated() / 1e9
+    model.train()
+    opt = torch.optim.AdamW(model.optimizer_param_groups(0.05), lr=2e-4, fused=True)
+    bt = batch(train_batch)
+
+    def step():
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            loss = compute_losses(model(bt), bt, exp.loss)["total"]
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        model.update_ema(0.996)
+
+    torch.cuda.reset_peak_memory_stats()
+    ms = timed(step, warmup=3, reps=train_steps)
+    res.update({"train_micro_batch": train_batch, "train_step_ms": ms, "train_samples_per_s": train_batch / ms * 1e3,
+                "train_peak_memory_gb": torch.cuda.max_memory_allocated() / 1e9})
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--logs", type=int, default=4)
+    ap.add_argument("--frames-per-log", type=int, default=40)
+    ap.add_argument("--feature-dim", type=int, default=2048)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--train-steps", type=int, default=30, help="demo-config steps for the data-wait fraction")
+    ap.add_argument("--gpu-train-batch", type=int, default=16)
+    ap.add_argument("--skip-loader", action="store_true")
+    ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--work", type=Path, help="scratch directory (default: a temp dir, removed)")
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_loader_"))
+    work.mkdir(parents=True, exist_ok=True)
+    report: dict = {"machine": machine(), "torch_threads": torch.get_num_threads()}
+    try:
+        if not args.skip_loader:
+            t0 = time.perf_counter()
+            cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
+            report["cache_build_s"] = time.perf_counter() - t0
+            report["loader"] = loader_benchmark(work / "loader", cache, args)
+            for mode in ("cold", "warm"):
+                r = report["loader"][mode]
+                print(f"[{mode}] " + ", ".join(f"{k} {r[k]['samples_per_s']:.1f} samples/s {r[k]['gb_per_s']:.2f} GB/s"
+                                               for k in ("zarr", "raw", "gzip-pickle"))
+                      + f"; zarr/raw {r['ratio_zarr_vs_raw']:.2f}, zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
+        if not args.skip_train:
+            report["data_wait"] = data_wait_benchmark(work, args.train_steps)
+            print(f"demo training: data-wait fraction {report['data_wait']['data_wait_frac_mean']:.3f} (mean), "
+                  f"{report['data_wait']['data_wait_frac_p90']:.3f} (p90)")
+        if torch.cuda.is_available():
+            report["gpu"] = gpu_benchmark(args.gpu_train_batch, 10)
+            print("gpu:", json.dumps(report["gpu"]))
+        else:
+            report["gpu"] = "not run: CUDA is not available on this machine"
+            print("gpu: not run (no CUDA)")
+    finally:
+        if args.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps(report, indent=1))
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
