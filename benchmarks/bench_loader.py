@@ -232,14 +232,18 @@ def data_wait_benchmark(work: Path, steps: int) -> dict:
 # ---------------------------------------------------------------------------------------------- GPU
 
 
-def gpu_benchmark(train_batch: int, train_steps: int) -> dict:
-    """Paper configuration on CUDA: per-module latency (batch 1, bf16) and training samples/s per GPU."""
+def gpu_benchmark(train_batch: int, train_steps: int, *, config: Path = REPO / "configs/paper.yaml",
+                  device: str = "cuda") -> dict:
+    """Paper configuration on CUDA: per-module latency (batch 1, bf16) and training samples/s per GPU.
+    (``device="cpu"`` with the demo config runs the same code as a smoke test; its numbers mean nothing.)"""
     from latentwam.config import load_experiment
     from latentwam.losses import compute_losses
     from latentwam.model import build_model
 
-    exp = load_experiment(REPO / "configs/paper.yaml")
-    dev = torch.device("cuda")
+    exp = load_experiment(config)
+    dev = torch.device(device)
+    cuda = dev.type == "cuda"
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
     torch.manual_seed(0)
     model = build_model(exp.model).to(dev)
     T, M = exp.model.num_frames, exp.model.num_cameras
@@ -258,46 +262,52 @@ def gpu_benchmark(train_batch: int, train_steps: int) -> dict:
                 "trajectory": torch.randn(b, 8, 3, device=dev)}
 
     def timed(fn, warmup=3, reps=10) -> float:
+        """Mean milliseconds per call after ``warmup`` calls (paper App. C: 3 warm-up, mean of 10)."""
         for _ in range(warmup):
             fn()
-        torch.cuda.synchronize()
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
+        sync()
+        t0 = time.perf_counter()
         for _ in range(reps):
             fn()
-        end.record()
-        torch.cuda.synchronize()
-        return start.elapsed_time(end) / reps
+        sync()
+        return (time.perf_counter() - t0) / reps * 1e3
+
+    def peak_reset():
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+
+    def peak_gb():
+        return torch.cuda.max_memory_allocated() / 1e9 if cuda else None
 
     model.eval()
     b1 = batch(1)
     cur = exp.model.current_index
-    res: dict = {"device": torch.cuda.get_device_name(0)}
-    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+    res: dict = {"device": torch.cuda.get_device_name(0) if cuda else "cpu", "config": str(config)}
+    with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16):
         enc = lambda: model.encoder(b1["images"][:, cur])  # noqa: E731
         res["encoder_ms"] = timed(enc)
         e = model.encoder(b1["images"][:, cur])
         world = model._world_status(e, b1["ego_status"][:, cur : cur + 1], model.ego_encoder)[:, 0]
         res["trajectory_decoder_ms"] = timed(lambda: model.trajectory_decoder(world, b1["command"]))
-        torch.cuda.reset_peak_memory_stats()
+        peak_reset()
         res["plan_total_ms"] = timed(lambda: model.plan(b1))
-        res["plan_peak_memory_gb"] = torch.cuda.max_memory_allocated() / 1e9
+        res["plan_peak_memory_gb"] = peak_gb()
     model.train()
-    opt = torch.optim.AdamW(model.optimizer_param_groups(0.05), lr=2e-4, fused=True)
+    opt = torch.optim.AdamW(model.optimizer_param_groups(0.05), lr=2e-4, fused=cuda or None)
     bt = batch(train_batch)
 
     def step():
-        with torch.autocast("cuda", dtype=torch.bfloat16):
+        with torch.autocast(dev.type, dtype=torch.bfloat16):
             loss = compute_losses(model(bt), bt, exp.loss)["total"]
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
         model.update_ema(0.996)
 
-    torch.cuda.reset_peak_memory_stats()
+    peak_reset()
     ms = timed(step, warmup=3, reps=train_steps)
     res.update({"train_micro_batch": train_batch, "train_step_ms": ms, "train_samples_per_s": train_batch / ms * 1e3,
-                "train_peak_memory_gb": torch.cuda.max_memory_allocated() / 1e9})
+                "train_peak_memory_gb": peak_gb()})
     return res
 
 
@@ -313,6 +323,8 @@ def main() -> None:
     ap.add_argument("--gpu-train-batch", type=int, default=16)
     ap.add_argument("--skip-loader", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--gpu-smoke-on-cpu", action="store_true",
+                    help="run the GPU section's code on CPU with the demo config (checks the code; numbers mean nothing)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--work", type=Path, help="scratch directory (default: a temp dir, removed)")
     args = ap.parse_args()
@@ -334,6 +346,9 @@ def main() -> None:
             report["data_wait"] = data_wait_benchmark(work, args.train_steps)
             print(f"demo training: data-wait fraction {report['data_wait']['data_wait_frac_mean']:.3f} (mean), "
                   f"{report['data_wait']['data_wait_frac_p90']:.3f} (p90)")
+        if args.gpu_smoke_on_cpu:
+            report["gpu_smoke_cpu"] = gpu_benchmark(2, 2, config=REPO / "configs/demo.yaml", device="cpu")
+            print("gpu code path on cpu (smoke test):", json.dumps(report["gpu_smoke_cpu"]))
         if torch.cuda.is_available():
             report["gpu"] = gpu_benchmark(args.gpu_train_batch, 10)
             print("gpu:", json.dumps(report["gpu"]))

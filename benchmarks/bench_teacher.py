@@ -119,19 +119,26 @@ def cpu_model() -> str:
 
 
 def bench_cpu(repeats: int) -> dict:
-    out = {"threads": torch.get_num_threads(), "runs": []}
-    for label, make, b in (
-        ("tiny teacher (32 wide, 2+2 blocks, D=2048)", lambda: build_teacher("tiny"), 1),
-        ("tiny teacher (32 wide, 2+2 blocks, D=2048)", lambda: build_teacher("tiny"), 4),
-        ("reduced WorldMirror (256 wide, DINO 4 + 4x(frame, global))", lambda: random_teacher(REDUCED, "cpu"), 1),
-        ("reduced WorldMirror (256 wide, DINO 4 + 4x(frame, global))", lambda: random_teacher(REDUCED, "cpu"), 2),
+    threads = torch.get_num_threads()
+    out = {"threads": threads, "runs": []}
+    tiny = "tiny teacher (32 wide, 2+2 blocks, D=2048)"
+    reduced = "reduced WorldMirror (256 wide, DINO 4 + 4x(frame, global))"
+    for label, make, b, n_threads in (
+        (tiny, lambda: build_teacher("tiny"), 1, 1),
+        (tiny, lambda: build_teacher("tiny"), 1, threads),
+        (tiny, lambda: build_teacher("tiny"), 4, threads),
+        (reduced, lambda: random_teacher(REDUCED, "cpu"), 1, threads),
+        (reduced, lambda: random_teacher(REDUCED, "cpu"), 2, threads),
     ):
         torch.manual_seed(0)
+        torch.set_num_threads(n_threads)
         teacher = make()
         inputs = frame_inputs(b)
         sec = time_calls(lambda: teacher(*inputs), repeats)
-        run = {"model": label, "batch_frames": b, "s_per_call": sec, "ms_per_frame": 1e3 * sec / b, "frames_per_s": b / sec}
-        if "reduced" in label:
+        torch.set_num_threads(threads)
+        run = {"model": label, "threads": n_threads, "batch_frames": b, "s_per_call": sec, "ms_per_frame": 1e3 * sec / b,
+               "frames_per_s": b / sec}
+        if label == reduced:
             run["gflop_per_frame"] = count_flops(REDUCED) / 1e9
             run["achieved_gflop_s"] = run["gflop_per_frame"] * run["frames_per_s"]
         out["runs"].append(run)
@@ -146,6 +153,7 @@ def bench_gpu(batches: list[int], repeats: int) -> dict:
     out = {"device": props.name, "memory_gib": props.total_memory / 2**30, "runs": []}
     torch.manual_seed(0)
     teacher = random_teacher(FULL, dev)
+    flop_per_frame = count_flops(FULL)
     sync = torch.cuda.synchronize
     for b in batches:
         inputs = frame_inputs(b)
@@ -159,13 +167,14 @@ def bench_gpu(batches: list[int], repeats: int) -> dict:
         out["runs"].append({
             "batch_frames": b, "ms_per_frame": 1e3 * sec / b, "frames_per_s": b / sec,
             "peak_memory_gib": torch.cuda.max_memory_allocated() / 2**30,
-            "achieved_tflop_s": count_flops(FULL) / 1e12 * b / sec,
+            "achieved_tflop_s": flop_per_frame / 1e12 * b / sec,
         })
     # bf16 autocast (what the cache stores) against an fp32 run of the same random weights.
     inputs = frame_inputs(1, seed=1)
     bf16 = teacher(*inputs)
     teacher.autocast_dtype = None
     torch.backends.cuda.matmul.allow_tf32 = False
+    torch.backends.cudnn.allow_tf32 = False
     fp32 = teacher(*inputs)
     teacher.autocast_dtype = torch.bfloat16
     cos = torch.nn.functional.cosine_similarity(bf16.flatten(0, 2), fp32.flatten(0, 2), dim=-1)
@@ -200,15 +209,20 @@ def markdown(res: dict) -> str:
         "with each other, so the quote was presumably made differently (e.g. including prediction heads); the issue's "
         "10-15 ms per frame on an H100 corresponds to 210-320 TFLOP/s on our count.",
         "",
-        f"**CPU** ({res['cpu']['threads']} threads). The full configuration is not run on CPU; the reduced one is "
-        f"(256 wide, 4 heads, DINOv2 depth 4, 4 block pairs: {res['cpu']['runs'][2]['gflop_per_frame']:.1f} GFLOP per frame).",
+        "**CPU**. The full configuration is not run on CPU; the reduced one is (256 wide, 4 heads, DINOv2 depth 4, "
+        f"4 block pairs: {res['cpu']['runs'][-1]['gflop_per_frame']:.1f} GFLOP per frame).",
         "",
-        "| model | frames per call | ms / frame | frames / s | achieved GFLOP/s |",
-        "|---|---|---|---|---|",
+        "| model | torch threads | frames per call | ms / frame | frames / s | achieved GFLOP/s |",
+        "|---|---|---|---|---|---|",
     ]
     for r in res["cpu"]["runs"]:
         gf = f"{r['achieved_gflop_s']:.1f}" if "achieved_gflop_s" in r else "-"
-        lines.append(f"| {r['model']} | {r['batch_frames']} | {r['ms_per_frame']:.1f} | {r['frames_per_s']:.2f} | {gf} |")
+        lines.append(f"| {r['model']} | {r['threads']} | {r['batch_frames']} | {r['ms_per_frame']:.1f} | {r['frames_per_s']:.2f} | {gf} |")
+    runs = res["cpu"]["runs"]
+    if runs[1]["threads"] != 1:
+        lines += ["", f"Tiny teacher, one frame per call: {runs[0]['ms_per_frame']:.1f} ms on one torch thread vs "
+                  f"{runs[1]['ms_per_frame']:.1f} ms on {runs[1]['threads']} (ratio {runs[1]['ms_per_frame'] / runs[0]['ms_per_frame']:.2f}); "
+                  "on a busy machine a multi-threaded GEMM waits for its slowest thread."]
     lines += [
         "",
         f"Extrapolated at the best achieved CPU rate, the full configuration would take about "

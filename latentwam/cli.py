@@ -4,23 +4,12 @@ library code. Library errors (rooted in builtin exception types) become one clea
 
 from __future__ import annotations
 
-import sys
-
 import click
 
-
-class _Group(click.Group):
-    def invoke(self, ctx):
-        try:
-            return super().invoke(ctx)
-        except (ValueError, OSError, KeyError, RuntimeError) as exc:
-            if isinstance(exc, (click.ClickException, click.exceptions.Exit)):  # Exit (--help) is a RuntimeError
-                raise
-            click.echo(f"wam-train: error: {exc}", err=True)
-            sys.exit(2)
+from wamcore.cli import ErrorReportingGroup
 
 
-@click.group(cls=_Group)
+@click.group(cls=ErrorReportingGroup)
 def main() -> None:
     """Train, evaluate and export the Latent-WAM planner from a wam-cache feature cache."""
 

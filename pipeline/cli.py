@@ -10,19 +10,10 @@ from pathlib import Path
 
 import click
 
-
-class _Group(click.Group):
-    def invoke(self, ctx):
-        try:
-            return super().invoke(ctx)
-        except (ValueError, OSError, KeyError, RuntimeError) as exc:
-            if isinstance(exc, click.ClickException):
-                raise
-            click.echo(f"wam-cache: error: {exc}", err=True)
-            sys.exit(2)
+from wamcore.cli import ErrorReportingGroup
 
 
-@click.group(cls=_Group)
+@click.group(cls=ErrorReportingGroup)
 def main() -> None:
     """Build, inspect and verify Latent-WAM feature caches from NAVSIM/OpenScene logs."""
 

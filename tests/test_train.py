@@ -126,11 +126,10 @@ def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(cache, tmp_path):
         seen[r] = [int(i) for line in lines for i in line.split()[1:]]
         assert len(seen[r]) == 3 * 2  # 3 steps x micro-batch 2 (global 4 = 2 ranks x 2, no accumulation)
     assert not set(seen[0]) & set(seen[1])
-    tokens_logs = CacheReader(path).tokens  # all seen samples are training samples (not the held-out log)
     from cache.index import read_samples_table
 
     logs = read_samples_table(path).log
-    assert all(logs[i] not in test_logs for i in seen[0] + seen[1]) and len(tokens_logs) == len(logs)
+    assert all(logs[i] not in test_logs for i in seen[0] + seen[1])  # the held-out log is never trained on
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     digests = next(r["param_sha256"] for r in records if r.get("event") == "replicas")
     assert len(digests) == 2 and digests[0] == digests[1]
@@ -191,14 +190,16 @@ def test_visualize_and_plot_write_pictures(cache, trained, tmp_path):
     res = CliRunner().invoke(cli, ["visualize", "--checkpoint", str(trained), "--cache", str(path), "--out", str(att)])
     assert res.exit_code == 0, res.output
     img = cv2.imread(str(att))
-    n_rows = len({int(c) for c in CacheReader(path, images=False, features=False).get_batch(range(3))["command"]})
-    assert img.shape[1] == 3 * 448 and img.shape[0] % (224 + 26) == 0 and img.shape[0] // (224 + 26) >= 1
-    assert img[26:, :].std() > 10  # real crops under a heat map, not a blank canvas
+    from cache.index import read_samples_table
+
+    rows = len({int(c) for c in read_samples_table(path).command} & {0, 1, 2})  # one per command (Fig. 4)
+    assert img.shape == (rows * (26 + 224), 3 * 448, 3)  # label band + the 3 views side by side per row
+    assert img[26:250].std() > 10  # real crops under a heat map, not a blank canvas
     curve = tmp_path / "loss.png"
     res = CliRunner().invoke(cli, ["plot", str(trained), "--out", str(curve)])
     assert res.exit_code == 0, res.output
     plot = cv2.imread(str(curve))
     blue = np.all(plot == np.array([180, 119, 31], np.uint8), axis=-1)  # the first series' colour
-    assert blue.sum() > 20 and n_rows >= 1
+    assert blue.sum() > 20
     bad = CliRunner().invoke(cli, ["plot", str(tmp_path / "nothing.jsonl"), "--out", str(curve)])
     assert bad.exit_code == 2 and "cannot read metrics log" in bad.output

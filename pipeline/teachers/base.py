@@ -8,7 +8,7 @@ Inputs (batched over B frames), all as torch tensors on the teacher's device:
 * ``cam2world``   float32 (B, M, 4, 4)     camera-to-world, OpenCV axes, relative to view 0
 
 Output: ``(B, M, S, D)`` features with S = (H / patch) * (W / patch) patches in row-major order and
-D = ``feature_dim``; returned as float32 on the CPU-independent device of the teacher (the builder casts
+D = ``feature_dim``; returned as float32 on the teacher's device (the builder casts
 to the cache dtype). Teachers run in eval mode under ``torch.no_grad``; the caller handles autocast.
 """
 
