@@ -10,19 +10,24 @@ import zarr
 
 from cache import schema
 from cache.errors import CacheError, CacheNotFoundError, CacheVersionError
+from cache.location import CacheLocation, as_location
 
 
-def open_root(path: str | Path, mode: str = "r") -> zarr.Group:
-    """Open the root group of the store at ``path`` (``mode`` "r" or "r+"), checking format and version."""
-    path = Path(path)
-    if not (path / "zarr.json").is_file():
-        what = "no such directory" if not path.exists() else "not a Zarr store (no zarr.json)"
-        raise CacheNotFoundError(f"no cache here: {what}", path=path)
+def open_root(path: str | Path | CacheLocation, mode: str = "r") -> zarr.Group:
+    """Open the root group of the store at ``path`` (a directory, a URL or a CacheLocation; ``mode`` "r" or
+    "r+"), checking format and version. A finished store opens from its consolidated metadata: one read."""
+    loc = as_location(path)
+    if not loc.isfile("zarr.json"):
+        what = "no such directory" if not loc.exists() else "not a Zarr store (no zarr.json)"
+        raise CacheNotFoundError(f"no cache here: {what}", path=loc.display())
     with warnings.catch_warnings():
         # index/ and _done/ are not Zarr nodes; zarr warns about them when it lists the group.
         warnings.simplefilter("ignore", category=UserWarning)
-        group = zarr.open_group(str(path), mode=mode)
-    check_attrs(group.attrs.asdict(), path)
+        if loc.is_local:
+            group = zarr.open_group(str(loc.path), mode=mode)
+        else:
+            group = zarr.open_group(store=loc.zarr_store(read_only=mode == "r"), mode=mode)
+    check_attrs(group.attrs.asdict(), loc.display())
     return group
 
 

@@ -24,8 +24,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from cache import schema
-from cache._io import atomic_write_bytes
 from cache.errors import CacheError, CacheNotFoundError
+from cache.location import CacheLocation, as_location
 
 
 @dataclass
@@ -64,23 +64,26 @@ class SampleTable:
         return len(self.token)
 
 
-def _write_table(path: Path, table: pa.Table) -> None:
+def _write_table(store: str | Path | CacheLocation, key: str, table: pa.Table) -> None:
     buf = io.BytesIO()
     # No statistics/page index variation: the same rows give the same bytes from any process.
     pq.write_table(table, buf, compression="zstd", write_statistics=False)
-    atomic_write_bytes(path, buf.getvalue())
+    as_location(store).write_bytes(key, buf.getvalue())
 
 
-def _read_table(path: Path) -> pa.Table:
-    if not path.exists():
-        raise CacheNotFoundError("index table not found", path=path)
+def _read_table(store: str | Path | CacheLocation, key: str) -> pa.Table:
+    loc = as_location(store)
     try:
-        return pq.read_table(path)
+        data = loc.read_bytes(key)
+    except CacheNotFoundError:
+        raise CacheNotFoundError("index table not found", path=loc.display(key)) from None
+    try:
+        return pq.read_table(pa.BufferReader(data))
     except (pa.ArrowInvalid, OSError) as exc:
-        raise CacheError(f"cannot read Parquet table ({exc})", path=path) from None
+        raise CacheError(f"cannot read Parquet table ({exc})", path=loc.display(key)) from None
 
 
-def write_frames_table(store: str | Path, frames: FrameTable) -> None:
+def write_frames_table(store: str | Path | CacheLocation, frames: FrameTable) -> None:
     n = len(frames)
     table = pa.table(
         {
@@ -96,11 +99,11 @@ def write_frames_table(store: str | Path, frames: FrameTable) -> None:
         },
         metadata={b"schema_version": str(schema.SCHEMA_VERSION).encode()},
     )
-    _write_table(Path(store) / schema.FRAMES_TABLE, table)
+    _write_table(store, schema.FRAMES_TABLE, table)
 
 
-def read_frames_table(store: str | Path) -> FrameTable:
-    t = _read_table(Path(store) / schema.FRAMES_TABLE)
+def read_frames_table(store: str | Path | CacheLocation) -> FrameTable:
+    t = _read_table(store, schema.FRAMES_TABLE)
     return FrameTable(
         token=t.column("token").to_pylist(),
         log=t.column("log").to_pylist(),
@@ -113,7 +116,7 @@ def read_frames_table(store: str | Path) -> FrameTable:
     )
 
 
-def write_samples_table(store: str | Path, samples: SampleTable, frame_offsets: tuple[int, ...]) -> None:
+def write_samples_table(store: str | Path | CacheLocation, samples: SampleTable, frame_offsets: tuple[int, ...]) -> None:
     n = len(samples)
     T = len(frame_offsets)
     fi = np.asarray(samples.frame_indices, np.int32).reshape(n, T)
@@ -134,11 +137,11 @@ def write_samples_table(store: str | Path, samples: SampleTable, frame_offsets: 
             b"frame_offsets": json.dumps(list(frame_offsets)).encode(),
         },
     )
-    _write_table(Path(store) / schema.SAMPLES_TABLE, table)
+    _write_table(store, schema.SAMPLES_TABLE, table)
 
 
-def read_samples_table(store: str | Path) -> SampleTable:
-    t = _read_table(Path(store) / schema.SAMPLES_TABLE)
+def read_samples_table(store: str | Path | CacheLocation) -> SampleTable:
+    t = _read_table(store, schema.SAMPLES_TABLE)
     n = t.num_rows
     fi_col = t.column("frame_indices").combine_chunks()
     T = fi_col.type.list_size

@@ -1,10 +1,15 @@
 """Reading a finished cache: ``CacheReader``.
 
 Opens lazily (the first access in each process opens the Zarr group), so a reader can be pickled into
-DataLoader workers started with spawn or forkserver; zarr's I/O thread and event loop are never shared
-across processes. The small per-frame arrays (calibration, ego status, validity, sample references and
-targets) are loaded whole into RAM on first use; images and features are read per batch: the union of the
-frames a batch needs is grouped into contiguous runs and each run is read with one slice per array.
+DataLoader workers started with spawn or forkserver; zarr's I/O thread and event loop (and, for a URL,
+fsspec's connections) are never shared across processes. The small per-frame arrays (calibration, ego
+status, validity, sample references and targets) are loaded whole into RAM on first use; images and
+features are read per batch: the union of the frames a batch needs is grouped into contiguous runs and each
+run is read with one slice per array.
+
+A cache on object storage (``s3://bucket/prefix/cache.zarr``; see cache.location for credentials and the
+endpoint) opens from its consolidated metadata, and each run is fetched with one ranged GET per shard it
+touches, all of a batch's GETs at once (cache._ranges), instead of zarr's request per frame.
 """
 
 from __future__ import annotations
@@ -15,10 +20,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from cache import schema
-from cache._io import read_json
+from cache._ranges import FrameRangeReader
 from cache._store import open_array, open_root, read_layout
-from cache.errors import CacheIncompleteError
+from cache.errors import CacheError, CacheIncompleteError
 from cache.index import read_frames_table, read_samples_table
+from cache.location import CacheLocation, as_location
 
 
 def contiguous_runs(sorted_unique: np.ndarray, max_gap: int = 0) -> list[tuple[int, int]]:
@@ -40,10 +46,16 @@ class CacheReader:
     ``frame_mask`` (T,), ``trajectory`` (8, 3), ``trajectory_valid`` (), ``command``, ``current_index``,
     ``sample_index``; batches add a leading (B,) axis. ``images=False`` / ``features=False`` leave those keys
     out and never touch their arrays. ``max_gap`` merges runs separated by at most that many frames.
+    ``path`` is a directory or an fsspec URL; ``storage_options`` go to fsspec for a URL (endpoint,
+    credentials; by default fsspec's and the AWS SDK's environment configuration apply). ``ranged_reads=False``
+    reads a remote store through zarr's own slicing instead of coalesced ranged GETs (cache._ranges).
     """
 
-    def __init__(self, path: str | Path, *, images: bool = True, features: bool = True, max_gap: int = 0):
-        self.path = Path(path)
+    def __init__(self, path: str | Path | CacheLocation, *, images: bool = True, features: bool = True,
+                 max_gap: int = 0, storage_options: dict[str, Any] | None = None, ranged_reads: bool = True):
+        self.location = as_location(path, storage_options)
+        self.ranged_reads = ranged_reads  # False: remote runs go through zarr's own slicing (a GET per frame)
+        self.path = self.location.path if self.location.is_local else self.location.url
         self.load_images = images
         self.load_features = features
         self.max_gap = max_gap
@@ -59,23 +71,36 @@ class CacheReader:
     def _open(self) -> dict[str, Any]:
         if self._state is not None:
             return self._state
-        if not (self.path / schema.MANIFEST).is_file():
-            open_root(self.path)  # raises a clear error if there is no cache at all
+        loc = self.location
+        if not loc.isfile(schema.MANIFEST):
+            open_root(loc)  # raises a clear error if there is no cache at all
             raise CacheIncompleteError(
                 f"cache is not finalized ({schema.MANIFEST} missing); finish the build or run "
                 "`wam-cache finalize`",
                 path=self.path,
             )
-        group = open_root(self.path, mode="r")
+        group = open_root(loc, mode="r")
         layout = read_layout(group)
         st: dict[str, Any] = {"group": group, "layout": layout, "attrs": group.attrs.asdict()}
         for name in schema.PLAN_ARRAYS + (schema.FRAME_VALID,):
             st[name] = open_array(group, name, self.path)[...]
         st["frame_valid_np"] = np.asarray(st[schema.FRAME_VALID], bool)
-        st["images"] = open_array(group, schema.IMAGES, self.path) if self.load_images else None
-        st["features"] = open_array(group, schema.FEATURES, self.path) if self.load_features else None
+        for name, wanted in ((schema.IMAGES, self.load_images), (schema.FEATURES, self.load_features)):
+            st[name] = open_array(group, name, self.path) if wanted else None
+            ranged = None
+            if wanted and not loc.is_local and self.ranged_reads:
+                ranged = FrameRangeReader(loc, name, st[name].metadata.to_dict(), layout.num_frames,
+                                          layout.frames_per_shard)
+                ranged = ranged if ranged.supports else None  # other codecs: zarr's own slicing
+            st[f"{name}_ranged"] = ranged
         self._state = st
         return st
+
+    @property
+    def range_requests(self) -> int:
+        """Ranged GETs issued for images/features on a remote store (0 for a local one)."""
+        st = self._state or {}
+        return sum(r.requests for r in (st.get(f"{n}_ranged") for n in (schema.IMAGES, schema.FEATURES)) if r)
 
     # -- metadata ------------------------------------------------------------------------------------------
     @property
@@ -94,21 +119,26 @@ class CacheReader:
 
     @property
     def manifest(self) -> dict[str, Any]:
-        return read_json(self.path / schema.MANIFEST)
+        import json
+
+        try:
+            return json.loads(self.location.read_bytes(schema.MANIFEST))
+        except ValueError as exc:
+            raise CacheError(f"not valid JSON ({exc})", path=self.location.display(schema.MANIFEST)) from None
 
     @property
     def tokens(self) -> list[str]:
         """Sample tokens (the current frame's NAVSIM token), in sample order."""
         st = self._open()
         if "tokens" not in st:
-            st["tokens"] = read_samples_table(self.path).token
+            st["tokens"] = read_samples_table(self.location).token
         return st["tokens"]
 
     @property
     def frame_tokens(self) -> list[str]:
         st = self._open()
         if "frame_tokens" not in st:
-            st["frame_tokens"] = read_frames_table(self.path).token
+            st["frame_tokens"] = read_frames_table(self.location).token
         return st["frame_tokens"]
 
     def index_of(self, token: str) -> int:
@@ -128,11 +158,14 @@ class CacheReader:
         batch = self.get_batch([index])
         return {k: v[0] for k, v in batch.items()}
 
-    def _read_runs(self, array, needed: np.ndarray, fr: np.ndarray, out: np.ndarray) -> None:
-        """Fill ``out[b, t]`` with ``array[fr[b, t]]`` for every ``fr >= 0``, one slice per contiguous run."""
+    def _read_runs(self, array, ranged: FrameRangeReader | None, needed: np.ndarray, fr: np.ndarray,
+                   out: np.ndarray) -> None:
+        """Fill ``out[b, t]`` with ``array[fr[b, t]]`` for every ``fr >= 0``, one slice per contiguous run
+        (remote: one ranged GET per run and shard, all runs at once)."""
         pos = fr >= 0
-        for a, b in contiguous_runs(needed, self.max_gap):
-            block = array[a:b]  # one storage call per run: (b - a, ...)
+        runs = contiguous_runs(needed, self.max_gap)
+        blocks = ranged.read(runs) if ranged is not None else (array[a:b] for a, b in runs)  # (b - a, ...) each
+        for (a, b), block in zip(runs, blocks):
             self.storage_reads += 1
             sel = pos & (fr >= a) & (fr < b)
             out[sel] = block[fr[sel] - a]
@@ -163,13 +196,13 @@ class CacheReader:
         if self.load_images:
             H, W = L.image_hw
             images = np.zeros((B, T, M, H, W, 3), np.uint8)
-            self._read_runs(st["images"], needed, fr, images)
+            self._read_runs(st["images"], st["images_ranged"], needed, fr, images)
             out["images"] = images
         if self.load_features:
             feats = np.zeros((B, T, M, L.num_patches, L.feature_dim), L.feature_dtype)
             # Runs over all needed frames (an invalid frame inside a run costs less than a second call);
             # invalid frames are stored as NaN and handed out as zeros with frame_mask False.
-            self._read_runs(st["features"], needed, fr, feats)
+            self._read_runs(st["features"], st["features_ranged"], needed, fr, feats)
             feats[~mask] = 0
             out["features"] = feats
         out["intrinsics"] = per_frame(schema.INTRINSICS, np.float32)

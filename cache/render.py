@@ -46,8 +46,10 @@ def resolve_sample(reader: CacheReader, sample: str | int) -> int:
         raise KeyError(f"{reader.path}: no sample with token {sample!r} (give a token or an index)") from None
 
 
-def render_sample(path: str | Path, sample: str | int, out: str | Path) -> dict[str, Any]:
-    reader = CacheReader(path, images=True, features=False)
+def render_sample(path: str | Path, sample: str | int, out: str | Path,
+                  storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Draw ``sample`` of the cache at ``path`` (a directory or a URL) to the local image file ``out``."""
+    reader = CacheReader(path, images=True, features=False, storage_options=storage_options)
     i = resolve_sample(reader, sample)
     if not -len(reader) <= i < len(reader):
         raise IndexError(f"{path}: sample {i} out of range [0, {len(reader)})")

@@ -49,6 +49,8 @@ ALL_ARRAYS = SHARD_ARRAYS + PLAN_ARRAYS
 MANIFEST = "manifest.json"  # written last by finalize: the completion marker
 BUILD_REPORT = "build_report.json"  # invalid frames and why, frames without images, counts
 DONE_DIR = "_done"  # one marker per finished shard
+FAILED_DIR = "_failed"  # one record per shard that kept failing (removed when the shard is written)
+CREATE_CLAIM = ".creating.json"  # object stores only: the claim of the process uploading a new store
 INDEX_DIR = "index"
 FRAMES_TABLE = f"{INDEX_DIR}/frames.parquet"
 SAMPLES_TABLE = f"{INDEX_DIR}/samples.parquet"
@@ -56,6 +58,19 @@ SAMPLES_TABLE = f"{INDEX_DIR}/samples.parquet"
 
 def done_marker_name(shard: int) -> str:
     return f"{DONE_DIR}/shard_{shard:05d}.json"
+
+
+def failed_record_name(shard: int) -> str:
+    return f"{FAILED_DIR}/shard_{shard:05d}.json"
+
+
+def shard_of_record(key: str) -> int | None:
+    """Shard number of a ``_done/`` or ``_failed/`` key (None for any other file there)."""
+    name = key.rsplit("/", 1)[-1]
+    if not (name.startswith("shard_") and name.endswith(".json")):
+        return None
+    digits = name[len("shard_"):-len(".json")]
+    return int(digits) if digits.isdigit() else None
 
 
 # ---- root group attributes (provenance) -----------------------------------------------------------------

@@ -7,38 +7,36 @@ progress.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from cache import schema
-from cache._io import read_json
 from cache._store import open_array, open_root, read_layout
 from cache.index import read_frames_table
-from cache.writer import PENDING, load_marker
+from cache.location import CacheLocation, as_location
+from cache.writer import PENDING, load_failures, load_markers
 
 
-def _dir_bytes(path: Path) -> int:
-    total = 0
-    for root, _dirs, files in os.walk(path):
-        for f in files:
-            if not f.endswith(".partial") and f != "zarr.json":
-                total += os.path.getsize(os.path.join(root, f))
-    return total
+def _stored_bytes(files: dict[str, int], name: str) -> int:
+    """Bytes of array ``name``'s objects (its metadata and writers' temp files left out)."""
+    prefix = f"{name}/"
+    return sum(size for key, size in files.items()
+               if key.startswith(prefix) and not key.endswith((".partial", ".tmp", "zarr.json")))
 
 
-def describe(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    group = open_root(path, mode="r")
+def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
+    loc = as_location(path)
+    group = open_root(loc, mode="r")
     attrs = group.attrs.asdict()
     layout = read_layout(group)
     specs = schema.array_specs(layout)
     plan_sha = attrs[schema.ATTR_PLAN_SHA256]
-    done = [k for k in range(layout.num_shards) if load_marker(path, k, plan_sha) is not None]
+    markers = load_markers(loc, layout.num_shards, plan_sha)
+    files = loc.list_files()  # one listing (object storage: paginated LIST) for every array's bytes
 
     arrays: dict[str, Any] = {}
     for name, spec in specs.items():
-        arr = open_array(group, name, path)
+        arr = open_array(group, name, loc.display())
         compressors = [type(c).__name__ for c in arr.compressors]
         arrays[name] = {
             "shape": list(arr.shape),
@@ -47,30 +45,35 @@ def describe(path: str | Path) -> dict[str, Any]:
             "shards": list(arr.shards) if arr.shards is not None else None,
             "codec": spec.codec_description() if compressors else "none",
             "compressors": compressors,
-            "bytes_stored": _dir_bytes(path / name),
+            "bytes_stored": _stored_bytes(files, name),
             "bytes_raw": spec.nbytes,
         }
 
-    frames = read_frames_table(path)
+    frames = read_frames_table(loc)
     reasons: dict[str, int] = {}
     for r in frames.reason:
         reasons[r] = reasons.get(r, 0) + 1
-    finalized = (path / schema.MANIFEST).is_file()
-    report = read_json(path / schema.BUILD_REPORT) if (path / schema.BUILD_REPORT).is_file() else None
-    if report is None:
-        # Not finalized yet: gather statuses from the done markers.
+    finalized = loc.isfile(schema.MANIFEST)
+    report = json.loads(loc.read_bytes(schema.BUILD_REPORT)) if loc.isfile(schema.BUILD_REPORT) else None
+    if not finalized:
+        # Not finalized yet: gather statuses from the done markers (an unfinished build's report only
+        # lists its failed shards).
         reasons = {}
-        for k in done:
-            for r in load_marker(path, k, plan_sha)["reason"]:
+        for m in markers.values():
+            for r in m["reason"]:
                 reasons[r] = reasons.get(r, 0) + 1
         pending = layout.num_frames - sum(reasons.values())
         if pending:
             reasons[PENDING] = pending
+    failures = load_failures(loc)
+    failed = [{"shard": k, "attempts": f.get("attempts"), "error": f.get("error")}
+              for k, f in sorted(failures.items()) if k not in markers]
+    full_report = report if finalized else None
     num_invalid = sum(v for r, v in reasons.items() if r not in (schema.REASON_OK, PENDING))
     source = attrs.get(schema.ATTR_SOURCE, {})
     teacher = attrs.get(schema.ATTR_TEACHER, {})
     return {
-        "path": str(path),
+        "path": loc.display(),
         "format": attrs.get(schema.ATTR_FORMAT),
         "schema_version": attrs.get(schema.ATTR_SCHEMA_VERSION),
         "finalized": finalized,
@@ -82,10 +85,11 @@ def describe(path: str | Path) -> dict[str, Any]:
         "num_invalid_frames": num_invalid,
         "num_frames_without_images": reasons.get(schema.REASON_NO_IMAGES, 0),
         "frames_by_reason": dict(sorted(reasons.items())),
-        "bad_input_frames": (report or {}).get("bad_input_frames", [])[:20],
-        "num_samples_with_masked_frames": (report or {}).get("num_samples_with_masked_frames"),
-        "shards_done": len(done),
+        "bad_input_frames": (full_report or {}).get("bad_input_frames", [])[:20],
+        "num_samples_with_masked_frames": (full_report or {}).get("num_samples_with_masked_frames"),
+        "shards_done": len(markers),
         "shards_total": layout.num_shards,
+        "failed_shards": failed,
         "frames_per_shard": layout.frames_per_shard,
         "cameras": list(layout.cameras),
         "frame_offsets": list(layout.frame_offsets),
@@ -117,7 +121,8 @@ def format_summary(d: dict[str, Any]) -> str:
         f"cache {d['path']}  ({d['format']} v{d['schema_version']}, {'finalized' if d['finalized'] else 'NOT finalized'})",
         f"  split: {d['split']}  (data split {d['source'].get('data_split')}, data root {d['source'].get('data_root')})",
         f"  samples: {d['num_samples']}   frames: {d['num_frames']}   logs: {d['num_logs']}",
-        f"  shards done: {d['shards_done']}/{d['shards_total']}  ({d['frames_per_shard']} frames per shard)",
+        f"  shards done: {d['shards_done']}/{d['shards_total']}  ({d['frames_per_shard']} frames per shard)"
+        + (f"   FAILED shards: {', '.join(str(f['shard']) for f in d['failed_shards'])}" if d["failed_shards"] else ""),
         f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   crop (H, W): {tuple(d['image_hw'])}",
         f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']})",
         f"  invalid frames: {d['num_invalid_frames']}   frames without images (expected, NAVSIM ships none for "
@@ -127,6 +132,8 @@ def format_summary(d: dict[str, Any]) -> str:
         lines.append(f"    {reason:>20}: {n}")
     for f in d["bad_input_frames"][:10]:
         lines.append(f"    bad input: frame {f['frame']} token {f['token']} ({f['log']}): {f['reason']} {f['detail']}")
+    for f in d["failed_shards"][:10]:
+        lines.append(f"    failed shard {f['shard']} after {f['attempts']} attempts: {f['error']}")
     lines.append(f"  teacher: {t.get('name')}  source {t.get('source')}  D={t.get('feature_dim')}  layer {t.get('layer')}")
     lines.append(f"    license: {t.get('license_name')}   weights sha256: {t.get('weights_sha256')}")
     lines.append(f"  code version: {d['code_version']}")
@@ -141,6 +148,6 @@ def format_summary(d: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def describe_json(path: str | Path) -> str:
+def describe_json(path: str | Path | CacheLocation) -> str:
     return json.dumps(describe(path), indent=1, sort_keys=False, default=str)
 

@@ -21,11 +21,11 @@ from typing import Any
 import numpy as np
 
 from cache import schema
-from cache._io import crc32c_file
 from cache._store import open_array, open_root, read_layout
 from cache.errors import CacheError
 from cache.index import read_frames_table, read_samples_table
-from cache.writer import finite_frames, load_marker
+from cache.location import CacheLocation, as_location
+from cache.writer import _crc32c_bytes, decode_shard, finite_frames, load_markers
 from wamcore.progress import Progress
 
 
@@ -78,24 +78,26 @@ class VerifyReport:
         return "\n".join(lines)
 
 
-def verify_cache(path: str | Path, *, check_features: bool = True, progress: bool = False) -> VerifyReport:
+def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = True, progress: bool = False) -> VerifyReport:
     """Run every check and return the report (never raises for a problem in the data; raises CacheError only
-    if there is no cache at ``path`` at all). ``check_features=False`` skips decoding the features (the
-    checksums still cover their bytes); ``progress`` shows shards/s and ETA on stderr."""
-    path = Path(path)
-    report = VerifyReport(str(path))
-    group = open_root(path, mode="r")  # no cache / wrong version -> CacheError, nothing else to check
+    if there is no cache at ``path`` at all). ``path`` is a directory or a URL. Each shard object is read
+    once: its CRC-32C is computed and its features decoded from the same bytes. ``check_features=False``
+    skips decoding the features (the checksums still cover their bytes); ``progress`` shows shards/s and
+    ETA on stderr."""
+    loc = as_location(path)
+    report = VerifyReport(loc.display())
+    group = open_root(loc, mode="r")  # no cache / wrong version -> CacheError, nothing else to check
     layout = read_layout(group)
     plan_sha = group.attrs[schema.ATTR_PLAN_SHA256]
     report.shards_total = layout.num_shards
-    report.finalized = (path / schema.MANIFEST).is_file()
+    report.finalized = loc.isfile(schema.MANIFEST)
     if not report.finalized:
         report.add("store", f"not finalized: {schema.MANIFEST} is missing")
 
     arrays = {}
     for name in schema.ALL_ARRAYS:
         try:
-            arrays[name] = open_array(group, name, path)
+            arrays[name] = open_array(group, name, loc.display())
         except CacheError as exc:
             report.add("store", str(exc))
     specs = schema.array_specs(layout)
@@ -106,12 +108,12 @@ def verify_cache(path: str | Path, *, check_features: bool = True, progress: boo
         return report  # the checks below index these arrays by the layout
 
     try:
-        frames = read_frames_table(path)
+        frames = read_frames_table(loc)
     except CacheError as exc:
         report.add("frames", str(exc))
         frames = None
     try:
-        samples = read_samples_table(path)
+        samples = read_samples_table(loc)
     except CacheError as exc:
         report.add("samples", str(exc))
         samples = None
@@ -120,37 +122,41 @@ def verify_cache(path: str | Path, *, check_features: bool = True, progress: boo
     frame_valid = np.asarray(arrays[schema.FRAME_VALID][...], bool)
 
     # -- shards ----------------------------------------------------------------------------------------
+    markers = load_markers(loc, layout.num_shards, plan_sha)
     bar = Progress(layout.num_shards, "verify", unit="shards", enabled=progress)
     for k in range(layout.num_shards):
         a, b = layout.shard_range(k)
-        marker = load_marker(path, k, plan_sha)
+        marker = markers.get(k)
         if marker is None:
             report.add("shard", f"shard {k} (frames {a}-{b - 1}): no valid done marker")
             continue
         report.shards_checked += 1
+        mvalid = np.asarray(marker.get("valid", []), bool)
         for name, f in marker.get("files", {}).items():
-            p = path / f["key"]
-            if not p.is_file():
+            try:
+                data = loc.read_bytes(f["key"])
+            except CacheError:
                 report.add("shard", f"shard {k}: {name} object {f['key']} is missing")
-            elif crc32c_file(p) != f.get("crc32c"):
+                continue
+            if _crc32c_bytes(data) != f.get("crc32c"):
                 report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
                                     "after the shard was marked done)")
-        mvalid = np.asarray(marker.get("valid", []), bool)
+            if name == schema.FEATURES and check_features and mvalid.shape == (b - a,):
+                try:
+                    feats = decode_shard(specs[schema.FEATURES], k, a, b, data)  # (n, M, S, D)
+                except Exception as exc:  # noqa: BLE001 - a corrupt shard can fail in the codec in many ways
+                    report.add("features", f"shard {k}: cannot decode features ({type(exc).__name__}: {exc})")
+                else:
+                    finite = finite_frames(feats)
+                    bad = np.flatnonzero(mvalid & ~finite)
+                    if bad.size:
+                        report.add("features", f"shard {k}: non-finite features on valid frames {(bad + a).tolist()[:10]}")
+                    report.frames_checked += b - a
+            del data
         if mvalid.shape != (b - a,) or (mvalid != frame_valid[a:b]).any():
             report.add("shard", f"shard {k}: frame_valid array disagrees with the done marker")
         if frames is not None and marker.get("tokens") != frames.token[a:b]:
             report.add("frames", f"shard {k}: frame tokens in the marker differ from index/frames.parquet")
-        if check_features and mvalid.shape == (b - a,):
-            try:
-                feats = arrays[schema.FEATURES][a:b]  # (n, M, S, D)
-            except Exception as exc:  # noqa: BLE001 - a corrupt shard can fail in the codec in many ways
-                report.add("features", f"shard {k}: cannot decode features ({type(exc).__name__}: {exc})")
-            else:
-                finite = finite_frames(feats)
-                bad = np.flatnonzero(mvalid & ~finite)
-                if bad.size:
-                    report.add("features", f"shard {k}: non-finite features on valid frames {(bad + a).tolist()[:10]}")
-                report.frames_checked += b - a
         bar.update(1)
     bar.close()
 

@@ -1,15 +1,18 @@
 """Writing a cache: create from a plan, fill whole shards, finalize.
 
-Safe for many independent processes (a Slurm array, say) writing one store:
+Safe for many independent processes (a Slurm array, Ray tasks) writing one store, on a local file system or
+on object storage (``cache.location``):
 
-* ``create_store`` builds the complete metadata and plan-owned arrays in a private temp directory and renames
-  it into place. Exactly one creator wins the rename; every other process finds the store and checks that it
-  was created from the same plan (``plan_sha256``). The bytes are a pure function of the plan, so it does not
-  matter which process wins.
-* ``CacheWriter.write_shard`` writes one shard of every shard-owned array in a single assignment (zarr's
-  LocalStore writes each object via temp file + rename), then computes the checksums of the stored shard
-  objects and writes the done marker ``_done/shard_XXXXX.json`` atomically. A shard without a marker is
-  partial and is simply rewritten on resume; whole-shard overwrites are idempotent.
+* ``create_store`` builds the complete metadata and plan-owned arrays in a private temp directory and moves
+  it into place: a rename on a local file system (exactly one creator wins), an upload with the root
+  ``zarr.json`` last on object storage (a conditional-PUT claim keeps creators with different plans apart).
+  Every other process finds the store and checks that it was created from the same plan (``plan_sha256``).
+  The bytes are a pure function of the plan, so it does not matter which process creates it.
+* ``CacheWriter.write_shard`` encodes one shard of every shard-owned array in memory (one assignment per
+  array, the codecs of the store's own metadata), stores each shard object whole (local: temp file + rename;
+  object storage: one PUT) with the CRC-32C of its bytes, then writes the done marker
+  ``_done/shard_XXXXX.json``. A shard without a marker is partial and is simply rewritten on resume;
+  whole-shard overwrites are idempotent, which is what at-least-once retries (Ray, Slurm requeue) need.
 * ``finalize`` checks every shard is done, writes the frame table with per-frame status and the build
   report, consolidates the Zarr metadata and writes ``manifest.json`` last: the completion marker.
 """
@@ -18,9 +21,12 @@ from __future__ import annotations
 
 import datetime as _dt
 import errno
+import json
 import os
 import shutil
 import socket
+import tempfile
+import time
 import uuid
 import warnings
 from collections import Counter
@@ -28,12 +34,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import google_crc32c
 import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
+from zarr.storage import MemoryStore
 
 from cache import schema
-from cache._io import atomic_write_json, crc32c_file, read_json
 from cache._store import open_array, open_root, read_layout
 from cache.errors import (
     CacheError,
@@ -43,6 +50,7 @@ from cache.errors import (
     CacheWriteError,
 )
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table, write_frames_table, write_samples_table
+from cache.location import CacheLocation, as_location
 
 PENDING = "pending"  # frame-table reason before finalize
 
@@ -154,6 +162,10 @@ class CachePlan:
 
 
 # ---- create -------------------------------------------------------------------------------------------------
+def _json_bytes(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=1, sort_keys=True, allow_nan=True) + "\n").encode()
+
+
 def _check_writable(path: Path) -> None:
     parent = path.parent
     try:
@@ -174,9 +186,21 @@ def _check_writable(path: Path) -> None:
         probe.unlink(missing_ok=True)
 
 
-def check_output_writable(path: str | Path) -> None:
-    """Fail at once (before any planning) if a cache cannot be written at ``path``."""
-    path = Path(path)
+def _foreign_files(loc: CacheLocation) -> list[str]:
+    """Files at a remote output that are not a creation in progress (a store without its root zarr.json)."""
+    return [k for k in loc.list_files() if k != schema.CREATE_CLAIM]
+
+
+def check_output_writable(path: str | Path | CacheLocation) -> None:
+    """Fail at once (before any planning) if a cache cannot be written at ``path`` (a directory or a URL)."""
+    loc = as_location(path)
+    if not loc.is_local:
+        loc.check_writable()
+        if not loc.isfile("zarr.json") and not loc.isfile(schema.CREATE_CLAIM) and _foreign_files(loc):
+            raise CacheWriteError("output prefix holds objects and is not a cache; choose another --out",
+                                  path=loc.display())
+        return
+    path = loc.path
     _check_writable(path)
     if path.is_dir() and not (path / "zarr.json").exists() and any(path.iterdir()):
         raise CacheWriteError("output directory exists, is not empty and is not a cache; choose another --out",
@@ -234,9 +258,10 @@ def _write_new_store(tmp: Path, plan: CachePlan) -> None:
     (tmp / schema.DONE_DIR).mkdir()
 
 
-def check_plan(path: str | Path, plan: CachePlan) -> None:
+def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
     """Raise CachePlanMismatchError naming the differing fields if the store was created from another plan."""
-    group = open_root(path, mode="r")
+    loc = as_location(path)
+    group = open_root(loc, mode="r")
     attrs = group.attrs.asdict()
     if attrs[schema.ATTR_PLAN_SHA256] == plan.fingerprint():
         return
@@ -246,16 +271,74 @@ def check_plan(path: str | Path, plan: CachePlan) -> None:
     raise CachePlanMismatchError(
         f"a cache built from a different plan already exists here (differs in: {', '.join(differ)}); "
         "use another --out or delete it",
-        path=path,
+        path=loc.display(),
         expected=attrs[schema.ATTR_PLAN_SHA256][:16],
         actual=plan.fingerprint()[:16],
     )
 
 
-def create_store(path: str | Path, plan: CachePlan) -> bool:
-    """Create the store at ``path`` from ``plan`` unless it exists. Returns True if this call created it.
-    Safe to call from many processes at once; all of them end with the same store."""
-    path = Path(path)
+CREATE_WAIT_S = 120.0
+"""Object storage: how long a process that lost the creation claim to a creator with the same plan waits for
+that creator's root zarr.json before it uploads the (identical) store itself."""
+
+
+def _upload_tree(loc: CacheLocation, tmp: Path) -> None:
+    """Upload a store built in ``tmp``: every file, the root zarr.json last (its presence means "store exists")."""
+    files = {p.relative_to(tmp).as_posix(): p for p in sorted(tmp.rglob("*")) if p.is_file()}
+    root = files.pop("zarr.json")
+    try:
+        loc.fs.pipe({loc.key(k): p.read_bytes() for k, p in files.items()})  # concurrent PUTs
+    except OSError as exc:
+        raise CacheWriteError(f"cannot upload the new store ({type(exc).__name__}: {exc})", path=loc.display()) from exc
+    loc.write_bytes("zarr.json", root.read_bytes())
+
+
+def _create_remote(loc: CacheLocation, plan: CachePlan) -> bool:
+    if loc.isfile("zarr.json"):
+        check_plan(loc, plan)
+        return False
+    ours = plan.fingerprint()
+    claim = {"plan_sha256": ours, "host": socket.gethostname(), "pid": os.getpid(),
+             "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+    if not loc.create_bytes(schema.CREATE_CLAIM, _json_bytes(claim)):
+        # Another process is uploading a store here. Refuse a different plan before writing anything; with
+        # the same plan wait for it (the bytes would be the same), and take over if it never finishes.
+        deadline = time.monotonic() + CREATE_WAIT_S
+        while time.monotonic() < deadline:
+            if loc.isfile("zarr.json"):
+                check_plan(loc, plan)
+                return False
+            try:
+                theirs = json.loads(loc.read_bytes(schema.CREATE_CLAIM))
+            except (CacheError, ValueError):
+                theirs = None  # finished meanwhile (claim removed) or unreadable: look again
+            if theirs is not None and theirs.get("plan_sha256") != ours:
+                raise CachePlanMismatchError(
+                    f"another process ({theirs.get('host')}, pid {theirs.get('pid')}) is creating a cache from a "
+                    "different plan here; use another --out", path=loc.display(),
+                    expected=str(theirs.get("plan_sha256"))[:16], actual=ours[:16])
+            time.sleep(0.5)
+    elif _foreign_files(loc):
+        loc.delete(schema.CREATE_CLAIM)
+        raise CacheWriteError("output prefix holds objects and is not a cache; choose another --out",
+                              path=loc.display())
+    with tempfile.TemporaryDirectory(prefix="wam-cache-create-") as d:
+        tmp = Path(d) / "store.zarr"
+        _write_new_store(tmp, plan)
+        _upload_tree(loc, tmp)
+    loc.delete(schema.CREATE_CLAIM)
+    check_plan(loc, plan)
+    return True
+
+
+def create_store(path: str | Path | CacheLocation, plan: CachePlan) -> bool:
+    """Create the store at ``path`` (a directory, a URL or a CacheLocation) from ``plan`` unless it exists.
+    Returns True if this call created it. Safe to call from many processes at once; all of them end with the
+    same store."""
+    loc = as_location(path)
+    if not loc.is_local:
+        return _create_remote(loc, plan)
+    path = loc.path
     _check_writable(path)
     if (path / "zarr.json").exists():
         check_plan(path, plan)
@@ -294,34 +377,107 @@ def finite_frames(features: np.ndarray) -> np.ndarray:
     return np.isfinite(features.reshape(n, -1)).all(axis=1)
 
 
-def load_marker(path: str | Path, shard: int, plan_sha256: str) -> dict[str, Any] | None:
-    """Shard ``shard``'s done marker, or None if the shard is not done (no marker, or one written for
-    another plan)."""
-    p = Path(path) / schema.done_marker_name(shard)
-    if not p.exists():
+def _parse_marker(data: bytes | None, shard: int, plan_sha256: str) -> dict[str, Any] | None:
+    if data is None:
         return None
     try:
-        marker = read_json(p)
-    except CacheError:
-        return None  # a torn marker cannot exist (atomic rename), but a hand-edited one means "not done"
+        marker = json.loads(data)
+    except ValueError:
+        return None  # a torn marker cannot exist (atomic writes), but a hand-edited one means "not done"
     if not isinstance(marker, dict) or marker.get("plan_sha256") != plan_sha256 or marker.get("shard") != shard:
         return None
     return marker
 
 
-class CacheWriter:
-    """Writes whole shards of an existing store (``mode r+``); never changes metadata."""
+def load_marker(path: str | Path | CacheLocation, shard: int, plan_sha256: str) -> dict[str, Any] | None:
+    """Shard ``shard``'s done marker, or None if the shard is not done (no marker, or one written for
+    another plan)."""
+    key = schema.done_marker_name(shard)
+    return _parse_marker(as_location(path).read_many([key])[key], shard, plan_sha256)
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self.group = open_root(self.path, mode="r+")
+
+def load_markers(path: str | Path | CacheLocation, num_shards: int, plan_sha256: str) -> dict[int, dict[str, Any]]:
+    """Every valid done marker of the store: one listing and concurrent reads (object storage: a few requests
+    instead of one per shard)."""
+    loc = as_location(path)
+    keys = {}
+    for key in loc.list_files(schema.DONE_DIR):
+        k = schema.shard_of_record(key)
+        if k is not None and 0 <= k < num_shards:
+            keys[k] = key
+    got = loc.read_many(keys.values())
+    out = {}
+    for k, key in sorted(keys.items()):
+        m = _parse_marker(got[key], k, plan_sha256)
+        if m is not None:
+            out[k] = m
+    return out
+
+
+def load_failures(path: str | Path | CacheLocation) -> dict[int, dict[str, Any]]:
+    """Records of shards that kept failing (``_failed/``), by shard."""
+    loc = as_location(path)
+    keys = {schema.shard_of_record(k): k for k in loc.list_files(schema.FAILED_DIR)}
+    keys.pop(None, None)
+    got = loc.read_many(keys.values())
+    out = {}
+    for k, key in sorted(keys.items()):
+        try:
+            out[k] = json.loads(got[key]) if got[key] is not None else None
+        except ValueError:
+            out[k] = {"shard": k, "error": "unreadable failure record"}
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def _encode_shard(specs: dict[str, schema.ArraySpec], shard: int, start: int, stop: int,
+                  data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The stored bytes of shard ``[start, stop)`` of each shard-owned array, encoded by zarr with the store's
+    own array definitions in an in-memory store: ``{array name: uint8 array of the shard object}``.
+
+    One assignment per array into an empty store: no read-modify-write of an old object (zarr 3.1.6 merges
+    a sharded write into an existing shard object even when it covers it whole), and the bytes depend only
+    on the data."""
+    mem: dict = {}
+    group = zarr.open_group(store=MemoryStore(store_dict=mem), mode="w", zarr_format=3)
+    out = {}
+    for name, arr in data.items():
+        spec = specs[name]
+        z = _create_array(group, spec).with_config({"write_empty_chunks": True})
+        z[start:stop] = arr
+        key = schema.shard_chunk_key(spec, shard)
+        out[name] = mem[key].as_numpy_array().view(np.uint8).reshape(-1)
+    return out
+
+
+def decode_shard(spec: schema.ArraySpec, shard: int, start: int, stop: int, data: bytes) -> np.ndarray:
+    """Frames ``[start, stop)`` of a shard-owned array decoded from its stored shard object ``data`` (the
+    inverse of the writer's encoding; verify decodes the very bytes it checksummed, reading each object once)."""
+    from zarr.core.buffer import default_buffer_prototype
+
+    mem: dict = {}
+    group = zarr.open_group(store=MemoryStore(store_dict=mem), mode="w", zarr_format=3)
+    z = _create_array(group, spec)
+    mem[schema.shard_chunk_key(spec, shard)] = default_buffer_prototype().buffer.from_bytes(data)
+    return z[start:stop]
+
+
+def _crc32c_bytes(data) -> str:
+    return f"{google_crc32c.value(memoryview(data)) & 0xFFFFFFFF:08x}"
+
+
+class CacheWriter:
+    """Writes whole shards of an existing store (a directory, a URL or a CacheLocation); never changes
+    metadata."""
+
+    def __init__(self, path: str | Path | CacheLocation):
+        self.location = as_location(path)
+        self.path = self.location.path if self.location.is_local else self.location.url  # for messages
+        self.group = open_root(self.location, mode="r+")
         self.layout = read_layout(self.group)
         self.specs = schema.array_specs(self.layout)
         self.plan_sha256 = self.group.attrs[schema.ATTR_PLAN_SHA256]
-        # write_empty_chunks is a runtime setting, not stored metadata: set it on every open. Every inner
-        # chunk is then stored, even a frame that is all fill value, so a shard object always exists.
-        self._arrays = {name: open_array(self.group, name, self.path).with_config({"write_empty_chunks": True})
-                        for name in schema.SHARD_ARRAYS}
+        for name in schema.SHARD_ARRAYS:
+            open_array(self.group, name, self.path)  # present (the layout check); bytes are encoded in memory
         self._tokens: list[str] | None = None
 
     @property
@@ -331,23 +487,41 @@ class CacheWriter:
     @property
     def frame_tokens(self) -> list[str]:
         if self._tokens is None:
-            self._tokens = read_frames_table(self.path).token
+            self._tokens = read_frames_table(self.location).token
         return self._tokens
 
-    def marker_path(self, shard: int) -> Path:
-        return self.path / schema.done_marker_name(shard)
+    def marker_path(self, shard: int) -> Path | str:
+        """The done marker of ``shard`` (a Path for a local store, else its URL)."""
+        key = schema.done_marker_name(shard)
+        return self.location.path / key if self.location.is_local else self.location.display(key)
 
     def read_marker(self, shard: int) -> dict[str, Any] | None:
-        return load_marker(self.path, shard, self.plan_sha256)
+        return load_marker(self.location, shard, self.plan_sha256)
 
     def is_done(self, shard: int) -> bool:
         return self.read_marker(shard) is not None
 
+    def markers(self) -> dict[int, dict[str, Any]]:
+        return load_markers(self.location, self.num_shards, self.plan_sha256)
+
     def done_shards(self) -> list[int]:
-        return [k for k in range(self.num_shards) if self.is_done(k)]
+        return sorted(self.markers())
+
+    def shard_keys(self, shard: int) -> dict[str, str]:
+        """Store keys of shard ``shard``'s objects, by array."""
+        return {name: schema.shard_chunk_key(self.specs[name], shard) for name in schema.SHARD_ARRAYS}
 
     def shard_files(self, shard: int) -> dict[str, Path]:
-        return {name: self.path / schema.shard_chunk_key(self.specs[name], shard) for name in schema.SHARD_ARRAYS}
+        """Paths of shard ``shard``'s objects in a local store, by array."""
+        if not self.location.is_local:
+            raise CacheError("shard_files() is for local stores; use shard_keys()", path=self.path)
+        return {name: self.location.path / key for name, key in self.shard_keys(shard).items()}
+
+    def record_failure(self, shard: int, record: dict[str, Any]) -> None:
+        """Note that ``shard`` could not be built (``_failed/``); the next successful write removes it."""
+        a, b = self.layout.shard_range(shard)
+        self.location.write_bytes(schema.failed_record_name(shard),
+                                  _json_bytes({"shard": shard, "start": a, "stop": b, **record}))
 
     def write_shard(
         self,
@@ -386,20 +560,16 @@ class CacheWriter:
             if bad:
                 raise CacheLayoutError(f"shard {shard}: frames marked valid have non-finite features",
                                        path=self.path, expected="finite", actual=f"frames {bad[:5]}")
+        loc = self.location
         # A marker left from an earlier write would vouch for data we are about to replace.
-        self.marker_path(shard).unlink(missing_ok=True)
-        # zarr 3.1.6 merges every sharded write into the existing shard object (it reads and decodes it
-        # first, even when the write covers the whole shard). Remove ours first: a rewrite then never reads
-        # a stale or damaged object, and the bytes depend only on the data.
-        for p in self.shard_files(shard).values():
-            p.unlink(missing_ok=True)
-        self._arrays[schema.IMAGES][start:stop] = images
-        self._arrays[schema.FEATURES][start:stop] = feats
-        self._arrays[schema.FRAME_VALID][start:stop] = valid
+        loc.delete(schema.done_marker_name(shard))
+        objects = _encode_shard(self.specs, shard, start, stop,
+                                {schema.IMAGES: images, schema.FEATURES: feats, schema.FRAME_VALID: valid})
         files = {}
-        for name, p in self.shard_files(shard).items():
-            files[name] = {"key": p.relative_to(self.path).as_posix(), "crc32c": crc32c_file(p),
-                           "bytes": p.stat().st_size}
+        for name, key in self.shard_keys(shard).items():
+            data = objects[name]
+            loc.write_bytes(key, data)  # whole object: temp file + rename, or one PUT
+            files[name] = {"key": key, "crc32c": _crc32c_bytes(data), "bytes": int(data.nbytes)}
         marker = {
             "schema_version": schema.SCHEMA_VERSION,
             "plan_sha256": self.plan_sha256,
@@ -413,11 +583,12 @@ class CacheWriter:
             "files": files,
             "writer": writer_info or {},
         }
-        atomic_write_json(self.marker_path(shard), marker)
+        loc.write_bytes(schema.done_marker_name(shard), _json_bytes(marker))
+        loc.delete(schema.failed_record_name(shard))
         return marker
 
 
-# ---- finalize -----------------------------------------------------------------------------------------------
+# ---- reports and finalize -----------------------------------------------------------------------------------
 def _build_report(frames: FrameTable, samples: SampleTable, frame_valid: np.ndarray) -> dict[str, Any]:
     reasons = Counter(frames.reason)
     invalid = [
@@ -446,28 +617,75 @@ def _build_report(frames: FrameTable, samples: SampleTable, frame_valid: np.ndar
     }
 
 
-def _remove_stale_temporaries(path: Path) -> None:
-    """Leftovers of killed processes (only safe once every shard is done: no writer is active).
-    zarr's LocalStore writes "<key>.<uuid>.partial" then renames; a killed creator leaves its temp store."""
+def write_progress_report(path: str | Path | CacheLocation) -> dict[str, Any]:
+    """``build_report.json`` of an unfinished store: shards done and failed (``failed_shards``, with the last
+    error of each), frame statuses of the done shards (``pending`` for the rest). ``finalize`` replaces it
+    with the complete report. Returns the report."""
+    w = CacheWriter(path)
+    markers = w.markers()
+    failures = load_failures(w.location)
+    reasons: Counter = Counter()
+    bad: list[dict[str, Any]] = []
+    tokens = None
+    for k, m in markers.items():
+        reasons.update(m["reason"])
+        for i, (r, d) in enumerate(zip(m["reason"], m["detail"])):
+            if r in schema.ERROR_REASONS:
+                tokens = tokens if tokens is not None else w.frame_tokens
+                f = m["start"] + i
+                bad.append({"frame": f, "token": tokens[f], "reason": r, "detail": d})
+    done_frames = sum(m["stop"] - m["start"] for m in markers.values())
+    if w.layout.num_frames - done_frames:
+        reasons[PENDING] = w.layout.num_frames - done_frames
+    report = {
+        "schema_version": schema.SCHEMA_VERSION,
+        "finalized": False,
+        "num_frames": w.layout.num_frames,
+        "shards_total": w.num_shards,
+        "shards_done": len(markers),
+        "failed_shards": [failures[k] for k in sorted(failures) if k not in markers],
+        "frames_by_reason": dict(sorted(reasons.items())),
+        "num_frames_without_images": int(reasons.get(schema.REASON_NO_IMAGES, 0)),
+        "num_bad_input_frames": len(bad),
+        "bad_input_frames": bad,
+    }
+    w.location.write_bytes(schema.BUILD_REPORT, _json_bytes(report))
+    return report
+
+
+def _remove_stale_temporaries(loc: CacheLocation) -> None:
+    """Leftovers of killed processes (only safe once every shard is done: no writer is active). Local: temp
+    files of atomic writes (".<name>.<uuid>.tmp", zarr's "<key>.<uuid>.partial") and a killed creator's temp
+    store; object storage has no temporaries, only a creation claim a killed creator may have left."""
+    if not loc.is_local:
+        loc.delete(schema.CREATE_CLAIM)
+        return
+    path = loc.path
     for name in schema.SHARD_ARRAYS:
         for p in (path / name).rglob("*.partial"):
+            p.unlink(missing_ok=True)
+        for p in (path / name).rglob(".*.tmp"):
             p.unlink(missing_ok=True)
     for p in path.parent.glob(f".{path.name}.creating-*"):
         shutil.rmtree(p, ignore_errors=True)
 
 
-def finalize(path: str | Path) -> dict[str, Any]:
+def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
     """Check every shard is done, write the frame table and build report, consolidate metadata and write
     ``manifest.json`` last. Idempotent; raises CacheIncompleteError naming the shards not done."""
     w = CacheWriter(path)
-    markers = {k: w.read_marker(k) for k in range(w.num_shards)}
-    missing = [k for k, m in markers.items() if m is None]
+    loc = w.location
+    found = w.markers()
+    missing = [k for k in range(w.num_shards) if k not in found]
     if missing:
         shown = ", ".join(map(str, missing[:20])) + (" ..." if len(missing) > 20 else "")
-        raise CacheIncompleteError(f"{len(missing)} of {w.num_shards} shards are not done (shards {shown}); "
+        failed = sorted(set(load_failures(loc)) & set(missing))
+        why = f"; {len(failed)} of them failed in the build (see {schema.BUILD_REPORT})" if failed else ""
+        raise CacheIncompleteError(f"{len(missing)} of {w.num_shards} shards are not done (shards {shown}){why}; "
                                    "run the build for them, then finalize", path=w.path)
-    frames = read_frames_table(w.path)
-    samples = read_samples_table(w.path)
+    markers = {k: found[k] for k in range(w.num_shards)}
+    frames = read_frames_table(loc)
+    samples = read_samples_table(loc)
     valid = np.zeros(len(frames), bool)
     reason = list(frames.reason)
     detail = list(frames.detail)
@@ -480,13 +698,13 @@ def finalize(path: str | Path) -> dict[str, Any]:
         detail[a:b] = m["detail"]
     frames = FrameTable(token=frames.token, log=frames.log, log_index=frames.log_index,
                         timestamp=frames.timestamp, shard=frames.shard, valid=valid, reason=reason, detail=detail)
-    write_frames_table(w.path, frames)
+    write_frames_table(loc, frames)
     report = _build_report(frames, samples, valid)
-    atomic_write_json(w.path / schema.BUILD_REPORT, report)
-    _remove_stale_temporaries(w.path)
+    loc.write_bytes(schema.BUILD_REPORT, _json_bytes(report))
+    _remove_stale_temporaries(loc)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", category=UserWarning)  # "consolidated metadata is not in the v3 spec"
-        zarr.consolidate_metadata(str(w.path))
+        zarr.consolidate_metadata(str(loc.path) if loc.is_local else loc.zarr_store(read_only=False))
     attrs = w.group.attrs.asdict()
     manifest = {
         "format": schema.FORMAT_NAME,
@@ -501,12 +719,12 @@ def finalize(path: str | Path) -> dict[str, Any]:
         "finalized_on": socket.gethostname(),
         "shards": {str(k): {n: f["crc32c"] for n, f in m["files"].items()} for k, m in markers.items()},
     }
-    atomic_write_json(w.path / schema.MANIFEST, manifest)
+    loc.write_bytes(schema.MANIFEST, _json_bytes(manifest))
     return manifest
 
 
-def is_finalized(path: str | Path) -> bool:
-    return (Path(path) / schema.MANIFEST).is_file()
+def is_finalized(path: str | Path | CacheLocation) -> bool:
+    return as_location(path).isfile(schema.MANIFEST)
 
 
 def shards_for_process(num_shards: int, num_processes: int, process_index: int) -> list[int]:

@@ -65,7 +65,7 @@ train:
   micro_batch_size: 4
   epochs: 100
   max_steps: 300                      # a few minutes on 2 CPU cores
-  lr: 1.0e-3                          # a tiny model and a short schedule: a higher peak than the paper's 2e-4
+  lr: 2.0e-3                          # a tiny model and a short schedule: a higher peak than the paper's 2e-4
   min_lr: 1.0e-6
   warmup_fraction: 0.1
   weight_decay: 0.05

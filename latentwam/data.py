@@ -80,6 +80,11 @@ class CacheMismatchError(ValueError):
             f"or set these config fields to the cache's values")
 
 
+def _hw(wh: Any) -> list[int] | None:
+    """The cache records sizes as (W, H) (pipeline.geometry.PreprocessConfig); the config uses (H, W)."""
+    return None if wh is None else [int(wh[1]), int(wh[0])]
+
+
 def check_cache_compatible(path: str, layout: Any, attrs: dict[str, Any], data: DataConfig, model: Any) -> None:
     """Refuse a cache whose preprocessing, camera order, frame offsets or teacher feature size differ from the
     config; the error names every differing field. ``layout`` is a ``cache.schema.CacheLayout``, ``attrs``
@@ -97,9 +102,8 @@ def check_cache_compatible(path: str, layout: Any, attrs: dict[str, Any], data: 
         check("model.geometry.teacher_feature_dim", model.geometry.teacher_feature_dim, layout.feature_dim)
     check("model.encoder.image_size_hw", list(model.encoder.image_size_hw), list(layout.image_hw))
     pre = attrs.get("preprocess") or {}
-    wh = lambda v: None if v is None else [int(v[1]), int(v[0])]  # noqa: E731  (W, H) in the cache -> (H, W)
-    check("data.resize_hw", list(data.resize_hw), wh(pre.get("resize_size_wh")))
-    check("data.crop_hw", list(data.crop_hw), wh(pre.get("crop_size_wh")))
+    check("data.resize_hw", list(data.resize_hw), _hw(pre.get("resize_size_wh")))
+    check("data.crop_hw", list(data.crop_hw), _hw(pre.get("crop_size_wh")))
     check("data.interpolation", data.interpolation, pre.get("interpolation"))
     if diffs:
         raise CacheMismatchError(str(path), diffs)
@@ -124,7 +128,6 @@ class CacheDataset(Dataset):
         self.features = features
         if indices is None:
             indices = np.arange(len(self.reader), dtype=np.int64)
-            self._reader = None
         self.indices = np.asarray(indices, np.int64)
         self._reader = None  # opened lazily in the reading process
 

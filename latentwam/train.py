@@ -418,6 +418,10 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
     check_cache_compatible(cache, reader.layout, reader.attrs, dcfg, mcfg)
     logs = read_samples_table(cache).log
     train_idx, val_idx = split_by_log(logs, dcfg)
+    # A sample whose log ends before +4 s has no full target (the reader zeroes it): never imitate those.
+    has_target = reader.get_batch(np.arange(len(logs)))["trajectory_valid"]  # (N,) bool, plan arrays only
+    no_target = int((~has_target).sum())
+    train_idx, val_idx = train_idx[has_target[train_idx]], val_idx[has_target[val_idx]]
     accum = cfg.grad_accum_steps(dist.world_size)
     per_rank_step = cfg.micro_batch_size * accum
     steps_per_epoch = (len(train_idx) // dist.world_size) // per_rank_step
@@ -481,7 +485,8 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
         (out / "config.json").write_text(json.dumps(resolved, indent=1) + "\n")
         log.write({"event": "start", "step": step, "total_steps": total_steps, "steps_per_epoch": steps_per_epoch,
                    "world_size": dist.world_size, "grad_accum_steps": accum, "train_samples": len(train_idx),
-                   "val_samples": len(val_idx), "device": str(dist.device), "resumed": resume})
+                   "val_samples": len(val_idx), "samples_without_target": no_target, "device": str(dist.device),
+                   "resumed": resume})
 
     def checkpoint_state(rng: list[Any]) -> dict[str, Any]:
         ep, pos = (epoch + 1, 0) if position >= sampler.epoch_length else (epoch, position)

@@ -14,7 +14,13 @@ The job, in order:
    torch threads) and flow through a bounded window into teacher inference, batched over frames within a
    shard (so the batches, and hence the features, are the same however the work is split or resumed),
    then a writer thread writes each shard whole while the teacher works on the next one.
+   With ``executor="ray"`` (pipeline.ray_executor) the same shard processing runs as Ray tasks across a
+   cluster, each asking for its GPU and CPUs; a failed shard is retried a bounded number of times, and one
+   that keeps failing is reported without stopping the others.
 5. **Finalize** when every shard of the store is done (else another process or `wam-cache finalize` does).
+
+``out`` is a directory or an fsspec URL (``s3://bucket/prefix/navtrain.zarr``): every file of the store goes
+through cache.location (``storage_options`` for endpoint and credentials).
 
 Bad input never stops a build unless ``strict``: the frame is stored invalid with its reason (frame table,
 ``build_report.json``), samples keep it masked. Frames without any image that only serve as future frames
@@ -40,6 +46,7 @@ import numpy as np
 
 from cache import schema
 from cache.index import SampleTable
+from cache.location import as_location
 from cache.writer import (
     CachePlan,
     CacheWriter,
@@ -50,12 +57,14 @@ from cache.writer import (
     finite_frames,
     is_finalized,
     shards_for_process,
+    write_progress_report,
 )
 from wamcore.progress import Progress
 
 from .errors import FrameError, ImageError, LogReadError, PipelineError, SampleError
 from .geometry import PreprocessConfig, adjust_intrinsics, cam2ego_matrix, preprocess_image, relative_cam2world
 from .navsim_logs import FrameRecord, load_image, load_log, logs_dir, parse_frame, resolve_data_root, sensor_root
+from .ray_executor import RayConfig
 from .splits import SampleConfig, Scene, build_sample, filter_scenes
 
 
@@ -69,7 +78,7 @@ class BuildConfig:
     same for every process filling one store; the others are per-process."""
 
     out: str
-    """Output store directory (plan: no)."""
+    """Output store: a directory or an fsspec URL such as s3://bucket/prefix/navtrain.zarr (plan: no)."""
     split: str | None = None
     """NAVSIM split name (navtrain, navtest, ...), resolved from a devkit checkout (plan)."""
     split_file: str | None = None
@@ -112,6 +121,12 @@ class BuildConfig:
     progress: bool = True
     finalize: bool = True
     """Finalize at the end when every shard of the store is done."""
+    storage_options: dict[str, Any] = field(default_factory=dict)
+    """fsspec options for a URL ``out`` (endpoint_url, key, secret, ...); never recorded in the cache."""
+    executor: str = "local"
+    """Who processes the shards: ``local`` (this process and its decode pool) or ``ray`` (Ray tasks)."""
+    ray: RayConfig = field(default_factory=RayConfig)
+    """Ray executor settings (address, retries, shards per task, CPUs/GPUs per task)."""
 
     def __post_init__(self) -> None:
         if (self.split is None) == (self.split_file is None):
@@ -130,6 +145,8 @@ class BuildConfig:
             raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
         if self.mp_context not in ("forkserver", "spawn"):
             raise ValueError(f"mp_context must be forkserver or spawn, got {self.mp_context!r}")
+        if self.executor not in ("local", "ray"):
+            raise ValueError(f"executor must be local or ray, got {self.executor!r}")
 
     def plan_config(self) -> dict[str, Any]:
         """The fields that determine the stored bytes (recorded as the ``build_config`` attribute)."""
@@ -169,6 +186,17 @@ class PlannedFrame:
 
 
 @dataclass
+class ShardInputs:
+    """What processing some shards needs from the plan, and nothing more (a Ray task gets only its own)."""
+
+    sensor_root: Path
+    code_version: str
+    frames: dict[int, PlannedFrame]  # global frame index -> planned frame
+    intrinsics: dict[int, np.ndarray]  # (M, 3, 3) K' per frame
+    cam2ego: dict[int, np.ndarray]  # (M, 4, 4) per frame
+
+
+@dataclass
 class BuildPlan:
     data_root: Path
     data_split: str
@@ -176,6 +204,12 @@ class BuildPlan:
     scenes: list[Scene]
     frames: list[PlannedFrame]
     cache_plan: CachePlan
+
+    def shard_inputs(self, shards: Sequence[int]) -> ShardInputs:
+        L, cp = self.cache_plan.layout, self.cache_plan
+        idx = [i for k in shards for i in range(*L.shard_range(k))]
+        return ShardInputs(self.sensor_root, cp.code_version, {i: self.frames[i] for i in idx},
+                           {i: cp.intrinsics[i] for i in idx}, {i: cp.cam2ego[i] for i in idx})
 
 
 def _nan_record(raw: dict, log_name: str, index: int) -> FrameRecord:
@@ -494,6 +528,9 @@ class BuildResult:
     process_s: float
     stages: dict[str, float]
     teacher: dict[str, Any]
+    executor: str = "local"
+    failed_shards: dict[int, dict[str, Any]] = field(default_factory=dict)
+    """Shards that kept failing (Ray executor): shard -> {attempts, error, ...}; the build is not finalized."""
 
     @property
     def frames_per_s(self) -> float:
@@ -512,7 +549,16 @@ class BuildResult:
             f"{st.get('preprocess_s', 0):.1f} over {st.get('workers', 1)} workers, teacher {st.get('teacher_s', 0):.1f}, "
             f"write {st.get('write_s', 0):.1f}",
         ]
-        if not self.finalized and self.shards_done < self.shards_total:
+        if self.failed_shards:
+            lines.append(f"  FAILED: {len(self.failed_shards)} shards kept failing and were not written "
+                         f"(recorded in {schema.BUILD_REPORT} and {schema.FAILED_DIR}/); the others are done:")
+            for k, f in sorted(self.failed_shards.items())[:10]:
+                lines.append(f"    shard {k} (frames {f.get('start')}-{f.get('stop', 0) - 1}) after {f.get('attempts')} "
+                             f"attempts: {f.get('error')}")
+            if len(self.failed_shards) > 10:
+                lines.append(f"    ... and {len(self.failed_shards) - 10} more")
+            lines.append("  fix the cause and re-run the same command: done shards are skipped, the failed ones redone")
+        elif not self.finalized and self.shards_done < self.shards_total:
             lines.append(f"  {self.shards_total - self.shards_done} shards remain (other --shard-index processes); "
                          f"when all are done run: wam-cache finalize {self.out}")
         return "\n".join(lines)
@@ -627,23 +673,24 @@ def _strict_error(f: PlannedFrame, st: FrameStatus) -> BuildInputError:
     return BuildInputError(f"--strict: bad input frame ({st.reason}): {st.detail or f.log_name}", token=f.token)
 
 
-def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shards: list[int],
-                    teacher) -> tuple[int, StageTimes, Counter]:
+def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, shards: list[int],
+                   teacher) -> tuple[int, StageTimes, Counter]:
+    """Decode, run the teacher on and write ``shards`` (all their frames must be in ``inputs``); the unit of
+    work of every executor. Returns (frames written, stage times, frame statuses by reason)."""
     L = writer.layout
-    cp = plan.cache_plan
     times = StageTimes(workers=max(1, cfg.workers))
     statuses_count: Counter = Counter()
     tasks = []
     for k in shards:
         a, b = L.shard_range(k)
         for i in range(a, b):
-            f = plan.frames[i]
+            f = inputs.frames[i]
             if f.record is not None:
                 tasks.append(DecodeTask(i, f.token, tuple(f.record.cameras[c].data_path for c in L.cameras)))
     window = cfg.prefetch_frames or max(4 * cfg.batch_size, 4 * cfg.workers)
-    info = {"device": cfg.device, "teacher_batch_size": cfg.batch_size, "code_version": cp.code_version}
+    info = {"device": cfg.device, "teacher_batch_size": cfg.batch_size, "code_version": inputs.code_version}
     total = sum(L.shard_range(k)[1] - L.shard_range(k)[0] for k in shards)
-    decoder = _Decoder(tasks, plan.sensor_root, cfg.preprocess, cfg.workers, window, cfg.mp_context)
+    decoder = _Decoder(tasks, inputs.sensor_root, cfg.preprocess, cfg.workers, window, cfg.mp_context)
     wthread = _ShardWriterThread(writer, info, times)
     H, W = L.image_hw
     frames_done = 0
@@ -662,7 +709,9 @@ def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shar
                     # batches whichever process builds the shard, or whether it is a resume.
                     g = [a + j for j in pending]
                     t0 = time.perf_counter()
-                    out = run_teacher(teacher, images[pending], cp.intrinsics[g], cp.cam2ego[g], cfg.device)  # (b, M, S, D)
+                    k_b = np.stack([inputs.intrinsics[i] for i in g])  # (b, M, 3, 3)
+                    c2e_b = np.stack([inputs.cam2ego[i] for i in g])  # (b, M, 4, 4)
+                    out = run_teacher(teacher, images[pending], k_b, c2e_b, cfg.device)  # (b, M, S, D)
                     out = out.astype(L.feature_dtype, copy=False)  # cast first: fp16 overflow shows up as inf
                     times.teacher_s += time.perf_counter() - t0
                     for j, ok, o in zip(pending, finite_frames(out), out):
@@ -671,12 +720,12 @@ def _process_shards(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, shar
                         else:
                             sts[j] = FrameStatus(False, schema.REASON_NONFINITE_FEATURES, "teacher returned NaN/inf")
                             if cfg.strict:
-                                raise _strict_error(plan.frames[a + j], sts[j])
+                                raise _strict_error(inputs.frames[a + j], sts[j])
                     bar.update(len(pending))
                     pending.clear()
 
                 for i in range(a, b):
-                    f = plan.frames[i]
+                    f = inputs.frames[i]
                     if f.record is None:
                         st = FrameStatus(False, f.reason if f.reason in schema.ERROR_REASONS else schema.REASON_BAD_FRAME,
                                          f.detail)
@@ -739,40 +788,62 @@ def num_patches_for(teacher_info: dict[str, Any], crop_size_wh: tuple[int, int])
 
 def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> BuildResult:
     t_start = time.perf_counter()
-    out = Path(cfg.out)
+    out = as_location(cfg.out, cfg.storage_options)
     check_output_writable(out)  # before anything slow
     inputs = resolve_inputs(cfg)  # unknown split / missing logs / missing data root fail here
-    teacher = build_teacher_for(cfg)
-    info = teacher.info.to_dict()
-    log(f"teacher {info['name']} ({info['source']}), license: {info['license_name']} — {info['license_notice']}")
-    plan = plan_build(cfg, info, num_patches=num_patches_for(info, cfg.preprocess.crop_size), inputs=inputs)
-    bad = [f for f in plan.frames if f.record is None]
-    if cfg.strict and bad:
-        raise _strict_error(bad[0], FrameStatus(False, bad[0].reason, bad[0].detail))
-    L = plan.cache_plan.layout
-    refs = int((plan.cache_plan.samples.frame_indices >= 0).sum())
-    log(f"plan: {L.num_samples} samples, {L.num_frames} unique frames for {refs} frame references, "
-        f"{L.num_shards} shards of {L.frames_per_shard} frames")
-    created = create_store(out, plan.cache_plan)
-    writer = CacheWriter(out)
-    owned = shards_for_process(L.num_shards, cfg.num_shards, cfg.shard_index)
-    todo = [k for k in owned if not writer.is_done(k)]
-    log(f"store {'created' if created else 'exists'}: {len(owned)} shards owned by this process "
-        f"({cfg.shard_index}/{cfg.num_shards}), {len(owned) - len(todo)} already done, {len(todo)} to write")
-    t_proc = time.perf_counter()
-    frames_done, times, counts = _process_shards(cfg, plan, writer, todo, teacher) if todo else (0, StageTimes(), Counter())
-    process_s = time.perf_counter() - t_proc
+    executor = None
+    teacher = None
+    try:
+        if cfg.executor == "ray":
+            from .ray_executor import RayShardExecutor
+
+            executor = RayShardExecutor(cfg, log=log)  # connects; refuses resources the cluster cannot give
+            info = executor.teacher_info()  # the teacher is built where it runs (a task with its GPU)
+        else:
+            teacher = build_teacher_for(cfg)
+            info = teacher.info.to_dict()
+        log(f"teacher {info['name']} ({info['source']}), license: {info['license_name']} — {info['license_notice']}")
+        plan = plan_build(cfg, info, num_patches=num_patches_for(info, cfg.preprocess.crop_size), inputs=inputs)
+        bad = [f for f in plan.frames if f.record is None]
+        if cfg.strict and bad:
+            raise _strict_error(bad[0], FrameStatus(False, bad[0].reason, bad[0].detail))
+        L = plan.cache_plan.layout
+        refs = int((plan.cache_plan.samples.frame_indices >= 0).sum())
+        log(f"plan: {L.num_samples} samples, {L.num_frames} unique frames for {refs} frame references, "
+            f"{L.num_shards} shards of {L.frames_per_shard} frames")
+        created = create_store(out, plan.cache_plan)
+        writer = CacheWriter(out)
+        owned = shards_for_process(L.num_shards, cfg.num_shards, cfg.shard_index)
+        done_before = set(writer.done_shards())
+        todo = [k for k in owned if k not in done_before]
+        log(f"store {out.display()} {'created' if created else 'exists'}: {len(owned)} shards owned by this process "
+            f"({cfg.shard_index}/{cfg.num_shards}), {len(owned) - len(todo)} already done, {len(todo)} to write"
+            + (f" with Ray ({executor.describe()})" if executor is not None else ""))
+        t_proc = time.perf_counter()
+        failed: dict[int, dict[str, Any]] = {}
+        if not todo:
+            frames_done, times, counts = 0, StageTimes(), Counter()
+        elif executor is not None:
+            frames_done, times, counts, failed = executor.run(plan, writer, todo)
+        else:
+            frames_done, times, counts = process_shards(cfg, plan.shard_inputs(todo), writer, todo, teacher)
+        process_s = time.perf_counter() - t_proc
+    finally:
+        if executor is not None:
+            executor.close()
     done = writer.done_shards()
     finalized = False
     if cfg.finalize and len(done) == L.num_shards:
         if todo or not is_finalized(out):  # a re-run over a finished cache leaves its manifest alone
             finalize(out)
         finalized = True
+    elif failed:
+        write_progress_report(out)  # the failed shards, in the store, for `inspect` and the next run
     result = BuildResult(
-        out=str(out), created=created, shards_total=L.num_shards, shards_owned=len(owned),
-        shards_skipped=len(owned) - len(todo), shards_written=len(todo), frames_written=frames_done,
+        out=out.display(), created=created, shards_total=L.num_shards, shards_owned=len(owned),
+        shards_skipped=len(owned) - len(todo), shards_written=len(todo) - len(failed), frames_written=frames_done,
         statuses=dict(counts), finalized=finalized, shards_done=len(done), wall_s=time.perf_counter() - t_start,
-        process_s=process_s, stages=times.as_dict(), teacher=info,
+        process_s=process_s, stages=times.as_dict(), teacher=info, executor=cfg.executor, failed_shards=failed,
     )
     log(result.summary())
     return result

@@ -22,16 +22,27 @@ def main() -> None:
 
 
 # ---- build / finalize / inspect / verify (the cache) ---------------------------------------------------------
-def _parse_teacher_options(values: tuple[str, ...]) -> dict:
+def _parse_teacher_options(values: tuple[str, ...], hint: str = "--teacher-option") -> dict:
     import yaml
 
     options = {}
     for item in values:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise click.BadParameter(f"expected key=value, got {item!r}", param_hint="--teacher-option")
-        options[key] = yaml.safe_load(raw)  # 64 -> int, 0.5 -> float, true -> bool, else str
+            raise click.BadParameter(f"expected key=value, got {item!r}", param_hint=hint)
+        options[key] = yaml.safe_load(raw)  # 64 -> int, 0.5 -> float, true -> bool, {a: b} -> dict, else str
     return options
+
+
+def _storage_options(values: tuple[str, ...]) -> dict:
+    return _parse_teacher_options(values, "--storage-option")
+
+
+_storage_option = click.option(
+    "--storage-option", "storage_options", multiple=True, metavar="KEY=VALUE",
+    help="fsspec option for a cache URL (s3://...), repeatable: endpoint_url=http://host:9000, key=..., "
+         "secret=..., anon=true. Default: the AWS SDK's and fsspec's environment (AWS_ENDPOINT_URL, AWS_*, "
+         "FSSPEC_S3_*).")
 
 
 def _parse_size(value: str | None):
@@ -65,15 +76,32 @@ def _parse_size(value: str | None):
 @click.option("--frames-per-shard", default=32, show_default=True, type=int, help="Frames per Zarr shard.")
 @click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "float32"]))
 @click.option("--source-size", default=None, help="WxH of the camera images (default 1920x1080).")
+@click.option("--executor", default="local", show_default=True, type=click.Choice(["local", "ray"]),
+              help="Who builds the shards: this process, or Ray tasks over a cluster (pip install 'latent-wam[ray]').")
+@click.option("--address", default=None, help="Ray cluster to join with --executor ray: auto (the cluster of "
+              "`ray start` on this machine) or ray://HOST:10001; default: a local Ray instance.")
+@click.option("--max-retries", default=2, show_default=True, type=click.IntRange(min=0),
+              help="--executor ray: times a failed shard is retried before it is reported failed.")
+@click.option("--shards-per-task", default=4, show_default=True, type=click.IntRange(min=1),
+              help="--executor ray: shards per Ray task (a GPU task loads the teacher once for all of them).")
+@click.option("--ray-num-cpus", default=None, type=click.FloatRange(min=0),
+              help="--executor ray: CPUs per task (default --workers + 1).")
+@click.option("--ray-num-gpus", default=None, type=click.FloatRange(min=0),
+              help="--executor ray: GPUs per task (default 1 with --device cuda, else 0).")
+@_storage_option
 def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
               device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,
-              source_size) -> None:
-    """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done."""
+              source_size, executor, address, max_retries, shards_per_task, ray_num_cpus, ray_num_gpus,
+              storage_options) -> None:
+    """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done.
+    --out may be a directory or an object-store URL (s3://bucket/prefix/name.zarr). Exit status 1 when shards
+    kept failing (they are listed; re-run to retry them)."""
     import os
     from pathlib import Path
 
     from pipeline.build import BuildConfig, run_build
     from pipeline.geometry import PreprocessConfig
+    from pipeline.ray_executor import RayConfig
 
     if out is None:
         name = split or Path(split_file or "split").stem
@@ -87,17 +115,24 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
         teacher_options=_parse_teacher_options(teacher_options), device=device, batch_size=batch_size,
         workers=workers, num_shards=num_shards, shard_index=shard_index, strict=strict,
         frames_per_shard=frames_per_shard, feature_dtype=feature_dtype, preprocess=pp,
+        storage_options=_storage_options(storage_options), executor=executor,
+        ray=RayConfig(address=address, max_retries=max_retries, shards_per_task=shards_per_task,
+                      num_cpus=ray_num_cpus, num_gpus=ray_num_gpus),
     )
-    run_build(cfg, log=lambda s: click.echo(s, err=True))
+    result = run_build(cfg, log=lambda s: click.echo(s, err=True))
+    if result.failed_shards:
+        sys.exit(1)
 
 
 @main.command("finalize")
 @click.argument("path", type=click.Path())
-def finalize_cmd(path) -> None:
+@_storage_option
+def finalize_cmd(path, storage_options) -> None:
     """Check every shard is done, write the index and build report, consolidate metadata, write the manifest."""
+    from cache.location import CacheLocation
     from cache.writer import finalize
 
-    m = finalize(path)
+    m = finalize(CacheLocation(path, _storage_options(storage_options)))
     click.echo(f"finalized {path}: {m['num_samples']} samples, {m['num_frames']} frames, {m['num_shards']} shards")
 
 
@@ -106,33 +141,41 @@ def finalize_cmd(path) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the summary.")
 @click.option("--render", "render", metavar="SAMPLE", help="Draw this sample (token or index) to --out.")
 @click.option("--out", type=click.Path(dir_okay=False), help="PNG file for --render.")
-def inspect_cmd(path, as_json, render, out) -> None:
-    """What a cache holds: samples, frames, invalid frames, shards, arrays, teacher provenance."""
+@_storage_option
+def inspect_cmd(path, as_json, render, out, storage_options) -> None:
+    """What a cache (a directory or a URL) holds: samples, frames, invalid frames, shards, arrays, teacher."""
+    from cache.location import CacheLocation
     from cache.summary import describe, describe_json, format_summary
 
+    opts = _storage_options(storage_options)
     if render is not None:
         from cache.render import render_sample
 
         if out is None:
             raise click.BadParameter("--render needs --out FILE.png", param_hint="--out")
-        info = render_sample(path, render, out)
+        info = render_sample(path, render, out, storage_options=opts)
         click.echo(f"rendered sample {info['sample']} ({info['token']}) to {info['out']}: "
                    f"{info['trajectory_points_in_view']} trajectory points in {info['front_camera']}", err=True)
         return
-    click.echo(describe_json(path) if as_json else format_summary(describe(path)))
+    loc = CacheLocation(path, opts)
+    click.echo(describe_json(loc) if as_json else format_summary(describe(loc)))
 
 
 @main.command("verify")
 @click.argument("path", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--skip-features", is_flag=True, help="Do not decode features (checksums still cover them).")
-def verify_cmd(path, as_json, skip_features) -> None:
-    """Check shard checksums, finite features and index consistency; exit 1 on any problem."""
+@_storage_option
+def verify_cmd(path, as_json, skip_features, storage_options) -> None:
+    """Check shard checksums, finite features and index consistency (a directory or a URL); exit 1 on any
+    problem. Run it on a staged copy before training from it."""
     import json
 
+    from cache.location import CacheLocation
     from cache.verify import verify_cache
 
-    report = verify_cache(path, check_features=not skip_features, progress=True)
+    report = verify_cache(CacheLocation(path, _storage_options(storage_options)), check_features=not skip_features,
+                          progress=True)
     click.echo(json.dumps(report.to_dict(), indent=1) if as_json else report.summary())
     if not report.ok:
         sys.exit(1)

@@ -11,7 +11,6 @@ import json
 import pickle
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest

@@ -203,3 +203,14 @@ def test_visualize_and_plot_write_pictures(cache, trained, tmp_path):
     assert blue.sum() > 20
     bad = CliRunner().invoke(cli, ["plot", str(tmp_path / "nothing.jsonl"), "--out", str(curve)])
     assert bad.exit_code == 2 and "cannot read metrics log" in bad.output
+
+
+def test_cli_run_refuses_to_overwrite_and_resumes_from_the_recorded_config(cache, trained):
+    path, _, _ = cache
+    again = CliRunner().invoke(cli, ["run", "--config", str(REPO / "configs/demo.yaml"), "--cache", str(path),
+                                     "--out", str(trained), "--quiet"])
+    assert again.exit_code == 2 and "already holds checkpoints" in again.output and "--resume" in again.output
+    # --resume with no --config continues from the checkpoint's own config; a finished run stays finished.
+    res = CliRunner().invoke(cli, ["run", "--cache", str(path), "--out", str(trained), "--resume", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "finished: 2/2 steps" in res.output

@@ -45,6 +45,7 @@ class Progress:
         self._start_n = initial
         self._t0 = time.perf_counter()
         self._last = 0.0
+        self._emitted_n: int | None = None  # count shown by the last line, so close() does not repeat it
         self.postfix = ""
 
     @property
@@ -76,6 +77,7 @@ class Progress:
             self._emit(final=False)
 
     def _emit(self, final: bool) -> None:
+        self._emitted_n = self.n
         if self.tty:
             self.stream.write("\r\x1b[2K" + self.line() + ("\n" if final else ""))
         else:
@@ -83,7 +85,11 @@ class Progress:
         self.stream.flush()
 
     def close(self) -> None:
-        if self.enabled:
+        if not self.enabled:
+            return
+        if self.tty:
+            self._emit(final=True)  # redraw the final state and end the line
+        elif self._emitted_n != self.n:
             self._emit(final=True)
 
     def __enter__(self) -> "Progress":
