@@ -21,7 +21,6 @@ from __future__ import annotations
 import os
 import random
 import re
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -35,30 +34,6 @@ REQUIRED_KEYS = ("format_version", "step", "model", "config")
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable, of another format version, or incompatible with the run."""
-
-
-def code_version() -> dict[str, Any]:
-    """The package version and, when run from a git checkout, the commit and whether the tree is dirty."""
-    from importlib import metadata
-
-    try:
-        package = metadata.version("latent-wam")
-    except metadata.PackageNotFoundError:
-        package = None
-    root = Path(__file__).resolve().parents[1]
-    info: dict[str, Any] = {"package": package, "git_commit": None, "git_dirty": None}
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        if sha.returncode == 0:
-            info["git_commit"] = sha.stdout.strip()
-            dirty = subprocess.run(
-                ["git", "status", "--porcelain", "--untracked-files=no"],
-                cwd=root, capture_output=True, text=True, timeout=10,
-            )
-            info["git_dirty"] = bool(dirty.stdout.strip()) if dirty.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return info
 
 
 def capture_rng_state() -> dict[str, Any]:

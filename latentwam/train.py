@@ -376,8 +376,9 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
 
     from cache.index import read_samples_table
     from cache.reader import CacheReader
-    from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, code_version,
-                                      load_checkpoint, restore_rng_state)
+    from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, load_checkpoint,
+                                      restore_rng_state)
+    from wamcore.version import code_version
     from latentwam.config import to_dict
     from latentwam.data import CacheDataset, EpochSampler, build_loader, check_cache_compatible, split_by_log
     from latentwam.losses import compute_losses

@@ -29,10 +29,8 @@ Bad input never stops a build unless ``strict``: the frame is stored invalid wit
 
 from __future__ import annotations
 
-import importlib.metadata
 import multiprocessing as mp
 import queue
-import subprocess
 import sys
 import threading
 import time
@@ -60,6 +58,7 @@ from cache.writer import (
     write_progress_report,
 )
 from wamcore.progress import Progress
+from wamcore.version import code_version_string
 
 from .errors import FrameError, ImageError, LogReadError, PipelineError, SampleError
 from .geometry import PreprocessConfig, adjust_intrinsics, cam2ego_matrix, preprocess_image, relative_cam2world
@@ -269,23 +268,6 @@ def check_logs_exist(logs_folder: Path, log_names: Sequence[str] | None) -> None
         )
 
 
-def code_version() -> str:
-    """``git describe`` of the checkout this code runs from, else the installed package version."""
-    repo = Path(__file__).resolve().parents[1]
-    if (repo / ".git").exists():
-        try:
-            out = subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty", "--tags"],
-                                 capture_output=True, text=True, timeout=10)
-            if out.returncode == 0 and out.stdout.strip():
-                return f"git:{out.stdout.strip()}"
-        except (OSError, subprocess.SubprocessError):
-            pass
-    try:
-        return f"latent-wam {importlib.metadata.version('latent-wam')}"
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
-
-
 def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: int,
                inputs: tuple | None = None) -> BuildPlan:
     """Read the split's logs and make the frame/sample plan (no image is opened here)."""
@@ -387,7 +369,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
         build_config={**cfg.plan_config(), "data_split": data_split},
         source={"data_root": str(data_root), "data_split": data_split, "split": cfg.split,
                 "split_file": str(cfg.split_file) if cfg.split_file else None, "sensor_root": str(sensors)},
-        code_version=code_version(),
+        code_version=code_version_string(),
     )
     return BuildPlan(data_root, data_split, sensors, scenes, ordered, cache_plan)
 

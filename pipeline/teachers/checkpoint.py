@@ -19,7 +19,7 @@ from torch import nn
 
 from wamcore.nn.dinov2_weights import diff_state_dict
 
-from .base import TeacherError
+from .base import TeacherError, TeacherInfo, sha256_file
 
 WEIGHT_FILES = ("model.safetensors", "model.pt", "model.pth")
 
@@ -161,3 +161,41 @@ def load_prefixed_weights(
         for name, key in wanted.items():
             expected[name].copy_(src.get(key))  # state_dict tensors share storage with the parameters
     return LoadReport(loaded=len(wanted), skipped_heads=skipped, skipped_prefixes=skip_prefixes)
+
+
+def checkpoint_teacher_info(
+    *,
+    name: str,
+    source: str,
+    license_name: str,
+    license_notice: str,
+    cfg,  # GeometryTransformerConfig
+    files: CheckpointFiles,
+    raw_config: dict,
+    report: LoadReport,
+    compute_sha256: bool,
+    conventions: Mapping[str, object],
+) -> TeacherInfo:
+    """TeacherInfo of a geometry transformer loaded from a checkpoint (WorldMirror and VGGT alike): the last
+    block's concat(frame, global) patch tokens, the file's sha256 and what the loader read or skipped."""
+    from .base import TeacherInfo, sha256_file
+
+    return TeacherInfo(
+        name=name,
+        source=source,
+        feature_dim=2 * cfg.embed_dim,
+        patch_size=cfg.patch_size,
+        patch_start_idx=cfg.patch_start_idx,
+        layer=f"block {cfg.depth - 1} (last): concat(frame_out, global_out), patch tokens only",
+        license_name=license_name,
+        license_notice=license_notice,
+        weights_path=str(files.weights.resolve()),
+        weights_sha256=sha256_file(files.weights) if compute_sha256 else None,
+        config={
+            "geometry_transformer": cfg.to_dict(),
+            "config_json": raw_config,
+            **conventions,
+            "tensors_loaded": report.loaded,
+            "head_tensors_skipped": report.skipped_heads,
+        },
+    )

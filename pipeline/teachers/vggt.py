@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from .base import TeacherError, TeacherInfo, register_teacher, sha256_file
-from .checkpoint import load_prefixed_weights, locate_checkpoint, read_config_json
+from .base import TeacherError, register_teacher
+from .checkpoint import checkpoint_teacher_info, load_prefixed_weights, locate_checkpoint, read_config_json
 from .geometry_teacher import GeometryTeacher
 from .geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
 from .worldmirror import geometry_config_from_json
@@ -55,24 +55,12 @@ def build(
         NAME, model, files.weights, prefix=PREFIX, skip_prefixes=HEAD_PREFIXES, rename=RENAME,
         skip_names=CONSTANT_BUFFERS,
     )
-    info = TeacherInfo(
-        name=NAME,
-        source=SOURCE,
-        feature_dim=2 * cfg.embed_dim,
-        patch_size=cfg.patch_size,
-        patch_start_idx=cfg.patch_start_idx,
-        layer=f"block {cfg.depth - 1} (last): concat(frame_out, global_out), patch tokens only",
-        license_name=LICENSE_NAME,
-        license_notice=LICENSE_NOTICE,
-        weights_path=str(files.weights.resolve()),
-        weights_sha256=sha256_file(files.weights) if compute_sha256 else None,
-        config={
-            "geometry_transformer": cfg.to_dict(),
-            "config_json": raw_cfg,
+    info = checkpoint_teacher_info(
+        name=NAME, source=SOURCE, license_name=LICENSE_NAME, license_notice=LICENSE_NOTICE, cfg=cfg,
+        files=files, raw_config=raw_cfg, report=report, compute_sha256=compute_sha256,
+        conventions={
             "cond_flags": [0, 0, 0],
             "pose_convention": "not used (VGGT takes no priors)",
-            "tensors_loaded": report.loaded,
-            "head_tensors_skipped": report.skipped_heads,
         },
     )
     return GeometryTeacher(model, info, device=device, cond_flags=(0, 0, 0), max_frames_per_call=max_frames_per_call)

@@ -18,8 +18,8 @@ from typing import Any, Sequence
 
 import torch
 
-from .base import TeacherError, TeacherInfo, register_teacher, sha256_file
-from .checkpoint import load_prefixed_weights, locate_checkpoint, read_config_json
+from .base import TeacherError, register_teacher
+from .checkpoint import checkpoint_teacher_info, load_prefixed_weights, locate_checkpoint, read_config_json
 from .geometry_teacher import GeometryTeacher
 from .geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
 
@@ -126,26 +126,14 @@ def build(
     with torch.device("meta"):  # allocated by the loader once the file is known to fit
         model = VisualGeometryTransformer(cfg)
     report = load_prefixed_weights(NAME, model, files.weights, prefix=PREFIX, skip_prefixes=HEAD_PREFIXES)
-    info = TeacherInfo(
-        name=NAME,
-        source=SOURCE,
-        feature_dim=2 * cfg.embed_dim,
-        patch_size=cfg.patch_size,
-        patch_start_idx=cfg.patch_start_idx,
-        layer=f"block {cfg.depth - 1} (last): concat(frame_out, global_out), patch tokens only",
-        license_name=LICENSE_NAME,
-        license_notice=LICENSE_NOTICE,
-        weights_path=str(files.weights.resolve()),
-        weights_sha256=sha256_file(files.weights) if compute_sha256 else None,
-        config={
-            "geometry_transformer": cfg.to_dict(),
-            "config_json": raw_cfg,
+    info = checkpoint_teacher_info(
+        name=NAME, source=SOURCE, license_name=LICENSE_NAME, license_notice=LICENSE_NOTICE, cfg=cfg,
+        files=files, raw_config=raw_cfg, report=report, compute_sha256=compute_sha256,
+        conventions={
             "cond_flags": list(flags),
             "cond_order": ["pose", "depth", "intrinsics"],
             "pose_convention": "camera-to-world, OpenCV axes, relative to view 0; translations normalised per frame",
             "intrinsics_convention": "K' in pixels of the crop -> [fx/W, fy/H, cx/W, cy/H]",
-            "tensors_loaded": report.loaded,
-            "head_tensors_skipped": report.skipped_heads,
         },
     )
     return GeometryTeacher(model, info, device=device, cond_flags=flags, max_frames_per_call=max_frames_per_call)
