@@ -69,13 +69,22 @@ def machine() -> str:
             f"{platform.python_version()}, torch {torch.__version__}, {versions}")
 
 
+def _die_with_parent() -> None:
+    """In the server's process: end with the process that started it, even if that one is killed (Linux)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def start_moto() -> tuple[subprocess.Popen, str]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     log = tempfile.TemporaryFile()  # a line per request: never into an undrained pipe
     proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=log)
+                            stdout=subprocess.DEVNULL, stderr=log, preexec_fn=_die_with_parent)
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):
         try:

@@ -1,11 +1,13 @@
 """The Latent-WAM feature cache format: one Zarr v3 group of deduplicated frames plus Parquet indexes.
 
-Imports only wamcore and third-party libraries; ``pipeline`` writes caches, ``latentwam`` reads them.
+Imports only wamcore and third-party libraries; ``pipeline`` writes caches, ``latentwam`` reads them. A cache
+is a directory or an object-store URL (cache.location).
 See docs/design.md ("Cache layout", "Reader") for the layout a plain zarr-python user reads.
 """
 
 from cache import schema
 from cache.errors import CacheError, CacheIncompleteError, CacheNotFoundError
+from cache.location import CacheLocation
 from cache.reader import CacheReader
 from cache.verify import VerifyReport, verify_cache
 from cache.writer import CachePlan, CacheWriter, FrameStatus, create_store, finalize
@@ -13,6 +15,7 @@ from cache.writer import CachePlan, CacheWriter, FrameStatus, create_store, fina
 __all__ = [
     "schema",
     "CacheReader",
+    "CacheLocation",
     "CachePlan",
     "CacheWriter",
     "FrameStatus",

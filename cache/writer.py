@@ -302,9 +302,9 @@ def _create_remote(loc: CacheLocation, plan: CachePlan) -> bool:
              "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     if not loc.create_bytes(schema.CREATE_CLAIM, _json_bytes(claim)):
         # Another process is uploading a store here. Refuse a different plan before writing anything; with
-        # the same plan wait for it (the bytes would be the same), and take over if it never finishes.
+        # the same plan wait for it (the bytes would be the same), and take over if it failed or never finishes.
         deadline = time.monotonic() + CREATE_WAIT_S
-        while time.monotonic() < deadline:
+        while True:
             if loc.isfile("zarr.json"):
                 check_plan(loc, plan)
                 return False
@@ -317,18 +317,37 @@ def _create_remote(loc: CacheLocation, plan: CachePlan) -> bool:
                     f"another process ({theirs.get('host')}, pid {theirs.get('pid')}) is creating a cache from a "
                     "different plan here; use another --out", path=loc.display(),
                     expected=str(theirs.get("plan_sha256"))[:16], actual=ours[:16])
+            if (theirs or {}).get("failed") or time.monotonic() > deadline or _claim_age_s(theirs) > CREATE_WAIT_S:
+                break  # that creator failed or died: upload the (identical) store ourselves
             time.sleep(0.5)
     elif _foreign_files(loc):
         loc.delete(schema.CREATE_CLAIM)
         raise CacheWriteError("output prefix holds objects and is not a cache; choose another --out",
                               path=loc.display())
-    with tempfile.TemporaryDirectory(prefix="wam-cache-create-") as d:
-        tmp = Path(d) / "store.zarr"
-        _write_new_store(tmp, plan)
-        _upload_tree(loc, tmp)
+    try:
+        with tempfile.TemporaryDirectory(prefix="wam-cache-create-") as d:
+            tmp = Path(d) / "store.zarr"
+            _write_new_store(tmp, plan)
+            _upload_tree(loc, tmp)
+    except BaseException:
+        # Leave a claim saying so: the next creator with this plan takes over at once (the objects already
+        # uploaded are its own bytes), one with another plan is still refused.
+        try:
+            loc.write_bytes(schema.CREATE_CLAIM, _json_bytes({**claim, "failed": True}))
+        except CacheError:
+            pass
+        raise
     loc.delete(schema.CREATE_CLAIM)
     check_plan(loc, plan)
     return True
+
+
+def _claim_age_s(claim: dict[str, Any] | None) -> float:
+    try:
+        made = _dt.datetime.fromisoformat(str((claim or {})["created_utc"]))
+    except (KeyError, ValueError):
+        return 0.0
+    return (_dt.datetime.now(_dt.timezone.utc) - made).total_seconds()
 
 
 def create_store(path: str | Path | CacheLocation, plan: CachePlan) -> bool:

@@ -79,7 +79,7 @@ def _parse_size(value: str | None):
 @click.option("--executor", default="local", show_default=True, type=click.Choice(["local", "ray"]),
               help="Who builds the shards: this process, or Ray tasks over a cluster (pip install 'latent-wam[ray]').")
 @click.option("--address", default=None, help="Ray cluster to join with --executor ray: auto (the cluster of "
-              "`ray start` on this machine) or ray://HOST:10001; default: a local Ray instance.")
+              "`ray start` on this machine) or HEAD_HOST:6379; default: a local Ray instance.")
 @click.option("--max-retries", default=2, show_default=True, type=click.IntRange(min=0),
               help="--executor ray: times a failed shard is retried before it is reported failed.")
 @click.option("--shards-per-task", default=4, show_default=True, type=click.IntRange(min=1),

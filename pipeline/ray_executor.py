@@ -19,8 +19,8 @@ and the workers ask for ``num_gpus=0``. Here, on the same engine:
 * **Progress**: the driver shows frames done, rate and ETA over the whole cluster (wamcore.progress).
 * **Threads**: the teacher of a task runs on ``num_cpus - workers`` CPU threads (at least 1).
 * **Teacher**: built in the worker process, once per process (CPU workers are reused across tasks). GPU
-  tasks keep Ray's default of one task per worker process (a reused process would keep its CUDA context on a
-  GPU Ray may since have given to another task), so a GPU task amortises the teacher load over its shards.
+  tasks run one per worker process (``max_calls=1``: a reused process would keep its CUDA context on a GPU
+  Ray may since have given to another task), so a GPU task amortises the teacher load over its shards.
 
 The cache's bytes do not depend on the executor: teacher batches never span shards, so a shard's bytes are
 the same whichever process builds it (bit-identical to the local executor for the same device and torch
@@ -54,7 +54,7 @@ class RayConfig:
 
     address: str | None = None
     """Cluster to join: None starts a local Ray instance (or uses one this process already started; $RAY_ADDRESS
-    applies), ``auto`` joins the cluster started with ``ray start`` on this machine, or ``ray://host:10001``."""
+    applies), ``auto`` joins the cluster started with ``ray start`` on this machine, ``HEAD_HOST:6379`` that one."""
     max_retries: int = 2
     """Times a failed shard is tried again before it is reported failed (2: three attempts in all)."""
     shards_per_task: int = 4
@@ -164,6 +164,14 @@ class RayShardExecutor:
                 raise RayExecutorError(f"cannot start or join the Ray cluster at address {self.rcfg.address!r}: "
                                        f"{exc}") from None
             self.started = True
+        try:
+            self._configure(cfg)
+        except BaseException:
+            self.close()  # a Ray instance started here must not outlive a refused build
+            raise
+
+    def _configure(self, cfg) -> None:
+        ray = self.ray
         cuda = cfg.device == "cuda"
         self.num_gpus = self.rcfg.num_gpus if self.rcfg.num_gpus is not None else (1.0 if cuda else 0.0)
         self.num_cpus = self.rcfg.num_cpus if self.rcfg.num_cpus is not None else float(max(1, cfg.workers + 1))
@@ -181,8 +189,11 @@ class RayShardExecutor:
         self.resources = {"num_cpus": self.num_cpus, "num_gpus": self.num_gpus}
         self.threads = max(1, int(self.num_cpus) - cfg.workers)
         # max_retries=0: this driver retries (any failure, shard by shard, with a record of each attempt).
-        self._build = ray.remote(build_shards_task).options(**self.resources, max_retries=0)
-        self._info = ray.remote(teacher_info_task).options(**self.resources, max_retries=1)
+        # GPU tasks: one task per worker process (max_calls=1; Ray sets it only for resources given in the
+        # decorator, not through .options()), so no process keeps a CUDA context on a GPU Ray gave to another.
+        once = {"max_calls": 1} if self.num_gpus > 0 else {}
+        self._build = ray.remote(**self.resources, max_retries=0, **once)(build_shards_task)
+        self._info = ray.remote(**self.resources, max_retries=1, **once)(teacher_info_task)
         self.cluster = res
 
     def describe(self) -> str:

@@ -55,6 +55,15 @@ class S3Server:
             self.process.wait()
 
 
+def _die_with_parent() -> None:
+    """In the server's process: end with the process that started it, even if that one is killed (Linux)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def start_s3_server(timeout: float = 30.0) -> S3Server:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -63,7 +72,7 @@ def start_s3_server(timeout: float = 30.0) -> S3Server:
     # server's request threads).
     log = tempfile.TemporaryFile()
     proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=log)
+                            stdout=subprocess.DEVNULL, stderr=log, preexec_fn=_die_with_parent)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + timeout
     while True:

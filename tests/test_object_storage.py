@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from click.testing import CliRunner
 
 pytest.importorskip("s3fs", reason="object-storage caches need the s3 extra (pip install -e '.[test]')")
@@ -31,12 +32,23 @@ from pipeline.cli import main  # noqa: E402
 from _s3server import start_s3_server  # noqa: E402
 from test_cache_format import make_world  # noqa: E402
 
-FPS = 3  # 36 frames -> 12 shards
+FPS = 3  # one log: 18 frames -> 6 shards
 
 
-def build_args(ds, out, *extra):
+@pytest.fixture(scope="module")
+def one_log_split(demo_dataset, tmp_path_factory) -> Path:
+    """The first training log only (7 samples, 18 frames): every build of this module stays small."""
+    ds = demo_dataset
+    filt = yaml.safe_load((ds.split_dir / "scene_filter" / f"{ds.train_split}.yaml").read_text())
+    filt["log_names"] = sorted(ds.train_logs)[:1]
+    path = tmp_path_factory.mktemp("split") / "one_log.yaml"
+    path.write_text(yaml.safe_dump(filt))
+    return path
+
+
+def build_args(ds, split_file, out, *extra):
     w, h = ds.image_size
-    return ["build", "--split", ds.train_split, "--data-root", str(ds.root), "--devkit-root", str(ds.devkit_root),
+    return ["build", "--split-file", str(split_file), "--data-split", ds.data_split, "--data-root", str(ds.root),
             "--out", str(out), "--teacher", "tiny", "--teacher-option", "feature_dim=32", "--frames-per-shard",
             str(FPS), "--batch-size", "4", "--workers", "0", "--source-size", f"{w}x{h}", *extra]
 
@@ -58,17 +70,18 @@ def s3():
 
 
 @pytest.fixture(scope="module")
-def local_cache(demo_dataset, tmp_path_factory):
+def local_cache(demo_dataset, one_log_split, tmp_path_factory):
     out = tmp_path_factory.mktemp("local") / "local.zarr"
-    r = run_cli(*build_args(demo_dataset, out))
+    r = run_cli(*build_args(demo_dataset, one_log_split, out))
     assert r.exit_code == 0, r.output
     return out
 
 
 @pytest.fixture(scope="module")
-def s3_cache(demo_dataset, s3, local_cache):
+def s3_cache(demo_dataset, one_log_split, s3, local_cache):
     url = "s3://wam/caches/demo.zarr"
-    r = run_cli(*build_args(demo_dataset, url, *s3.cli_options()))  # endpoint + credentials as --storage-option
+    # endpoint + credentials as --storage-option
+    r = run_cli(*build_args(demo_dataset, one_log_split, url, *s3.cli_options()))
     assert r.exit_code == 0, r.output
     assert f"store {url} created" in r.stderr and "finalized" in r.stderr
     return url
@@ -91,17 +104,17 @@ def test_cache_on_s3_is_whole_identical_verifies_and_inspects(s3, s3_cache, loca
     # markers, build report, manifest; byte-identical but for the manifest (creation time and host).
     assert set(remote) == set(local)
     assert {schema.MANIFEST, schema.BUILD_REPORT, schema.FRAMES_TABLE, schema.SAMPLES_TABLE} <= set(remote)
-    assert len([k for k in remote if k.startswith(schema.DONE_DIR)]) == 12
+    assert len([k for k in remote if k.startswith(schema.DONE_DIR)]) == 6
     for key in local:
         if key != schema.MANIFEST:
             assert fs.cat_file(remote[key]) == local[key], key
     r = run_cli("verify", s3_cache, *s3.cli_options())
-    assert r.exit_code == 0 and "OK — 12/12 shards, 36 frames, 14 samples" in r.stdout, r.output
+    assert r.exit_code == 0 and "OK — 6/6 shards, 18 frames, 7 samples" in r.stdout, r.output
     r = run_cli("inspect", s3_cache, "--json", *s3.cli_options())
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    assert d["path"] == s3_cache and d["finalized"] and d["shards_done"] == d["shards_total"] == 12
-    assert d["num_samples"] == 14 and d["num_frames"] == 36 and d["failed_shards"] == []
+    assert d["path"] == s3_cache and d["finalized"] and d["shards_done"] == d["shards_total"] == 6
+    assert d["num_samples"] == 7 and d["num_frames"] == 18 and d["failed_shards"] == []
     local_d = json.loads(run_cli("inspect", local_cache, "--json").stdout)
     for name in schema.ALL_ARRAYS:
         assert d["arrays"][name]["bytes_stored"] == local_d["arrays"][name]["bytes_stored"] > 0, name
@@ -113,10 +126,10 @@ def test_cache_on_s3_is_whole_identical_verifies_and_inspects(s3, s3_cache, loca
 
 def test_reads_from_s3_equal_local_with_one_ranged_get_per_run_and_shard(aws_env, s3_cache, local_cache):
     remote, local = CacheReader(s3_cache), CacheReader(local_cache)  # endpoint from AWS_ENDPOINT_URL
-    assert len(remote) == len(local) == 14 and remote.tokens == local.tokens and remote.attrs == local.attrs
+    assert len(remote) == len(local) == 7 and remote.tokens == local.tokens and remote.attrs == local.attrs
     gets = []
     remote.location.fs.s3.meta.events.register("before-send.s3.GetObject", lambda request, **kw: gets.append(request))
-    batch = [0, 1, 2, 7, 8, 13]
+    batch = [0, 1, 3, 6]
     a, b = remote.get_batch(batch), local.get_batch(batch)
     assert set(a) == set(b)
     for k in a:
@@ -158,27 +171,29 @@ def test_spawn_dataloader_workers_open_the_s3_cache_lazily(aws_env, s3_cache, lo
     len(reader)  # opened here: the pickled copy must still carry no connection, handle or loop
     clone = pickle.loads(pickle.dumps(reader))
     assert clone._state is None and clone.location._fs is None
-    loader = DataLoader(_Samples(reader), batch_size=5, num_workers=2, multiprocessing_context="spawn")
+    loader = DataLoader(_Samples(reader), batch_size=3, num_workers=2, multiprocessing_context="spawn")
     got = list(loader)
-    want = CacheReader(local_cache).get_batch(range(14))
+    want = CacheReader(local_cache).get_batch(range(7))
     assert torch.equal(torch.cat([g["features"] for g in got]), torch.from_numpy(want["features"]))
     assert torch.equal(torch.cat([g["images"] for g in got]), torch.from_numpy(want["images"]))
 
 
-def test_slurm_style_split_build_on_s3_then_finalize_and_detect_corruption(demo_dataset, s3, local_cache):
+def test_slurm_style_split_build_on_s3_then_finalize_and_detect_corruption(demo_dataset, one_log_split, s3,
+                                                                           local_cache):
     url = "s3://wam/caches/array.zarr"
     for k in (1, 0):  # two "array jobs", the second joins the store the first created
-        r = run_cli(*build_args(demo_dataset, url, "--num-shards", "2", "--shard-index", str(k), *s3.cli_options()))
+        r = run_cli(*build_args(demo_dataset, one_log_split, url, "--num-shards", "2", "--shard-index", str(k),
+                                *s3.cli_options()))
         assert r.exit_code == 0, r.output
-        assert "6 to write" in r.stderr
-    assert "12/12 shards done, finalized" in r.stderr  # the last one to finish finalizes
+        assert "3 to write" in r.stderr
+    assert "6/6 shards done, finalized" in r.stderr  # the last one to finish finalizes
     fs = s3.filesystem()
     for key, data in local_tree(local_cache).items():
         if key != schema.MANIFEST:
             assert fs.cat_file(f"wam/caches/array.zarr/{key}") == data, key
     # Finalize again by hand (idempotent), then a flipped byte in a shard object on S3 is found.
     r = run_cli("finalize", url, *s3.cli_options())
-    assert r.exit_code == 0 and "14 samples, 36 frames, 12 shards" in r.stdout
+    assert r.exit_code == 0 and "7 samples, 18 frames, 6 shards" in r.stdout
     key = "wam/caches/array.zarr/features/c/4/0/0/0"
     data = bytearray(fs.cat_file(key))
     data[64] ^= 0xFF
