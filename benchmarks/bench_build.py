@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
 import tempfile
@@ -36,6 +35,7 @@ import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _machine import describe_machine  # noqa: E402
 from cache import schema  # noqa: E402
 from cache.summary import describe  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
@@ -51,25 +51,7 @@ CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
 
 
 def machine() -> str:
-    import torch
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = ""
-    try:
-        kb = int(Path("/proc/meminfo").read_text().split()[1])
-        mem = f", {kb / 2**20:.0f} GiB RAM"
-    except (OSError, ValueError, IndexError):
-        pass
-    gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
-    return (f"{os.cpu_count()} vCPU {cpu}{mem}{gpu}; Python {platform.python_version()}, torch {torch.__version__}, "
-            f"torch threads {torch.get_num_threads()}")
+    return describe_machine(("zarr", "numcodecs", "opencv-python-headless"))
 
 
 def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> tuple[dict[str, float], dict[str, float]]:

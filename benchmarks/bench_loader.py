@@ -31,7 +31,6 @@ import gzip
 import json
 import os
 import pickle
-import platform
 import shutil
 import sys
 import tempfile
@@ -45,6 +44,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from _machine import describe_machine  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from latentwam.data import CacheDataset, DataConfig, EpochSampler, batch_bytes, build_loader  # noqa: E402
 
@@ -52,21 +52,7 @@ PER_FRAME = ("images", "features")
 
 
 def machine() -> str:
-    cpu = platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return (f"{os.cpu_count()} CPUs ({cpu}), {mem:.0f} GiB RAM, {gpu}, torch {torch.__version__}, "
-            f"numpy {np.__version__}, Python {platform.python_version()}")
-
-
-# ---------------------------------------------------------------------------------------------- the stores
+    return describe_machine(("zarr", "numpy"))
 
 
 def build_zarr_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int) -> Path:

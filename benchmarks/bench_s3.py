@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -42,6 +41,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from _machine import describe_machine  # noqa: E402
 from cache.location import CacheLocation  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from cache.verify import verify_cache  # noqa: E402
@@ -50,23 +50,7 @@ KEY = SECRET = "bench"
 
 
 def machine() -> str:
-    import importlib.metadata as md
-
-    import torch
-
-    cpu = platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    load = os.getloadavg()[0]
-    versions = ", ".join(f"{p} {md.version(p)}" for p in ("zarr", "s3fs", "moto"))
-    return (f"{os.cpu_count()} CPUs ({cpu}), {mem:.0f} GiB RAM, load average {load:.1f} at the start; Python "
-            f"{platform.python_version()}, torch {torch.__version__}, {versions}")
+    return describe_machine(("zarr", "s3fs", "moto"))
 
 
 def _die_with_parent() -> None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ from torch.utils.flop_counter import FlopCounterMode
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from _machine import cpu_model  # noqa: E402
 from pipeline.teachers.base import TeacherInfo, build_teacher  # noqa: E402
 from pipeline.teachers.geometry_teacher import GeometryTeacher  # noqa: E402
 from pipeline.teachers.geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer  # noqa: E402
@@ -106,16 +106,6 @@ def time_calls(fn, repeats: int, sync=lambda: None) -> float:
         sync()
         times.append(time.perf_counter() - t0)
     return min(times)
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def bench_cpu(repeats: int) -> dict:

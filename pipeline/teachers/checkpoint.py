@@ -178,8 +178,6 @@ def checkpoint_teacher_info(
 ) -> TeacherInfo:
     """TeacherInfo of a geometry transformer loaded from a checkpoint (WorldMirror and VGGT alike): the last
     block's concat(frame, global) patch tokens, the file's sha256 and what the loader read or skipped."""
-    from .base import TeacherInfo, sha256_file
-
     return TeacherInfo(
         name=name,
         source=source,
