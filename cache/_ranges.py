@@ -15,6 +15,7 @@ other array metadata ``FrameRangeReader.supports`` is False and the reader slice
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import google_crc32c
@@ -38,6 +39,9 @@ def _codec_plan(metadata: dict[str, Any], frames_per_shard: int) -> dict[str, An
         return None
     if cfg.get("index_location", "end") != "end":
         return None
+    cke = metadata.get("chunk_key_encoding", {"name": "default"})
+    if cke.get("name") != "default" or cke.get("configuration", {}).get("separator", "/") != "/":
+        return None
     idx = cfg.get("index_codecs", [])
     if [c.get("name") for c in idx] != ["bytes", "crc32c"] or \
             idx[0].get("configuration", {}).get("endian", "little") != "little":
@@ -51,6 +55,21 @@ def _codec_plan(metadata: dict[str, Any], frames_per_shard: int) -> dict[str, An
     fill = metadata.get("fill_value")
     return {"chunk_shape": tuple(chunk[1:]), "dtype": dtype, "zstd": names[-1] == "zstd",
             "fill": np.nan if fill in ("NaN", None) and dtype.kind == "f" else (fill or 0)}
+
+
+def shard_index_nbytes(frames_per_shard: int) -> int:
+    """Size of the index at the end of a shard object: (offset, nbytes) uint64 pairs + CRC-32C."""
+    return frames_per_shard * 16 + 4
+
+
+def parse_shard_index(data: bytes, frames_per_shard: int, shard: int, where: str) -> np.ndarray:
+    """The (P, 2) uint64 (offset, nbytes) table of a shard from its index bytes, checksum checked."""
+    if len(data) != shard_index_nbytes(frames_per_shard):
+        raise CacheError(f"shard {shard} object is shorter than its index", path=where)
+    body, crc = data[:-4], int.from_bytes(data[-4:], "little")
+    if google_crc32c.value(body) != crc:
+        raise CacheError(f"shard {shard}: shard index checksum mismatch (corrupted object)", path=where)
+    return np.frombuffer(body, "<u8").reshape(frames_per_shard, 2)
 
 
 class FrameRangeReader:
@@ -89,18 +108,10 @@ class FrameRangeReader:
 
     def _load_indexes(self, shards: list[int]) -> None:
         need = [k for k in sorted(set(shards)) if k not in self.index]
-        n = self.P * 16 + 4
+        n = shard_index_nbytes(self.P)
         got = self._fetch([self._key(k) for k in need], [-n] * len(need), [None] * len(need))
         for k, data in zip(need, got):
-            if data is None:
-                self.index[k] = None
-                continue
-            if len(data) != n:
-                raise CacheError(f"shard {k} object is shorter than its index", path=self._key(k))
-            body, crc = data[:-4], int.from_bytes(data[-4:], "little")
-            if google_crc32c.value(body) != crc:
-                raise CacheError(f"shard {k}: shard index checksum mismatch (corrupted object)", path=self._key(k))
-            self.index[k] = np.frombuffer(body, "<u8").reshape(self.P, 2)
+            self.index[k] = None if data is None else parse_shard_index(data, self.P, k, self._key(k))
 
     def read(self, runs: list[tuple[int, int]]) -> list[np.ndarray]:
         """One array ``(b - a, *chunk_shape)`` per run ``(a, b)``."""
@@ -153,3 +164,138 @@ class FrameRangeReader:
                     raw = zstd.decode(raw)
                 dst[j] = np.frombuffer(raw, plan["dtype"]).reshape(plan["chunk_shape"])
         return out
+
+
+class LocalFrameReader:
+    """Frames of one frame-sharded array of a **local** store read straight into the caller's batch array.
+
+    zarr's sharded read decodes each run into a fresh block that the reader then gathers into the batch: two
+    copies of every byte plus per-chunk overhead. Here a run's frames (split at shard boundaries) that lie
+    back to back in the shard file are read with one ``os.preadv`` whose buffers are the destination slots
+    of the (B, T, ...) output, so uncompressed bytes are copied once, by the kernel. A frame used by several
+    samples of a batch is read once and then copied. ``zstd`` inner chunks (images) are read with one
+    ``pread`` per run and decoded chunk by chunk, then copied into their slots. Shard indexes are read once
+    per shard and kept (a finished store never changes; the reader is reopened in each process).
+    """
+
+    def __init__(self, root, name: str, metadata: dict[str, Any], num_frames: int, frames_per_shard: int):
+        from pathlib import Path
+
+        self.root, self.name = Path(root), name
+        self.F, self.P = num_frames, frames_per_shard
+        self.plan = _codec_plan(metadata, frames_per_shard)
+        if self.plan is not None:
+            dt = self.plan["dtype"]
+            if not dt.isnative and dt.itemsize > 1:
+                self.plan = None  # bytes in the other byte order: zarr's path swaps them
+        if self.plan is not None:
+            self.frame_nbytes = int(np.prod(self.plan["chunk_shape"])) * self.plan["dtype"].itemsize
+        self.index: dict[int, np.ndarray | None] = {}  # shard -> (P, 2) uint64; None: no shard object
+        self.reads = 0  # preadv/pread calls issued for data (for tests and benchmarks)
+        self.runs = 0  # runs of frames filled (counted by the caller, CacheReader)
+
+    @property
+    def supports(self) -> bool:
+        return self.plan is not None
+
+    def accepts(self, out: np.ndarray) -> bool:
+        """Whether ``out`` (B, T, *chunk_shape) can be filled in place."""
+        return (self.plan is not None and out.flags.c_contiguous and out.dtype == self.plan["dtype"]
+                and tuple(out.shape[2:]) == self.plan["chunk_shape"])
+
+    def _path(self, shard: int) -> str:
+        tail = "/".join(["0"] * len(self.plan["chunk_shape"]))
+        return str(self.root / self.name / "c" / str(shard) / tail)
+
+    def _shard_index(self, shard: int, fd: int, path: str) -> np.ndarray:
+        idx = self.index.get(shard)
+        if idx is None:
+            n = shard_index_nbytes(self.P)
+            size = os.fstat(fd).st_size
+            if size < n:
+                raise CacheError(f"shard {shard} object is shorter than its index", path=path)
+            idx = parse_shard_index(os.pread(fd, n, size - n), self.P, shard, path)
+            self.index[shard] = idx
+        return idx
+
+    def read_into(self, runs: list[tuple[int, int]], fr: np.ndarray, out: np.ndarray) -> None:
+        """Set ``out[b, t] = array[fr[b, t]]`` for every ``fr[b, t]`` inside one of ``runs``; ``fr`` (B, T)."""
+        plan = self.plan
+        flat = out.reshape(-1, *plan["chunk_shape"])  # (B*T, ...) view of out
+        slots = fr.reshape(-1)
+        used = np.flatnonzero(slots >= 0)
+        frames, first = np.unique(slots[used], return_index=True)
+        first_slot = dict(zip(frames.tolist(), used[first].tolist()))  # frame -> the slot it is read into
+        for a, b in runs:
+            s = a
+            while s < b:
+                k = s // self.P
+                e = min(b, (k + 1) * self.P)
+                self._read_segment(k, s, e, first_slot, flat)
+                s = e
+        # Slots of frames used twice in the batch get a copy of the slot the frame was read into.
+        src = used[first][np.searchsorted(frames, slots[used])]
+        copy = src != used
+        if copy.any():
+            flat[used[copy]] = flat[src[copy]]
+
+    def _read_segment(self, k: int, a: int, b: int, first_slot: dict[int, int], flat: np.ndarray) -> None:
+        """Frames [a, b) of shard k (only those in ``first_slot``) into their slots of ``flat``."""
+        plan = self.plan
+        wanted = [f for f in range(a, b) if f in first_slot]
+        if not wanted:
+            return
+        path = self._path(k)
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            for f in wanted:
+                flat[first_slot[f]] = plan["fill"]
+            return
+        try:
+            idx = self._shard_index(k, fd, path)
+            group: list[tuple[int, int, int]] = []  # (frame, offset, nbytes) back to back in the file
+            for f in wanted:
+                off, nbytes = (int(v) for v in idx[f - k * self.P])
+                if off == int(_EMPTY):
+                    flat[first_slot[f]] = plan["fill"]
+                    continue
+                if group and off != group[-1][1] + group[-1][2]:
+                    self._read_group(fd, path, group, first_slot, flat)
+                    group = []
+                group.append((f, off, nbytes))
+            if group:
+                self._read_group(fd, path, group, first_slot, flat)
+        finally:
+            os.close(fd)
+
+    def _read_group(self, fd: int, path: str, group: list[tuple[int, int, int]], first_slot: dict[int, int],
+                    flat: np.ndarray) -> None:
+        plan = self.plan
+        start = group[0][1]
+        total = group[-1][1] + group[-1][2] - start
+        self.reads += 1
+        if not plan["zstd"]:
+            for f, _, nbytes in group:
+                if nbytes != self.frame_nbytes:
+                    raise CacheError(f"frame {f}: stored chunk is {nbytes} bytes, expected {self.frame_nbytes}",
+                                     path=path)
+            bufs = [memoryview(flat[first_slot[f]]).cast("B") for f, _, _ in group]
+            got = os.preadv(fd, bufs, start)
+            if got != total:
+                raise CacheError(f"short read: {got} of {total} bytes at offset {start}", path=path)
+            return
+        from numcodecs import Zstd
+
+        blob = os.pread(fd, total, start)
+        if len(blob) != total:
+            raise CacheError(f"short read: {len(blob)} of {total} bytes at offset {start}", path=path)
+        zstd, view = Zstd(), memoryview(blob)
+        for f, off, nbytes in group:
+            # Decoded into a fresh buffer, not ``out=``: numcodecs accepts an oversized ``out`` silently, and
+            # the length check below is what catches a chunk of the wrong size.
+            raw = zstd.decode(view[off - start : off - start + nbytes])
+            if len(raw) != self.frame_nbytes:
+                raise CacheError(f"frame {f}: chunk decodes to {len(raw)} bytes, expected {self.frame_nbytes}",
+                                 path=path)
+            flat[first_slot[f]] = np.frombuffer(raw, plan["dtype"]).reshape(plan["chunk_shape"])

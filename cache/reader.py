@@ -7,6 +7,11 @@ status, validity, sample references and targets) are loaded whole into RAM on fi
 features are read per batch: the union of the frames a batch needs is grouped into contiguous runs and each
 run is read with one slice per array.
 
+On a local store, runs of ``features`` (uncompressed) are read straight into the batch array: one
+``os.preadv`` per run and shard whose buffers are the samples' slots, at byte ranges taken from the shard
+index (cache._ranges.LocalFrameReader); ``images`` (zstd) are read with one ``pread`` per run and shard and
+decoded frame by frame. Any other codec or dtype goes through zarr's own slicing.
+
 A cache on object storage (``s3://bucket/prefix/cache.zarr``; see cache.location for credentials and the
 endpoint) opens from its consolidated metadata, and each run is fetched with one ranged GET per shard it
 touches, all of a batch's GETs at once (cache._ranges), instead of zarr's request per frame.
@@ -20,7 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cache import schema
-from cache._ranges import FrameRangeReader
+from cache._ranges import FrameRangeReader, LocalFrameReader
 from cache._store import open_array, open_root, read_layout
 from cache.errors import CacheError, CacheIncompleteError
 from cache.index import read_frames_table, read_samples_table
@@ -93,6 +98,12 @@ class CacheReader:
                                           layout.frames_per_shard)
                 ranged = ranged if ranged.supports else None  # other codecs: zarr's own slicing
             st[f"{name}_ranged"] = ranged
+            direct = None
+            if wanted and loc.is_local:
+                direct = LocalFrameReader(loc.path, name, st[name].metadata.to_dict(), layout.num_frames,
+                                          layout.frames_per_shard)
+                direct = direct if direct.supports else None  # other codecs/dtypes: zarr's own slicing
+            st[f"{name}_direct"] = direct
         self._state = st
         return st
 
@@ -101,6 +112,12 @@ class CacheReader:
         """Ranged GETs issued for images/features on a remote store (0 for a local one)."""
         st = self._state or {}
         return sum(r.requests for r in (st.get(f"{n}_ranged") for n in (schema.IMAGES, schema.FEATURES)) if r)
+
+    @property
+    def direct_reads(self) -> dict[str, int]:
+        """Runs of images/features read straight from a local store's shard files (not through zarr)."""
+        st = self._state or {}
+        return {n: (st[f"{n}_direct"].runs if st.get(f"{n}_direct") else 0) for n in (schema.IMAGES, schema.FEATURES)}
 
     # -- metadata ------------------------------------------------------------------------------------------
     @property
@@ -158,12 +175,17 @@ class CacheReader:
         batch = self.get_batch([index])
         return {k: v[0] for k, v in batch.items()}
 
-    def _read_runs(self, array, ranged: FrameRangeReader | None, needed: np.ndarray, fr: np.ndarray,
-                   out: np.ndarray) -> None:
+    def _read_runs(self, array, ranged: FrameRangeReader | None, direct: LocalFrameReader | None,
+                   needed: np.ndarray, fr: np.ndarray, out: np.ndarray) -> None:
         """Fill ``out[b, t]`` with ``array[fr[b, t]]`` for every ``fr >= 0``, one slice per contiguous run
-        (remote: one ranged GET per run and shard, all runs at once)."""
-        pos = fr >= 0
+        (local: read straight into ``out``; remote: one ranged GET per run and shard, all runs at once)."""
         runs = contiguous_runs(needed, self.max_gap)
+        if direct is not None and direct.accepts(out):
+            direct.read_into(runs, fr, out)
+            direct.runs += len(runs)
+            self.storage_reads += len(runs)
+            return
+        pos = fr >= 0
         blocks = ranged.read(runs) if ranged is not None else (array[a:b] for a, b in runs)  # (b - a, ...) each
         for (a, b), block in zip(runs, blocks):
             self.storage_reads += 1
@@ -196,13 +218,13 @@ class CacheReader:
         if self.load_images:
             H, W = L.image_hw
             images = np.zeros((B, T, M, H, W, 3), np.uint8)
-            self._read_runs(st["images"], st["images_ranged"], needed, fr, images)
+            self._read_runs(st["images"], st["images_ranged"], st["images_direct"], needed, fr, images)
             out["images"] = images
         if self.load_features:
             feats = np.zeros((B, T, M, L.num_patches, L.feature_dim), L.feature_dtype)
             # Runs over all needed frames (an invalid frame inside a run costs less than a second call);
             # invalid frames are stored as NaN and handed out as zeros with frame_mask False.
-            self._read_runs(st["features"], st["features_ranged"], needed, fr, feats)
+            self._read_runs(st["features"], st["features_ranged"], st["features_direct"], needed, fr, feats)
             feats[~mask] = 0
             out["features"] = feats
         out["intrinsics"] = per_frame(schema.INTRINSICS, np.float32)

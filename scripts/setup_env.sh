@@ -12,8 +12,14 @@ if [ ! -x "$VENV/bin/python" ]; then
   python3 -m venv "$VENV"
 fi
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-  "$VENV/bin/python" -m pip install -q "$TORCH_SPEC"
-  "$VENV/bin/python" -m pip install -q -e ".${EXTRAS:+[$EXTRAS]}"
+  echo "setting up $VENV (${TORCH_SPEC}, project${EXTRAS:+ with [$EXTRAS]}); log in $VENV/install.log" >&2
+  log="$VENV/install.log"
+  # pip's output goes to the log; it is shown only if the install fails.
+  if ! { "$VENV/bin/python" -m pip install -q "$TORCH_SPEC" &&
+         "$VENV/bin/python" -m pip install -q -e ".${EXTRAS:+[$EXTRAS]}"; } >"$log" 2>&1; then
+    cat "$log" >&2
+    echo "set-up failed (see above)" >&2
+    exit 1
+  fi
   touch "$stamp"
 fi
