@@ -25,6 +25,7 @@ from cache.errors import CacheError
 from cache.location import CacheLocation
 
 _EMPTY = np.uint64(2**64 - 1)  # index entry of a chunk that is not stored
+_IOV_MAX = 1024  # buffers per preadv call (Linux and macOS IOV_MAX)
 
 
 def _codec_plan(metadata: dict[str, Any], frames_per_shard: int) -> dict[str, Any] | None:
@@ -186,8 +187,8 @@ class LocalFrameReader:
         self.plan = _codec_plan(metadata, frames_per_shard)
         if self.plan is not None:
             dt = self.plan["dtype"]
-            if not dt.isnative and dt.itemsize > 1:
-                self.plan = None  # bytes in the other byte order: zarr's path swaps them
+            if (not dt.isnative and dt.itemsize > 1) or not hasattr(os, "preadv"):
+                self.plan = None  # other byte order (zarr's path swaps it) or no preadv (Windows): zarr
         if self.plan is not None:
             self.frame_nbytes = int(np.prod(self.plan["chunk_shape"])) * self.plan["dtype"].itemsize
         self.index: dict[int, np.ndarray | None] = {}  # shard -> (P, 2) uint64; None: no shard object
@@ -281,9 +282,14 @@ class LocalFrameReader:
                     raise CacheError(f"frame {f}: stored chunk is {nbytes} bytes, expected {self.frame_nbytes}",
                                      path=path)
             bufs = [memoryview(flat[first_slot[f]]).cast("B") for f, _, _ in group]
-            got = os.preadv(fd, bufs, start)
-            if got != total:
-                raise CacheError(f"short read: {got} of {total} bytes at offset {start}", path=path)
+            pos = start
+            for i in range(0, len(bufs), _IOV_MAX):  # a preadv takes at most IOV_MAX buffers
+                part = bufs[i : i + _IOV_MAX]
+                want = len(part) * self.frame_nbytes
+                got = os.preadv(fd, part, pos)
+                if got != want:
+                    raise CacheError(f"short read: {got} of {want} bytes at offset {pos}", path=path)
+                pos += want
             return
         from numcodecs import Zstd
 

@@ -117,7 +117,8 @@ class CacheReader:
     def direct_reads(self) -> dict[str, int]:
         """Runs of images/features read straight from a local store's shard files (not through zarr)."""
         st = self._state or {}
-        return {n: (st[f"{n}_direct"].runs if st.get(f"{n}_direct") else 0) for n in (schema.IMAGES, schema.FEATURES)}
+        return {n: (st[f"{n}_direct"].runs if st.get(f"{n}_direct") else 0)
+                for n in (schema.IMAGES, schema.FEATURES)}
 
     # -- metadata ------------------------------------------------------------------------------------------
     @property

@@ -329,3 +329,62 @@ def test_verify_passes_clean_and_finds_corruption_and_bad_index(built):
     g[schema.SAMPLE_FRAMES][0, 3] = other
     report = verify_cache(path)
     assert not report.ok and any("another log" in p.message for p in report.problems)
+
+
+def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path):
+    # F = 43 frames in shards of 5: the last shard is partial (3 frames; its index marks 2 chunks empty).
+    # Frames 5 and 12 are invalid (stored as NaN), samples at a log start have missing (-1) frames, and
+    # overlapping samples share frames within one batch.
+    plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12))
+    path = tmp_path / "c.zarr"
+    write_all(path, plan, images, feats, status)
+    finalize(path)
+    L, refs = plan.layout, plan.samples.frame_indices
+    assert L.num_frames % L.frames_per_shard != 0
+    g = zarr.open_group(str(path), mode="r")
+    meta = json.loads((path / schema.FEATURES / "zarr.json").read_text())
+    assert [c["name"] for c in meta["codecs"][0]["configuration"]["codecs"]] == ["bytes"]  # uncompressed
+    plain_feats, plain_images = g[schema.FEATURES][...], g[schema.IMAGES][...]  # plain zarr slicing
+    assert np.isnan(plain_feats[[5, 12]]).all()
+
+    class NoZarr:  # stands in for the zarr arrays: the fast path must never slice them
+        def __getitem__(self, key):
+            raise AssertionError("features/images read through zarr")
+
+    last = L.num_frames - 1
+    batches = [
+        [0, 1, 2, 3],  # missing frames (-1) and frames shared between the samples
+        [int(np.flatnonzero((refs == 5).any(axis=1))[0]), 4, 13, 9],  # an invalid frame
+        [int(np.flatnonzero((refs == last).any(axis=1))[0]), 0, len(refs) - 2, 7, 7],  # partial shard, repeat
+        list(range(len(refs))),
+    ]
+    for max_gap in (0, 2):
+        fast = CacheReader(path, max_gap=max_gap)
+        fast._open()
+        fast._state[schema.FEATURES] = fast._state[schema.IMAGES] = NoZarr()
+        slow = CacheReader(path, max_gap=max_gap)
+        slow._open()
+        slow._state["features_direct"] = slow._state["images_direct"] = None  # the generic zarr path
+        runs_total = 0
+        for idx in batches:
+            got, ref = fast.get_batch(idx), slow.get_batch(idx)
+            assert set(got) == set(ref)
+            for k in ref:
+                assert got[k].dtype == ref[k].dtype and got[k].shape == ref[k].shape, k
+                np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+            fr = refs[idx]
+            for b in range(len(idx)):
+                for t in range(fr.shape[1]):
+                    f = fr[b, t]
+                    ok = f >= 0 and status[f].valid
+                    want = plain_feats[f] if ok else np.zeros_like(plain_feats[0])
+                    assert got["features"][b, t].tobytes() == want.tobytes()
+                    want_img = plain_images[f] if f >= 0 else np.zeros_like(plain_images[0])
+                    np.testing.assert_array_equal(got["images"][b, t], want_img)
+            needed = np.unique(fr[fr >= 0])
+            runs_total += len(contiguous_runs(needed, max_gap))
+        assert fast.direct_reads == {schema.FEATURES: runs_total, schema.IMAGES: runs_total}
+        assert slow.direct_reads == {schema.FEATURES: 0, schema.IMAGES: 0}
+        assert fast.storage_reads == slow.storage_reads == 2 * runs_total
+    # One preadv per run and shard (plus a break at each frame a max_gap run does not need).
+    assert fast._state["features_direct"].reads >= runs_total
