@@ -35,7 +35,7 @@ import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _machine import describe_machine  # noqa: E402
+from _common import describe_machine  # noqa: E402
 from cache import schema  # noqa: E402
 from cache.summary import describe  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402

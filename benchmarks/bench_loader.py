@@ -39,12 +39,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _machine import describe_machine  # noqa: E402
+from _common import build_demo_cache, describe_machine  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from latentwam.data import CacheDataset, DataConfig, EpochSampler, batch_bytes, build_loader  # noqa: E402
 
@@ -56,19 +55,7 @@ def machine() -> str:
 
 
 def build_zarr_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int) -> Path:
-    from pipeline.build import BuildConfig, run_build
-    from pipeline.demo_world import write_demo_dataset
-
-    ds = write_demo_dataset(work / "data", num_logs=logs, frames_per_log=frames_per_log, seed=0,
-                            image_cameras=("CAM_L0", "CAM_F0", "CAM_R0"), workers=2)
-    split = work / "all_logs.yaml"
-    split.write_text(yaml.safe_dump({"num_history_frames": 4, "num_future_frames": 10, "frame_interval": 1,
-                                     "has_route": True, "log_names": ds.train_logs + ds.test_logs}))
-    out = work / "cache.zarr"
-    run_build(BuildConfig(out=str(out), split_file=str(split), data_split=ds.data_split, data_root=str(ds.root),
-                          teacher="tiny", teacher_options={"feature_dim": feature_dim}, workers=1,
-                          preprocess=ds.preprocess_config(), progress=False), log=lambda s: None)
-    return out
+    return build_demo_cache(work, logs, frames_per_log, feature_dim)
 
 
 def write_raw_and_gzip(cache: Path, work: Path) -> tuple[Path, Path]:

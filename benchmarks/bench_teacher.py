@@ -31,7 +31,7 @@ from torch.utils.flop_counter import FlopCounterMode
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _machine import cpu_model  # noqa: E402
+from _common import cpu_model  # noqa: E402
 from pipeline.teachers.base import TeacherInfo, build_teacher  # noqa: E402
 from pipeline.teachers.geometry_teacher import GeometryTeacher  # noqa: E402
 from pipeline.teachers.geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer  # noqa: E402
