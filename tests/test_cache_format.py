@@ -174,7 +174,7 @@ def test_contiguous_runs_cover_exactly_the_needed_frames(frames, gap):
     assert len(covered - set(frames)) <= gap * max(0, len(frames) - 1)
 
 
-class _Dataset:
+class ReaderDataset:
     """A minimal map-style dataset over the reader, as a trainer would write it."""
 
     def __init__(self, reader):
@@ -195,7 +195,7 @@ def test_reader_in_spawn_dataloader_workers(built):
     reader = CacheReader(path)
     len(reader)  # opened in the parent: the pickled copy must still carry no handles
     assert pickle.loads(pickle.dumps(reader))._state is None
-    loader = DataLoader(_Dataset(reader), batch_size=4, num_workers=2, multiprocessing_context="spawn",
+    loader = DataLoader(ReaderDataset(reader), batch_size=4, num_workers=2, multiprocessing_context="spawn",
                         shuffle=False)
     got = list(loader)
     assert sum(len(b["sample_index"]) for b in got) == len(reader)

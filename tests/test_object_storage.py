@@ -29,8 +29,8 @@ from cache.writer import check_output_writable, create_store  # noqa: E402
 from pipeline.build import BuildConfig, run_build  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 
-from _s3server import start_s3_server  # noqa: E402
-from test_cache_format import make_world  # noqa: E402
+from _s3server import s3  # noqa: E402,F401 (s3 is a fixture)
+from test_cache_format import ReaderDataset, make_world  # noqa: E402
 
 FPS = 3  # one log: 18 frames -> 6 shards
 
@@ -59,14 +59,6 @@ def run_cli(*args):
 
 def local_tree(store: Path) -> dict[str, bytes]:
     return {p.relative_to(store).as_posix(): p.read_bytes() for p in sorted(store.rglob("*")) if p.is_file()}
-
-
-@pytest.fixture(scope="module")
-def s3():
-    server = start_s3_server()
-    server.make_bucket("wam")
-    yield server
-    server.stop()
 
 
 @pytest.fixture(scope="module")
@@ -150,17 +142,6 @@ def test_reads_from_s3_equal_local_with_one_ranged_get_per_run_and_shard(aws_env
     np.testing.assert_array_equal(one["images"], local[5]["images"])
 
 
-class _Samples:
-    def __init__(self, reader):
-        self.reader = reader
-
-    def __len__(self):
-        return len(self.reader)
-
-    def __getitem__(self, i):
-        return self.reader[i]
-
-
 def test_spawn_dataloader_workers_open_the_s3_cache_lazily(aws_env, s3_cache, local_cache):
     import pickle
 
@@ -171,7 +152,7 @@ def test_spawn_dataloader_workers_open_the_s3_cache_lazily(aws_env, s3_cache, lo
     len(reader)  # opened here: the pickled copy must still carry no connection, handle or loop
     clone = pickle.loads(pickle.dumps(reader))
     assert clone._state is None and clone.location._fs is None
-    loader = DataLoader(_Samples(reader), batch_size=3, num_workers=2, multiprocessing_context="spawn")
+    loader = DataLoader(ReaderDataset(reader), batch_size=3, num_workers=2, multiprocessing_context="spawn")
     got = list(loader)
     want = CacheReader(local_cache).get_batch(range(7))
     assert torch.equal(torch.cat([g["features"] for g in got]), torch.from_numpy(want["features"]))

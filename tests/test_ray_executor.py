@@ -28,7 +28,7 @@ from cache.writer import CacheWriter  # noqa: E402
 from pipeline.build import BuildConfig, run_build  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 
-from _s3server import start_s3_server  # noqa: E402
+from _s3server import s3  # noqa: E402,F401 (s3 is a fixture)
 
 FPS = 3  # frames per shard: the 36 frames of the train logs -> 12 shards
 
@@ -55,14 +55,6 @@ def ray_session():
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     yield
     ray.shutdown()
-
-
-@pytest.fixture(scope="module")
-def s3():
-    server = start_s3_server()
-    server.make_bucket("wam")
-    yield server
-    server.stop()
 
 
 @pytest.fixture(scope="module")
