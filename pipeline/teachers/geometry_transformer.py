@@ -240,18 +240,8 @@ class VisualGeometryTransformer(nn.Module):
         zero_tok = patches.new_zeros(n, 1, c)
         # WorldMirror embeds the priors outside its bf16 autocast regions: keep them in float32 here too.
         with _autocast_off(patches.device):
-            if flags[0]:
-                if pose is None:
-                    raise ValueError("cond_flags[0] (pose) is 1 but no pose prior was given")
-                pose_tok = self.pose_embed(pose.reshape(n, 7).float()).unsqueeze(1)
-            else:
-                pose_tok = zero_tok
-            if flags[2]:
-                if rays is None:
-                    raise ValueError("cond_flags[2] (intrinsics) is 1 but no intrinsics prior was given")
-                ray_tok = self.ray_embed(rays.reshape(n, 4).float()).unsqueeze(1)
-            else:
-                ray_tok = zero_tok
+            pose_tok = _prior_token(flags, 0, "pose", pose, self.pose_embed, 7, zero_tok)
+            ray_tok = _prior_token(flags, 2, "intrinsics", rays, self.ray_embed, 4, zero_tok)
             if flags[1]:
                 if depth is None:
                     raise ValueError("cond_flags[1] (depth) is 1 but no depth map was given")
@@ -300,3 +290,12 @@ class VisualGeometryTransformer(nn.Module):
     def patch_features(self, images: torch.Tensor, **kwargs) -> torch.Tensor:
         """(B, S, h*w, 2C): the last block's concat output, patch tokens only."""
         return self(images, **kwargs)[-1][:, :, self.patch_start_idx :]
+
+
+def _prior_token(flags, index: int, name: str, prior, embed, width: int, zero_tok):
+    """(n, 1, C) token of the pose/intrinsics prior when ``flags[index]`` is on, else ``zero_tok``."""
+    if not flags[index]:
+        return zero_tok
+    if prior is None:
+        raise ValueError(f"cond_flags[{index}] ({name}) is 1 but no {name} prior was given")
+    return embed(prior.reshape(zero_tok.shape[0], width).float()).unsqueeze(1)
