@@ -7,13 +7,15 @@ Measures, in one run:
 * the ratio of the build's wall time to its slowest stage (the stages overlap: target <= 1.15). Each stage
   is also run alone on the same frames after the build (decode+preprocess with the same pool, the teacher
   on the stored crops, the writer into a scratch store), so "slowest stage" is a standalone time, not one
-  inflated by sharing the CPU with the other stages;
+  inflated by sharing the CPU with the other stages. ``--repeats`` builds (default 3), each followed by its
+  stages alone: the ratio is the best build wall over the best slowest stage (same work varies by +-20%
+  between minutes on a shared VM), and each repeat's own ratio is listed beside it;
 * storage: bytes per stored frame vs raw, and vs storing each sample's frames separately, as a per-sample
   cache would (dedupe target >= 3.5x at the paper's offsets -3, 0, +4, +8; NAVSIM logs are long, so the
   default world uses 100-frame logs: ~87 samples per log, as navtrain has on average).
 
     .venv/bin/python benchmarks/bench_build.py [--logs 2] [--frames-per-log 100] [--feature-dim 2048]
-                                               [--workers 1] [--device cpu] [--json out.json]
+                                               [--workers 1] [--device cpu] [--repeats 3] [--json out.json]
 
 Images are rendered at NAVSIM's 1920x1080 so decode and resize cost what they cost on real data.
 """
@@ -74,16 +76,14 @@ def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> tuple[dict[s
 
     images = zarr.open_group(str(store), mode="r")[schema.IMAGES][...]
     cp = plan.cache_plan
+    feats = np.full((L.num_frames, L.num_cameras, L.num_patches, L.feature_dim), np.nan, L.feature_dtype)
     t0 = time.perf_counter()
-    feats = []
-    for k in range(L.num_shards):
+    for k in range(L.num_shards):  # the build's batches, cast into the storage dtype as the build does
         a, b = L.shard_range(k)
         for s0 in range(a, b, cfg.batch_size):
-            sel = list(range(s0, min(s0 + cfg.batch_size, b)))
-            feats.append(run_teacher(teacher, images[sel], cp.intrinsics[sel], cp.cam2ego[sel], cfg.device)
-                         .astype(L.feature_dtype))
+            s1 = min(s0 + cfg.batch_size, b)
+            run_teacher(teacher, images[s0:s1], cp.intrinsics[s0:s1], cp.cam2ego[s0:s1], cfg.device, out=feats[s0:s1])
     t_teacher = time.perf_counter() - t0
-    feats = np.concatenate(feats)
 
     scratch = work / "scratch.zarr"
     shutil.rmtree(scratch, ignore_errors=True)
@@ -127,6 +127,7 @@ def main() -> None:
     ap.add_argument("--frames-per-shard", type=int, default=32)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--workdir", default=None, help="where to put the world and the cache (default: a temp dir)")
+    ap.add_argument("--repeats", type=int, default=3, help="builds (each followed by the stages alone)")
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args()
 
@@ -142,29 +143,47 @@ def main() -> None:
     split_file = work / "all_logs.yaml"
     split_file.write_text(yaml.safe_dump(filt))
 
-    out = work / "bench.zarr"
-    shutil.rmtree(out, ignore_errors=True)
-    cfg = BuildConfig(out=str(out), split_file=str(split_file), data_split=ds.data_split, data_root=str(ds.root),
-                      teacher="tiny", teacher_options={"feature_dim": args.feature_dim}, device=args.device,
-                      batch_size=args.batch_size, workers=args.workers, frames_per_shard=args.frames_per_shard,
-                      preprocess=PreprocessConfig(source_size=ds.image_size), progress=False,
-                      mp_context="spawn")  # spawn: the decode workers are our children, so rusage counts them
     import resource
 
     def cpu_s() -> float:
         a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime  # children: the decode pool, once it exits
 
-    c0, l0 = cpu_s(), os.getloadavg()[0]
-    res = run_build(cfg, log=lambda s: None)
-    build_cpu = cpu_s() - c0  # includes planning (small) besides shard processing
+    # Each repeat builds a fresh store and then runs each stage alone on its frames. On a shared VM the
+    # same work varies by +-20% from minute to minute, so the headline ratio is best build wall over best
+    # slowest stage, each the best of the repeats; every repeat's own ratio is reported too.
+    runs = []
+    for r in range(args.repeats):
+        out = work / f"bench_{r}.zarr"
+        shutil.rmtree(out, ignore_errors=True)
+        cfg = BuildConfig(out=str(out), split_file=str(split_file), data_split=ds.data_split, data_root=str(ds.root),
+                          teacher="tiny", teacher_options={"feature_dim": args.feature_dim}, device=args.device,
+                          batch_size=args.batch_size, workers=args.workers, frames_per_shard=args.frames_per_shard,
+                          preprocess=PreprocessConfig(source_size=ds.image_size), progress=False,
+                          mp_context="spawn")  # spawn: the decode workers are our children, so rusage counts them
+        c0, l0 = cpu_s(), os.getloadavg()[0]
+        res = run_build(cfg, log=lambda s: None)
+        build_cpu = cpu_s() - c0  # includes planning (small) besides shard processing
+        standalone, standalone_split = standalone_stages(cfg, out, work)
+        runs.append({"res": res, "build_cpu": build_cpu, "load": l0, "standalone": standalone,
+                     "split": standalone_split, "out": out})
+    out = runs[0]["out"]
+    for run in runs[1:]:
+        shutil.rmtree(run["out"], ignore_errors=True)
+    best = min(runs, key=lambda run: run["res"].process_s)
+    res, build_cpu, l0 = best["res"], best["build_cpu"], runs[0]["load"]
     st = res.stages
-    standalone, standalone_split = standalone_stages(cfg, out, work)
+    standalone = {k: min(run["standalone"][k] for run in runs) for k in runs[0]["standalone"]}
+    standalone_split = {k: min(run["split"][k] for run in runs) for k in runs[0]["split"]}
     slowest_name, slowest = max(standalone.items(), key=lambda kv: kv[1])
     # With fewer cores than busy stages, the stages cannot all run at full speed at once: the wall time
     # can be no lower than the total standalone work spread over the cores.
     cores = os.cpu_count() or 1
     lower_bound = max(slowest, sum(standalone.values()) / cores) if args.device == "cpu" else slowest
+    per_repeat = [{"process_wall_s": round(run["res"].process_s, 2),
+                   "slowest_stage_s": round(max(run["standalone"].values()), 2),
+                   "wall_over_slowest_stage": round(run["res"].process_s / max(run["standalone"].values()), 3),
+                   "load_average_before": round(run["load"], 2)} for run in runs]
     read = read_benchmark(out, args.batch_size)
 
     d = describe(out)
@@ -192,6 +211,7 @@ def main() -> None:
                              "main_waiting_for_writer": round(st["wait_write_s"], 2)},
         "slowest_stage": slowest_name,
         "wall_over_slowest_stage": round(res.process_s / slowest, 3) if slowest > 0 else None,
+        "repeats": per_repeat,
         "cpu_bound_lower_bound_s": round(lower_bound, 2),
         "wall_over_lower_bound": round(res.process_s / lower_bound, 3) if lower_bound > 0 else None,
         "build_cpu_s": round(build_cpu, 2),

@@ -6,28 +6,44 @@ import json
 import os
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import google_crc32c
 
 from cache.errors import CacheError, CacheNotFoundError
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temp file next to ``path``, fsync it and rename it over ``path``: readers (and a
-    process killed half-way) see either the old file or the whole new one, never a torn one."""
+def atomic_write_bytes(path: str | Path, data: bytes | memoryview | Sequence[Any]) -> None:
+    """Write ``data`` (bytes, or a list of buffers written back to back with no joining copy) to a temp
+    file next to ``path``, fsync it and rename it over ``path``: readers (and a process killed half-way)
+    see either the old file or the whole new one, never a torn one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
+        with open(tmp, "wb", buffering=0) as f:
+            if isinstance(data, (bytes, bytearray, memoryview)):
+                data = [data]
+            _write_all(f.fileno(), [memoryview(b).cast("B") for b in data])
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _write_all(fd: int, bufs: list[memoryview], iov_max: int = 1024) -> None:
+    """os.writev until every byte is written (writev may write less than asked, e.g. past 2 GiB)."""
+    i = 0
+    while i < len(bufs):
+        n = os.writev(fd, bufs[i : i + iov_max])
+        if n == 0 and any(b.nbytes for b in bufs[i : i + iov_max]):
+            raise OSError(f"writev wrote nothing on fd {fd}")
+        while i < len(bufs) and n >= bufs[i].nbytes:
+            n -= bufs[i].nbytes
+            i += 1
+        if n:
+            bufs[i] = bufs[i][n:]
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:

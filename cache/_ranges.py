@@ -73,6 +73,42 @@ def parse_shard_index(data: bytes, frames_per_shard: int, shard: int, where: str
     return np.frombuffer(body, "<u8").reshape(frames_per_shard, 2)
 
 
+def encode_shard_index(entries: np.ndarray) -> bytes:
+    """The index bytes of a shard object from its (P, 2) (offset, nbytes) table: little-endian uint64 pairs
+    followed by their CRC-32C (the ``bytes`` + ``crc32c`` index codecs)."""
+    body = np.ascontiguousarray(entries, "<u8").tobytes()
+    return body + (google_crc32c.value(body) & 0xFFFFFFFF).to_bytes(4, "little")
+
+
+def frame_shard_buffers(metadata: dict[str, Any], frames_per_shard: int, frames: np.ndarray) -> list[memoryview] | None:
+    """The stored object of one shard of a frame-sharded array as a list of buffers to write back to back:
+    one per frame (``frames[j]``'s bytes, zstd-compressed when the array's codecs say so) then the index.
+
+    ``frames`` (n, *chunk_shape), n <= P, holds the shard's frames that lie inside the array (a last shard
+    may be partial: its missing frames get empty index entries). The bytes are the ones zarr-python writes
+    for one whole-shard assignment with ``write_empty_chunks`` (frames in order, index at the end; a test
+    holds the two equal), but uncompressed frames are not copied: each buffer is a view of ``frames``.
+    None if the array's metadata is not the layout this handles (the caller then encodes with zarr)."""
+    plan = _codec_plan(metadata, frames_per_shard)
+    if plan is None or frames.shape[1:] != plan["chunk_shape"] or len(frames) > frames_per_shard:
+        return None
+    frames = np.ascontiguousarray(frames, plan["dtype"])
+    if plan["zstd"]:
+        from numcodecs import Zstd
+
+        zcfg = metadata["codecs"][0]["configuration"]["codecs"][-1].get("configuration", {})
+        codec = Zstd(level=int(zcfg.get("level", 0)), checksum=bool(zcfg.get("checksum", False)))
+        bufs = [memoryview(codec.encode(f)) for f in frames]
+    else:
+        bufs = [memoryview(f).cast("B") for f in frames]
+    entries = np.full((frames_per_shard, 2), _EMPTY, np.uint64)
+    offset = 0
+    for j, b in enumerate(bufs):
+        entries[j] = offset, b.nbytes
+        offset += b.nbytes
+    return bufs + [memoryview(encode_shard_index(entries))]
+
+
 class FrameRangeReader:
     """Frames ``[a, b)`` of one frame-sharded array of a remote store, one ranged GET per run and shard."""
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 import os
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import google_crc32c
 
@@ -203,12 +203,15 @@ class CacheLocation:
             out[k] = v
         return out
 
-    def write_bytes(self, key: str, data: bytes | memoryview) -> None:
-        """Write ``key`` whole: readers see the old or the whole new content (see the module docstring)."""
+    def write_bytes(self, key: str, data: bytes | memoryview | Sequence[Any]) -> None:
+        """Write ``key`` whole: readers see the old or the whole new content (see the module docstring).
+        ``data`` may be a list of buffers, stored back to back (locally without joining them)."""
         try:
             if self.is_local:
                 atomic_write_bytes(self.path / key, data)
             else:
+                if not isinstance(data, (bytes, bytearray, memoryview)):
+                    data = b"".join(memoryview(b).cast("B") for b in data)
                 with self._remote(key, "write"):
                     self.fs.pipe_file(self.key(key), bytes(data) if not isinstance(data, bytes) else data)
         except CacheError as exc:

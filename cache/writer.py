@@ -41,6 +41,7 @@ from zarr.codecs import ZstdCodec
 from zarr.storage import MemoryStore
 
 from cache import schema
+from cache._ranges import frame_shard_buffers
 from cache._store import open_array, open_root, read_layout
 from cache.errors import (
     CacheError,
@@ -386,14 +387,28 @@ def create_store(path: str | Path | CacheLocation, plan: CachePlan) -> bool:
 
 
 # ---- shards -------------------------------------------------------------------------------------------------
-def finite_frames(features: np.ndarray) -> np.ndarray:
+def finite_frames(features: np.ndarray, block: int = 1 << 16) -> np.ndarray:
     """(n,) bool: frame i of ``features`` (n, ...) has no NaN/inf. float16 via the exponent bits (an all-ones
-    exponent is inf or NaN), ~3x faster than np.isfinite, which converts every value."""
+    exponent is inf or NaN), ~3x faster than np.isfinite, which converts every value; tested ``block``
+    values at a time into two reused scratch arrays that stay in cache (whole-frame temporaries would
+    be 2-3x the frame's size and go through main memory)."""
     n = len(features)
-    if features.dtype == np.float16:
-        bits = np.ascontiguousarray(features).view(np.uint16).reshape(n, -1)
-        return ((bits & 0x7C00) != 0x7C00).all(axis=1)
-    return np.isfinite(features.reshape(n, -1)).all(axis=1)
+    if features.dtype != np.float16:
+        return np.isfinite(features.reshape(n, -1)).all(axis=1)
+    bits = np.ascontiguousarray(features).view(np.uint16).reshape(n, -1)
+    out = np.ones(n, bool)
+    exp, hit = np.empty(block, np.uint16), np.empty(block, bool)
+    for i in range(n):
+        row = bits[i]
+        for s in range(0, row.size, block):
+            c = row[s : s + block]
+            e, h = exp[: c.size], hit[: c.size]
+            np.bitwise_and(c, 0x7C00, out=e)
+            np.equal(e, 0x7C00, out=h)
+            if h.any():
+                out[i] = False
+                break
+    return out
 
 
 def _parse_marker(data: bytes | None, shard: int, plan_sha256: str) -> dict[str, Any] | None:
@@ -480,8 +495,12 @@ def decode_shard(spec: schema.ArraySpec, shard: int, start: int, stop: int, data
     return z[start:stop]
 
 
-def _crc32c_bytes(data) -> str:
-    return f"{google_crc32c.value(memoryview(data)) & 0xFFFFFFFF:08x}"
+def _crc32c_buffers(buffers: list) -> str:
+    """CRC-32C of the concatenation of ``buffers`` (the object as stored) as 8 hex digits."""
+    crc = 0
+    for b in buffers:
+        crc = google_crc32c.extend(crc, memoryview(b))
+    return f"{crc & 0xFFFFFFFF:08x}"
 
 
 class CacheWriter:
@@ -495,8 +514,9 @@ class CacheWriter:
         self.layout = read_layout(self.group)
         self.specs = schema.array_specs(self.layout)
         self.plan_sha256 = self.group.attrs[schema.ATTR_PLAN_SHA256]
-        for name in schema.SHARD_ARRAYS:
-            open_array(self.group, name, self.path)  # present (the layout check); bytes are encoded in memory
+        # Present (the layout check); shard objects are encoded in memory (frame_shard_buffers, or zarr).
+        self._metadata = {name: open_array(self.group, name, self.path).metadata.to_dict()
+                          for name in schema.SHARD_ARRAYS}
         self._tokens: list[str] | None = None
 
     @property
@@ -536,6 +556,22 @@ class CacheWriter:
             raise CacheError("shard_files() is for local stores; use shard_keys()", path=self.path)
         return {name: self.location.path / key for name, key in self.shard_keys(shard).items()}
 
+    def _encode(self, shard: int, start: int, stop: int, data: dict[str, np.ndarray]) -> dict[str, list]:
+        """Each array's shard object as buffers to write back to back. The frame-sharded arrays (images,
+        features) are laid out directly (frame_shard_buffers: zarr's bytes, with the uncompressed features
+        written straight from the caller's array, no copy); the rest through zarr's own encoder."""
+        out: dict[str, list] = {}
+        rest = {}
+        for name, arr in data.items():
+            bufs = frame_shard_buffers(self._metadata[name], self.layout.frames_per_shard, arr)
+            if bufs is None:
+                rest[name] = arr
+            else:
+                out[name] = bufs
+        if rest:
+            out.update({k: [v] for k, v in _encode_shard(self.specs, shard, start, stop, rest).items()})
+        return out
+
     def record_failure(self, shard: int, record: dict[str, Any]) -> None:
         """Note that ``shard`` could not be built (``_failed/``); the next successful write removes it."""
         a, b = self.layout.shard_range(shard)
@@ -571,8 +607,8 @@ class CacheWriter:
                                    expected=n, actual=len(statuses))
         valid = np.array([s.valid for s in statuses], bool)
         feats = np.asarray(features, dtype=L.feature_dtype)
-        if (~valid).any():
-            feats = feats.copy() if feats is features else feats
+        if (~valid).any() and not np.isnan(feats[~valid]).all():
+            feats = feats.copy() if feats is features else feats  # never change the caller's array
             feats[~valid] = np.nan
         if check_finite:
             bad = [start + i for i in np.flatnonzero(valid & ~finite_frames(feats))]
@@ -582,13 +618,13 @@ class CacheWriter:
         loc = self.location
         # A marker left from an earlier write would vouch for data we are about to replace.
         loc.delete(schema.done_marker_name(shard))
-        objects = _encode_shard(self.specs, shard, start, stop,
-                                {schema.IMAGES: images, schema.FEATURES: feats, schema.FRAME_VALID: valid})
+        objects = self._encode(shard, start, stop,
+                               {schema.IMAGES: images, schema.FEATURES: feats, schema.FRAME_VALID: valid})
         files = {}
         for name, key in self.shard_keys(shard).items():
-            data = objects[name]
-            loc.write_bytes(key, data)  # whole object: temp file + rename, or one PUT
-            files[name] = {"key": key, "crc32c": _crc32c_bytes(data), "bytes": int(data.nbytes)}
+            bufs = objects[name]
+            loc.write_bytes(key, bufs)  # whole object: temp file + rename, or one PUT
+            files[name] = {"key": key, "crc32c": _crc32c_buffers(bufs), "bytes": sum(b.nbytes for b in bufs)}
         marker = {
             "schema_version": schema.SCHEMA_VERSION,
             "plan_sha256": self.plan_sha256,

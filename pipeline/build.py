@@ -550,8 +550,9 @@ class _ShardWriterThread:
     """Writes finished shards in the background (bounded: at most one shard queued) so the teacher can
     work on the next shard meanwhile. Errors surface on the next ``put`` or on ``close``."""
 
-    def __init__(self, writer: CacheWriter, writer_info: dict[str, Any], times: StageTimes):
-        self.writer, self.info, self.times = writer, writer_info, times
+    def __init__(self, writer: CacheWriter, writer_info: dict[str, Any], times: StageTimes,
+                 release: Callable[[Any], None] = lambda buffers: None):
+        self.writer, self.info, self.times, self.release = writer, writer_info, times, release
         self.q: queue.Queue = queue.Queue(maxsize=1)
         self.error: BaseException | None = None
         self.written: list[int] = []
@@ -563,9 +564,10 @@ class _ShardWriterThread:
             item = self.q.get()
             if item is None:
                 return
+            k, images, features, statuses, buffers = item
             if self.error is not None:
+                self.release(buffers)
                 continue
-            k, images, features, statuses = item
             t0 = time.perf_counter()
             try:
                 # Features were cast to the storage dtype and tested finite frame by frame already.
@@ -574,6 +576,7 @@ class _ShardWriterThread:
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
                 self.error = exc
             self.times.write_s += time.perf_counter() - t0
+            self.release(buffers)
 
     def _raise(self) -> None:
         if self.error is not None:
@@ -589,6 +592,28 @@ class _ShardWriterThread:
         self.q.put(None)
         self.thread.join()
         self._raise()
+
+
+class _ShardBuffers:
+    """Reused (images, features) arrays of one whole shard. A fresh 200 MB array per shard costs page faults
+    each time; at most three are ever in use (one filled, one queued, one being written)."""
+
+    def __init__(self, layout, count: int = 3):
+        self.layout, self.count, self.made = layout, count, 0
+        self.free: queue.Queue = queue.Queue()
+
+    def take(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.free.empty() and self.made < self.count:
+            L, (H, W) = self.layout, self.layout.image_hw
+            self.made += 1
+            # Every frame of a shard is written before the shard is handed over (images by the decoder or
+            # zeroed, features by the teacher or set to NaN), so the features need no fill.
+            return (np.zeros((L.frames_per_shard, L.num_cameras, H, W, 3), np.uint8),
+                    np.empty((L.frames_per_shard, L.num_cameras, L.num_patches, L.feature_dim), L.feature_dtype))
+        return self.free.get()
+
+    def release(self, buffers: tuple[np.ndarray, np.ndarray]) -> None:
+        self.free.put(buffers)
 
 
 class _Decoder:
@@ -637,17 +662,27 @@ def _to_torch_inputs(crops: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndar
 
 
 def run_teacher(teacher, crops: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarray,
-                device: str = "cpu") -> np.ndarray:
+                device: str = "cpu", out: np.ndarray | None = None) -> np.ndarray:
     """Teacher on B frames: crops (B, M, H, W, 3) uint8, K' (B, M, 3, 3), cam2ego (B, M, 4, 4) ->
-    (B, M, S, D) float32 numpy. No grad (teachers are built in eval mode); bf16 autocast on CUDA, as the
-    official models compute on GPU (teacher_backbone.md §1.6)."""
+    (B, M, S, D) float32 numpy, or, given ``out`` (B, M, S, D), the features cast into ``out``'s dtype
+    (e.g. the cache's float16, rounded to nearest even as numpy's astype does) and ``out`` returned. No grad
+    (teachers are built in eval mode); bf16 autocast on CUDA, as the official models compute on GPU
+    (teacher_backbone.md §1.6)."""
     import torch
 
     images, k, c2w = _to_torch_inputs(crops, intrinsics, cam2ego)
     cuda = str(device).startswith("cuda")
     with torch.inference_mode(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
-        out = teacher(images, k, c2w)  # (B, M, S, D)
-    return out.float().cpu().numpy()
+        if out is None:
+            return teacher(images, k, c2w).float().cpu().numpy()  # (B, M, S, D)
+        # Cast straight into the caller's (shard) buffer: no float32 host copy and no numpy astype pass,
+        # and torch runs it without the GIL while the shard writer thread works.
+        dst = torch.from_numpy(out)
+        if getattr(teacher, "supports_out", False):
+            teacher(images, k, c2w, out=dst)
+        else:
+            dst.copy_(teacher(images, k, c2w))
+    return out
 
 
 def _strict_error(f: PlannedFrame, st: FrameStatus) -> BuildInputError:
@@ -673,16 +708,16 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
     info = {"device": cfg.device, "teacher_batch_size": cfg.batch_size, "code_version": inputs.code_version}
     total = sum(L.shard_range(k)[1] - L.shard_range(k)[0] for k in shards)
     decoder = _Decoder(tasks, inputs.sensor_root, cfg.preprocess, cfg.workers, window, cfg.mp_context)
-    wthread = _ShardWriterThread(writer, info, times)
-    H, W = L.image_hw
+    pool = _ShardBuffers(L)
+    wthread = _ShardWriterThread(writer, info, times, release=pool.release)
     frames_done = 0
     try:
         with Progress(total, "build", unit="frames", enabled=cfg.progress) as bar:
             for n_done, k in enumerate(shards):
                 a, b = L.shard_range(k)
                 n = b - a
-                images = np.zeros((n, L.num_cameras, H, W, 3), np.uint8)
-                feats = np.full((n, L.num_cameras, L.num_patches, L.feature_dim), np.nan, L.feature_dtype)
+                buffers = pool.take()
+                images, feats = buffers[0][:n], buffers[1][:n]  # (n, M, H, W, 3), (n, M, S, D)
                 sts: list[FrameStatus] = []
                 pending: list[int] = []  # shard-local indices of decoded valid frames awaiting the teacher
 
@@ -693,13 +728,17 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
                     t0 = time.perf_counter()
                     k_b = np.stack([inputs.intrinsics[i] for i in g])  # (b, M, 3, 3)
                     c2e_b = np.stack([inputs.cam2ego[i] for i in g])  # (b, M, 4, 4)
-                    out = run_teacher(teacher, images[pending], k_b, c2e_b, cfg.device)  # (b, M, S, D)
-                    out = out.astype(L.feature_dtype, copy=False)  # cast first: fp16 overflow shows up as inf
+                    p0, p1 = pending[0], pending[-1] + 1
+                    contiguous = p1 - p0 == len(pending)  # the usual case: no invalid frame in between
+                    dst = feats[p0:p1] if contiguous else np.empty((len(pending), *feats.shape[1:]), feats.dtype)
+                    # Cast into the storage dtype first: fp16 overflow shows up as inf in the check below.
+                    run_teacher(teacher, images[p0:p1] if contiguous else images[pending], k_b, c2e_b, cfg.device,
+                                out=dst)  # (b, M, S, D)
                     times.teacher_s += time.perf_counter() - t0
-                    for j, ok, o in zip(pending, finite_frames(out), out):
-                        if ok:
-                            feats[j] = o
-                        else:
+                    if not contiguous:
+                        feats[pending] = dst
+                    for j, ok in zip(pending, finite_frames(dst)):
+                        if not ok:
                             sts[j] = FrameStatus(False, schema.REASON_NONFINITE_FEATURES, "teacher returned NaN/inf")
                             if cfg.strict:
                                 raise _strict_error(inputs.frames[a + j], sts[j])
@@ -711,6 +750,7 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
                     if f.record is None:
                         st = FrameStatus(False, f.reason if f.reason in schema.ERROR_REASONS else schema.REASON_BAD_FRAME,
                                          f.detail)
+                        images[i - a] = 0  # (a reused buffer: clear what an earlier shard left here)
                     else:
                         t0 = time.perf_counter()
                         dec = decoder.next()
@@ -728,11 +768,12 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
                         if len(pending) == cfg.batch_size:
                             run_batch()  # while the pool keeps decoding the next frames
                     else:
+                        feats[i - a] = np.nan  # invalid frames store NaN features
                         bar.update(1)
                 if pending:
                     run_batch()
                 statuses_count.update(st.reason for st in sts)
-                wthread.put((k, images, feats, sts))
+                wthread.put((k, images, feats, sts, buffers))
                 frames_done += n
                 bar.postfix = f"shard {n_done + 1}/{len(shards)}"
     finally:

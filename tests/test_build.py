@@ -211,6 +211,15 @@ def test_bad_input_is_recorded_and_strict_fails_naming_it(demo_dataset, tmp_path
     assert "corrupt_image 1" in summary and "no_images 1" in summary and "nonfinite_pose 1" in summary
     report = verify_cache(out)
     assert report.ok, report.summary()  # invalid frames are recorded, not corruption
+    # Shard buffers are reused across shards: what an invalid frame stores must not be an earlier shard's.
+    g = zarr.open_group(str(out), mode="r")
+    for li in (4, 6, 12, 17):
+        assert np.isnan(g[schema.FEATURES][where[li]]).all(), li
+    for li in (12, 17):  # never decoded: no pixels at all
+        assert not g[schema.IMAGES][where[li]].any(), li
+    m_r0 = list(CacheReader(out).layout.cameras).index("CAM_R0")
+    assert not g[schema.IMAGES][where[6]][m_r0].any()  # the missing camera of frame 6
+    assert g[schema.IMAGES][where[6]].any()  # its other cameras decoded
     import json
 
     rep = json.loads((out / schema.BUILD_REPORT).read_text())

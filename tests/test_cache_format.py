@@ -388,3 +388,59 @@ def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path):
         assert fast.storage_reads == slow.storage_reads == 2 * runs_total
     # One preadv per run and shard (plus a break at each frame a max_gap run does not need).
     assert fast._state["features_direct"].reads >= runs_total
+
+
+@pytest.mark.parametrize("feature_dtype", ["float16", "float32"])
+def test_writer_lays_out_shards_byte_identical_to_zarr(tmp_path, feature_dtype):
+    """The writer lays out image and feature shard objects itself (features written straight from the
+    caller's array); the bytes must be exactly what zarr-python's own sharded encoder writes, so the store
+    stays a plain Zarr v3 store. 43 frames in shards of 5: a partial last shard; frames 5, 12 invalid (NaN)."""
+    from cache.writer import _encode_shard
+
+    plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12),
+                                             feature_dtype=feature_dtype)
+    path = tmp_path / "c.zarr"
+    w = write_all(path, plan, images, feats, status)
+    L = w.layout
+    for k in range(L.num_shards):
+        a, b = L.shard_range(k)
+        valid = np.array([s.valid for s in status[a:b]])
+        f = feats[a:b].copy()
+        f[~valid] = np.nan
+        ref = _encode_shard(w.specs, k, a, b, {schema.IMAGES: images[a:b], schema.FEATURES: f,
+                                               schema.FRAME_VALID: valid})
+        for name, path_k in w.shard_files(k).items():
+            assert path_k.read_bytes() == ref[name].tobytes(), (k, name)
+    g = zarr.open_group(str(path), mode="r")  # and plain zarr decodes them
+    np.testing.assert_array_equal(g[schema.IMAGES][...], images)
+    ok = np.array([s.valid for s in status])
+    stored = g[schema.FEATURES][...]
+    np.testing.assert_array_equal(stored[ok], feats[ok])
+    assert np.isnan(stored[~ok]).all()
+
+
+def test_atomic_write_of_many_buffers_is_their_concatenation(tmp_path):
+    from cache._io import atomic_write_bytes
+
+    rng = np.random.default_rng(0)
+    # More buffers than one writev takes (IOV_MAX 1024), empty ones, numpy views and bytes.
+    bufs = [rng.integers(0, 256, int(n), dtype=np.uint8) for n in rng.integers(0, 300, 2500)]
+    bufs[7] = bufs[7][:0]
+    bufs += [b"tail", memoryview(np.arange(10, dtype=np.float16))]
+    p = tmp_path / "obj"
+    atomic_write_bytes(p, bufs)
+    assert p.read_bytes() == b"".join(memoryview(b).cast("B").tobytes() for b in bufs)
+    atomic_write_bytes(p, b"whole")  # and plain bytes replace it whole
+    assert p.read_bytes() == b"whole" and [q.name for q in tmp_path.iterdir()] == ["obj"]
+
+
+def test_finite_frames_finds_nan_and_inf_anywhere():
+    from cache.writer import finite_frames
+
+    x = np.zeros((5, 3, 70_001), np.float16)  # frames span several test blocks
+    x[1, 2, -1] = np.nan  # last value of a frame
+    x[2, 0, 65_536] = np.inf  # first value of the second block
+    x[3, 1, 3] = -np.inf
+    x[4] = 65504  # the largest finite float16 is finite
+    assert finite_frames(x).tolist() == [True, False, False, False, True]
+    assert finite_frames(x.astype(np.float32)).tolist() == [True, False, False, False, True]

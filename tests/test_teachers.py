@@ -73,6 +73,22 @@ def test_tiny_teacher_uses_priors_view_order_and_pixels():
     assert int(diff[1].argmax()) == 0
 
 
+@pytest.mark.parametrize("max_frames_per_call", [None, 2])
+def test_teacher_writes_into_out_the_cast_of_its_output(max_frames_per_call):
+    """``out=`` (the build's shard buffer) receives exactly the float32 output rounded to out's dtype, as
+    numpy's astype would; with a projection it is computed a block of rows at a time, chunked over frames."""
+    teacher = build_teacher("tiny", feature_dim=2048, max_frames_per_call=max_frames_per_call)
+    inputs = _frame_inputs(b=3, seed=1)
+    ref = teacher(*inputs).numpy()  # (3, M, S, D) float32
+    out = torch.full(ref.shape, float("nan"), dtype=torch.float16)
+    assert teacher(*inputs, out=out) is out
+    assert np.array_equal(out.numpy().view(np.uint16), ref.astype(np.float16).view(np.uint16))
+    out32 = torch.empty(ref.shape)
+    assert torch.equal(teacher(*inputs, out=out32), torch.from_numpy(ref))
+    with pytest.raises(TeacherError, match="out must be"):
+        teacher(*inputs, out=torch.empty(2, *ref.shape[1:]))
+
+
 def test_tiny_teacher_is_bit_identical_across_processes_and_rejects_weights():
     script = textwrap.dedent(
         """

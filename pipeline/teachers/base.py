@@ -10,6 +10,9 @@ Inputs (batched over B frames), all as torch tensors on the teacher's device:
 Output: ``(B, M, S, D)`` features with S = (H / patch) * (W / patch) patches in row-major order and
 D = ``feature_dim``; returned as float32 on the teacher's device (the builder casts
 to the cache dtype). Teachers run in eval mode under ``torch.no_grad``; the caller handles autocast.
+A teacher whose ``supports_out`` is True also takes ``out=``, a (B, M, S, D) tensor on any device and of
+any dtype that receives the features cast to its dtype (the builder passes the cache's shard buffer,
+saving a float32 host copy and a cast pass); it then returns ``out``.
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ from .priors import intrinsics_prior, pose_prior
 
 
 class GeometryTeacher:
-    """``teacher(images (B,M,H,W,3) uint8, intrinsics (B,M,3,3), cam2world (B,M,4,4)) -> (B,M,S,D) float32``."""
+    """``teacher(images (B,M,H,W,3) uint8, intrinsics (B,M,3,3), cam2world (B,M,4,4)) -> (B,M,S,D) float32``,
+    or written into ``out=`` (cast to its dtype)."""
 
     def __init__(
         self,
@@ -70,18 +71,27 @@ class GeometryTeacher:
             if bool(bad.any()):
                 raise TeacherError(f"teacher {name!r}: non-finite {label} in frame(s) {bad.nonzero().flatten().tolist()} of the batch")
 
+    supports_out = True  # __call__ takes ``out=`` (base.Teacher)
+
     @torch.no_grad()
-    def __call__(self, images, intrinsics, cam2world) -> torch.Tensor:
+    def __call__(self, images, intrinsics, cam2world, out: torch.Tensor | None = None) -> torch.Tensor:
         images = torch.as_tensor(np.asarray(images) if not isinstance(images, torch.Tensor) else images)
         intrinsics = torch.as_tensor(intrinsics)
         cam2world = torch.as_tensor(cam2world)
         self._check(images, intrinsics, cam2world)
         b = images.shape[0]
+        if out is not None and out.shape[:2] != images.shape[:2]:
+            raise TeacherError(f"teacher {self.info.name!r}: out must be (B, M, S, D) with (B, M) = "
+                               f"{tuple(images.shape[:2])}, got {tuple(out.shape)}")
         step = self.max_frames_per_call or b
-        outs = [self._run(images[i : i + step], intrinsics[i : i + step], cam2world[i : i + step]) for i in range(0, b, step)]
+        outs = [self._run(images[i : i + step], intrinsics[i : i + step], cam2world[i : i + step],
+                          None if out is None else out[i : i + step]) for i in range(0, b, step)]
+        if out is not None:
+            return out
         return outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)
 
-    def _run(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2world: torch.Tensor) -> torch.Tensor:
+    def _run(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2world: torch.Tensor,
+             out: torch.Tensor | None = None, rows_per_block: int = 1024) -> torch.Tensor:
         dev = self.device
         _, _, h, w, _ = images.shape
         x = images.to(dev, non_blocking=True).permute(0, 1, 4, 2, 3).float().div_(255.0)  # (B, M, 3, H, W)
@@ -96,7 +106,18 @@ class GeometryTeacher:
         with torch.autocast(device_type=dev.type, dtype=self.autocast_dtype or torch.bfloat16, enabled=use_amp):
             feats = self.model.patch_features(x, **kwargs)  # (B, M, S, 2C)
         feats = feats.float()
-        if self.projection is not None:
-            b, m, n, c = feats.shape
-            feats = torch.mm(feats.reshape(-1, c), self.projection).reshape(b, m, n, -1)  # 2-D GEMM: faster on CPU
-        return feats
+        b, m, n, c = feats.shape
+        if out is None:
+            if self.projection is not None:
+                feats = torch.mm(feats.reshape(-1, c), self.projection).reshape(b, m, n, -1)  # 2-D GEMM: faster on CPU
+            return feats
+        if self.projection is None:
+            out.copy_(feats)  # cast (and device copy) in one pass
+            return out
+        # Projected a block of rows at a time, each block cast into ``out`` while it is still in cache: the
+        # whole float32 result (100 MB for 8 frames at D = 2048) is never materialised. Same values as the
+        # one-GEMM path: every output element is the same length-2C dot product.
+        flat, dst = feats.reshape(-1, c), out.reshape(-1, out.shape[-1])
+        for r in range(0, flat.shape[0], rows_per_block):
+            dst[r : r + rows_per_block].copy_(torch.mm(flat[r : r + rows_per_block], self.projection))
+        return out
