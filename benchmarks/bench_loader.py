@@ -1,13 +1,16 @@
 """Benchmark of the trainer's data path, and (on a GPU) of the model at the paper's size.
 
 Loader throughput, measured in one run with the real DataLoader settings (``latentwam.data.build_loader``:
-workers, start method, prefetch, persistent workers, ``__getitems__`` batch reads), on three stores holding
+workers, start method, prefetch, persistent workers, ``__getitems__`` batch reads), on three stores (each also read the DataLoader's way, see below) holding
 the same per-sample tensors:
 
 * ``zarr``: the wam-cache built by the real build path (``pipeline.build.run_build``) from the synthetic world
-  with the tiny teacher at the real feature size (S = 512, D = 2048, fp16) — frames stored once;
+  with the tiny teacher at the real feature size (S = 512, D = 2048, fp16) — frames stored once — read as the
+  trainer reads it (workers fill shared batch slots, ``data.shared_batches``); ``zarr-plain-handoff`` is the
+  same with the DataLoader's own transfer (each batch copied into fresh shared memory), for comparison;
 * ``raw``: the same bytes with no format at all: one flat file per frame (images, then features), a sample
-  reads its T frame files with ``np.fromfile`` (the reference the cache must approach: target >= 0.8x);
+  reads its T frame files with ``readinto`` straight into the same shared slots (the reference the cache must
+  approach: target >= 0.8x); ``raw-plain-handoff`` with the DataLoader's own transfer;
 * ``gzip-pickle``: NAVSIM's cache layout (navsim.md §6.2): one ``gzip.open(compresslevel=1)`` pickle of the
   sample's torch tensors per sample (target: the cache >= 5x faster).
 
@@ -27,6 +30,7 @@ passes, mean of 10, as paper App. C) and training samples/s per GPU with synthet
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gzip
 import json
 import os
@@ -45,7 +49,7 @@ sys.path.insert(0, str(REPO))
 
 from _common import build_demo_cache, describe_machine  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
-from latentwam.data import CacheDataset, DataConfig, EpochSampler, batch_bytes, build_loader  # noqa: E402
+from latentwam.data import CacheDataset, DataConfig, EpochSampler, SlotDataset, batch_bytes, build_loader  # noqa: E402
 
 PER_FRAME = ("images", "features")
 
@@ -83,8 +87,9 @@ def write_raw_and_gzip(cache: Path, work: Path) -> tuple[Path, Path]:
     return raw, gz
 
 
-class RawFrames(torch.utils.data.Dataset):
-    """Reads a sample's T frame files (images + features, raw bytes) with np.fromfile; missing frames zero."""
+class RawFrames(SlotDataset):
+    """Reads a sample's T frame files (images + features, raw bytes) with one ``readinto`` per array, into the
+    loader's shared slots like the cache (or into fresh arrays); missing frames zero."""
 
     def __init__(self, root: Path):
         self.root = root
@@ -92,24 +97,27 @@ class RawFrames(torch.utils.data.Dataset):
         self.frames = np.asarray(meta["frames"])
         self.img_shape, self.feat_shape = tuple(meta["image_shape"]), tuple(meta["feature_shape"])
         self.dtype = np.dtype(meta["feature_dtype"])
-        self.img_bytes = int(np.prod(self.img_shape))
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def _frame(self, f: int) -> tuple[np.ndarray, np.ndarray]:
-        buf = np.fromfile(self.root / f"{f:06d}.bin", dtype=np.uint8)
-        return (buf[: self.img_bytes].reshape(self.img_shape),
-                buf[self.img_bytes :].view(self.dtype).reshape(self.feat_shape))
-
-    def __getitems__(self, items):
+    def slot_shapes(self):
         T = self.frames.shape[1]
-        images = np.zeros((len(items), T, *self.img_shape), np.uint8)
-        feats = np.zeros((len(items), T, *self.feat_shape), self.dtype)
+        return {"images": ((T, *self.img_shape), np.dtype(np.uint8)), "features": ((T, *self.feat_shape), self.dtype)}
+
+    def read_batch(self, items, out):
+        B, T = len(items), self.frames.shape[1]
+        out = out or {}
+        images = out["images"][:B] if "images" in out else np.empty((B, T, *self.img_shape), np.uint8)
+        feats = out["features"][:B] if "features" in out else np.empty((B, T, *self.feat_shape), self.dtype)
         for b, i in enumerate(items):
             for t, f in enumerate(self.frames[i]):
-                if f >= 0:
-                    images[b, t], feats[b, t] = self._frame(int(f))
+                if f < 0:
+                    images[b, t], feats[b, t] = 0, 0
+                    continue
+                with open(self.root / f"{int(f):06d}.bin", "rb", buffering=0) as fh:
+                    fh.readinto(memoryview(images[b, t]).cast("B"))
+                    fh.readinto(memoryview(feats[b, t]).cast("B"))
         return {"images": images, "features": feats, "sample_index": np.asarray(items)}
 
 
@@ -169,16 +177,20 @@ def time_loader(dataset, store: Path, *, batch: int, cfg: DataConfig, epochs: in
 def loader_benchmark(work: Path, cache: Path, args) -> dict:
     raw, gz = write_raw_and_gzip(cache, work)
     cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
-    stores = {
-        "zarr": (CacheDataset(str(cache)), cache),
-        "raw": (RawFrames(raw), raw),
-        "gzip-pickle": (GzipPickles(gz), gz),
+    plain = dataclasses.replace(cfg, shared_batches=False)
+    stores = {  # name: (dataset, files, loader settings)
+        "zarr": (CacheDataset(str(cache)), cache, cfg),  # the trainer's loader (shared batch slots)
+        "zarr-plain-handoff": (CacheDataset(str(cache)), cache, plain),  # the DataLoader's own batch transfer
+        "raw": (RawFrames(raw), raw, cfg),  # the same bytes, read into the same slots
+        "raw-plain-handoff": (RawFrames(raw), raw, plain),
+        "gzip-pickle": (GzipPickles(gz), gz, cfg),
     }
-    sizes = {k: sum(p.stat().st_size for p in s.rglob("*") if p.is_file()) for k, (_, s) in stores.items()}
+    sizes = {k: sum(p.stat().st_size for p in s.rglob("*") if p.is_file())
+             for k, (_, s, _) in stores.items() if not k.endswith("plain-handoff")}
     out = {"store_bytes": sizes, "num_samples": len(stores["zarr"][0])}
     for mode in ("cold", "warm"):
-        out[mode] = {name: time_loader(ds, store, batch=args.batch, cfg=cfg, epochs=args.epochs, cold=mode == "cold")
-                     for name, (ds, store) in stores.items()}
+        out[mode] = {name: time_loader(ds, store, batch=args.batch, cfg=c, epochs=args.epochs, cold=mode == "cold")
+                     for name, (ds, store, c) in stores.items()}
         r = out[mode]
         out[mode]["ratio_zarr_vs_raw"] = r["zarr"]["samples_per_s"] / r["raw"]["samples_per_s"]
         out[mode]["ratio_zarr_vs_gzip_pickle"] = r["zarr"]["samples_per_s"] / r["gzip-pickle"]["samples_per_s"]
@@ -310,10 +322,11 @@ def main() -> None:
             cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
             report["cache_build_s"] = time.perf_counter() - t0
             report["loader"] = loader_benchmark(work / "loader", cache, args)
+            stores_order = ("zarr", "zarr-plain-handoff", "raw", "raw-plain-handoff", "gzip-pickle")
             for mode in ("cold", "warm"):
                 r = report["loader"][mode]
                 print(f"[{mode}] " + ", ".join(f"{k} {r[k]['samples_per_s']:.1f} samples/s {r[k]['gb_per_s']:.2f} GB/s"
-                                               for k in ("zarr", "raw", "gzip-pickle"))
+                                               for k in stores_order)
                       + f"; zarr/raw {r['ratio_zarr_vs_raw']:.2f}, zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
         if not args.skip_train:
             report["data_wait"] = data_wait_benchmark(work, args.train_steps)

@@ -109,6 +109,22 @@ def frame_shard_buffers(metadata: dict[str, Any], frames_per_shard: int, frames:
     return bufs + [memoryview(encode_shard_index(entries))]
 
 
+def zstd_content_size(frame: memoryview | bytes) -> int | None:
+    """The decompressed size a zstd frame's header declares (RFC 8878 §3.1.1.1), or None when the header
+    declares none or is not a zstd frame header."""
+    b = bytes(frame[:18])
+    if len(b) < 6 or b[:4] != b"\x28\xb5\x2f\xfd":
+        return None
+    fhd = b[4]
+    fcs_flag, single_segment, dict_flag = fhd >> 6, (fhd >> 5) & 1, fhd & 3
+    pos = 5 + (0 if single_segment else 1) + (0, 1, 2, 4)[dict_flag]
+    width = (1 if single_segment else 0, 2, 4, 8)[fcs_flag]
+    if width == 0 or len(b) < pos + width:
+        return None
+    size = int.from_bytes(b[pos : pos + width], "little")
+    return size + 256 if width == 2 else size
+
+
 class FrameRangeReader:
     """Frames ``[a, b)`` of one frame-sharded array of a remote store, one ranged GET per run and shard."""
 
@@ -334,9 +350,14 @@ class LocalFrameReader:
             raise CacheError(f"short read: {len(blob)} of {total} bytes at offset {start}", path=path)
         zstd, view = Zstd(), memoryview(blob)
         for f, off, nbytes in group:
-            # Decoded into a fresh buffer, not ``out=``: numcodecs accepts an oversized ``out`` silently, and
-            # the length check below is what catches a chunk of the wrong size.
-            raw = zstd.decode(view[off - start : off - start + nbytes])
+            chunk = view[off - start : off - start + nbytes]
+            # Straight into the slot when the frame header vouches for the size (numcodecs fills an
+            # oversized ``out`` silently, so a chunk of the wrong size must be caught before decoding).
+            size = zstd_content_size(chunk)
+            if size == self.frame_nbytes:
+                zstd.decode(chunk, out=memoryview(flat[first_slot[f]]).cast("B"))
+                continue
+            raw = zstd.decode(chunk)
             if len(raw) != self.frame_nbytes:
                 raise CacheError(f"frame {f}: chunk decodes to {len(raw)} bytes, expected {self.frame_nbytes}",
                                  path=path)

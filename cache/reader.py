@@ -27,7 +27,7 @@ import numpy as np
 from cache import schema
 from cache._ranges import FrameRangeReader, LocalFrameReader
 from cache._store import open_array, open_root, read_layout
-from cache.errors import CacheError, CacheIncompleteError
+from cache.errors import CacheError, CacheIncompleteError, CacheLayoutError
 from cache.index import read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
 
@@ -193,7 +193,22 @@ class CacheReader:
             sel = pos & (fr >= a) & (fr < b)
             out[sel] = block[fr[sel] - a]
 
-    def get_batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+    def _destination(self, out: dict[str, np.ndarray], name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        """``out[name][:B]`` checked against the batch's shape and dtype, or a new array when not given."""
+        if name not in out:
+            return np.empty(shape, dtype)  # every element is written by get_batch
+        a = out[name]
+        if a.dtype != np.dtype(dtype) or a.shape[1:] != shape[1:] or len(a) < shape[0]:
+            raise CacheLayoutError(f"out[{name!r}] cannot hold the batch", path=self.path,
+                                   expected=(shape, str(np.dtype(dtype))), actual=(a.shape, str(a.dtype)))
+        return a[: shape[0]]
+
+    def get_batch(self, indices: Sequence[int] | np.ndarray,
+                  out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """The samples ``indices`` as a dict of (B, ...) arrays (docs/design.md "Reader"). ``out`` may give
+        preallocated arrays for ``images`` (B', T, M, H, W, 3) and/or ``features`` (B', T, M, S, D), B' >= B:
+        the batch is read straight into ``out[name][:B]`` (every element written, whatever was there before)
+        and that view returned, e.g. a DataLoader worker's shared-memory slot."""
         st = self._open()
         L: schema.CacheLayout = st["layout"]
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -214,15 +229,17 @@ class CacheReader:
             v[~exists] = 0
             return np.nan_to_num(v, nan=0.0) if np.issubdtype(v.dtype, np.floating) else v
 
-        out: dict[str, np.ndarray] = {}
+        dst = out or {}
+        out = {}
         needed = np.unique(fr[exists])
         if self.load_images:
             H, W = L.image_hw
-            images = np.zeros((B, T, M, H, W, 3), np.uint8)
+            images = self._destination(dst, "images", (B, T, M, H, W, 3), np.uint8)
             self._read_runs(st["images"], st["images_ranged"], st["images_direct"], needed, fr, images)
+            images[~exists] = 0
             out["images"] = images
         if self.load_features:
-            feats = np.zeros((B, T, M, L.num_patches, L.feature_dim), L.feature_dtype)
+            feats = self._destination(dst, "features", (B, T, M, L.num_patches, L.feature_dim), L.feature_dtype)
             # Runs over all needed frames (an invalid frame inside a run costs less than a second call);
             # invalid frames are stored as NaN and handed out as zeros with frame_mask False.
             self._read_runs(st["features"], st["features_ranged"], st["features_direct"], needed, fr, feats)

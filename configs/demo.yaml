@@ -59,6 +59,7 @@ data:
   start_method: forkserver
   pin_memory: false
   persistent_workers: true
+  shared_batches: true
 
 train:
   global_batch_size: 8

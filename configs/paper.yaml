@@ -79,6 +79,7 @@ data:
   start_method: forkserver            # never fork with zarr's I/O thread (storage.md §5.1)
   pin_memory: true
   persistent_workers: true
+  shared_batches: true                # workers fill preallocated /dev/shm slots: 8 x 4 x 16 x 28.8 MB = 14.7 GB per rank
 
 train:
   global_batch_size: 512              # §4.1

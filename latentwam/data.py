@@ -52,6 +52,12 @@ class DataConfig:
     """Page-locked host batches for asynchronous copies; only used on CUDA."""
     persistent_workers: bool = True
     """Keep workers (and their open store) across epochs."""
+    shared_batches: bool = True
+    """Workers read images and features straight into preallocated shared-memory slots (prefetch_factor + 2
+    per worker) and hand over only the slot's number, instead of copying every batch into fresh shared memory
+    (the DataLoader's own path: an allocation, page faults and a full copy per batch, 1-1.5 GB/s on the
+    benchmark machine). Costs num_workers x (prefetch_factor + 2) x micro-batch bytes of /dev/shm per rank.
+    On CPU a batch's arrays are reused after the next batch has been returned: keep copies of what you keep."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.val_fraction < 1.0:
@@ -120,16 +126,88 @@ def check_config_consistent(data: DataConfig, model: Any) -> None:
                           f"{model.num_cameras}; make them agree", key="model.num_cameras")
 
 
-class CacheDataset(Dataset):
+class SharedBatchSlots:
+    """Preallocated shared-memory batches for the bulk arrays: ``arrays[name]`` is (W, slots, B, ...) for W
+    DataLoader workers, created by the main process before the workers start and shared with them (torch
+    shared memory: the segment lives as long as a process holds it). Worker w fills its slots in turn;
+    ``generation[w, s]`` is the worker-local batch number the slot holds (-1 while it is being written)."""
+
+    def __init__(self, shapes: dict[str, tuple[tuple[int, ...], np.dtype]], *, batch_size: int, num_workers: int,
+                 slots_per_worker: int):
+        self.slots_per_worker = slots_per_worker
+        self.arrays = {name: torch.empty((num_workers, slots_per_worker, batch_size, *shape),
+                                         dtype=_TORCH_DTYPES[np.dtype(dtype)]).share_memory_()
+                       for name, (shape, dtype) in shapes.items()}
+        self.generation = torch.full((num_workers, slots_per_worker), -1, dtype=torch.int64).share_memory_()
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.numel() * a.element_size() for a in self.arrays.values())
+
+
+_TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float16): torch.float16,
+                 np.dtype(np.float32): torch.float32, np.dtype(np.bool_): torch.bool}
+SLOT_KEY = "_slot"  # (worker, slot, generation) of a batch whose bulk arrays are in SharedBatchSlots
+
+
+class SharedBatchRetainedError(RuntimeError):
+    """A batch handed out from shared slots was still referenced after its slot had been reused."""
+
+
+class SlotDataset(Dataset):
+    """A map-style dataset whose batches can be read into SharedBatchSlots (``data.shared_batches``).
+
+    Subclasses give ``slot_shapes()`` (the bulk arrays' per-sample shapes) and ``read_batch(items, out)``
+    (the batch as a dict of arrays, reading the bulk arrays into ``out[name][:B]`` when ``out`` is given);
+    ``__getitems__`` does the rest: in a DataLoader worker with slots it reads into slot (worker, n mod
+    slots) and sends only the slot's number; elsewhere it returns ``read_batch(items, None)``."""
+
+    slots: SharedBatchSlots | None = None  # set by build_loader
+    _calls = 0  # batches this process has read (a worker's slot counter)
+
+    def slot_shapes(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        raise NotImplementedError
+
+    def read_batch(self, items: np.ndarray, out: dict[str, np.ndarray] | None) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def __getitems__(self, items: Sequence[int]) -> dict[str, np.ndarray]:
+        # One batch read per micro-batch; the DataLoader hands the result to `collate` as is.
+        items = np.asarray(items, np.int64)
+        info = torch.utils.data.get_worker_info()
+        if self.slots is None or info is None:
+            return self.read_batch(items, None)
+        # The DataLoader keeps at most prefetch_factor batches per worker in flight and returns them in
+        # order, so with prefetch_factor + 2 slots, slot n is rewritten only after this worker's batch n + 1
+        # has been returned to the trainer.
+        w, n = info.id, self._calls
+        self._calls = n + 1
+        s = n % self.slots.slots_per_worker
+        self.slots.generation[w, s] = -1
+        dst = {name: a[w, s].numpy() for name, a in self.slots.arrays.items()}
+        batch = self.read_batch(items, dst)
+        for name in dst:
+            del batch[name]
+        self.slots.generation[w, s] = n
+        batch[SLOT_KEY] = np.array([w, s, n], np.int64)
+        return batch
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_calls"] = 0
+        return state
+
+
+class CacheDataset(SlotDataset):
     """Samples ``indices`` of the cache at ``path``, as dicts of numpy arrays (docs/design.md "Reader")."""
 
     def __init__(self, path: str, indices: Sequence[int] | np.ndarray | None = None, *, features: bool = True):
         self.path = str(path)
         self.features = features
+        self._reader = None  # opened lazily in the reading process
         if indices is None:
             indices = np.arange(len(self.reader), dtype=np.int64)
         self.indices = np.asarray(indices, np.int64)
-        self._reader = None  # opened lazily in the reading process
 
     @property
     def reader(self):
@@ -140,18 +218,25 @@ class CacheDataset(Dataset):
             self._reader = CacheReader(self.path, features=self.features)
         return self._reader
 
+    def slot_shapes(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        L = self.reader.layout
+        shapes = {"images": ((L.num_offsets, L.num_cameras, *L.image_hw, 3), np.dtype(np.uint8))}
+        if self.features:
+            shapes["features"] = ((L.num_offsets, L.num_cameras, L.num_patches, L.feature_dim),
+                                  np.dtype(L.feature_dtype))
+        return shapes
+
     def __len__(self) -> int:
         return len(self.indices)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         return self.reader[int(self.indices[i])]
 
-    def __getitems__(self, items: Sequence[int]) -> dict[str, np.ndarray]:
-        # One batch read per micro-batch; the DataLoader hands the result to `collate` as is.
-        return self.reader.get_batch(self.indices[np.asarray(items, np.int64)])
+    def read_batch(self, items: np.ndarray, out: dict[str, np.ndarray] | None) -> dict[str, np.ndarray]:
+        return self.reader.get_batch(self.indices[items], out=out)
 
     def __getstate__(self) -> dict[str, Any]:
-        state = dict(self.__dict__)
+        state = super().__getstate__()
         state["_reader"] = None  # workers open their own reader (storage.md §5.2)
         return state
 
@@ -225,19 +310,73 @@ def split_by_log(logs: Sequence[str], cfg: DataConfig) -> tuple[np.ndarray, np.n
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
-def build_loader(dataset: CacheDataset, sampler: Sampler | None, *, batch_size: int, cfg: DataConfig,
-                 device: torch.device, seed: int = 0, drop_last: bool = True) -> DataLoader:
-    """The DataLoader with the configured workers, start method, pinning and prefetch.
+class SlotLoader:
+    """The DataLoader of a dataset with shared slots: batches arrive with their slot number, and the bulk
+    arrays are put back in as views of the slot (zero-copy; on CUDA with pinning, a pinned copy, so the
+    slot is free at once). Iterates like the DataLoader it wraps.
+
+    Guard: a slot is rewritten once the batch after it has been returned. If a handed-out view is still
+    referenced two batches later (someone kept it, e.g. ``list(loader)``), iteration stops with
+    SharedBatchRetainedError instead of letting that data change under its holder unnoticed."""
+
+    def __init__(self, loader: DataLoader, slots: SharedBatchSlots, *, pin: bool):
+        self.loader, self.slots, self.pin = loader, slots, pin
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __getattr__(self, name: str) -> Any:  # dataset, sampler, batch_size, num_workers, ...
+        return getattr(self.__dict__["loader"], name)
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        import weakref
+        from collections import deque
+
+        handed: deque = deque()  # (batch number, weakrefs of its slot views), the last two batches
+        for n, batch in enumerate(self.loader):
+            w, s, gen = (int(x) for x in batch.pop(SLOT_KEY))
+            assert int(self.slots.generation[w, s]) == gen, (w, s, gen)  # our own invariant (in-order, bounded)
+            size = int(batch["sample_index"].shape[0])
+            views = {name: a[w, s, :size] for name, a in self.slots.arrays.items()}
+            if self.pin:
+                batch.update({name: v.pin_memory() for name, v in views.items()})
+            else:
+                batch.update(views)
+                while handed and handed[0][0] <= n - 2:
+                    old, refs = handed.popleft()
+                    if any(r() is not None for r in refs):
+                        raise SharedBatchRetainedError(
+                            f"batch {old} of this loader is still referenced after batch {n - 1} was returned, "
+                            f"but its shared slot is being reused: copy (tensor.clone()) what you keep, or "
+                            f"set data.shared_batches: false")
+                handed.append((n, [weakref.ref(v) for v in views.values()]))
+            del views
+            yield batch
+
+
+def build_loader(dataset: Dataset, sampler: Sampler | None, *, batch_size: int, cfg: DataConfig,
+                 device: torch.device, seed: int = 0, drop_last: bool = True) -> DataLoader | SlotLoader:
+    """The DataLoader with the configured workers, start method, pinning and prefetch; for a SlotDataset
+    (CacheDataset) with workers and ``cfg.shared_batches``, wrapped in a SlotLoader.
 
     The loader gets its own generator so that creating an iterator never draws from the global torch RNG
     (the base seed of the workers would otherwise consume it and break bit-exact resume).
     """
     workers = cfg.num_workers
+    pin = cfg.pin_memory and device.type == "cuda"
     kwargs: dict[str, Any] = {}
     if workers > 0:
         kwargs = dict(multiprocessing_context=cfg.start_method, prefetch_factor=cfg.prefetch_factor,
                       persistent_workers=cfg.persistent_workers)
-    return DataLoader(
+    slots = None
+    if workers > 0 and cfg.shared_batches and isinstance(dataset, SlotDataset):
+        # prefetch_factor batches in flight per worker + the one the trainer holds + the one being returned.
+        slots = SharedBatchSlots(dataset.slot_shapes(), batch_size=batch_size, num_workers=workers,
+                                 slots_per_worker=cfg.prefetch_factor + 2)
+        dataset.slots = slots
+    elif isinstance(dataset, SlotDataset):
+        dataset.slots = None
+    loader = DataLoader(
         dataset,
         batch_size=batch_size,
         sampler=sampler,
@@ -245,10 +384,11 @@ def build_loader(dataset: CacheDataset, sampler: Sampler | None, *, batch_size: 
         drop_last=drop_last,
         num_workers=workers,
         collate_fn=collate,
-        pin_memory=cfg.pin_memory and device.type == "cuda",
+        pin_memory=pin,
         generator=torch.Generator().manual_seed(seed),
         **kwargs,
     )
+    return loader if slots is None else SlotLoader(loader, slots, pin=pin)
 
 
 def batch_bytes(batch: dict[str, torch.Tensor]) -> int:
@@ -261,5 +401,7 @@ def steps_per_epoch(num_train_samples: int, world_size: int, samples_per_rank_st
 
 
 __all__ = [
-    "DataConfig", "CacheDataset", "EpochSampler", "build_loader", "collate", "split_by_log", "steps_per_epoch",
+    "DataConfig", "CacheDataset", "EpochSampler", "SharedBatchRetainedError", "SharedBatchSlots", "SlotDataset",
+    "SlotLoader",
+    "build_loader", "collate", "split_by_log", "steps_per_epoch",
 ]

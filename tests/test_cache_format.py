@@ -444,3 +444,22 @@ def test_finite_frames_finds_nan_and_inf_anywhere():
     x[4] = 65504  # the largest finite float16 is finite
     assert finite_frames(x).tolist() == [True, False, False, False, True]
     assert finite_frames(x.astype(np.float32)).tolist() == [True, False, False, False, True]
+
+
+def test_get_batch_into_given_arrays_overwrites_every_element(built):
+    """``out=`` (a DataLoader worker's reused shared slot) gets the same batch as fresh arrays: every element
+    written, missing (-1) frames and invalid frames zeroed, whatever the slot held before."""
+    path, plan, images, feats, status = built
+    r = CacheReader(path)
+    refs = plan.samples.frame_indices
+    idx = [0, int(np.flatnonzero((refs == 5).any(axis=1))[0]), len(r) - 1]  # a missing frame, an invalid frame
+    ref = r.get_batch(idx)
+    assert not ref["frame_mask"].all() and (refs[idx] < 0).any()
+    out = {"images": np.full((5, *ref["images"].shape[1:]), 7, np.uint8),
+           "features": np.full((5, *ref["features"].shape[1:]), np.nan, ref["features"].dtype)}
+    got = r.get_batch(idx, out=out)
+    assert np.shares_memory(got["images"], out["images"]) and np.shares_memory(got["features"], out["features"])
+    for k in ref:
+        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+    with pytest.raises(CacheLayoutError, match="cannot hold the batch"):
+        r.get_batch(idx, out={"features": out["features"][:2]})

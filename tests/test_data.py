@@ -87,6 +87,50 @@ def test_spawn_worker_loader_matches_main_process(cache):
         np.testing.assert_array_equal(b["features"].numpy(), direct["features"][rows])
 
 
+@pytest.mark.parametrize("workers,prefetch", [(1, 1), (2, 2)])
+def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(cache, workers, prefetch):
+    """Workers read into shared slots and send slot numbers; the batches are those of the DataLoader's own
+    transfer (values, order, the short last batch), epoch after epoch with persistent workers."""
+    from latentwam.data import SlotLoader
+
+    path, _, _ = cache
+    ds_n = 10  # batches of 4: the last one of each epoch has 2 samples (drop_last=False)
+    plain_cfg = DataConfig(num_workers=1, start_method="forkserver", shared_batches=False)
+    cfg = DataConfig(num_workers=workers, start_method="forkserver", prefetch_factor=prefetch, shared_batches=True)
+    loaders = {}
+    for name, c in (("plain", plain_cfg), ("slots", cfg)):
+        sampler = EpochSampler(ds_n, seed=4, epoch_length=ds_n)
+        loaders[name] = (build_loader(CacheDataset(str(path), np.arange(ds_n)), sampler, batch_size=4, cfg=c,
+                                      device=torch.device("cpu"), drop_last=False), sampler)
+    assert isinstance(loaders["slots"][0], SlotLoader) and not isinstance(loaders["plain"][0], SlotLoader)
+    assert loaders["slots"][0].slots.slots_per_worker == prefetch + 2
+    for epoch in range(3):
+        got = {}
+        for name, (loader, sampler) in loaders.items():
+            sampler.set_state(epoch, 0)
+            got[name] = [{k: v.clone() for k, v in b.items()} for b in loader]  # copies: slots are reused
+        assert [len(b["sample_index"]) for b in got["slots"]] == [4, 4, 2]
+        for a, b in zip(got["plain"], got["slots"]):
+            assert set(a) == set(b)
+            for k in a:
+                assert torch.equal(a[k], b[k]), (epoch, k)
+
+
+def test_keeping_slot_batches_is_refused_not_silently_overwritten(cache):
+    from latentwam.data import SharedBatchRetainedError
+
+    path, _, _ = cache
+    cfg = DataConfig(num_workers=1, start_method="forkserver", prefetch_factor=1, shared_batches=True)
+    loader = build_loader(CacheDataset(str(path), np.arange(16)), EpochSampler(16, seed=0), batch_size=2, cfg=cfg,
+                          device=torch.device("cpu"))
+    with pytest.raises(SharedBatchRetainedError, match="still referenced.*clone"):
+        list(loader)  # keeps every batch: the third would reuse the first's slot
+    kept = []
+    for b in loader:  # holding one batch at a time (and copies of what is kept) is fine
+        kept.append(b["features"][:, 0].clone())
+    assert len(kept) == 8
+
+
 def test_cache_built_for_another_config_is_refused_naming_the_field(cache):
     path, _, _ = cache
     reader = CacheReader(path, images=False, features=False)
