@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass
 from typing import Any, Iterator, Literal, Sequence
 
@@ -133,8 +134,11 @@ class SharedBatchSlots:
     ``generation[w, s]`` is the worker-local batch number the slot holds (-1 while it is being written)."""
 
     def __init__(self, shapes: dict[str, tuple[tuple[int, ...], np.dtype]], *, batch_size: int, num_workers: int,
-                 slots_per_worker: int):
+                 slots_per_worker: int, shm_dir: str = "/dev/shm"):
         self.slots_per_worker = slots_per_worker
+        need = sum(num_workers * slots_per_worker * batch_size * int(np.prod(shape)) * np.dtype(dt).itemsize
+                   for shape, dt in shapes.values())
+        check_shared_memory(need, shm_dir)
         self.arrays = {name: torch.empty((num_workers, slots_per_worker, batch_size, *shape),
                                          dtype=_TORCH_DTYPES[np.dtype(dtype)]).share_memory_()
                        for name, (shape, dtype) in shapes.items()}
@@ -143,6 +147,23 @@ class SharedBatchSlots:
     @property
     def nbytes(self) -> int:
         return sum(a.numel() * a.element_size() for a in self.arrays.values())
+
+
+def check_shared_memory(nbytes: int, shm_dir: str = "/dev/shm") -> None:
+    """Refuse slots that do not fit in shared memory now: tmpfs pages are only claimed when first written, so
+    an oversized request would otherwise kill a worker with SIGBUS mid-epoch (a container's default /dev/shm
+    is 64 MB)."""
+    try:
+        st = os.statvfs(shm_dir)
+    except OSError:
+        return  # no such filesystem here (not Linux): torch picks its own shared memory
+    free = st.f_bavail * st.f_frsize
+    if nbytes > free:
+        raise ConfigError(
+            f"shared batch slots need {nbytes / 2**30:.2f} GiB of shared memory but {shm_dir} has "
+            f"{free / 2**30:.2f} GiB free (num_workers x (prefetch_factor + 2) x micro-batch bytes); enlarge it "
+            f"(docker: --shm-size), lower data.num_workers / data.prefetch_factor / train.micro_batch_size, or set "
+            f"data.shared_batches: false", key="data.shared_batches")
 
 
 _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float16): torch.float16,
@@ -326,6 +347,8 @@ class SlotLoader:
         return len(self.loader)
 
     def __getattr__(self, name: str) -> Any:  # dataset, sampler, batch_size, num_workers, ...
+        if "loader" not in self.__dict__:
+            raise AttributeError(name)
         return getattr(self.__dict__["loader"], name)
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:

@@ -244,7 +244,9 @@ class MetricsLog:
         try:
             from torch.utils.tensorboard import SummaryWriter  # needs the optional `tensorboard` package
 
-            self._tb = SummaryWriter(str(out / "tensorboard"), purge_step=resume_step)
+            # purge_step drops events at steps >= it: the steps after the checkpoint, which are recomputed.
+            self._tb = SummaryWriter(str(out / "tensorboard"),
+                                     purge_step=None if resume_step is None else resume_step + 1)
         except ImportError:
             self._tb = None
 

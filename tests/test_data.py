@@ -3,6 +3,8 @@ refusal of a cache built for another config."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -114,6 +116,18 @@ def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(cach
             assert set(a) == set(b)
             for k in a:
                 assert torch.equal(a[k], b[k]), (epoch, k)
+
+
+def test_slots_that_do_not_fit_in_shared_memory_are_refused_naming_the_setting(tmp_path):
+    from latentwam.data import SharedBatchSlots
+
+    shapes = {"features": ((4, 3, 512, 2048), np.dtype(np.float16))}  # 25 MB per sample
+    st = os.statvfs("/dev/shm")
+    free_samples = st.f_bavail * st.f_frsize // (4 * 3 * 512 * 2048 * 2)
+    with pytest.raises(ConfigError, match=r"data.shared_batches.*GiB of shared memory.*--shm-size"):
+        SharedBatchSlots(shapes, batch_size=int(free_samples) + 1, num_workers=1, slots_per_worker=1)
+    ok = SharedBatchSlots(shapes, batch_size=1, num_workers=2, slots_per_worker=3)
+    assert ok.arrays["features"].is_shared() and ok.nbytes == 6 * 4 * 3 * 512 * 2048 * 2
 
 
 def test_keeping_slot_batches_is_refused_not_silently_overwritten(cache):

@@ -88,6 +88,18 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
     assert [r["loss"] for r in ra] == [r["loss"] for r in rb]
     for key in ("loss/traj", "loss/align", "loss/wm", "loss/ego", "lr", "samples_per_s", "data_wait_frac"):
         assert key in ra[0]
+    # TensorBoard (installed with the test extra) mirrors the log; the resumed run purged the steps it redid.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def scalars(p, tag):
+        acc = EventAccumulator(str(p / "tensorboard"))
+        acc.Reload()
+        return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+    tb_whole, tb_part = scalars(tmp_path / "whole", "loss"), scalars(tmp_path / "part", "loss")
+    assert [st for st, _ in tb_part] == [1, 2, 3, 4, 5] and tb_part == tb_whole
+    assert tb_whole == [(r["step"], pytest.approx(r["loss"], rel=1e-6)) for r in ra]
+    assert len(list((tmp_path / "part" / "tensorboard").glob("events.out.tfevents.*"))) == 2  # two runs, one log
     # Validation on the held-out log ran at the end.
     assert whole.val["val/num_samples"] == 7 and whole.val["val/l2_4s"] > 0
 
