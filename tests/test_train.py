@@ -104,6 +104,21 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
     assert whole.val["val/num_samples"] == 7 and whole.val["val/l2_4s"] > 0
 
 
+def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_path):
+    """The training loop on a forkserver worker filling shared batch slots (validation too) sees the same
+    batches as reading in the main process: identical losses and weights after 4 steps across an epoch."""
+    path, _, test_logs = cache
+    ref = run(_experiment(test_logs, "train.max_steps=4"), path, tmp_path / "main", progress=False)
+    got = run(_experiment(test_logs, "train.max_steps=4", "data.num_workers=1", "data.shared_batches=true",
+                          "data.prefetch_factor=1"), path, tmp_path / "workers", progress=False)
+    a, b = load_checkpoint(ref.checkpoint), load_checkpoint(got.checkpoint)
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    losses = lambda p: [r["loss"] for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines()) if "loss" in r]  # noqa: E731
+    assert losses(tmp_path / "main") == losses(tmp_path / "workers") and len(losses(tmp_path / "main")) == 4
+    assert ref.val == got.val
+
+
 def test_resume_refuses_a_changed_config_naming_the_field(cache, tmp_path):
     path, _, test_logs = cache
     run(_experiment(test_logs, "train.stop_at_step=1", "train.max_steps=2"), path, tmp_path / "r", progress=False)
