@@ -331,6 +331,10 @@ def split_by_log(logs: Sequence[str], cfg: DataConfig) -> tuple[np.ndarray, np.n
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
+def _as_is(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return batch
+
+
 class SlotLoader:
     """The DataLoader of a dataset with shared slots: batches arrive with their slot number, and the bulk
     arrays are put back in as views of the slot (zero-copy; on CUDA with pinning, a pinned copy, so the
@@ -359,9 +363,11 @@ class SlotLoader:
         for n, batch in enumerate(self.loader):
             w, s, gen = (int(x) for x in batch.pop(SLOT_KEY))
             assert int(self.slots.generation[w, s]) == gen, (w, s, gen)  # our own invariant (in-order, bounded)
+            batch = collate(batch)  # the small arrays came as numpy (pickled by value), see build_loader
             size = int(batch["sample_index"].shape[0])
             views = {name: a[w, s, :size] for name, a in self.slots.arrays.items()}
             if self.pin:
+                batch = {k: v.pin_memory() for k, v in batch.items()}
                 batch.update({name: v.pin_memory() for name, v in views.items()})
             else:
                 batch.update(views)
@@ -406,8 +412,11 @@ def build_loader(dataset: Dataset, sampler: Sampler | None, *, batch_size: int, 
         shuffle=False,
         drop_last=drop_last,
         num_workers=workers,
-        collate_fn=collate,
-        pin_memory=pin,
+        # With slots the worker sends the small arrays as numpy, pickled by value with the slot number: as
+        # torch tensors each would get a shared-memory segment and a file descriptor of its own (~10 per
+        # batch, a cost the trainer's process pays too). SlotLoader makes them tensors (zero-copy).
+        collate_fn=collate if slots is None else _as_is,
+        pin_memory=pin and slots is None,
         generator=torch.Generator().manual_seed(seed),
         **kwargs,
     )
