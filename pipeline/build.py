@@ -548,10 +548,11 @@ class BuildResult:
 
 class _ShardWriterThread:
     """Writes finished shards in the background (bounded: at most one shard queued) so the teacher can
-    work on the next shard meanwhile. Errors surface on the next ``put`` or on ``close``."""
+    work on the next shard meanwhile, then hands each shard's buffers to ``release``. Errors surface on the
+    next ``put`` or on ``close``."""
 
     def __init__(self, writer: CacheWriter, writer_info: dict[str, Any], times: StageTimes,
-                 release: Callable[[Any], None] = lambda buffers: None):
+                 release: Callable[[Any], None]):
         self.writer, self.info, self.times, self.release = writer, writer_info, times, release
         self.q: queue.Queue = queue.Queue(maxsize=1)
         self.error: BaseException | None = None

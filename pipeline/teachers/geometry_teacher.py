@@ -117,7 +117,7 @@ class GeometryTeacher:
         # Projected a block of rows at a time, each block cast into ``out`` while it is still in cache: the
         # whole float32 result (100 MB for 8 frames at D = 2048) is never materialised. Same values as the
         # one-GEMM path: every output element is the same length-2C dot product.
-        flat, dst = feats.reshape(-1, c), out.reshape(-1, out.shape[-1])
+        flat, dst = feats.reshape(-1, c), out.view(-1, out.shape[-1])  # view: a strided ``out`` fails, never copies
         for r in range(0, flat.shape[0], rows_per_block):
             dst[r : r + rows_per_block].copy_(torch.mm(flat[r : r + rows_per_block], self.projection))
         return out
