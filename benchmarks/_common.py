@@ -31,7 +31,7 @@ def describe_machine(packages: tuple[str, ...] = ()) -> str:
 
 
 def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int,
-                     image_size: tuple[int, int] = (1920, 1080)) -> Path:
+                     image_size: tuple[int, int] = (1920, 1080), image_codec: str = "none") -> Path:
     """The synthetic world (L0/F0/R0 images only) built into ``work/cache.zarr`` by the real build path, with
     every log in one split, using the tiny teacher at ``feature_dim``."""
     import yaml
@@ -47,5 +47,6 @@ def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: in
     out = work / "cache.zarr"
     run_build(BuildConfig(out=str(out), split_file=str(split), data_split=ds.data_split, data_root=str(ds.root),
                           teacher="tiny", teacher_options={"feature_dim": feature_dim}, workers=1,
+                          image_codec=image_codec,
                           preprocess=ds.preprocess_config(), progress=False), log=lambda s: None)
     return out

@@ -8,13 +8,15 @@ the same per-sample tensors:
   with the tiny teacher at the real feature size (S = 512, D = 2048, fp16) — frames stored once — read as the
   trainer reads it (workers fill shared batch slots, ``data.shared_batches``); ``zarr-plain-handoff`` is the
   same with the DataLoader's own transfer (each batch copied into fresh shared memory), for comparison;
+  ``zarr-images-zstd`` is the same world built with ``--image-codec zstd`` (the crops zstd-compressed);
 * ``raw``: the same bytes with no format at all: one flat file per frame (images, then features), a sample
   reads its T frame files with ``readinto`` straight into the same shared slots (the reference the cache must
   approach: target >= 0.8x); ``raw-plain-handoff`` with the DataLoader's own transfer;
 * ``gzip-pickle``: NAVSIM's cache layout (navsim.md §6.2): one ``gzip.open(compresslevel=1)`` pickle of the
   sample's torch tensors per sample (target: the cache >= 5x faster).
 
-Each store is read ``--epochs`` times; "cold" runs first evict the store's files from the page cache with
+Each store is read ``--epochs`` times, the stores' epochs taken in turn (persistent workers of every store
+started first) so that drift of a shared machine falls on all of them alike; "cold" runs first evict the store's files from the page cache with
 posix_fadvise(DONTNEED), "warm" runs read them from memory. Reported: samples/s and GB/s of delivered tensor
 bytes, and the ratios zarr/raw and zarr/gzip-pickle.
 
@@ -49,7 +51,8 @@ sys.path.insert(0, str(REPO))
 
 from _common import build_demo_cache, describe_machine  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
-from latentwam.data import CacheDataset, DataConfig, EpochSampler, SlotDataset, batch_bytes, build_loader  # noqa: E402
+from latentwam.data import (CacheDataset, DataConfig, EpochSampler, SharedBatchSlots, SlotDataset,  # noqa: E402
+                            batch_bytes, build_loader)
 
 PER_FRAME = ("images", "features")
 
@@ -58,8 +61,8 @@ def machine() -> str:
     return describe_machine(("zarr", "numpy"))
 
 
-def build_zarr_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int) -> Path:
-    return build_demo_cache(work, logs, frames_per_log, feature_dim)
+def build_zarr_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int, image_codec: str = "none") -> Path:
+    return build_demo_cache(work, logs, frames_per_log, feature_dim, image_codec=image_codec)
 
 
 def write_raw_and_gzip(cache: Path, work: Path) -> tuple[Path, Path]:
@@ -152,34 +155,68 @@ def evict(path: Path) -> None:
             os.close(fd)
 
 
-def time_loader(dataset, store: Path, *, batch: int, cfg: DataConfig, epochs: int, cold: bool) -> dict:
-    sampler = EpochSampler(len(dataset), seed=0, epoch_length=(len(dataset) // batch) * batch)
-    loader = build_loader(dataset, sampler, batch_size=batch, cfg=cfg, device=torch.device("cpu"))
-    it = iter(loader)  # start the workers outside the timed region (a persistent-worker training run does too)
-    next(it)
-    del it
-    results = []
-    for e in range(epochs):
+class TimedLoader:
+    """One store's loader, built as the trainer builds it, its persistent workers started before any timing."""
+
+    def __init__(self, dataset, store: Path, *, batch: int, cfg: DataConfig):
+        self.store = store
+        self.sampler = EpochSampler(len(dataset), seed=0, epoch_length=(len(dataset) // batch) * batch)
+        self.loader = build_loader(dataset, self.sampler, batch_size=batch, cfg=cfg, device=torch.device("cpu"))
+        it = iter(self.loader)  # start the workers outside the timed region (a persistent-worker training run does too)
+        next(it)
+        del it
+        self.epochs = 0
+
+    def epoch(self, cold: bool) -> tuple[float, float]:
+        """(samples/s, GB/s) of one epoch; ``cold`` evicts the store from the page cache first."""
         if cold:
-            evict(store)
-        sampler.set_state(e + 1, 0)
+            evict(self.store)
+        self.epochs += 1
+        self.sampler.set_state(self.epochs, 0)
         n = nbytes = 0
         t0 = time.perf_counter()
-        for b in loader:
+        for b in self.loader:
             n += int(b["images"].shape[0])
             nbytes += batch_bytes({k: v for k, v in b.items() if k in PER_FRAME})
         dt = time.perf_counter() - t0
-        results.append((n / dt, nbytes / dt / 1e9))
-    best = max(results)
-    return {"samples_per_s": best[0], "gb_per_s": best[1], "epochs": results}
+        return n / dt, nbytes / dt / 1e9
 
 
-def loader_benchmark(work: Path, cache: Path, args) -> dict:
+def time_interleaved(loaders: dict[str, TimedLoader], *, epochs: int, cold: bool) -> dict[str, dict]:
+    """Round-robin epochs over the stores (the order rotated each round), so that the machine's drift over
+    minutes (+-20% on this shared VM) falls on every store alike; best epoch per store."""
+    names = list(loaders)
+    results: dict[str, list] = {k: [] for k in names}
+    for e in range(epochs):
+        for name in names[e % len(names):] + names[: e % len(names)]:
+            results[name].append(loaders[name].epoch(cold))
+    return {k: {"samples_per_s": max(r)[0], "gb_per_s": max(r)[1], "epochs": r} for k, r in results.items()}
+
+
+def in_process_ms_per_batch(dataset: SlotDataset, *, batch: int, repeats: int = 3) -> float:
+    """One process, no DataLoader: mean ms to read a batch into page-aligned shared slots (as a worker's),
+    warm page cache, over one epoch's batches; best of ``repeats``. The CPU a worker spends per batch."""
+    slots = SharedBatchSlots(dataset.slot_shapes(), batch_size=batch, num_workers=1, slots_per_worker=1)
+    out = {k: v[0, 0].numpy() for k, v in slots.arrays.items()}
+    order = EpochSampler(len(dataset), seed=0, epoch_length=(len(dataset) // batch) * batch).epoch_indices(0)
+    batches = order.reshape(-1, batch)
+    dataset.read_batch(batches[0], out)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for items in batches:
+            dataset.read_batch(items, out)
+        best = min(best, (time.perf_counter() - t0) / len(batches) * 1e3)
+    return best
+
+
+def loader_benchmark(work: Path, cache: Path, cache_zstd: Path, args) -> dict:
     raw, gz = write_raw_and_gzip(cache, work)
     cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
     plain = dataclasses.replace(cfg, shared_batches=False)
     stores = {  # name: (dataset, files, loader settings)
         "zarr": (CacheDataset(str(cache)), cache, cfg),  # the trainer's loader (shared batch slots)
+        "zarr-images-zstd": (CacheDataset(str(cache_zstd)), cache_zstd, cfg),  # wam-cache build --image-codec zstd
         "zarr-plain-handoff": (CacheDataset(str(cache)), cache, plain),  # the DataLoader's own batch transfer
         "raw": (RawFrames(raw), raw, cfg),  # the same bytes, read into the same slots
         "raw-plain-handoff": (RawFrames(raw), raw, plain),
@@ -188,11 +225,14 @@ def loader_benchmark(work: Path, cache: Path, args) -> dict:
     sizes = {k: sum(p.stat().st_size for p in s.rglob("*") if p.is_file())
              for k, (_, s, _) in stores.items() if not k.endswith("plain-handoff")}
     out = {"store_bytes": sizes, "num_samples": len(stores["zarr"][0])}
+    out["in_process_ms_per_batch"] = {name: in_process_ms_per_batch(stores[name][0], batch=args.batch)
+                                      for name in ("zarr", "zarr-images-zstd", "raw")}
+    loaders = {name: TimedLoader(ds, store, batch=args.batch, cfg=c) for name, (ds, store, c) in stores.items()}
     for mode in ("cold", "warm"):
-        out[mode] = {name: time_loader(ds, store, batch=args.batch, cfg=c, epochs=args.epochs, cold=mode == "cold")
-                     for name, (ds, store, c) in stores.items()}
+        out[mode] = time_interleaved(loaders, epochs=args.epochs, cold=mode == "cold")
         r = out[mode]
         out[mode]["ratio_zarr_vs_raw"] = r["zarr"]["samples_per_s"] / r["raw"]["samples_per_s"]
+        out[mode]["ratio_zarr_images_zstd_vs_raw"] = r["zarr-images-zstd"]["samples_per_s"] / r["raw"]["samples_per_s"]
         out[mode]["ratio_zarr_vs_gzip_pickle"] = r["zarr"]["samples_per_s"] / r["gzip-pickle"]["samples_per_s"]
     return out
 
@@ -321,13 +361,16 @@ def main() -> None:
             t0 = time.perf_counter()
             cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
             report["cache_build_s"] = time.perf_counter() - t0
-            report["loader"] = loader_benchmark(work / "loader", cache, args)
-            stores_order = ("zarr", "zarr-plain-handoff", "raw", "raw-plain-handoff", "gzip-pickle")
+            cache_zstd = build_zarr_cache(work / "loader_zstd", args.logs, args.frames_per_log, args.feature_dim,
+                                          image_codec="zstd")
+            report["loader"] = loader_benchmark(work / "loader", cache, cache_zstd, args)
+            stores_order = ("zarr", "zarr-images-zstd", "zarr-plain-handoff", "raw", "raw-plain-handoff", "gzip-pickle")
+            print("one process, ms per batch (warm):", json.dumps(report["loader"]["in_process_ms_per_batch"]))
             for mode in ("cold", "warm"):
                 r = report["loader"][mode]
                 print(f"[{mode}] " + ", ".join(f"{k} {r[k]['samples_per_s']:.1f} samples/s {r[k]['gb_per_s']:.2f} GB/s"
                                                for k in stores_order)
-                      + f"; zarr/raw {r['ratio_zarr_vs_raw']:.2f}, zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
+                      + f"; zarr/raw {r['ratio_zarr_vs_raw']:.2f} (images zstd {r['ratio_zarr_images_zstd_vs_raw']:.2f}), zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
         if not args.skip_train:
             report["data_wait"] = data_wait_benchmark(work, args.train_steps)
             print(f"demo training: data-wait fraction {report['data_wait']['data_wait_frac_mean']:.3f} (mean), "

@@ -243,6 +243,9 @@ class LocalFrameReader:
                 self.plan = None  # other byte order (zarr's path swaps it) or no preadv (Windows): zarr
         if self.plan is not None:
             self.frame_nbytes = int(np.prod(self.plan["chunk_shape"])) * self.plan["dtype"].itemsize
+            # Plain strings: joining pathlib parts per read cost ~1.4 ms per batch (~30 shard reads).
+            tail = "/".join(["0"] * len(self.plan["chunk_shape"]))
+            self._path_parts = (os.path.join(str(self.root), name, "c", ""), os.sep + tail)
         self.index: dict[int, np.ndarray | None] = {}  # shard -> (P, 2) uint64; None: no shard object
         self.reads = 0  # preadv/pread calls issued for data (for tests and benchmarks)
         self.runs = 0  # runs of frames filled (counted by the caller, CacheReader)
@@ -257,8 +260,8 @@ class LocalFrameReader:
                 and tuple(out.shape[2:]) == self.plan["chunk_shape"])
 
     def _path(self, shard: int) -> str:
-        tail = "/".join(["0"] * len(self.plan["chunk_shape"]))
-        return str(self.root / self.name / "c" / str(shard) / tail)
+        head, tail = self._path_parts
+        return f"{head}{shard}{tail}"
 
     def _shard_index(self, shard: int, fd: int, path: str) -> np.ndarray:
         idx = self.index.get(shard)
@@ -288,9 +291,8 @@ class LocalFrameReader:
                 s = e
         # Slots of frames used twice in the batch get a copy of the slot the frame was read into.
         src = used[first][np.searchsorted(frames, slots[used])]
-        copy = src != used
-        if copy.any():
-            flat[used[copy]] = flat[src[copy]]
+        for d, s in zip(used[src != used].tolist(), src[src != used].tolist()):
+            flat[d] = flat[s]  # one copy each (fancy indexing would gather into a temporary first)
 
     def _read_segment(self, k: int, a: int, b: int, first_slot: dict[int, int], flat: np.ndarray) -> None:
         """Frames [a, b) of shard k (only those in ``first_slot``) into their slots of ``flat``."""

@@ -107,8 +107,13 @@ ERROR_REASONS = (
 )
 
 # ---- codecs and chunking ----------------------------------------------------------------------------------
+IMAGE_CODECS = ("none", "zstd")
+"""How the crops are stored. ``none`` (the default): at the paper's feature size the crops are ~13% of a
+frame's bytes, so lossless zstd saves little disk but its decode costs the loader more CPU than reading the
+bytes (docs/benchmarks.md "Loader"; the same reasoning as storage.md §0.1 for the features). ``zstd`` suits
+caches whose features are small next to the crops (e.g. a 64-d teacher)."""
 IMAGE_ZSTD_LEVEL = 3
-"""Lossless zstd for the crops: level 3 is zstd's default trade-off; decode cost is small next to features."""
+"""Level of the ``zstd`` image codec: zstd's default trade-off."""
 PLAN_ZSTD_LEVEL = 3
 PLAN_CHUNK_ROWS = 16384
 """Plan-owned arrays are small (< 400 B per frame) and loaded whole by readers; big chunks, few files."""
@@ -132,12 +137,15 @@ class CacheLayout:
     frame_offsets: tuple[int, ...]
     frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD
     feature_dtype: str = "float16"
+    image_codec: str = "none"
 
     def __post_init__(self) -> None:
         if self.frames_per_shard < 1:
             raise ValueError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.feature_dtype not in FEATURE_DTYPES:
             raise ValueError(f"feature_dtype must be one of {FEATURE_DTYPES}, got {self.feature_dtype!r}")
+        if self.image_codec not in IMAGE_CODECS:
+            raise ValueError(f"image_codec must be one of {IMAGE_CODECS}, got {self.image_codec!r}")
         if 0 not in self.frame_offsets:
             raise ValueError(f"frame_offsets {self.frame_offsets} must contain 0 (the current frame)")
         if self.num_frames < 0 or self.num_samples < 0:
@@ -178,6 +186,7 @@ class CacheLayout:
             "frame_offsets": list(self.frame_offsets),
             "frames_per_shard": self.frames_per_shard,
             "feature_dtype": self.feature_dtype,
+            "image_codec": self.image_codec,
         }
 
     @classmethod
@@ -192,6 +201,8 @@ class CacheLayout:
             frame_offsets=tuple(int(o) for o in d["frame_offsets"]),
             frames_per_shard=int(d["frames_per_shard"]),
             feature_dtype=str(d["feature_dtype"]),
+            # Caches written before the codec was a layout field stored their crops with zstd.
+            image_codec=str(d.get("image_codec", "zstd")),
         )
 
 
@@ -234,10 +245,11 @@ def array_specs(layout: CacheLayout) -> dict[str, ArraySpec]:
     def plan(name, shape, dtype, dims, fill, chunk_rows):
         return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims, "plan")
 
+    image_level = IMAGE_ZSTD_LEVEL if layout.image_codec == "zstd" else None
     specs = [
         # One inner chunk = one frame (all cameras): a frame is one contiguous byte range in its shard.
-        ArraySpec(IMAGES, (F, M, H, W, 3), "uint8", (1, M, H, W, 3), (p, M, H, W, 3), "zstd", IMAGE_ZSTD_LEVEL,
-                  0, ("frame", "camera", "y", "x", "rgb"), "shard"),
+        ArraySpec(IMAGES, (F, M, H, W, 3), "uint8", (1, M, H, W, 3), (p, M, H, W, 3), layout.image_codec,
+                  image_level, 0, ("frame", "camera", "y", "x", "rgb"), "shard"),
         # Features uncompressed: fp16 features compress ~1.1x at ~1 GB/s/core decode (storage.md §0.1, §4).
         ArraySpec(FEATURES, (F, M, S, D), layout.feature_dtype, (1, M, S, D), (p, M, S, D), "none", None,
                   float("nan"), ("frame", "camera", "patch", "channel"), "shard"),

@@ -110,6 +110,8 @@ class BuildConfig:
     """Frames per Zarr shard (plan); 32 frames of 2048-d fp16 features = 201 MB objects (storage.md §1.7)."""
     feature_dtype: str = "float16"
     """Stored feature dtype: float16 or float32 (plan)."""
+    image_codec: str = "none"
+    """How the crops are stored: none or zstd (plan; cache.schema.IMAGE_CODECS says when zstd pays)."""
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     sample: SampleConfig = field(default_factory=SampleConfig)
     prefetch_frames: int | None = None
@@ -140,6 +142,8 @@ class BuildConfig:
             raise ValueError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.feature_dtype not in schema.FEATURE_DTYPES:
             raise ValueError(f"feature_dtype must be one of {schema.FEATURE_DTYPES}, got {self.feature_dtype!r}")
+        if self.image_codec not in schema.IMAGE_CODECS:
+            raise ValueError(f"image_codec must be one of {schema.IMAGE_CODECS}, got {self.image_codec!r}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
         if self.mp_context not in ("forkserver", "spawn"):
@@ -164,6 +168,7 @@ class BuildConfig:
             "batch_size": self.batch_size,
             "frames_per_shard": self.frames_per_shard,
             "feature_dtype": self.feature_dtype,
+            "image_codec": self.image_codec,
             "sample": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.sample).items()},
         }
 
@@ -319,7 +324,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
     layout = schema.CacheLayout(
         num_frames=F, num_samples=N, cameras=tuple(cameras), image_hw=(crop_h, crop_w), num_patches=num_patches,
         feature_dim=int(teacher_info["feature_dim"]), frame_offsets=tuple(scfg.frame_offsets),
-        frames_per_shard=cfg.frames_per_shard, feature_dtype=cfg.feature_dtype,
+        frames_per_shard=cfg.frames_per_shard, feature_dtype=cfg.feature_dtype, image_codec=cfg.image_codec,
     )
     intrinsics = np.full((F, M, 3, 3), np.nan, np.float32)
     cam2ego = np.full((F, M, 4, 4), np.nan, np.float32)

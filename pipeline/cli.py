@@ -75,6 +75,8 @@ def _parse_size(value: str | None):
 @click.option("--strict", is_flag=True, help="Fail on the first bad input frame instead of recording it invalid.")
 @click.option("--frames-per-shard", default=32, show_default=True, type=int, help="Frames per Zarr shard.")
 @click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "float32"]))
+@click.option("--image-codec", default="none", show_default=True, type=click.Choice(["none", "zstd"]),
+              help="How the crops are stored: none reads fastest; zstd is smaller when features are small.")
 @click.option("--source-size", default=None, help="WxH of the camera images (default 1920x1080).")
 @click.option("--executor", default="local", show_default=True, type=click.Choice(["local", "ray"]),
               help="Who builds the shards: this process, or Ray tasks over a cluster (pip install 'latent-wam[ray]').")
@@ -91,7 +93,7 @@ def _parse_size(value: str | None):
 @_storage_option
 def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
               device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,
-              source_size, executor, address, max_retries, shards_per_task, ray_num_cpus, ray_num_gpus,
+              image_codec, source_size, executor, address, max_retries, shards_per_task, ray_num_cpus, ray_num_gpus,
               storage_options) -> None:
     """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done.
     --out may be a directory or an object-store URL (s3://bucket/prefix/name.zarr). Exit status 1 when shards
@@ -114,7 +116,7 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
         devkit_root=devkit_root, teacher=teacher, teacher_weights=teacher_weights,
         teacher_options=_parse_teacher_options(teacher_options), device=device, batch_size=batch_size,
         workers=workers, num_shards=num_shards, shard_index=shard_index, strict=strict,
-        frames_per_shard=frames_per_shard, feature_dtype=feature_dtype, preprocess=pp,
+        frames_per_shard=frames_per_shard, feature_dtype=feature_dtype, image_codec=image_codec, preprocess=pp,
         storage_options=_storage_options(storage_options), executor=executor,
         ray=RayConfig(address=address, max_retries=max_retries, shards_per_task=shards_per_task,
                       num_cpus=ray_num_cpus, num_gpus=ray_num_gpus),

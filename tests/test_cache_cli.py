@@ -14,6 +14,7 @@ from click.testing import CliRunner
 
 from cache import schema
 from cache.index import read_samples_table, write_samples_table
+from cache.reader import CacheReader
 from cache.render import TRAJECTORY_BGR
 from cache.writer import CacheWriter
 from pipeline.cli import main
@@ -54,13 +55,29 @@ def test_inspect_json_and_summary(store, demo_dataset):
     assert feats["dtype"] == "float16" and feats["codec"] == "none"
     assert feats["bytes_raw"] == 36 * 3 * 512 * 32 * 2 and feats["bytes_stored"] >= feats["bytes_raw"]
     img = d["arrays"]["images"]
-    assert img["codec"].startswith("zstd") and 0 < img["bytes_stored"] < img["bytes_raw"]
+    assert img["codec"] == "none" and img["bytes_stored"] >= img["bytes_raw"]  # the default: uncompressed crops
     for name in schema.ALL_ARRAYS:
         assert {"shape", "dtype", "chunks", "shards", "bytes_stored", "bytes_raw"} <= set(d["arrays"][name])
     text = run("inspect", store).stdout
     for needle in ("samples: 14", "frames: 36", "logs: 2", "shards done: 5/5", "license: Apache-2.0", "features",
-                   "zstd(level=3)", demo_dataset.train_split):
+                   demo_dataset.train_split):
         assert needle in text, needle
+
+
+def test_zstd_image_codec_stores_the_same_pixels_in_fewer_bytes(store, demo_dataset, tmp_path):
+    out = tmp_path / "z.zarr"
+    r = run(*build_args(demo_dataset, out, "--image-codec", "zstd"))
+    assert r.exit_code == 0, r.output
+    d = json.loads(run("inspect", out, "--json").stdout)
+    img = d["arrays"]["images"]
+    assert img["codec"] == "zstd(level=3)" and 0 < img["bytes_stored"] < img["bytes_raw"]
+    assert "zstd(level=3)" in run("inspect", out).stdout
+    assert run("verify", out).exit_code == 0
+    a, b = CacheReader(store), CacheReader(out)
+    idx = list(range(len(a)))
+    got, ref = b.get_batch(idx), a.get_batch(idx)
+    for k in ref:
+        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
 
 
 def test_render_draws_the_trajectory_into_the_front_view(store, tmp_path):

@@ -30,7 +30,8 @@ HW = (8, 16)
 S, D = 6, 5
 
 
-def make_world(seed: int = 0, log_lengths=(30, 22), fps: int = 4, no_image_frames=(), feature_dtype="float16"):
+def make_world(seed: int = 0, log_lengths=(30, 22), fps: int = 4, no_image_frames=(), feature_dtype="float16",
+               image_codec="none"):
     """Two logs; one sample per frame with a full 8-frame future; frames referenced by any sample are stored
     once. Returns the plan and the per-frame data a build would produce."""
     rng = np.random.default_rng(seed)
@@ -46,7 +47,8 @@ def make_world(seed: int = 0, log_lengths=(30, 22), fps: int = 4, no_image_frame
     F, N, M = len(keys), len(samples), len(CAMS)
     fi = np.array([[index[(log, r)] if r is not None else -1 for r in refs] for log, _, refs in samples], np.int32)
     layout = schema.CacheLayout(num_frames=F, num_samples=N, cameras=CAMS, image_hw=HW, num_patches=S, feature_dim=D,
-                                frame_offsets=OFFSETS, frames_per_shard=fps, feature_dtype=feature_dtype)
+                                frame_offsets=OFFSETS, frames_per_shard=fps, feature_dtype=feature_dtype,
+                                image_codec=image_codec)
     tokens = [f"{log}-{i:04d}" for log, i in keys]
     plan = CachePlan(
         layout=layout,
@@ -331,11 +333,13 @@ def test_verify_passes_clean_and_finds_corruption_and_bad_index(built):
     assert not report.ok and any("another log" in p.message for p in report.problems)
 
 
-def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path):
+@pytest.mark.parametrize("image_codec", schema.IMAGE_CODECS)
+def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path, image_codec):
     # F = 43 frames in shards of 5: the last shard is partial (3 frames; its index marks 2 chunks empty).
     # Frames 5 and 12 are invalid (stored as NaN), samples at a log start have missing (-1) frames, and
-    # overlapping samples share frames within one batch.
-    plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12))
+    # overlapping samples share frames within one batch. Images uncompressed (preadv) or zstd (decoded).
+    plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12),
+                                             image_codec=image_codec)
     path = tmp_path / "c.zarr"
     write_all(path, plan, images, feats, status)
     finalize(path)
@@ -344,6 +348,9 @@ def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path):
     g = zarr.open_group(str(path), mode="r")
     meta = json.loads((path / schema.FEATURES / "zarr.json").read_text())
     assert [c["name"] for c in meta["codecs"][0]["configuration"]["codecs"]] == ["bytes"]  # uncompressed
+    meta = json.loads((path / schema.IMAGES / "zarr.json").read_text())
+    assert [c["name"] for c in meta["codecs"][0]["configuration"]["codecs"]] == (
+        ["bytes"] if image_codec == "none" else ["bytes", "zstd"])
     plain_feats, plain_images = g[schema.FEATURES][...], g[schema.IMAGES][...]  # plain zarr slicing
     assert np.isnan(plain_feats[[5, 12]]).all()
 
@@ -390,15 +397,15 @@ def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path):
     assert fast._state["features_direct"].reads >= runs_total
 
 
-@pytest.mark.parametrize("feature_dtype", ["float16", "float32"])
-def test_writer_lays_out_shards_byte_identical_to_zarr(tmp_path, feature_dtype):
+@pytest.mark.parametrize("feature_dtype, image_codec", [("float16", "none"), ("float32", "none"), ("float16", "zstd")])
+def test_writer_lays_out_shards_byte_identical_to_zarr(tmp_path, feature_dtype, image_codec):
     """The writer lays out image and feature shard objects itself (features written straight from the
     caller's array); the bytes must be exactly what zarr-python's own sharded encoder writes, so the store
     stays a plain Zarr v3 store. 43 frames in shards of 5: a partial last shard; frames 5, 12 invalid (NaN)."""
     from cache.writer import _encode_shard
 
     plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12),
-                                             feature_dtype=feature_dtype)
+                                             feature_dtype=feature_dtype, image_codec=image_codec)
     path = tmp_path / "c.zarr"
     w = write_all(path, plan, images, feats, status)
     L = w.layout

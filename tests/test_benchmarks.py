@@ -1,0 +1,40 @@
+"""The GPU checks run only where CUDA is (scripts/gpu_checks.sh on a lent machine): their code is checked here,
+on CPU with the demo configuration, so that a session with a GPU does not spend its minutes on a broken script."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_gpu_section_of_the_loader_benchmark_runs_on_cpu(tmp_path):
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "benchmarks/bench_loader.py", "--skip-loader", "--skip-train",
+                        "--gpu-smoke-on-cpu", "--json", str(out)], cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    smoke = res["gpu_smoke_cpu"]
+    for key in ("encoder_ms", "trajectory_decoder_ms", "plan_total_ms", "train_step_ms", "train_samples_per_s"):
+        assert smoke[key] > 0, key
+    # Batch 1 planning includes the encoder, so it cannot be faster than the encoder alone by much.
+    assert smoke["plan_total_ms"] > 0.5 * smoke["encoder_ms"]
+    assert res["gpu"].startswith("not run") or isinstance(res["gpu"], dict)
+
+
+def test_gpu_checks_script_refuses_a_machine_without_cuda(tmp_path):
+    """Without a GPU (as in CI) the script stops before running anything and writes no results."""
+    env = dict(os.environ, OUT=str(tmp_path / "out"), PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    r = subprocess.run(["bash", "scripts/gpu_checks.sh"], cwd=REPO, env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode != 0
+    assert "no CUDA device" in r.stdout + r.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == []
