@@ -15,6 +15,7 @@ other array metadata ``FrameRangeReader.supports`` is False and the reader slice
 
 from __future__ import annotations
 
+import errno
 import os
 from typing import Any
 
@@ -226,9 +227,11 @@ class LocalFrameReader:
     copies of every byte plus per-chunk overhead. Here a run's frames (split at shard boundaries) that lie
     back to back in the shard file are read with one ``os.preadv`` whose buffers are the destination slots
     of the (B, T, ...) output, so uncompressed bytes are copied once, by the kernel. A frame used by several
-    samples of a batch is read once and then copied. ``zstd`` inner chunks (images) are read with one
-    ``pread`` per run and decoded chunk by chunk, then copied into their slots. Shard indexes are read once
-    per shard and kept (a finished store never changes; the reader is reopened in each process).
+    samples of a batch is read once and then copied. ``zstd`` inner chunks (``image_codec: zstd``) are read
+    with one read per run and decoded chunk by chunk into their slots. Each batch is read from the page cache
+    alone first (``RWF_NOWAIT``); what is not cached is announced to the kernel in one go
+    (``POSIX_FADV_WILLNEED``) and then read, so a cold batch waits for the disk about once. Shard indexes are
+    read once per shard and kept (a finished store never changes; the reader is reopened in each process).
     """
 
     def __init__(self, root, name: str, metadata: dict[str, Any], num_frames: int, frames_per_shard: int):
@@ -248,6 +251,9 @@ class LocalFrameReader:
             self._path_parts = (os.path.join(str(self.root), name, "c", ""), os.sep + tail)
         self.index: dict[int, np.ndarray | None] = {}  # shard -> (P, 2) uint64; None: no shard object
         self.reads = 0  # preadv/pread calls issued for data (for tests and benchmarks)
+        self.hints = 0  # byte ranges announced to the kernel before reading (for tests and benchmarks)
+        # Page-cache-only first reads (Linux >= 4.14 buffered reads; off where the platform lacks them).
+        self.nowait = hasattr(os, "RWF_NOWAIT") and hasattr(os, "posix_fadvise")
         self.runs = 0  # runs of frames filled (counted by the caller, CacheReader)
 
     @property
@@ -275,81 +281,121 @@ class LocalFrameReader:
         return idx
 
     def read_into(self, runs: list[tuple[int, int]], fr: np.ndarray, out: np.ndarray) -> None:
-        """Set ``out[b, t] = array[fr[b, t]]`` for every ``fr[b, t]`` inside one of ``runs``; ``fr`` (B, T)."""
+        """Set ``out[b, t] = array[fr[b, t]]`` for every ``fr[b, t]`` inside one of ``runs``; ``fr`` (B, T).
+
+        Two passes over the batch's groups of back-to-back chunks: first each group is read only if the page
+        cache holds it (``RWF_NOWAIT``: no cost when the store is warm); then the byte ranges of the groups
+        that were not are announced together (``POSIX_FADV_WILLNEED``), so the kernel fetches them all at once
+        instead of one blocking read after another, and read."""
         plan = self.plan
         flat = out.reshape(-1, *plan["chunk_shape"])  # (B*T, ...) view of out
         slots = fr.reshape(-1)
         used = np.flatnonzero(slots >= 0)
         frames, first = np.unique(slots[used], return_index=True)
         first_slot = dict(zip(frames.tolist(), used[first].tolist()))  # frame -> the slot it is read into
-        for a, b in runs:
-            s = a
-            while s < b:
-                k = s // self.P
-                e = min(b, (k + 1) * self.P)
-                self._read_segment(k, s, e, first_slot, flat)
-                s = e
+        fds: list[int] = []
+        try:
+            todo = []  # (fd, path, group)
+            for k, a, b in self._segments(runs):
+                todo += self._open_segment(k, a, b, first_slot, flat, fds)
+            pending = [t for t in todo if not self._read_group(*t, first_slot, flat, nowait=self.nowait)]
+            if pending and self.nowait:
+                for fd, _, g in pending:
+                    os.posix_fadvise(fd, g[0][1], g[-1][1] + g[-1][2] - g[0][1], os.POSIX_FADV_WILLNEED)
+                    self.hints += 1
+            for t in pending:
+                self._read_group(*t, first_slot, flat, nowait=False)
+        finally:
+            for fd in fds:
+                os.close(fd)
         # Slots of frames used twice in the batch get a copy of the slot the frame was read into.
         src = used[first][np.searchsorted(frames, slots[used])]
         for d, s in zip(used[src != used].tolist(), src[src != used].tolist()):
             flat[d] = flat[s]  # one copy each (fancy indexing would gather into a temporary first)
 
-    def _read_segment(self, k: int, a: int, b: int, first_slot: dict[int, int], flat: np.ndarray) -> None:
-        """Frames [a, b) of shard k (only those in ``first_slot``) into their slots of ``flat``."""
+    def _segments(self, runs: list[tuple[int, int]]):
+        """(shard, a, b) pieces of ``runs`` split at shard boundaries."""
+        for a, b in runs:
+            s = a
+            while s < b:
+                k = s // self.P
+                e = min(b, (k + 1) * self.P)
+                yield k, s, e
+                s = e
+
+    def _open_segment(self, k: int, a: int, b: int, first_slot: dict[int, int], flat: np.ndarray,
+                      fds: list[int]) -> list[tuple[int, str, list[tuple[int, int, int]]]]:
+        """Frames [a, b) of shard k (only those in ``first_slot``): fills the slots of frames with no stored
+        chunk, and returns ``(fd, path, group)`` for each run of chunks that lie back to back in the shard
+        file, ``group`` = [(frame, offset, nbytes), ...]; the opened file is appended to ``fds``."""
         plan = self.plan
         wanted = [f for f in range(a, b) if f in first_slot]
         if not wanted:
-            return
+            return []
         path = self._path(k)
         try:
             fd = os.open(path, os.O_RDONLY)
         except FileNotFoundError:
             for f in wanted:
                 flat[first_slot[f]] = plan["fill"]
-            return
-        try:
-            idx = self._shard_index(k, fd, path)
-            group: list[tuple[int, int, int]] = []  # (frame, offset, nbytes) back to back in the file
-            for f in wanted:
-                off, nbytes = (int(v) for v in idx[f - k * self.P])
-                if off == int(_EMPTY):
-                    flat[first_slot[f]] = plan["fill"]
-                    continue
-                if group and off != group[-1][1] + group[-1][2]:
-                    self._read_group(fd, path, group, first_slot, flat)
-                    group = []
-                group.append((f, off, nbytes))
-            if group:
-                self._read_group(fd, path, group, first_slot, flat)
-        finally:
-            os.close(fd)
+            return []
+        fds.append(fd)
+        idx = self._shard_index(k, fd, path)
+        groups: list[list[tuple[int, int, int]]] = []
+        for f in wanted:
+            off, nbytes = (int(v) for v in idx[f - k * self.P])
+            if off == int(_EMPTY):
+                flat[first_slot[f]] = plan["fill"]
+            elif groups and off == groups[-1][-1][1] + groups[-1][-1][2]:
+                groups[-1].append((f, off, nbytes))
+            else:
+                groups.append([(f, off, nbytes)])
+        return [(fd, path, g) for g in groups]
+
+    def _preadv(self, fd: int, path: str, bufs: list, pos: int, nowait: bool) -> bool:
+        """Fill ``bufs`` from ``pos``; with ``nowait`` only from the page cache: False when it does not hold
+        all of it (or the file system refuses RWF_NOWAIT, which then stays off for this reader)."""
+        for i in range(0, len(bufs), _IOV_MAX):  # a preadv takes at most IOV_MAX buffers
+            part = bufs[i : i + _IOV_MAX]
+            want = sum(memoryview(x).nbytes for x in part)
+            self.reads += 1
+            if nowait:
+                try:
+                    got = os.preadv(fd, part, pos, os.RWF_NOWAIT)
+                except BlockingIOError:
+                    return False
+                except OSError as e:
+                    if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                        raise
+                    self.nowait = False
+                    return False
+                if got != want:  # part of it is not cached (or the file is short: the blocking read says)
+                    return False
+            else:
+                got = os.preadv(fd, part, pos)
+                if got != want:
+                    raise CacheError(f"short read: {got} of {want} bytes at offset {pos}", path=path)
+            pos += want
+        return True
 
     def _read_group(self, fd: int, path: str, group: list[tuple[int, int, int]], first_slot: dict[int, int],
-                    flat: np.ndarray) -> None:
+                    flat: np.ndarray, *, nowait: bool) -> bool:
+        """Read one group into its slots (False: ``nowait`` and not all of it was cached; nothing decoded)."""
         plan = self.plan
         start = group[0][1]
         total = group[-1][1] + group[-1][2] - start
-        self.reads += 1
         if not plan["zstd"]:
             for f, _, nbytes in group:
                 if nbytes != self.frame_nbytes:
                     raise CacheError(f"frame {f}: stored chunk is {nbytes} bytes, expected {self.frame_nbytes}",
                                      path=path)
             bufs = [memoryview(flat[first_slot[f]]).cast("B") for f, _, _ in group]
-            pos = start
-            for i in range(0, len(bufs), _IOV_MAX):  # a preadv takes at most IOV_MAX buffers
-                part = bufs[i : i + _IOV_MAX]
-                want = len(part) * self.frame_nbytes
-                got = os.preadv(fd, part, pos)
-                if got != want:
-                    raise CacheError(f"short read: {got} of {want} bytes at offset {pos}", path=path)
-                pos += want
-            return
+            return self._preadv(fd, path, bufs, start, nowait)
         from numcodecs import Zstd
 
-        blob = os.pread(fd, total, start)
-        if len(blob) != total:
-            raise CacheError(f"short read: {len(blob)} of {total} bytes at offset {start}", path=path)
+        blob = bytearray(total)
+        if not self._preadv(fd, path, [blob], start, nowait):
+            return False
         zstd, view = Zstd(), memoryview(blob)
         for f, off, nbytes in group:
             chunk = view[off - start : off - start + nbytes]
@@ -364,3 +410,4 @@ class LocalFrameReader:
                 raise CacheError(f"frame {f}: chunk decodes to {len(raw)} bytes, expected {self.frame_nbytes}",
                                  path=path)
             flat[first_slot[f]] = np.frombuffer(raw, plan["dtype"]).reshape(plan["chunk_shape"])
+        return True

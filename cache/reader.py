@@ -7,10 +7,11 @@ status, validity, sample references and targets) are loaded whole into RAM on fi
 features are read per batch: the union of the frames a batch needs is grouped into contiguous runs and each
 run is read with one slice per array.
 
-On a local store, runs of ``features`` (uncompressed) are read straight into the batch array: one
-``os.preadv`` per run and shard whose buffers are the samples' slots, at byte ranges taken from the shard
-index (cache._ranges.LocalFrameReader); ``images`` (zstd) are read with one ``pread`` per run and shard and
-decoded frame by frame. Any other codec or dtype goes through zarr's own slicing.
+On a local store, runs of ``features`` and of uncompressed ``images`` are read straight into the batch
+array: one ``os.preadv`` per run and shard whose buffers are the samples' slots, at byte ranges taken from
+the shard index (cache._ranges.LocalFrameReader; page cache first, the rest announced to the kernel before it
+is read); zstd ``images`` are read with one read per run and shard and decoded frame by frame. Any other
+codec or dtype goes through zarr's own slicing.
 
 A cache on object storage (``s3://bucket/prefix/cache.zarr``; see cache.location for credentials and the
 endpoint) opens from its consolidated metadata, and each run is fetched with one ranged GET per shard it

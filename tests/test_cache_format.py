@@ -453,6 +453,67 @@ def test_finite_frames_finds_nan_and_inf_anywhere():
     assert finite_frames(x.astype(np.float32)).tolist() == [True, False, False, False, True]
 
 
+def _evict(root: Path) -> None:
+    """Drop a store's (clean, fsync'd) pages from the page cache."""
+    for p in root.rglob("*"):
+        if p.is_file():
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            finally:
+                os.close(fd)
+
+
+@pytest.mark.parametrize("image_codec", schema.IMAGE_CODECS)
+def test_cold_batches_are_announced_to_the_kernel_and_warm_ones_are_not(tmp_path, image_codec):
+    """A batch whose bytes are not in the page cache has all its byte ranges announced (POSIX_FADV_WILLNEED)
+    before the first blocking read, so the kernel fetches them together; a warm batch is read from the page
+    cache alone (RWF_NOWAIT) with no announcement. Either way the batch is the same."""
+    plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12),
+                                             image_codec=image_codec)
+    path = tmp_path / "c.zarr"
+    write_all(path, plan, images, feats, status)
+    finalize(path)
+    r = CacheReader(path)
+    idx = [0, 9, 17, 30, 31]
+    ref = r.get_batch(idx)  # warms the page cache and the shard indexes
+    direct = [r._state[f"{n}_direct"] for n in (schema.IMAGES, schema.FEATURES)]
+    assert all(d.nowait for d in direct), "RWF_NOWAIT reads refused on this file system"
+    _evict(path)
+    before = [d.hints for d in direct]
+    cold = r.get_batch(idx)
+    assert all(d.hints > h for d, h in zip(direct, before))  # both arrays' ranges announced
+    after = [d.hints for d in direct]
+    warm = r.get_batch(idx)
+    assert [d.hints for d in direct] == after
+    for k in ref:
+        np.testing.assert_array_equal(cold[k], ref[k], err_msg=k)
+        np.testing.assert_array_equal(warm[k], ref[k], err_msg=k)
+
+
+def test_reads_fall_back_to_blocking_where_page_cache_only_reads_are_refused(built, monkeypatch):
+    """A file system that rejects RWF_NOWAIT (EOPNOTSUPP) gets plain blocking reads, the same batch."""
+    import errno
+
+    import cache._ranges as ranges
+
+    path, plan, images, feats, status = built
+    ref = CacheReader(path).get_batch([0, 3, 7])
+    real = os.preadv
+
+    def preadv(fd, buffers, offset, *flags):
+        if flags and flags[0] & os.RWF_NOWAIT:
+            raise OSError(errno.EOPNOTSUPP, "not supported")
+        return real(fd, buffers, offset, *flags)
+
+    monkeypatch.setattr(ranges.os, "preadv", preadv)
+    r = CacheReader(path)
+    got = r.get_batch([0, 3, 7])
+    assert not r._state["features_direct"].nowait and r._state["features_direct"].hints == 0
+    for k in ref:
+        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+
+
 def test_get_batch_into_given_arrays_overwrites_every_element(built):
     """``out=`` (a DataLoader worker's reused shared slot) gets the same batch as fresh arrays: every element
     written, missing (-1) frames and invalid frames zeroed, whatever the slot held before."""
