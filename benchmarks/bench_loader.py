@@ -18,7 +18,7 @@ the same per-sample tensors:
 Each store is read ``--epochs`` times, the stores' epochs taken in turn (persistent workers of every store
 started first) so that drift of a shared machine falls on all of them alike; "cold" runs first evict the store's files from the page cache with
 posix_fadvise(DONTNEED), "warm" runs read them from memory. Reported: samples/s and GB/s of delivered tensor
-bytes, and the ratios zarr/raw and zarr/gzip-pickle.
+bytes, and the ratios zarr/raw and zarr/gzip-pickle (of the best and of the median epochs).
 
 Data-wait fraction: a short training run of configs/demo.yaml on the demo cache, from its metrics.jsonl.
 
@@ -190,7 +190,9 @@ def time_interleaved(loaders: dict[str, TimedLoader], *, epochs: int, cold: bool
     for e in range(epochs):
         for name in names[e % len(names):] + names[: e % len(names)]:
             results[name].append(loaders[name].epoch(cold))
-    return {k: {"samples_per_s": max(r)[0], "gb_per_s": max(r)[1], "epochs": r} for k, r in results.items()}
+    return {k: {"samples_per_s": max(r)[0], "gb_per_s": max(r)[1],
+                "median_samples_per_s": float(np.median([e[0] for e in r])), "epochs": r}
+            for k, r in results.items()}
 
 
 def in_process_ms_per_batch(dataset: SlotDataset, *, batch: int, repeats: int = 3) -> float:
@@ -212,6 +214,7 @@ def in_process_ms_per_batch(dataset: SlotDataset, *, batch: int, repeats: int = 
 
 def loader_benchmark(work: Path, cache: Path, cache_zstd: Path, args) -> dict:
     raw, gz = write_raw_and_gzip(cache, work)
+    os.sync()  # the 3.5 GB just written must not be flushed to disk during the first cold epochs
     cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
     plain = dataclasses.replace(cfg, shared_batches=False)
     stores = {  # name: (dataset, files, loader settings)
@@ -234,6 +237,9 @@ def loader_benchmark(work: Path, cache: Path, cache_zstd: Path, args) -> dict:
         out[mode]["ratio_zarr_vs_raw"] = r["zarr"]["samples_per_s"] / r["raw"]["samples_per_s"]
         out[mode]["ratio_zarr_images_zstd_vs_raw"] = r["zarr-images-zstd"]["samples_per_s"] / r["raw"]["samples_per_s"]
         out[mode]["ratio_zarr_vs_gzip_pickle"] = r["zarr"]["samples_per_s"] / r["gzip-pickle"]["samples_per_s"]
+        out[mode]["median_ratio_zarr_vs_raw"] = r["zarr"]["median_samples_per_s"] / r["raw"]["median_samples_per_s"]
+        out[mode]["median_ratio_zarr_images_zstd_vs_raw"] = (r["zarr-images-zstd"]["median_samples_per_s"]
+                                                            / r["raw"]["median_samples_per_s"])
     return out
 
 
@@ -370,7 +376,8 @@ def main() -> None:
                 r = report["loader"][mode]
                 print(f"[{mode}] " + ", ".join(f"{k} {r[k]['samples_per_s']:.1f} samples/s {r[k]['gb_per_s']:.2f} GB/s"
                                                for k in stores_order)
-                      + f"; zarr/raw {r['ratio_zarr_vs_raw']:.2f} (images zstd {r['ratio_zarr_images_zstd_vs_raw']:.2f}), zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
+                      + f"; zarr/raw best {r['ratio_zarr_vs_raw']:.2f} median {r['median_ratio_zarr_vs_raw']:.2f} (images zstd "
+                      f"{r['ratio_zarr_images_zstd_vs_raw']:.2f} / {r['median_ratio_zarr_images_zstd_vs_raw']:.2f}), zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
         if not args.skip_train:
             report["data_wait"] = data_wait_benchmark(work, args.train_steps)
             print(f"demo training: data-wait fraction {report['data_wait']['data_wait_frac_mean']:.3f} (mean), "
