@@ -162,9 +162,10 @@ class TimedLoader:
         self.store = store
         self.sampler = EpochSampler(len(dataset), seed=0, epoch_length=(len(dataset) // batch) * batch)
         self.loader = build_loader(dataset, self.sampler, batch_size=batch, cfg=cfg, device=torch.device("cpu"))
-        it = iter(self.loader)  # start the workers outside the timed region (a persistent-worker training run does too)
-        next(it)
-        del it
+        # One untimed epoch: starts the workers (as a persistent-worker training run has them) and ends with
+        # them idle; a partly consumed epoch would leave them prefetching while another store is timed.
+        for _ in self.loader:
+            pass
         self.epochs = 0
 
     def epoch(self, cold: bool) -> tuple[float, float]:
