@@ -50,3 +50,14 @@ def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: in
                           image_codec=image_codec,
                           preprocess=ds.preprocess_config(), progress=False), log=lambda s: None)
     return out
+
+
+def evict(path: Path) -> None:
+    """Drop a store's files (or one file) from the page cache: clean pages only, no root needed."""
+    files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
+    for p in files:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)

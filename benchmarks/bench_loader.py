@@ -49,7 +49,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _common import build_demo_cache, describe_machine  # noqa: E402
+from _common import build_demo_cache, describe_machine, evict  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from latentwam.data import (CacheDataset, DataConfig, EpochSampler, SharedBatchSlots, SlotDataset,  # noqa: E402
                             batch_bytes, build_loader)
@@ -142,17 +142,6 @@ class GzipPickles(torch.utils.data.Dataset):
 
 
 # ---------------------------------------------------------------------------------------------- timing
-
-
-def evict(path: Path) -> None:
-    """Drop a store's files from the page cache (clean pages only; no root needed)."""
-    files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
-    for p in files:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-        finally:
-            os.close(fd)
 
 
 class TimedLoader:

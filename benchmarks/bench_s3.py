@@ -40,7 +40,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _common import build_demo_cache, describe_machine  # noqa: E402
+from _common import build_demo_cache, describe_machine, evict  # noqa: E402
 from cache.location import CacheLocation  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from cache.verify import verify_cache  # noqa: E402
@@ -81,16 +81,6 @@ def start_moto() -> tuple[subprocess.Popen, str]:
 
 def build_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int) -> Path:
     return build_demo_cache(work, logs, frames_per_log, feature_dim, image_size=(960, 540))
-
-
-def evict(store: Path) -> None:
-    for p in store.rglob("*"):
-        if p.is_file():
-            fd = os.open(p, os.O_RDONLY)
-            try:
-                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-            finally:
-                os.close(fd)
 
 
 class GetCounter:
