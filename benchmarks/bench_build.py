@@ -126,6 +126,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--frames-per-shard", type=int, default=32)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--image-codec", default="none", choices=("none", "zstd"), help="how the crops are stored")
     ap.add_argument("--workdir", default=None, help="where to put the world and the cache (default: a temp dir)")
     ap.add_argument("--repeats", type=int, default=3, help="builds (each followed by the stages alone)")
     ap.add_argument("--json", default=None, help="also write the results here")
@@ -160,7 +161,7 @@ def main() -> None:
                           teacher="tiny", teacher_options={"feature_dim": args.feature_dim}, device=args.device,
                           batch_size=args.batch_size, workers=args.workers, frames_per_shard=args.frames_per_shard,
                           preprocess=PreprocessConfig(source_size=ds.image_size), progress=False,
-                          mp_context="spawn")  # spawn: the decode workers are our children, so rusage counts them
+                          image_codec=args.image_codec, mp_context="spawn")  # spawn: the decode workers are our children, so rusage counts them
         c0, l0 = cpu_s(), os.getloadavg()[0]
         res = run_build(cfg, log=lambda s: None)
         build_cpu = cpu_s() - c0  # includes planning (small) besides shard processing
@@ -199,7 +200,8 @@ def main() -> None:
         "world": {"logs": args.logs, "frames_per_log": args.frames_per_log, "image_size": list(ds.image_size),
                   "cameras": list(CAMERAS), "render_s": round(t_world, 1)},
         "config": {"feature_dim": args.feature_dim, "workers": args.workers, "batch_size": args.batch_size,
-                   "frames_per_shard": args.frames_per_shard, "device": args.device, "feature_dtype": "float16"},
+                   "frames_per_shard": args.frames_per_shard, "device": args.device, "feature_dtype": "float16",
+                   "image_codec": args.image_codec},
         "frames": F, "samples": N, "frame_references": sample_refs,
         "frames_per_s": round(res.frames_per_s, 2),
         "process_wall_s": round(res.process_s, 2),
