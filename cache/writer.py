@@ -259,6 +259,11 @@ def _write_new_store(tmp: Path, plan: CachePlan) -> None:
     (tmp / schema.DONE_DIR).mkdir()
 
 
+def _plain(value: Any) -> Any:
+    """``value`` as it reads back from the store's JSON attributes (tuples become lists)."""
+    return json.loads(schema.canonical_json(value))
+
+
 def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
     """Raise CachePlanMismatchError naming the differing fields if the store was created from another plan."""
     loc = as_location(path)
@@ -269,8 +274,19 @@ def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
     theirs = attrs.get(schema.ATTR_PLAN_FIELDS, {})
     ours = plan.fingerprint_fields()
     differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+    # The settings-like fields are stored whole: name the keys that differ and both values.
+    mine = {schema.ATTR_LAYOUT: plan.layout.to_dict(), schema.ATTR_PREPROCESS: plan.preprocess,
+            schema.ATTR_BUILD_CONFIG: plan.build_config}
+    named = []
+    for k in differ:
+        stored, asked = attrs.get(k), mine.get(k)
+        if isinstance(stored, dict) and isinstance(asked, dict):
+            keys = sorted(x for x in set(stored) | set(asked) if stored.get(x) != _plain(asked.get(x)))
+            named += [f"{k}.{x} (stored {stored.get(x)!r}, this build {_plain(asked.get(x))!r})" for x in keys] or [k]
+        else:
+            named.append(k)
     raise CachePlanMismatchError(
-        f"a cache built from a different plan already exists here (differs in: {', '.join(differ)}); "
+        f"a cache built from a different plan already exists here (differs in: {', '.join(named)}); "
         "use another --out or delete it",
         path=loc.display(),
         expected=attrs[schema.ATTR_PLAN_SHA256][:16],

@@ -262,8 +262,12 @@ def test_other_plan_is_refused_naming_what_differs(tmp_path):
     plan, *_ = make_world()
     create_store(tmp_path / "c.zarr", plan)
     other, *_ = make_world(fps=8)
-    with pytest.raises(CachePlanMismatchError, match="layout"):
+    with pytest.raises(CachePlanMismatchError, match=r"layout\.frames_per_shard \(stored 4, this build 8\)") as e:
         create_store(tmp_path / "c.zarr", other)
+    assert "build_config.frames_per_shard (stored 4, this build 8)" in str(e.value)
+    zstd, *_ = make_world(image_codec="zstd")
+    with pytest.raises(CachePlanMismatchError, match=r"layout\.image_codec \(stored 'none', this build 'zstd'\)"):
+        create_store(tmp_path / "c.zarr", zstd)
     moved = make_world()[0]
     moved.source = {"data_root": "/elsewhere"}  # paths are not part of the plan
     assert create_store(tmp_path / "c.zarr", moved) is False
