@@ -3,6 +3,7 @@ DataLoader workers, plain zarr-python access, deterministic creation, plan check
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pickle
@@ -482,11 +483,23 @@ def test_cold_batches_are_announced_to_the_kernel_and_warm_ones_are_not(tmp_path
     idx = [0, 9, 17, 30, 31]
     ref = r.get_batch(idx)  # warms the page cache and the shard indexes
     direct = [r._state[f"{n}_direct"] for n in (schema.IMAGES, schema.FEATURES)]
-    assert all(d.nowait for d in direct), "RWF_NOWAIT reads refused on this file system"
+    probe = tmp_path / "probe"
+    probe.write_bytes(b"x" * 4096)
+    fd = os.open(probe, os.O_RDONLY)
+    try:  # does this file system take page-cache-only reads? (ext4, xfs, btrfs do; some overlays refuse)
+        refused = os.preadv(fd, [bytearray(4096)], 0, os.RWF_NOWAIT) < 0
+    except OSError as e:
+        refused = e.errno == errno.EOPNOTSUPP
+    finally:
+        os.close(fd)
+    assert all(d.nowait for d in direct) == (not refused)
     _evict(path)
     before = [d.hints for d in direct]
     cold = r.get_batch(idx)
-    assert all(d.hints > h for d, h in zip(direct, before))  # both arrays' ranges announced
+    if refused:  # plain blocking reads, nothing announced
+        assert [d.hints for d in direct] == before == [0, 0]
+    else:
+        assert all(d.hints > h for d, h in zip(direct, before))  # both arrays' ranges announced
     after = [d.hints for d in direct]
     warm = r.get_batch(idx)
     assert [d.hints for d in direct] == after
@@ -497,8 +510,6 @@ def test_cold_batches_are_announced_to_the_kernel_and_warm_ones_are_not(tmp_path
 
 def test_reads_fall_back_to_blocking_where_page_cache_only_reads_are_refused(built, monkeypatch):
     """A file system that rejects RWF_NOWAIT (EOPNOTSUPP) gets plain blocking reads, the same batch."""
-    import errno
-
     import cache._ranges as ranges
 
     path, plan, images, feats, status = built
