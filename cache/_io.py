@@ -32,7 +32,11 @@ def atomic_write_bytes(path: str | Path, data: bytes | memoryview | Sequence[Any
         raise
 
 
-def _write_all(fd: int, bufs: list[memoryview], iov_max: int = 1024) -> None:
+IOV_MAX = 1024
+"""Buffers per readv/writev call (Linux and macOS IOV_MAX)."""
+
+
+def _write_all(fd: int, bufs: list[memoryview], iov_max: int = IOV_MAX) -> None:
     """os.writev until every byte is written (writev may write less than asked, e.g. past 2 GiB)."""
     i = 0
     while i < len(bufs):

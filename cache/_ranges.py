@@ -22,11 +22,11 @@ from typing import Any
 import google_crc32c
 import numpy as np
 
+from cache._io import IOV_MAX
 from cache.errors import CacheError
 from cache.location import CacheLocation
 
 _EMPTY = np.uint64(2**64 - 1)  # index entry of a chunk that is not stored
-_IOV_MAX = 1024  # buffers per preadv call (Linux and macOS IOV_MAX)
 
 
 def _codec_plan(metadata: dict[str, Any], frames_per_shard: int) -> dict[str, Any] | None:
@@ -126,6 +126,17 @@ def zstd_content_size(frame: memoryview | bytes) -> int | None:
     return size + 256 if width == 2 else size
 
 
+def shard_segments(runs: list[tuple[int, int]], frames_per_shard: int):
+    """(shard, a, b) pieces of the frame runs ``[a, b)`` split at shard boundaries, in order."""
+    for a, b in runs:
+        s = a
+        while s < b:
+            k = s // frames_per_shard
+            e = min(b, (k + 1) * frames_per_shard)
+            yield k, s, e
+            s = e
+
+
 class FrameRangeReader:
     """Frames ``[a, b)`` of one frame-sharded array of a remote store, one ranged GET per run and shard."""
 
@@ -170,14 +181,7 @@ class FrameRangeReader:
     def read(self, runs: list[tuple[int, int]]) -> list[np.ndarray]:
         """One array ``(b - a, *chunk_shape)`` per run ``(a, b)``."""
         plan = self.plan
-        segments = []  # (run, shard, a, b)
-        for r, (a, b) in enumerate(runs):
-            s = a
-            while s < b:
-                k = s // self.P
-                e = min(b, (k + 1) * self.P)
-                segments.append((r, k, s, e))
-                s = e
+        segments = [(r, k, a, b) for r, run in enumerate(runs) for k, a, b in shard_segments([run], self.P)]
         self._load_indexes([k for _, k, _, _ in segments])
         keys, starts, ends, spans = [], [], [], []
         for r, k, a, b in segments:
@@ -296,7 +300,7 @@ class LocalFrameReader:
         fds: list[int] = []
         try:
             todo = []  # (fd, path, group)
-            for k, a, b in self._segments(runs):
+            for k, a, b in shard_segments(runs, self.P):
                 todo += self._open_segment(k, a, b, first_slot, flat, fds)
             pending = [t for t in todo if not self._read_group(*t, first_slot, flat, nowait=self.nowait)]
             if pending and self.nowait:
@@ -312,16 +316,6 @@ class LocalFrameReader:
         src = used[first][np.searchsorted(frames, slots[used])]
         for d, s in zip(used[src != used].tolist(), src[src != used].tolist()):
             flat[d] = flat[s]  # one copy each (fancy indexing would gather into a temporary first)
-
-    def _segments(self, runs: list[tuple[int, int]]):
-        """(shard, a, b) pieces of ``runs`` split at shard boundaries."""
-        for a, b in runs:
-            s = a
-            while s < b:
-                k = s // self.P
-                e = min(b, (k + 1) * self.P)
-                yield k, s, e
-                s = e
 
     def _open_segment(self, k: int, a: int, b: int, first_slot: dict[int, int], flat: np.ndarray,
                       fds: list[int]) -> list[tuple[int, str, list[tuple[int, int, int]]]]:
@@ -355,8 +349,8 @@ class LocalFrameReader:
     def _preadv(self, fd: int, path: str, bufs: list, pos: int, nowait: bool) -> bool:
         """Fill ``bufs`` from ``pos``; with ``nowait`` only from the page cache: False when it does not hold
         all of it (or the file system refuses RWF_NOWAIT, which then stays off for this reader)."""
-        for i in range(0, len(bufs), _IOV_MAX):  # a preadv takes at most IOV_MAX buffers
-            part = bufs[i : i + _IOV_MAX]
+        for i in range(0, len(bufs), IOV_MAX):  # a preadv takes at most IOV_MAX buffers
+            part = bufs[i : i + IOV_MAX]
             want = sum(memoryview(x).nbytes for x in part)
             self.reads += 1
             if nowait:

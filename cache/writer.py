@@ -275,14 +275,14 @@ def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
     ours = plan.fingerprint_fields()
     differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
     # The settings-like fields are stored whole: name the keys that differ and both values.
-    mine = {schema.ATTR_LAYOUT: plan.layout.to_dict(), schema.ATTR_PREPROCESS: plan.preprocess,
-            schema.ATTR_BUILD_CONFIG: plan.build_config}
+    mine = _plain({schema.ATTR_LAYOUT: plan.layout.to_dict(), schema.ATTR_PREPROCESS: plan.preprocess,
+                   schema.ATTR_BUILD_CONFIG: plan.build_config})  # as the store's attributes read back
     named = []
     for k in differ:
         stored, asked = attrs.get(k), mine.get(k)
         if isinstance(stored, dict) and isinstance(asked, dict):
-            keys = sorted(x for x in set(stored) | set(asked) if stored.get(x) != _plain(asked.get(x)))
-            named += [f"{k}.{x} (stored {stored.get(x)!r}, this build {_plain(asked.get(x))!r})" for x in keys] or [k]
+            keys = sorted(x for x in set(stored) | set(asked) if stored.get(x) != asked.get(x))
+            named += [f"{k}.{x} (stored {stored.get(x)!r}, this build {asked.get(x)!r})" for x in keys] or [k]
         else:
             named.append(k)
     raise CachePlanMismatchError(
