@@ -2,7 +2,7 @@
 
 * FLOPs of the full WorldMirror configuration per 3-view 224x448 frame, counted with
   ``torch.utils.flop_counter`` on the meta device (no memory, no time) and analytically, compared with
-  the ~3.9 TFLOP quoted in issue 4.
+  a quoted ~3.9 TFLOP per frame.
 * CPU: the full configuration does not run in reasonable time on a few cores (3.2 TFLOP per frame), so a
   reduced configuration is timed, its achieved GFLOP/s measured, and the built-in ``tiny`` teacher timed;
   the full configuration's CPU time is an extrapolation at that rate and is labelled as such.
@@ -37,7 +37,7 @@ from pipeline.teachers.geometry_teacher import GeometryTeacher  # noqa: E402
 from pipeline.teachers.geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer  # noqa: E402
 
 H, W, VIEWS = 224, 448, 3
-QUOTED_TFLOP = 3.9  # issue 4's physical reference per 3-view frame
+QUOTED_TFLOP = 3.9  # a quoted per-frame cost of WorldMirror on 3 views, compared with our FLOP count
 FULL = GeometryTransformerConfig(enable_cond=True)  # released WorldMirror: ViT-L/14 reg4 + 24 x (frame, global)
 REDUCED = GeometryTransformerConfig(enable_cond=True, embed_dim=256, num_heads=4, depth=4, dino_depth=4, dino_num_heads=4)
 SECTION = "## Teacher throughput"
@@ -196,7 +196,7 @@ def markdown(res: dict) -> str:
         "The count covers the geometry transformer, which is all the teacher runs (DINOv2 ViT-L "
         f"{parts['dinov2_blocks']:.2f}, frame blocks {parts['frame_blocks']:.2f}, global blocks {parts['global_blocks']:.2f} "
         f"TFLOP); the quoted ~3.9 is {QUOTED_TFLOP / res['flops']['counted_tflop']:.2f}x our count. Both counts agree "
-        "with each other, so the quote was presumably made differently (e.g. including prediction heads); the issue's "
+        "with each other, so the quote was presumably made differently (e.g. including prediction heads); the quoted "
         "10-15 ms per frame on an H100 corresponds to 210-320 TFLOP/s on our count.",
         "",
         "**CPU**. The full configuration is not run on CPU; the reduced one is (256 wide, 4 heads, DINOv2 depth 4, "

@@ -110,7 +110,8 @@ ERROR_REASONS = (
 IMAGE_CODECS = ("none", "zstd")
 """How the crops are stored. ``none`` (the default): at the paper's feature size the crops are ~13% of a
 frame's bytes, so lossless zstd saves little disk but its decode costs the loader more CPU than reading the
-bytes (docs/benchmarks.md "Loader"; the same reasoning as storage.md §0.1 for the features). ``zstd`` suits
+bytes (docs/benchmarks.md "Loader"; the same reasoning as for the features, which zstd shrinks
+by only ~1.1x). ``zstd`` suits
 caches whose features are small next to the crops (e.g. a 64-d teacher)."""
 IMAGE_ZSTD_LEVEL = 3
 """Level of the ``zstd`` image codec: zstd's default trade-off."""
@@ -118,7 +119,8 @@ PLAN_ZSTD_LEVEL = 3
 PLAN_CHUNK_ROWS = 16384
 """Plan-owned arrays are small (< 400 B per frame) and loaded whole by readers; big chunks, few files."""
 FEATURE_DTYPES = ("float16", "float32")
-"""float16 by default: the teacher runs in bf16, fp16 keeps its precision at this range (storage.md §0)."""
+"""float16 by default: the teacher runs in bf16 on GPU, and fp16 (11-bit mantissa) holds bf16 values (8-bit
+mantissa) exactly within fp16's range, at half the bytes of float32."""
 DEFAULT_FRAMES_PER_SHARD = 32
 NUM_EGO_STATUS = 8
 NUM_TRAJECTORY_POSES = 8
@@ -250,7 +252,8 @@ def array_specs(layout: CacheLayout) -> dict[str, ArraySpec]:
         # One inner chunk = one frame (all cameras): a frame is one contiguous byte range in its shard.
         ArraySpec(IMAGES, (F, M, H, W, 3), "uint8", (1, M, H, W, 3), (p, M, H, W, 3), layout.image_codec,
                   image_level, 0, ("frame", "camera", "y", "x", "rgb"), "shard"),
-        # Features uncompressed: fp16 features compress ~1.1x at ~1 GB/s/core decode (storage.md §0.1, §4).
+        # Features uncompressed: fp16 features compress only ~1.03-1.19x with zstd and the decode would cost
+        # ~1 s of CPU per GB read, more than the disk time it saves.
         ArraySpec(FEATURES, (F, M, S, D), layout.feature_dtype, (1, M, S, D), (p, M, S, D), "none", None,
                   float("nan"), ("frame", "camera", "patch", "channel"), "shard"),
         # Chunk = one shard's frames, so the shard's owner owns the whole chunk.

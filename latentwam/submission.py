@@ -1,6 +1,6 @@
 """NAVSIM v2 submission pickle, written without navsim, nuplan or numpy 1.x installed.
 
-Format (reference navsim.md §8.1, `navsim/planning/script/run_create_submission_pickle.py`): ``pickle.dump`` of
+Format (what navsim's `navsim/planning/script/run_create_submission_pickle.py` writes): ``pickle.dump`` of
 
     {"team_name", "authors", "email", "institution", "country / region",      # exact key, spaces and slash
      "first_stage_predictions":  [ {token16: Trajectory, ...} ],              # a list with ONE dict

@@ -2,8 +2,8 @@
 
 ``write_demo_dataset(out)`` writes
 
-* ``navsim_logs/demo/<log>.pkl``: per-frame dicts with every key OpenScene writes (reference navsim.md
-  §1.2-1.4) at 2 Hz: tokens (16 hex), µs timestamps, ego2global pose with the quaternion as
+* ``navsim_logs/demo/<log>.pkl``: per-frame dicts with every key of an OpenScene log
+  entry (all that navsim's loaders read) at 2 Hz: tokens (16 hex), µs timestamps, ego2global pose with the quaternion as
   [qw, qx, qy, qz] (small pitch and roll), ego_dynamic_state consistent with the poses, the driving
   command from the route as OpenScene derives it (lateral offset of the route point 20 m ahead, +-2 m),
   non-empty roadblock_ids, calibration for all 8 cameras, vehicle annotations;

@@ -12,7 +12,7 @@ below half a crop pixel.)
 
 Camera frames use OpenCV axes (x right, y down, z forward); NAVSIM's ``sensor2lidar_rotation`` /
 ``sensor2lidar_translation`` map a camera point to the ego ("lidar") frame: ``p_ego = R @ p_cam + t``
-(reference navsim.md §5). SE(2) poses are (x, y, heading) with x forward, y left, heading CCW.
+(as navsim's camera loader and OpenScene's calibration store them). SE(2) poses are (x, y, heading) with x forward, y left, heading CCW.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
 def absolute_to_relative_se2(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Global (x, y, heading) poses ``(..., 3)`` expressed in the frame of ``origin`` ``(3,)``.
 
-    NAVSIM's ``convert_absolute_to_relative_se2_array`` (reference navsim.md §4.2): the offset is rotated
+    NAVSIM's ``convert_absolute_to_relative_se2_array`` does the same: the offset is rotated
     by -theta_0 and the heading difference is wrapped with atan2.
     """
     poses = np.asarray(poses, dtype=np.float64)
@@ -76,7 +76,7 @@ def quaternion_yaw(q_wxyz: np.ndarray) -> float:
 
     pyquaternion normalises first and then uses atan2(2(qw qz - qx qy), 1 - 2(qy^2 + qz^2)) -- note the
     minus sign: it is the yaw of the decomposition R = R_x(roll) R_y(pitch) R_z(yaw), not the textbook
-    z-y-x yaw (+ qx qy). NAVSIM takes every ego heading from it (reference navsim.md §3.2).
+    z-y-x yaw (+ qx qy). NAVSIM takes every ego heading from it (``Quaternion(*ego2global_rotation).yaw_pitch_roll[0]``).
     """
     q = np.asarray(q_wxyz, dtype=np.float64)
     w, x, y, z = q / np.sqrt(np.dot(q, q))
@@ -155,8 +155,8 @@ def rigid_inverse(transform: np.ndarray) -> np.ndarray:
 def relative_cam2world(cam2ego: np.ndarray) -> np.ndarray:
     """Camera-to-world poses relative to view 0: ``inv(c2e_0) @ c2e_i`` for (M, 4, 4) -> (M, 4, 4).
 
-    This is what the geometry teacher takes (OpenCV axes, view 0 = identity; reference
-    teacher_backbone.md §5). The world frame is view 0's camera frame.
+    This is what the geometry teacher takes (OpenCV axes, view 0 = identity, as
+    VGGT and WorldMirror define their camera inputs). The world frame is view 0's camera frame.
     """
     cam2ego = np.asarray(cam2ego, dtype=np.float64)
     if cam2ego.ndim != 3 or cam2ego.shape[1:] != (4, 4):

@@ -1,6 +1,6 @@
 """Reader of NAVSIM / OpenScene logs: ``navsim_logs/<data_split>/<log>.pkl`` and ``sensor_blobs/<data_split>/``.
 
-A log pickle is a plain list of per-frame dicts at 2 Hz in temporal order (reference navsim.md §1.2).
+A log pickle is a plain list of per-frame dicts at 2 Hz in temporal order (OpenScene's format).
 :func:`load_log` returns those raw dicts; :func:`parse_frame` validates one and turns it into a typed
 :class:`FrameRecord` holding what the pipeline uses: the global pose (x, y, pyquaternion yaw), the ego
 dynamics in the frame's own ego frame, the driving command, the route and, per configured camera, the

@@ -1,6 +1,6 @@
 """``wam-cache build --executor ray [--address auto]``: the cache build as Ray tasks over a cluster.
 
-NAVSIM builds its cache with Ray too, and users find it fragile (navsim #72, #150; storage.md §6): the token
+NAVSIM builds its cache with Ray too, and users find it fragile (navsim issues #72 and #150): the token
 list is cut into equal static chunks (stragglers dominate), one task error shuts Ray down and aborts the run,
 and the workers ask for ``num_gpus=0``. Here, on the same engine:
 

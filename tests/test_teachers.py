@@ -267,6 +267,25 @@ def test_worldmirror_loads_through_the_real_path_and_matches(tmp_path):
     assert (teacher(other, k, c2w)[:, 0] - got[:, 0]).abs().max() > 1e-4
 
 
+def _assert_same_mlp_embedding(got: torch.Tensor, embed: torch.nn.Sequential, x: torch.Tensor) -> None:
+    """``got`` equals ``embed(x)`` (Linear -> SiLU -> Linear) up to fp32 summation order.
+
+    A K-term fp32 dot product summed in any order is within gamma_K = K u / (1 - K u) (u = 2^-24) of the exact
+    value, relative to the sum of the terms' magnitudes; SiLU is 1.1-Lipschitz and |silu(z)| <= |z|. Two results
+    computed in different orders differ by at most twice each one's bound, propagated through the second layer.
+    """
+    lin1, lin2 = embed[0], embed[2]
+    gamma = lambda k: k * 2.0**-24 / (1 - k * 2.0**-24)  # noqa: E731
+    w1, b1, w2, b2 = (t.detach().double() for t in (lin1.weight, lin1.bias, lin2.weight, lin2.bias))
+    mag1 = w1.abs() @ x.double().abs() + b1.abs()  # (C,) magnitude of the first layer's terms
+    mag2 = w2.abs() @ (1.1 * mag1) + b2.abs()  # (C,) magnitude of the second layer's terms
+    bound = 2 * (gamma(lin1.in_features + 1) * 1.1 * (w2.abs() @ mag1) + gamma(lin2.in_features + 1) * mag2)
+    want = embed(x.float()).double()
+    diff = (got.double() - want).abs()
+    assert bool((diff <= bound).all()), f"max |diff| {diff.max():.3g} over the bound {bound.max():.3g}"
+    assert bool((diff <= 1e-3 * mag2).all())  # and the bound itself is tight enough to catch a wrong token
+
+
 def test_worldmirror_token_layout():
     model = _random_model(enable_cond=True)
     images, k, c2w = _frame_inputs(b=1)
@@ -277,8 +296,10 @@ def test_worldmirror_token_layout():
         assert tok.shape == (3, 7 + 512, 64)
         assert torch.equal(tok[0, 0], model.cam_token[0, 0, 0]) and torch.equal(tok[1, 0], model.cam_token[0, 1, 0])
         assert torch.equal(tok[2, 1:5], model.reg_token[0, 1]) and torch.equal(tok[0, 1:5], model.reg_token[0, 0])
-        assert torch.allclose(tok[1, 5], model.pose_embed(pose[0, 1]))
-        assert torch.allclose(tok[1, 6], model.ray_embed(rays[0, 1]))
+        # The layout puts exactly these embeddings at 5 and 6; batched vs single-row matmuls may sum in another
+        # order, so they agree to the fp32 reassociation bound, not bit for bit.
+        _assert_same_mlp_embedding(tok[1, 5], model.pose_embed, pose[0, 1])
+        _assert_same_mlp_embedding(tok[1, 6], model.ray_embed, rays[0, 1])
         assert model.build_tokens(x, cond_flags=(0, 0, 0))[:, 5:7].abs().max() == 0  # flags 0 -> zero tokens
 
 
@@ -346,7 +367,8 @@ def test_vggt_loads_aggregator_names_and_matches(tmp_path, fmt):
 
 
 def test_full_configuration_matches_the_released_parameter_counts():
-    # teacher_backbone.md §1.1 / §2.1, counted from the official code: 916,227,072 and 909,112,320.
+    # Parameter counts of the released models' aggregators, counted from the official code: 916,227,072 and
+    # 909,112,320.
     with torch.device("meta"):
         wm = VisualGeometryTransformer(GeometryTransformerConfig(enable_cond=True))
         vg = VisualGeometryTransformer(GeometryTransformerConfig(enable_cond=False))

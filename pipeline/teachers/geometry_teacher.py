@@ -1,8 +1,8 @@
 """Runtime wrapper: a ``VisualGeometryTransformer`` behind the teacher interface of ``base.py``.
 
 It owns what every geometry teacher does the same way: input checks, uint8 -> [0, 1] float, the prior
-vectors from K' and camera-to-world, eval / no-grad / bf16 autocast on CUDA (the official models compute
-in bf16 on GPU, reference §1.6), chunking over frames, slicing the patch tokens of the last block, and an
+vectors from K' and camera-to-world, eval / no-grad / bf16 autocast on CUDA (the official inference scripts
+run these models in bf16 on GPU), chunking over frames, slicing the patch tokens of the last block, and an
 optional fixed output projection (the built-in ``tiny`` teacher uses one to reach ``feature_dim``).
 """
 

@@ -1,6 +1,6 @@
 """The visual geometry transformer of VGGT / WorldMirror (inference only), written for this project.
 
-Architecture (teacher_backbone.md §1.5, §2.2):
+Architecture (as in the released VGGT and WorldMirror code):
 
 1. Patch embedding: a DINOv2 ViT with registers (ViT-L/14 reg4 in the released models) run completely on
    the ImageNet-normalised views; its final-normed patch tokens (N, h*w, C) are kept. Or a plain conv.

@@ -1,4 +1,5 @@
-"""Camera priors fed to the geometry transformer (WorldMirror conventions, reference §1.4).
+"""Camera priors fed to the geometry transformer (WorldMirror's conventions, as its
+``extract_priors`` computes them).
 
 * Pose prior: camera-to-world 3x4 (OpenCV axes) -> ``[t'(3), q(4)]`` with the camera positions of each
   batch element normalised into the unit cube (``normalize_positions``) and the rotation as an XYZW

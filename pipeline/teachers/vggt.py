@@ -1,6 +1,6 @@
 """The ``vggt`` teacher: VGGT's aggregator (facebook/VGGT-1B or VGGT-1B-Commercial), same blocks as WorldMirror.
 
-Differences from ``worldmirror`` (reference §2): no prior tokens (layout ``[camera, register x 4, patches]``,
+Differences from ``worldmirror``: no prior tokens (layout ``[camera, register x 4, patches]``,
 ``patch_start_idx = 5``), checkpoint prefix ``aggregator.``, and the special tokens are called
 ``camera_token`` / ``register_token`` in the file. Features: the last block's concat(frame, global) patch
 tokens, (B, M, 512, 2048) at 224x448. The model itself has no autocast; like VGGT's README we run it under

@@ -8,7 +8,8 @@ it may also carry this project's size fields (``depth``, ``num_heads``, ``dino_d
 ``GeometryTransformerConfig``) so a reduced model can be built and tested through the same path.
 
 Features: block 23 (the last), ``concat(frame_out, global_out)``, patch tokens only -> (B, M, 512, 2048) at
-224x448, with ``cond_flags = [pose, depth, intrinsics] = [1, 0, 1]`` as in Latent-WAM (reference §4.2).
+224x448, with ``cond_flags = [pose, depth, intrinsics] = [1, 0, 1]`` as in Latent-WAM (paper §4.1: pose and intrinsics
+priors from the calibration, no depth prior).
 """
 
 from __future__ import annotations
