@@ -523,18 +523,26 @@ class BuildResult:
     def frames_per_s(self) -> float:
         return self.frames_written / self.process_s if self.process_s > 0 else 0.0
 
-    def summary(self) -> str:
+    def _throughput_line(self) -> str:
+        if self.shards_written == 0 and not self.failed_shards:
+            # A re-run over done shards processed nothing: a rate over no work would read "0.00 frames/s".
+            return (f"  nothing to do this run: {self.shards_skipped}/{self.shards_owned} owned shards already "
+                    f"done (wall {self.wall_s:.1f} s)")
         st = self.stages
+        rate = f"{self.frames_per_s:.2f} frames/s" if self.frames_written else "no frames written"
+        return (f"  {rate} over {self.process_s:.1f} s of shard processing "
+                f"(wall {self.wall_s:.1f} s); stage seconds: decode {st.get('decode_s', 0):.1f} + preprocess "
+                f"{st.get('preprocess_s', 0):.1f} over {st.get('workers', 1)} workers, teacher "
+                f"{st.get('teacher_s', 0):.1f}, write {st.get('write_s', 0):.1f}")
+
+    def summary(self) -> str:
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(self.statuses.items())) or "none"
         lines = [
             f"build {self.out}: wrote {self.shards_written} shards ({self.frames_written} frames), skipped "
             f"{self.shards_skipped} already done; store has {self.shards_done}/{self.shards_total} shards done"
             + (", finalized" if self.finalized else ""),
             f"  frames: {reasons}",
-            f"  {self.frames_per_s:.2f} frames/s over {self.process_s:.1f} s of shard processing "
-            f"(wall {self.wall_s:.1f} s); stage seconds: decode {st.get('decode_s', 0):.1f} + preprocess "
-            f"{st.get('preprocess_s', 0):.1f} over {st.get('workers', 1)} workers, teacher {st.get('teacher_s', 0):.1f}, "
-            f"write {st.get('write_s', 0):.1f}",
+            self._throughput_line(),
         ]
         if self.failed_shards:
             lines.append(f"  FAILED: {len(self.failed_shards)} shards kept failing and were not written "

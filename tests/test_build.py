@@ -156,6 +156,16 @@ def test_sigkill_then_resume_is_bit_identical(demo_dataset, clean_build, tmp_pat
     np.testing.assert_array_equal(a.get_batch(range(len(a)))["features"], b.get_batch(range(len(b)))["features"])
 
 
+def test_rerun_over_a_finished_cache_says_nothing_to_do(demo_dataset, clean_build, tmp_path):
+    out = tmp_path / "again.zarr"
+    shutil.copytree(clean_build, out)
+    r = subprocess.run(cli_args(demo_dataset, out), env=ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "nothing to do this run: 12/12 owned shards already done" in r.stderr, r.stderr
+    assert "frames/s" not in r.stderr and "over 0.0 s" not in r.stderr, r.stderr  # no rate over no work
+    assert shard_files(out) == shard_files(clean_build)
+
+
 def test_parallel_shard_writers_give_the_same_bytes(demo_dataset, clean_build, tmp_path):
     out = tmp_path / "par.zarr"
     procs = [subprocess.Popen(cli_args(demo_dataset, out, "--num-shards", "3", "--shard-index", str(k)), env=ENV,
