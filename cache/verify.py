@@ -129,6 +129,7 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
         marker = markers.get(k)
         if marker is None:
             report.add("shard", f"shard {k} (frames {a}-{b - 1}): no valid done marker")
+            bar.update(1)  # checked too: the bar must reach the total, not end on an ETA
             continue
         report.shards_checked += 1
         mvalid = np.asarray(marker.get("valid", []), bool)

@@ -129,7 +129,9 @@ def test_finalize_refuses_unfinished_store(store, tmp_path):
     (part / schema.done_marker_name(3)).unlink()
     r = run("finalize", part)
     assert r.exit_code == 2 and "1 of 5 shards are not done (shards 3)" in r.stderr
-    assert run("verify", part).exit_code == 1
+    r = run("verify", part)
+    assert r.exit_code == 1
+    assert r.stderr.splitlines()[-1].startswith("verify: 5/5 shards (100.0%) done: 5 shards in")  # none left out
     assert "shards done: 4/5" in run("inspect", part).stdout
 
 
