@@ -39,7 +39,8 @@ def model_summary(config_path: str, overrides: tuple[str, ...], as_json: bool) -
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Experiment YAML (with --resume: "
               "optional, must match the checkpoint's config except runtime fields).")
 @click.option("--cache", required=True, type=click.Path(), help="wam-cache store to train on.")
-@click.option("--out", default=None, type=click.Path(), help="Run directory (default runs/<config name>).")
+@click.option("--out", default=None, type=click.Path(),
+              help="Run directory (default $NAVSIM_EXP_ROOT/runs/<config name>; runs/<config name> when unset).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override, e.g. train.max_steps=100.")
 @click.option("--resume", is_flag=True, help="Continue exactly from the latest checkpoint in --out.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -60,8 +61,9 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet) -> None:
     else:
         experiment = load_experiment(config_path, overrides)
     from latentwam.train import run
+    from wamcore.paths import default_run_dir
 
-    out = out or str(Path("runs") / experiment.name)
+    out = out or default_run_dir(experiment.name)
     result = run(experiment, cache, out, resume=resume, progress=not quiet)
     if result.checkpoint:
         state = "finished" if result.finished else f"stopped at step {result.step}; continue with --resume"

@@ -60,7 +60,8 @@ def _parse_size(value: str | None):
 @click.option("--data-split", help="navsim_logs/ subfolder for --split-file (default: inferred from its logs).")
 @click.option("--data-root", type=click.Path(file_okay=False), help="OpenScene data root (default $OPENSCENE_DATA_ROOT).")
 @click.option("--devkit-root", type=click.Path(file_okay=False), help="NAVSIM devkit checkout (default $NAVSIM_DEVKIT_ROOT).")
-@click.option("--out", type=click.Path(), help="Output store (default caches/<split>_<teacher>.zarr).")
+@click.option("--out", type=click.Path(),
+              help="Output store (default $NAVSIM_EXP_ROOT/caches/<split>_<teacher>.zarr; ./caches/ when unset).")
 @click.option("--teacher", default="worldmirror", show_default=True, help="Registered teacher: worldmirror, vggt, tiny.")
 @click.option("--teacher-weights", type=click.Path(), help="Local checkpoint (file or folder) of the teacher.")
 @click.option("--teacher-option", "teacher_options", multiple=True, metavar="KEY=VALUE",
@@ -99,15 +100,15 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
     --out may be a directory or an object-store URL (s3://bucket/prefix/name.zarr). Exit status 1 when shards
     kept failing (they are listed; re-run to retry them)."""
     import os
-    from pathlib import Path
 
     from pipeline.build import BuildConfig, run_build
     from pipeline.geometry import PreprocessConfig
     from pipeline.ray_executor import RayConfig
 
     if out is None:
-        name = split or Path(split_file or "split").stem
-        out = str(Path("caches") / f"{name}_{teacher}.zarr")
+        from wamcore.paths import default_cache_path
+
+        out = default_cache_path(teacher, split=split, split_file=split_file)
     if workers is None:
         workers = max(1, min(8, (os.cpu_count() or 2) - 1))
     pp = PreprocessConfig() if source_size is None else PreprocessConfig(source_size=_parse_size(source_size))

@@ -3,7 +3,8 @@
 * :func:`resolve_split` reads NAVSIM's own split files from a devkit checkout
   (``navsim/planning/script/config/common/train_test_split/NAME.yaml`` for ``data_split`` and the
   ``defaults: - scene_filter: X`` entry, ``.../train_test_split/scene_filter/X.yaml`` for the filter);
-  :func:`resolve_split_file` takes a scene-filter YAML directly.
+  :func:`resolve_split_file` takes a scene-filter YAML directly. The YAML reading itself is
+  ``wamcore.scene_filter`` (shared with the trainer's validation split); its errors become SplitError here.
 * :func:`filter_scenes` reproduces ``navsim.common.dataloader.filter_scenes`` (reference navsim.md §2.2):
   windows ``frames[i:i+num_frames]`` for i = 0, frame_interval, ...; drop short windows; drop windows
   whose current frame (index num_history_frames-1) has no roadblock_ids when ``has_route``; keep only
@@ -18,192 +19,61 @@
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass, fields
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
-import yaml
+
+from wamcore import scene_filter as _sf
+from wamcore.scene_filter import DEVKIT_ROOT_ENV, SPLIT_CONFIG_DIR, SceneFilter, SceneFilterError
 
 from .errors import DataRootError, FrameError, SampleError, SplitError
 from .geometry import absolute_to_relative_se2
 from .navsim_logs import ALL_CAMERAS, DEFAULT_CAMERAS, LOG_FRAME_INTERVAL_S, FrameRecord, load_log, logs_dir
 
-DEVKIT_ROOT_ENV = "NAVSIM_DEVKIT_ROOT"
-#: Where a NAVSIM devkit checkout keeps its split files.
-SPLIT_CONFIG_DIR = Path("navsim/planning/script/config/common/train_test_split")
-#: Keys Hydra reads itself; they are not SceneFilter fields.
-_HYDRA_KEYS = frozenset({"_target_", "_convert_", "_recursive_", "_partial_", "_args_"})
+__all__ = ["DEVKIT_ROOT_ENV", "SPLIT_CONFIG_DIR", "SceneFilter", "load_scene_filter", "resolve_devkit_root",
+           "available_splits", "resolve_split", "find_data_split", "resolve_split_file", "Scene", "filter_scenes",
+           "resolve_scenes", "SampleConfig", "SampleSpec", "build_sample"]
+
+#: What `wam-cache build` can do instead when no devkit checkout is found.
+_DEVKIT_HINT = "or pass --devkit-root, or give a scene filter YAML with --split-file"
 
 
 # ---------------------------------------------------------------------------------------------------
-# SceneFilter
+# Scene filter YAML and split resolution: read by wamcore.scene_filter, reported as the pipeline's SplitError
 
 
-@dataclass
-class SceneFilter:
-    """NAVSIM's SceneFilter (navsim/common/dataclasses.py), field for field.
-
-    ``frame_interval=None`` becomes ``num_frames`` (non-overlapping windows), as in NAVSIM. The
-    synthetic-scene fields of NAVSIM v2 are accepted and kept, but only original (first-stage) scenes are
-    loaded from ``navsim_logs``.
-    """
-
-    num_history_frames: int = 4
-    """Past + current frames; the current frame is window index num_history_frames - 1."""
-    num_future_frames: int = 10
-    frame_interval: int | None = None
-    """Stride between window starts; None -> num_frames."""
-    has_route: bool = True
-    """Drop windows whose current frame has empty roadblock_ids."""
-    max_scenes: int | None = None
-    log_names: list[str] | None = None
-    tokens: list[str] | None = None
-    include_synthetic_scenes: bool = False
-    all_mapping: Any = None
-    synthetic_scene_tokens: list[str] | None = None
-    reactive_synthetic_initial_tokens: list[str] | None = None
-    non_reactive_synthetic_initial_tokens: list[str] | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("num_history_frames", "num_future_frames"):
-            if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
-                raise SplitError(f"{name} must be an integer, got {getattr(self, name)!r}")
-        if self.frame_interval is None:
-            self.frame_interval = self.num_frames
-        if isinstance(self.frame_interval, bool) or not isinstance(self.frame_interval, int):
-            raise SplitError(f"frame_interval must be an integer or null, got {self.frame_interval!r}")
-        if self.num_history_frames < 1:
-            raise SplitError(f"num_history_frames must be >= 1, got {self.num_history_frames}")
-        if self.num_future_frames < 0:
-            raise SplitError(f"num_future_frames must be >= 0, got {self.num_future_frames}")
-        if self.frame_interval < 1:
-            raise SplitError(f"frame_interval must be >= 1, got {self.frame_interval}")
-        if not isinstance(self.has_route, bool):
-            raise SplitError(f"has_route must be true or false, got {self.has_route!r}")
-        if self.max_scenes is not None and (
-            isinstance(self.max_scenes, bool) or not isinstance(self.max_scenes, int) or self.max_scenes < 1
-        ):
-            raise SplitError(f"max_scenes must be null or an integer >= 1, got {self.max_scenes!r}")
-        for name in ("log_names", "tokens", "synthetic_scene_tokens",
-                     "reactive_synthetic_initial_tokens", "non_reactive_synthetic_initial_tokens"):
-            value = getattr(self, name)
-            if value is None:
-                continue
-            if isinstance(value, str) or not isinstance(value, (list, tuple)):
-                raise SplitError(f"{name} must be a list or null, got {type(value).__name__}")
-            bad = [v for v in value if not isinstance(v, str)]
-            if bad:
-                raise SplitError(
-                    f"{name} must hold strings; got {bad[0]!r} ({type(bad[0]).__name__}): quote it in the YAML "
-                    "(an unquoted all-digit token is read as a number)"
-                )
-            setattr(self, name, list(value))
-
-    @property
-    def num_frames(self) -> int:
-        return self.num_history_frames + self.num_future_frames
-
-    @property
-    def current_window_index(self) -> int:
-        return self.num_history_frames - 1
-
-
-def _read_yaml_mapping(path: Path) -> dict[str, Any]:
+@contextmanager
+def _as_split_error() -> Iterator[None]:
     try:
-        text = path.read_text()
-    except FileNotFoundError as exc:
-        raise SplitError("split file not found", path=path) from exc
-    except OSError as exc:
-        raise SplitError(f"cannot read split file: {exc.strerror or exc}", path=path) from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SplitError(f"invalid YAML: {exc}", path=path) from exc
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise SplitError(f"expected a mapping at the top level, got {type(data).__name__}", path=path)
-    return data
+        yield
+    except SceneFilterError as exc:
+        raise SplitError(exc.detail, path=exc.path) from exc
 
 
 def load_scene_filter(yaml_path: str | Path) -> SceneFilter:
     """A SceneFilter from NAVSIM's scene-filter YAML; Hydra keys are ignored, unknown keys are errors."""
-    path = Path(yaml_path)
-    data = _read_yaml_mapping(path)
-    target = data.get("_target_")
-    if target is not None and not str(target).endswith("SceneFilter"):
-        raise SplitError(
-            f"not a scene filter: _target_ is {target!r}, expected navsim.common.dataclasses.SceneFilter", path=path
-        )
-    known = {f.name for f in fields(SceneFilter)}
-    values = {k: v for k, v in data.items() if k not in _HYDRA_KEYS}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise SplitError(f"unknown scene filter key(s) {unknown}; allowed: {sorted(known)}", path=path)
-    try:
-        return SceneFilter(**values)
-    except SplitError as exc:
-        raise SplitError(exc.detail, path=path) from exc
-
-
-# ---------------------------------------------------------------------------------------------------
-# Split resolution
+    with _as_split_error():
+        return _sf.load_scene_filter(yaml_path)
 
 
 def resolve_devkit_root(devkit_root: str | Path | None = None) -> Path:
     """The NAVSIM devkit checkout: ``devkit_root`` or ``$NAVSIM_DEVKIT_ROOT``; must hold the split files."""
-    if devkit_root is None or str(devkit_root) == "":
-        env = os.environ.get(DEVKIT_ROOT_ENV)
-        if not env:
-            raise SplitError(
-                f"no NAVSIM devkit checkout: set ${DEVKIT_ROOT_ENV} (a clone of autonomousvision/navsim) "
-                "or pass --devkit-root, or give a scene filter YAML with --split-file"
-            )
-        devkit_root = env
-    root = Path(devkit_root).expanduser()
-    if not root.is_dir():
-        raise SplitError("NAVSIM devkit checkout does not exist", path=root)
-    if not (root / SPLIT_CONFIG_DIR).is_dir():
-        raise SplitError(f"not a NAVSIM devkit checkout: no {SPLIT_CONFIG_DIR}/ inside", path=root)
-    return root
+    with _as_split_error():
+        return _sf.resolve_devkit_root(devkit_root, hint=_DEVKIT_HINT)
 
 
 def available_splits(devkit_root: str | Path | None = None) -> list[str]:
-    split_dir = resolve_devkit_root(devkit_root) / SPLIT_CONFIG_DIR
-    return sorted(p.stem for p in split_dir.glob("*.yaml"))
-
-
-def _scene_filter_name(defaults: Any, path: Path) -> str:
-    entries = defaults if isinstance(defaults, list) else [defaults]
-    for entry in entries:
-        if isinstance(entry, dict) and "scene_filter" in entry:
-            name = entry["scene_filter"]
-            if not isinstance(name, str) or not name:
-                break
-            return name
-    raise SplitError("split file has no 'defaults: - scene_filter: NAME' entry", path=path)
+    with _as_split_error():
+        return _sf.available_splits(devkit_root, hint=_DEVKIT_HINT)
 
 
 def resolve_split(name: str, devkit_root: str | Path | None = None) -> tuple[str, SceneFilter]:
     """(data_split, SceneFilter) of NAVSIM split ``name`` (e.g. navtrain -> ("trainval", ...))."""
-    root = resolve_devkit_root(devkit_root)
-    split_dir = root / SPLIT_CONFIG_DIR
-    if not name or "/" in name or "\\" in name or name.startswith("."):
-        raise SplitError(f"invalid split name {name!r}", path=split_dir)
-    split_path = split_dir / f"{name}.yaml"
-    if not split_path.is_file():
-        raise SplitError(f"unknown split {name!r}; available: {available_splits(root)}", path=split_dir)
-    data = _read_yaml_mapping(split_path)
-    data_split = data.get("data_split")
-    if not isinstance(data_split, str) or not data_split:
-        raise SplitError(f"split file has no data_split string (got {data_split!r})", path=split_path)
-    filter_name = _scene_filter_name(data.get("defaults"), split_path)
-    filter_path = split_dir / "scene_filter" / f"{filter_name}.yaml"
-    if not filter_path.is_file():
-        raise SplitError(f"split {name!r} names scene filter {filter_name!r}, which does not exist", path=filter_path)
-    return data_split, load_scene_filter(filter_path)
+    with _as_split_error():
+        return _sf.resolve_split(name, devkit_root, hint=_DEVKIT_HINT)
 
 
 def find_data_split(data_root: str | Path, log_names: Sequence[str] | None) -> str:
