@@ -53,6 +53,8 @@ data:
   crop_hw: [224, 448]
   interpolation: area
   val_logs: []
+  val_split: null                     # or a NAVSIM split name whose scene filter names the held-out logs
+  val_scene_filter: null              # or the path of such a scene-filter YAML
   val_fraction: 0.0                   # the demo evaluates on the held-out test split's own cache
   num_workers: 1                      # 2 shared cores: one reader beside the training process
   prefetch_factor: 2

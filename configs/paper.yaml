@@ -73,6 +73,8 @@ data:
   crop_hw: [224, 448]                 # App. B.1 (H, W); = model.encoder.image_size_hw
   interpolation: area                 # the cache builder's resize filter (paper silent)
   val_logs: []                        # e.g. NAVSIM's val_logs (214 of navtrain's 1,192 logs) to hold out
+  val_split: null                     # or a NAVSIM split whose scene filter's log_names are held out
+  val_scene_filter: null              # or a scene-filter YAML path (at most one of val_* may be set)
   val_fraction: 0.0                   # silent: the paper trains on all of navtrain and tests on navtest
   num_workers: 8                      # per rank (storage.md §5.5: 4-8 per GPU)
   prefetch_factor: 2                  # micro-batches in flight per worker

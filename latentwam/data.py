@@ -8,7 +8,7 @@
   start mid-epoch: the trainer saves (epoch, position) in the checkpoint and a resumed run continues with
   exactly the samples the interrupted one would have read next.
 * Validation is carved out of the training cache by log, as NAVSIM carves its validation logs out of
-  navtrain (navsim.md §2.3): either listed log names or a deterministic fraction of the logs.
+  navtrain: listed log names, a NAVSIM split or scene-filter YAML, or a deterministic fraction of the logs.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from wamcore.config import ConfigError
+from wamcore.scene_filter import SceneFilterError, load_scene_filter, resolve_split
 
 DEFAULT_CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
 
@@ -40,9 +41,15 @@ class DataConfig:
     interpolation: str = "area"
     """Resize filter the cache must have been built with (the pipeline's default, cv2 INTER_AREA)."""
     val_logs: tuple[str, ...] = ()
-    """Logs held out for validation (e.g. NAVSIM's val_logs); takes precedence over val_fraction."""
+    """Logs held out for validation (e.g. NAVSIM's val_logs). At most one of val_logs, val_split,
+    val_scene_filter and val_fraction may be set."""
+    val_split: str | None = None
+    """NAVSIM split name whose scene filter names the held-out logs, read from the devkit checkout
+    ($NAVSIM_DEVKIT_ROOT) as `wam-cache build --split` reads it (see split_by_log)."""
+    val_scene_filter: str | None = None
+    """Path of a NAVSIM scene-filter YAML naming the held-out logs (see split_by_log)."""
     val_fraction: float = 0.0
-    """Fraction of the cache's logs held out when val_logs is empty, picked by sha256 of the log name."""
+    """Fraction of the cache's logs held out, picked by sha256 of the log name."""
     num_workers: int = 4
     """DataLoader worker processes per rank (storage.md §5.5: 4-8 per GPU); 0 reads in the main process."""
     prefetch_factor: int = 2
@@ -63,6 +70,15 @@ class DataConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"must be in [0, 1), got {self.val_fraction}", key="data.val_fraction")
+        for key in ("val_split", "val_scene_filter"):
+            if getattr(self, key) == "":
+                raise ConfigError("must be null or a non-empty string", key=f"data.{key}")
+        held_out = [f"data.{key}" for key, on in (
+            ("val_logs", bool(self.val_logs)), ("val_split", self.val_split is not None),
+            ("val_scene_filter", self.val_scene_filter is not None), ("val_fraction", self.val_fraction > 0)) if on]
+        if len(held_out) > 1:
+            raise ConfigError(f"{' and '.join(held_out)} are set together; they are alternative ways to choose "
+                              "the validation logs, set at most one", key=held_out[0])
         if self.num_workers < 0:
             raise ConfigError(f"must be >= 0, got {self.num_workers}", key="data.num_workers")
         if self.prefetch_factor < 1:
@@ -309,10 +325,23 @@ class EpochSampler(Sampler[int]):
         return self.epoch_length - self.position
 
 
-def split_by_log(logs: Sequence[str], cfg: DataConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(train, val) sample indices given each sample's log name; validation logs never enter training."""
+def split_by_log(logs: Sequence[str], cfg: DataConfig, *, tokens: Sequence[str] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) sample indices given each sample's log name (and token); validation logs never enter
+    training, because neighbouring samples of one log share frames.
+
+    The held-out logs are ``data.val_logs``, a deterministic ``data.val_fraction`` of the logs, or the
+    ``log_names`` of the scene filter of ``data.val_split`` / ``data.val_scene_filter``. Of a scene filter
+    only ``log_names`` and ``tokens`` are used, as NAVSIM applies them: validation is the samples whose log
+    is listed and, if ``tokens`` is listed too, whose token is listed (the other samples of those logs are
+    in neither set). A filter that lists tokens but no logs holds out every log holding a listed token and
+    validates on exactly the listed tokens. Its windowing fields (frame counts, frame_interval, has_route,
+    max_scenes) describe how scenes are cut from logs, which the cache build already did; they are ignored.
+    ``tokens`` (the samples' tokens) is needed when the filter lists tokens.
+    """
     logs = np.asarray(logs, dtype=object)
     unique = sorted(set(logs.tolist()))
+    val_tokens: set[str] | None = None
     if cfg.val_logs:
         val = set(cfg.val_logs) & set(unique)
         if not val:
@@ -325,10 +354,48 @@ def split_by_log(logs: Sequence[str], cfg: DataConfig) -> tuple[np.ndarray, np.n
             raise ConfigError(f"val_fraction {cfg.val_fraction} leaves no training log out of {len(unique)}",
                               key="data.val_fraction")
         val = set(ranked[:n_val])
+    elif cfg.val_split is not None or cfg.val_scene_filter is not None:
+        val, val_tokens = _held_out_by_filter(logs.tolist(), tokens, cfg)
     else:
         val = set()
-    is_val = np.array([log in val for log in logs.tolist()], dtype=bool)
-    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    in_val_log = np.array([log in val for log in logs.tolist()], dtype=bool)
+    is_val = in_val_log
+    if val_tokens is not None:
+        is_val = in_val_log & np.array([t in val_tokens for t in tokens], dtype=bool)
+    return np.flatnonzero(~in_val_log), np.flatnonzero(is_val)
+
+
+def _held_out_by_filter(logs: list[str], tokens: Sequence[str] | None, cfg: DataConfig
+                        ) -> tuple[set[str], set[str] | None]:
+    """(held-out logs, validation tokens or None) of data.val_split / data.val_scene_filter on this cache."""
+    key = "data.val_split" if cfg.val_split is not None else "data.val_scene_filter"
+    try:
+        if cfg.val_split is not None:
+            where = f"split {cfg.val_split!r}"
+            _, scene_filter = resolve_split(cfg.val_split, hint="or give data.val_scene_filter a scene-filter YAML")
+        else:
+            where = str(cfg.val_scene_filter)
+            scene_filter = load_scene_filter(cfg.val_scene_filter)
+    except SceneFilterError as exc:
+        raise ConfigError(str(exc), key=key) from exc
+    unique = sorted(set(logs))
+    shown = f"{unique[:5]}{'...' if len(unique) > 5 else ''}"
+    listed_tokens = set(scene_filter.tokens) if scene_filter.tokens else None
+    if listed_tokens is not None and tokens is None:
+        raise TypeError("split_by_log needs the samples' tokens: the validation scene filter lists tokens")
+    if scene_filter.log_names:
+        val = set(scene_filter.log_names) & set(unique)
+        if not val:
+            raise ConfigError(f"{where}: none of its {len(scene_filter.log_names)} log_names is in the cache "
+                              f"(its logs: {shown})", key=key)
+    elif listed_tokens is not None:
+        val = {log for log, token in zip(logs, tokens) if token in listed_tokens}
+        if not val:
+            raise ConfigError(f"{where}: none of its {len(listed_tokens)} tokens is a sample of the cache", key=key)
+    else:
+        raise ConfigError(f"{where}: the scene filter lists no log_names and no tokens, so it names no "
+                          "validation logs", key=key)
+    return val, listed_tokens
 
 
 def _as_is(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

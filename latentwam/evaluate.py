@@ -118,14 +118,16 @@ def _subset_indices(cache: str, subset: str, experiment) -> tuple[Any, str]:
     from cache.index import read_samples_table
     from latentwam.data import split_by_log
 
-    logs = read_samples_table(cache).log
+    samples = read_samples_table(cache)
     if subset == "all":
-        return np.arange(len(logs)), "all samples"
-    train_idx, val_idx = split_by_log(logs, experiment.data)
+        return np.arange(len(samples.log)), "all samples"
+    # The trainer's own split (train.py), so `--subset val` is exactly what training validated on.
+    train_idx, val_idx = split_by_log(samples.log, experiment.data, tokens=samples.token)
     if subset == "val":
         if not len(val_idx):
-            raise ValueError(f"{cache}: the checkpoint's config holds out no logs of this cache "
-                             "(data.val_logs / data.val_fraction); use --subset all on a held-out cache")
+            raise ValueError(f"{cache}: the checkpoint's config holds out no logs of this cache (data.val_logs / "
+                             "data.val_split / data.val_scene_filter / data.val_fraction); use --subset all on "
+                             "a held-out cache")
         return val_idx, "held-out logs of the training config"
     return train_idx, "training logs"
 

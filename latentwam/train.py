@@ -419,8 +419,9 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
     # ---- data: refuse a mismatching cache, carve validation out by log
     reader = CacheReader(cache, images=False, features=False)
     check_cache_compatible(cache, reader.layout, reader.attrs, dcfg, mcfg)
-    logs = read_samples_table(cache).log
-    train_idx, val_idx = split_by_log(logs, dcfg)
+    samples = read_samples_table(cache)
+    logs = samples.log
+    train_idx, val_idx = split_by_log(logs, dcfg, tokens=samples.token)
     # A sample whose log ends before +4 s has no full target (the reader zeroes it): never imitate those.
     has_target = reader.get_batch(np.arange(len(logs)))["trajectory_valid"]  # (N,) bool, plan arrays only
     no_target = int((~has_target).sum())
