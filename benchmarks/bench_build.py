@@ -39,9 +39,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _common import describe_machine  # noqa: E402
 from cache import schema  # noqa: E402
-from cache.summary import describe  # noqa: E402
+from cache.create import create_store  # noqa: E402
+from cache.plan import FrameStatus  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
-from cache.writer import CacheWriter, FrameStatus, create_store  # noqa: E402
+from cache.shard_writer import CacheWriter  # noqa: E402
+from cache.summary import describe  # noqa: E402
 from pipeline.build import (  # noqa: E402
     BuildConfig, DecodeTask, _Decoder, build_teacher_for, num_patches_for, plan_build, resolve_inputs, run_build,
     run_teacher,

@@ -6,11 +6,14 @@ See docs/design.md ("Cache layout", "Reader") for the layout a plain zarr-python
 """
 
 from cache import schema
+from cache.create import create_store
 from cache.errors import CacheError, CacheIncompleteError, CacheNotFoundError
+from cache.finalize import finalize
 from cache.location import CacheLocation
+from cache.plan import CachePlan, FrameStatus
 from cache.reader import CacheReader
+from cache.shard_writer import CacheWriter
 from cache.verify import VerifyReport, verify_cache
-from cache.writer import CachePlan, CacheWriter, FrameStatus, create_store, finalize
 
 __all__ = [
     "schema",

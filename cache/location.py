@@ -314,7 +314,7 @@ class CacheLocation:
     def check_writable(self) -> None:
         """Fail at once if nothing can be written here (missing bucket, no permission, bad endpoint)."""
         if self.is_local:
-            raise AssertionError("local locations are checked by cache.writer")
+            raise AssertionError("local locations are checked by cache.create")
         import uuid
 
         bucket = self.root.split("/", 1)[0]

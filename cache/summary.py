@@ -14,7 +14,8 @@ from cache import schema
 from cache._store import open_array, open_root, read_layout
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
-from cache.writer import PENDING, load_failures, load_markers
+from cache.plan import PENDING
+from cache.records import load_failures, load_markers
 
 
 def _stored_bytes(files: dict[str, int], name: str) -> int:

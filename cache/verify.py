@@ -25,7 +25,8 @@ from cache._store import open_array, open_root, read_layout
 from cache.errors import CacheError
 from cache.index import read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
-from cache.writer import _crc32c_buffers, decode_shard, finite_frames, load_markers
+from cache.records import load_markers
+from cache.shards import crc32c_buffers, decode_shard, finite_frames
 from wamcore.progress import Progress
 
 
@@ -138,7 +139,7 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
             except CacheError:
                 report.add("shard", f"shard {k}: {name} object {f['key']} is missing")
                 continue
-            if _crc32c_buffers([data]) != f.get("crc32c"):
+            if crc32c_buffers([data]) != f.get("crc32c"):
                 report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
                                     "after the shard was marked done)")
             if name == schema.FEATURES and check_features and mvalid.shape == (b - a,):

@@ -8,7 +8,7 @@ The job, in order:
    ``frame_offsets`` and the 8-pose target, pipeline.splits.build_sample), and dedupe frames: each unique
    (log, frame) is stored once, in (log, timestamp) order, and samples reference frames by index. Frames
    whose log entry is unusable (missing camera, non-finite pose, bad calibration) are marked invalid here.
-3. **Create** the store from the plan (cache.writer.create_store: any process may do it, one wins).
+3. **Create** the store from the plan (cache.create.create_store: any process may do it, one wins).
 4. **Process shards** owned by this process (``k % num_shards == shard_index``), skipping done ones:
    image decode + preprocessing run in a pool of worker processes (forkserver/spawn: no forked zarr or
    torch threads) and flow through a bounded window into teacher inference, batched over frames within a
@@ -43,20 +43,13 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from cache import schema
+from cache.create import check_output_writable, create_store
+from cache.finalize import finalize, is_finalized, write_progress_report
 from cache.index import SampleTable
 from cache.location import as_location
-from cache.writer import (
-    CachePlan,
-    CacheWriter,
-    FrameStatus,
-    check_output_writable,
-    create_store,
-    finalize,
-    finite_frames,
-    is_finalized,
-    shards_for_process,
-    write_progress_report,
-)
+from cache.plan import CachePlan, FrameStatus
+from cache.shard_writer import CacheWriter
+from cache.shards import finite_frames
 from wamcore.progress import Progress
 from wamcore.version import code_version_string
 
@@ -813,6 +806,16 @@ def num_patches_for(teacher_info: dict[str, Any], crop_size_wh: tuple[int, int])
     if w % p or h % p:
         raise PipelineError(f"crop size {w}x{h} is not a multiple of the teacher's patch size {p}")
     return (w // p) * (h // p)
+
+
+def shards_for_process(num_shards: int, num_processes: int, process_index: int) -> list[int]:
+    """Shards owned by process ``process_index`` of ``num_processes``: round-robin, ``k % N == K`` (keeps the
+    processes' loads even when some logs are longer or slower to decode than others)."""
+    if num_processes < 1:
+        raise ValueError(f"num_shards (processes) must be >= 1, got {num_processes}")
+    if not 0 <= process_index < num_processes:
+        raise ValueError(f"shard_index must be in [0, {num_processes}), got {process_index}")
+    return [k for k in range(num_shards) if k % num_processes == process_index]
 
 
 def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> BuildResult:

@@ -132,7 +132,7 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
 def finalize_cmd(path, storage_options) -> None:
     """Check every shard is done, write the index and build report, consolidate metadata, write the manifest."""
     from cache.location import CacheLocation
-    from cache.writer import finalize
+    from cache.finalize import finalize
 
     m = finalize(CacheLocation(path, _storage_options(storage_options)))
     click.echo(f"finalized {path}: {m['num_samples']} samples, {m['num_frames']} frames, {m['num_shards']} shards")

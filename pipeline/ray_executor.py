@@ -10,7 +10,7 @@ and the workers ask for ``num_gpus=0``. Here, on the same engine:
 * **Resources**: each task asks for ``num_cpus`` (decode workers + the teacher's thread) and, with
   ``--device cuda``, ``num_gpus`` (default 1: Ray places it on a free GPU and sets ``CUDA_VISIBLE_DEVICES``).
   A request the cluster cannot meet at all is refused at once instead of waiting forever.
-* **Idempotent retries**: shards are written whole with a done marker last (cache.writer), so running a
+* **Idempotent retries**: shards are written whole with a done marker last (cache.shard_writer), so running a
   shard twice is harmless (Ray's at-least-once semantics); a task skips shards an earlier attempt finished.
 * **Failures**: a task that raises, whose worker process dies (OOM kill) or whose node is lost is
   resubmitted by this driver, shard by shard, up to ``max_retries`` more times. A shard that keeps failing
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from cache.location import as_location
-from cache.writer import CacheWriter
+from cache.shard_writer import CacheWriter
 
 from .errors import PipelineError
 

@@ -23,8 +23,8 @@ import zarr
 from cache import schema
 from cache.index import read_frames_table, read_samples_table
 from cache.reader import CacheReader
+from cache.shard_writer import CacheWriter
 from cache.verify import verify_cache
-from cache.writer import CacheWriter
 from pipeline.build import BuildConfig, BuildInputError, run_build
 from pipeline.geometry import adjust_intrinsics, preprocess_image, relative_cam2world
 from pipeline.navsim_logs import load_image

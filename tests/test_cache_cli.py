@@ -16,7 +16,7 @@ from cache import schema
 from cache.index import read_samples_table, write_samples_table
 from cache.reader import CacheReader
 from cache.render import TRAJECTORY_BGR
-from cache.writer import CacheWriter
+from cache.shard_writer import CacheWriter
 from pipeline.cli import main
 
 

@@ -19,11 +19,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cache import schema
+from cache.create import create_store
 from cache.errors import CacheIncompleteError, CacheLayoutError, CachePlanMismatchError
+from cache.finalize import finalize
 from cache.index import SampleTable, read_frames_table, read_samples_table, write_samples_table
+from cache.plan import CachePlan, FrameStatus
 from cache.reader import CacheReader, contiguous_runs
+from cache.shard_writer import CacheWriter
 from cache.verify import verify_cache
-from cache.writer import CachePlan, CacheWriter, FrameStatus, create_store, finalize
 
 OFFSETS = (-3, 0, 4, 8)
 CAMS = ("CAM_L0", "CAM_F0", "CAM_R0")
@@ -407,7 +410,7 @@ def test_writer_lays_out_shards_byte_identical_to_zarr(tmp_path, feature_dtype, 
     """The writer lays out image and feature shard objects itself (features written straight from the
     caller's array); the bytes must be exactly what zarr-python's own sharded encoder writes, so the store
     stays a plain Zarr v3 store. 43 frames in shards of 5: a partial last shard; frames 5, 12 invalid (NaN)."""
-    from cache.writer import _encode_shard
+    from cache.shards import encode_shard
 
     plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12),
                                              feature_dtype=feature_dtype, image_codec=image_codec)
@@ -419,8 +422,8 @@ def test_writer_lays_out_shards_byte_identical_to_zarr(tmp_path, feature_dtype, 
         valid = np.array([s.valid for s in status[a:b]])
         f = feats[a:b].copy()
         f[~valid] = np.nan
-        ref = _encode_shard(w.specs, k, a, b, {schema.IMAGES: images[a:b], schema.FEATURES: f,
-                                               schema.FRAME_VALID: valid})
+        ref = encode_shard(w.specs, k, a, b, {schema.IMAGES: images[a:b], schema.FEATURES: f,
+                                              schema.FRAME_VALID: valid})
         for name, path_k in w.shard_files(k).items():
             assert path_k.read_bytes() == ref[name].tobytes(), (k, name)
     g = zarr.open_group(str(path), mode="r")  # and plain zarr decodes them
@@ -447,7 +450,7 @@ def test_atomic_write_of_many_buffers_is_their_concatenation(tmp_path):
 
 
 def test_finite_frames_finds_nan_and_inf_anywhere():
-    from cache.writer import finite_frames
+    from cache.shards import finite_frames
 
     x = np.zeros((5, 3, 70_001), np.float16)  # frames span several test blocks
     x[1, 2, -1] = np.nan  # last value of a frame

@@ -22,10 +22,10 @@ pytest.importorskip("s3fs", reason="object-storage caches need the s3 extra (pip
 pytest.importorskip("moto", reason="the S3 test server is moto[server] (pip install -e '.[test]')")
 
 from cache import schema  # noqa: E402
+from cache.create import check_output_writable, create_store  # noqa: E402
 from cache.errors import CachePlanMismatchError, CacheWriteError  # noqa: E402
 from cache.location import CacheLocation  # noqa: E402
 from cache.reader import CacheReader, contiguous_runs  # noqa: E402
-from cache.writer import check_output_writable, create_store  # noqa: E402
 from pipeline.build import BuildConfig, run_build  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 

@@ -24,7 +24,7 @@ from cache.location import CacheLocation  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from cache.summary import describe  # noqa: E402
 from cache.verify import verify_cache  # noqa: E402
-from cache.writer import CacheWriter  # noqa: E402
+from cache.shard_writer import CacheWriter  # noqa: E402
 from pipeline.build import BuildConfig, run_build  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 

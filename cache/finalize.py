@@ -1,0 +1,166 @@
+"""Finishing a store, and reporting on one that is not finished.
+
+``finalize`` checks every shard is done, writes the frame table with per-frame status and the build report,
+removes what killed processes left behind, consolidates the Zarr metadata and writes ``manifest.json`` last:
+the completion marker (``is_finalized``). ``write_progress_report`` writes the build report of an unfinished
+store.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import shutil
+import socket
+import warnings
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from cache import schema
+from cache.errors import CacheError, CacheIncompleteError
+from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table, write_frames_table
+from cache.location import CacheLocation, as_location
+from cache.plan import PENDING
+from cache.records import json_bytes, load_failures
+from cache.shard_writer import CacheWriter
+
+
+def _build_report(frames: FrameTable, samples: SampleTable, frame_valid: np.ndarray) -> dict[str, Any]:
+    reasons = Counter(frames.reason)
+    invalid = [
+        {"frame": i, "token": frames.token[i], "log": frames.log[i], "reason": frames.reason[i],
+         "detail": frames.detail[i]}
+        for i in range(len(frames))
+        if frames.reason[i] in schema.ERROR_REASONS
+    ]
+    fi = samples.frame_indices
+    exists = fi >= 0
+    ok = exists & frame_valid[np.where(exists, fi, 0)] if len(fi) else np.zeros((0, 0), bool)
+    cur = samples.current_frame
+    return {
+        "schema_version": schema.SCHEMA_VERSION,
+        "num_frames": len(frames),
+        "num_valid_frames": int(np.sum(frames.valid)),
+        "num_invalid_frames": int(len(frames) - np.sum(frames.valid)),
+        "num_frames_without_images": int(reasons.get(schema.REASON_NO_IMAGES, 0)),
+        "num_bad_input_frames": len(invalid),
+        "frames_by_reason": dict(sorted(reasons.items())),
+        "bad_input_frames": invalid,
+        "num_samples": len(samples),
+        "num_samples_with_masked_frames": int((~ok).any(axis=1).sum()) if len(fi) else 0,
+        "num_samples_with_invalid_current_frame": int((~frame_valid[cur]).sum()) if len(cur) else 0,
+        "num_samples_with_nonfinite_trajectory": int((~np.isfinite(samples.trajectory).all(axis=(1, 2))).sum()),
+    }
+
+
+def write_progress_report(path: str | Path | CacheLocation) -> dict[str, Any]:
+    """``build_report.json`` of an unfinished store: shards done and failed (``failed_shards``, with the last
+    error of each), frame statuses of the done shards (``pending`` for the rest). ``finalize`` replaces it
+    with the complete report. Returns the report."""
+    w = CacheWriter(path)
+    markers = w.markers()
+    failures = load_failures(w.location)
+    reasons: Counter = Counter()
+    bad: list[dict[str, Any]] = []
+    tokens = None
+    for k, m in markers.items():
+        reasons.update(m["reason"])
+        for i, (r, d) in enumerate(zip(m["reason"], m["detail"])):
+            if r in schema.ERROR_REASONS:
+                tokens = tokens if tokens is not None else w.frame_tokens
+                f = m["start"] + i
+                bad.append({"frame": f, "token": tokens[f], "reason": r, "detail": d})
+    done_frames = sum(m["stop"] - m["start"] for m in markers.values())
+    if w.layout.num_frames - done_frames:
+        reasons[PENDING] = w.layout.num_frames - done_frames
+    report = {
+        "schema_version": schema.SCHEMA_VERSION,
+        "finalized": False,
+        "num_frames": w.layout.num_frames,
+        "shards_total": w.num_shards,
+        "shards_done": len(markers),
+        "failed_shards": [failures[k] for k in sorted(failures) if k not in markers],
+        "frames_by_reason": dict(sorted(reasons.items())),
+        "num_frames_without_images": int(reasons.get(schema.REASON_NO_IMAGES, 0)),
+        "num_bad_input_frames": len(bad),
+        "bad_input_frames": bad,
+    }
+    w.location.write_bytes(schema.BUILD_REPORT, json_bytes(report))
+    return report
+
+
+def _remove_stale_temporaries(loc: CacheLocation) -> None:
+    """Leftovers of killed processes (only safe once every shard is done: no writer is active). Local: temp
+    files of atomic writes (".<name>.<uuid>.tmp", zarr's "<key>.<uuid>.partial") and a killed creator's temp
+    store; object storage has no temporaries, only a creation claim a killed creator may have left."""
+    if not loc.is_local:
+        loc.delete(schema.CREATE_CLAIM)
+        return
+    path = loc.path
+    for name in schema.SHARD_ARRAYS:
+        for p in (path / name).rglob("*.partial"):
+            p.unlink(missing_ok=True)
+        for p in (path / name).rglob(".*.tmp"):
+            p.unlink(missing_ok=True)
+    for p in path.parent.glob(f".{path.name}.creating-*"):
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
+    """Check every shard is done, write the frame table and build report, consolidate metadata and write
+    ``manifest.json`` last. Idempotent; raises CacheIncompleteError naming the shards not done."""
+    w = CacheWriter(path)
+    loc = w.location
+    found = w.markers()
+    missing = [k for k in range(w.num_shards) if k not in found]
+    if missing:
+        shown = ", ".join(map(str, missing[:20])) + (" ..." if len(missing) > 20 else "")
+        failed = sorted(set(load_failures(loc)) & set(missing))
+        why = f"; {len(failed)} of them failed in the build (see {schema.BUILD_REPORT})" if failed else ""
+        raise CacheIncompleteError(f"{len(missing)} of {w.num_shards} shards are not done (shards {shown}){why}; "
+                                   "run the build for them, then finalize", path=w.path)
+    markers = {k: found[k] for k in range(w.num_shards)}
+    frames = read_frames_table(loc)
+    samples = read_samples_table(loc)
+    valid = np.zeros(len(frames), bool)
+    reason = list(frames.reason)
+    detail = list(frames.detail)
+    for k, m in markers.items():
+        a, b = m["start"], m["stop"]
+        if m["tokens"] != frames.token[a:b]:
+            raise CacheError(f"shard {k} marker tokens do not match the frame table", path=w.marker_path(k))
+        valid[a:b] = m["valid"]
+        reason[a:b] = m["reason"]
+        detail[a:b] = m["detail"]
+    frames = FrameTable(token=frames.token, log=frames.log, log_index=frames.log_index,
+                        timestamp=frames.timestamp, shard=frames.shard, valid=valid, reason=reason, detail=detail)
+    write_frames_table(loc, frames)
+    report = _build_report(frames, samples, valid)
+    loc.write_bytes(schema.BUILD_REPORT, json_bytes(report))
+    _remove_stale_temporaries(loc)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", category=UserWarning)  # "consolidated metadata is not in the v3 spec"
+        zarr.consolidate_metadata(str(loc.path) if loc.is_local else loc.zarr_store(read_only=False))
+    attrs = w.group.attrs.asdict()
+    manifest = {
+        "format": schema.FORMAT_NAME,
+        "schema_version": schema.SCHEMA_VERSION,
+        "plan_sha256": w.plan_sha256,
+        "code_version": attrs.get(schema.ATTR_CODE_VERSION),
+        "num_frames": w.layout.num_frames,
+        "num_samples": w.layout.num_samples,
+        "num_shards": w.num_shards,
+        "num_valid_frames": report["num_valid_frames"],
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "finalized_on": socket.gethostname(),
+        "shards": {str(k): {n: f["crc32c"] for n, f in m["files"].items()} for k, m in markers.items()},
+    }
+    loc.write_bytes(schema.MANIFEST, json_bytes(manifest))
+    return manifest
+
+
+def is_finalized(path: str | Path | CacheLocation) -> bool:
+    return as_location(path).isfile(schema.MANIFEST)
