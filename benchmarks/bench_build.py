@@ -15,7 +15,7 @@ Measures, in one run:
   default world uses 100-frame logs: ~87 samples per log, as navtrain has on average).
 
     .venv/bin/python benchmarks/bench_build.py [--logs 2] [--frames-per-log 100] [--feature-dim 2048]
-                                               [--workers 1] [--device cpu] [--repeats 3] [--json out.json]
+                                               [--workers 1] [--device cpu|auto|cuda] [--repeats 3] [--json out.json]
 
 Images are rendered at NAVSIM's 1920x1080 so decode and resize cost what they cost on real data.
 """
@@ -48,6 +48,7 @@ from pipeline.build import (  # noqa: E402
 )
 from pipeline.demo_world import write_demo_dataset  # noqa: E402
 from pipeline.geometry import PreprocessConfig  # noqa: E402
+from wamcore.device import DeviceError, resolve_device  # noqa: E402
 
 CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
 
@@ -125,12 +126,16 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--frames-per-shard", type=int, default=32)
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--device", default="cpu", help="teacher device: auto, cpu, cuda or cuda:N")
     ap.add_argument("--image-codec", default="none", choices=("none", "zstd"), help="how the crops are stored")
     ap.add_argument("--workdir", default=None, help="where to put the world and the cache (default: a temp dir)")
     ap.add_argument("--repeats", type=int, default=3, help="builds (each followed by the stages alone)")
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args()
+    try:  # the resolved device (auto -> cpu or cuda) is what the numbers and the report are for
+        args.device = str(resolve_device(args.device))
+    except DeviceError as exc:
+        ap.error(str(exc))
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_build_"))
     data = work / "data"

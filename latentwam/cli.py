@@ -43,7 +43,9 @@ def model_summary(config_path: str, overrides: tuple[str, ...], as_json: bool) -
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override, e.g. train.max_steps=100.")
 @click.option("--resume", is_flag=True, help="Continue exactly from the latest checkpoint in --out.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def run_cmd(config_path, cache, out, overrides, resume, quiet) -> None:
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None,
+              help="Sets train.device (default: the config's): auto, cpu, or cuda (a torchrun rank's own GPU).")
+def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
     """Train Latent-WAM on a cache (one process, or one rank of torchrun: `torchrun --nproc_per_node N -m
     latentwam.cli run ...`). Checkpoints and metrics.jsonl go to --out."""
     from pathlib import Path
@@ -52,6 +54,7 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet) -> None:
     from latentwam.config import ExperimentConfig, load_experiment
     from wamcore.config import apply_overrides, from_dict
 
+    overrides = (*overrides, f"train.device={device}") if device else overrides
     if config_path is None:
         if not (resume and out):
             raise click.UsageError("--config is required (it may be left out only with --resume and --out)")
@@ -77,7 +80,7 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet) -> None:
 @click.option("--subset", type=click.Choice(["all", "val", "train"]), default="all", show_default=True,
               help="all samples, or the held-out (val) / training logs of the checkpoint's data config.")
 @click.option("--batch-size", default=8, show_default=True, type=int)
-@click.option("--device", default="cpu", show_default=True)
+@click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 @click.option("--workers", default=0, show_default=True, type=int, help="DataLoader workers.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, num_samples).")
 def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json) -> None:
@@ -102,7 +105,7 @@ def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json) ->
 @click.option("--institution", default="")
 @click.option("--country", "country_region", default="", help='Value of the "country / region" field.')
 @click.option("--batch-size", default=8, show_default=True, type=int)
-@click.option("--device", default="cpu", show_default=True)
+@click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 def predict_cmd(checkpoint, cache, second_stage_cache, out, team_name, authors, email, institution, country_region,
                 batch_size, device) -> None:
     """Write a NAVSIM v2 submission pickle of the planner's trajectories (loadable with numpy 1.x)."""
@@ -127,7 +130,7 @@ def predict_cmd(checkpoint, cache, second_stage_cache, out, team_name, authors, 
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file.")
 @click.option("--sample", "samples", multiple=True, help="Sample index or token (repeatable; default: one per command).")
 @click.option("--layers", default=1, show_default=True, type=int, help="Average over the last N encoder blocks.")
-@click.option("--device", default="cpu", show_default=True)
+@click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 def visualize_cmd(checkpoint, cache, out, samples, layers, device) -> None:
     """Scene-query attention maps over the camera crops (paper Fig. 4) as a PNG."""
     from latentwam.visualize import render_attention

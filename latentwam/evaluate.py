@@ -131,15 +131,13 @@ def _subset_indices(cache: str, subset: str, experiment) -> tuple[Any, str]:
 
 
 def _loader(cache: str, indices, experiment, batch_size: int, device, num_workers: int):
-    import torch
-
     from latentwam.data import CacheDataset, build_loader
 
     dcfg = experiment.data
     dcfg.num_workers = num_workers
     dcfg.persistent_workers = False
     ds = CacheDataset(cache, indices, features=False)  # planning and the ego decoders need no teacher features
-    return build_loader(ds, None, batch_size=batch_size, cfg=dcfg, device=torch.device(device), drop_last=False)
+    return build_loader(ds, None, batch_size=batch_size, cfg=dcfg, device=device, drop_last=False)
 
 
 def _model_batch(batch: dict, experiment, device) -> dict:
@@ -161,14 +159,17 @@ def _model_batch(batch: dict, experiment, device) -> dict:
 def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: int = 8, device: str = "cpu",
              num_workers: int = 0, ego_status: bool = True) -> dict[str, Any]:
     """Open-loop metrics of the checkpoint's planner and of the constant-velocity baseline on the same
-    samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics)."""
+    samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics). ``device``: auto, cpu,
+    cuda or cuda:N (wamcore.device)."""
     import torch
 
     from cache.reader import CacheReader
     from latentwam.checkpoint import load_trained_model
     from latentwam.data import check_cache_compatible
+    from wamcore.device import resolve_device
     from wamcore.progress import Progress
 
+    device = resolve_device(device)  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
     if experiment.model.geometry.mode == "concat":
         raise ValueError("evaluating the geometry 'concat' ablation needs teacher features at inference; "
@@ -254,8 +255,10 @@ def predict(checkpoint: str, cache: str, *, batch_size: int = 8, device: str = "
     from cache.reader import CacheReader
     from latentwam.checkpoint import load_trained_model
     from latentwam.data import check_cache_compatible
+    from wamcore.device import resolve_device
     from wamcore.progress import Progress
 
+    device = resolve_device(device)
     model, experiment, _ = load_trained_model(checkpoint, device=device)
     reader = CacheReader(cache, images=False, features=False)
     check_cache_compatible(cache, reader.layout, reader.attrs, experiment.data, experiment.model)

@@ -30,6 +30,7 @@ from typing import Any, Literal
 import torch
 
 from wamcore.config import ConfigError
+from wamcore.device import resolve_device
 
 
 @dataclass
@@ -68,7 +69,7 @@ class TrainConfig:
     seed: int = 0
     """Seeds model init (same on every rank) and the data order."""
     device: Literal["auto", "cuda", "cpu"] = "auto"
-    """auto = cuda when available."""
+    """auto = cuda when torch can use a GPU here (each torchrun rank its LOCAL_RANK's GPU), else cpu."""
     checkpoint_every: int = 1000
     """Save every N optimiser steps (and always at the end). A runtime field."""
     keep_checkpoints: int = 3
@@ -169,14 +170,15 @@ def init_distributed(device_pref: str) -> Dist:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = device_pref == "cuda" or (device_pref == "auto" and torch.cuda.is_available())
-    if device_pref == "cuda" and not torch.cuda.is_available():
-        raise TrainingError("train.device is cuda but CUDA is not available; set train.device=cpu or auto")
-    if use_cuda:
+    device = resolve_device(device_pref, option="train.device")  # an unusable GPU: one line naming the fix
+    use_cuda = device.type == "cuda"
+    if use_cuda:  # one GPU per rank: local rank r of a node takes cuda:r
+        count = torch.cuda.device_count()
+        if local >= count:
+            raise TrainingError(f"LOCAL_RANK {local} has no GPU of its own: {count} visible; start torchrun with "
+                                f"--nproc_per_node {count} or fewer, or set train.device=cpu")
         torch.cuda.set_device(local)
         device = torch.device("cuda", local)
-    else:
-        device = torch.device("cpu")
     owns = False
     if world > 1 and not tdist.is_initialized():
         tdist.init_process_group(backend="nccl" if use_cuda else "gloo",

@@ -187,7 +187,9 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
     from cache.reader import CacheReader
     from latentwam.checkpoint import load_trained_model
     from latentwam.evaluate import COMMAND_NAMES, _model_batch
+    from wamcore.device import resolve_device
 
+    device = resolve_device(device)  # auto, cpu, cuda or cuda:N; an unusable GPU fails here, in one line
     model, experiment, _ = load_trained_model(checkpoint, device=device)
     if not experiment.model.encoder.compression:
         raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.compression is false")

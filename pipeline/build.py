@@ -36,7 +36,7 @@ import threading
 import time
 from collections import Counter, deque
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -57,6 +57,7 @@ from cache.writer import (
     shards_for_process,
     write_progress_report,
 )
+from wamcore.device import parse_device_spec, resolve_device
 from wamcore.progress import Progress
 from wamcore.version import code_version_string
 
@@ -95,7 +96,9 @@ class BuildConfig:
     teacher_options: dict[str, Any] = field(default_factory=dict)
     """Extra teacher constructor options, e.g. tiny's feature_dim / seed (plan)."""
     device: str = "cpu"
-    """Teacher device: cpu or cuda (bf16 autocast on CUDA)."""
+    """Teacher device: auto (cuda when torch can use a GPU here, else cpu), cpu, cuda or cuda:N (bf16 autocast on
+    CUDA). Resolved once when the build starts; each shard records the resolved one (not in the plan: a build
+    resumed on another device fills the same store)."""
     batch_size: int = 8
     """Frames per teacher call (plan: batch composition can change the last bits of the features)."""
     workers: int = 2
@@ -144,8 +147,7 @@ class BuildConfig:
             raise ValueError(f"feature_dtype must be one of {schema.FEATURE_DTYPES}, got {self.feature_dtype!r}")
         if self.image_codec not in schema.IMAGE_CODECS:
             raise ValueError(f"image_codec must be one of {schema.IMAGE_CODECS}, got {self.image_codec!r}")
-        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
+        parse_device_spec(self.device)
         if self.mp_context not in ("forkserver", "spawn"):
             raise ValueError(f"mp_context must be forkserver or spawn, got {self.mp_context!r}")
         if self.executor not in ("local", "ray"):
@@ -799,8 +801,9 @@ def _stderr(msg: str) -> None:
 def build_teacher_for(cfg: BuildConfig):
     from .teachers.base import build_teacher
 
+    device = str(resolve_device(cfg.device))  # a Ray task resolves its own (its GPU, its torch)
     try:
-        return build_teacher(cfg.teacher, weights=cfg.teacher_weights, device=cfg.device, **cfg.teacher_options)
+        return build_teacher(cfg.teacher, weights=cfg.teacher_weights, device=device, **cfg.teacher_options)
     except TypeError as exc:
         if "unexpected keyword argument" not in str(exc):
             raise
@@ -817,6 +820,8 @@ def num_patches_for(teacher_info: dict[str, Any], crop_size_wh: tuple[int, int])
 
 def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> BuildResult:
     t_start = time.perf_counter()
+    if cfg.executor == "local":  # first: a device this machine cannot give fails before anything is read
+        cfg = replace(cfg, device=str(resolve_device(cfg.device)))
     out = as_location(cfg.out, cfg.storage_options)
     check_output_writable(out)  # before anything slow
     inputs = resolve_inputs(cfg)  # unknown split / missing logs / missing data root fail here

@@ -65,7 +65,8 @@ def _parse_size(value: str | None):
 @click.option("--teacher-weights", type=click.Path(), help="Local checkpoint (file or folder) of the teacher.")
 @click.option("--teacher-option", "teacher_options", multiple=True, metavar="KEY=VALUE",
               help="Teacher constructor option, repeatable (e.g. feature_dim=64 for tiny).")
-@click.option("--device", default="cpu", show_default=True, help="Teacher device: cpu or cuda.")
+@click.option("--device", default="auto", show_default=True,
+              help="Teacher device: auto (cuda when torch sees a GPU, else cpu), cpu, cuda or cuda:N.")
 @click.option("--batch-size", default=8, show_default=True, type=int, help="Frames per teacher call.")
 @click.option("--workers", default=None, type=int, help="Decode worker processes (default: CPUs - 1, at most 8).")
 @click.option("--num-shards", default=1, show_default=True, type=int,

@@ -150,9 +150,9 @@ class RayShardExecutor:
         self.driver_cfg = cfg
         self.rcfg: RayConfig = cfg.ray
         self.log = log
-        if cfg.device not in ("cpu", "cuda"):
-            raise RayExecutorError(f"--executor ray places each task on a GPU itself: use --device cuda, not "
-                                   f"{cfg.device!r}")
+        if cfg.device not in ("auto", "cpu", "cuda"):
+            raise RayExecutorError(f"--executor ray places each task on a GPU itself: use --device cuda (or auto), "
+                                   f"not {cfg.device!r}")
         self.started = False
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"address": self.rcfg.address, "logging_level": "WARNING"}
@@ -172,12 +172,15 @@ class RayShardExecutor:
 
     def _configure(self, cfg) -> None:
         ray = self.ray
-        cuda = cfg.device == "cuda"
+        res = ray.cluster_resources()
+        # auto: the cluster's GPUs decide, not this driver's (which may have none); --ray-num-gpus 0 means cpu.
+        cuda = cfg.device == "cuda" or (cfg.device == "auto" and res.get("GPU", 0.0) > 0
+                                        and self.rcfg.num_gpus != 0)
+        self.cfg = dataclasses.replace(self.cfg, device="cuda" if cuda else "cpu")  # what the tasks build on
         self.num_gpus = self.rcfg.num_gpus if self.rcfg.num_gpus is not None else (1.0 if cuda else 0.0)
         self.num_cpus = self.rcfg.num_cpus if self.rcfg.num_cpus is not None else float(max(1, cfg.workers + 1))
         if cuda and self.num_gpus == 0:
             raise RayExecutorError("--device cuda with --ray-num-gpus 0: a task would use a GPU Ray did not give it")
-        res = ray.cluster_resources()
         if res.get("GPU", 0.0) < self.num_gpus:
             raise RayExecutorError(
                 f"each task asks for {self.num_gpus:g} GPU but the Ray cluster has {res.get('GPU', 0.0):g} "
