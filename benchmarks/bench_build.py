@@ -15,7 +15,7 @@ Measures, in one run:
   default world uses 100-frame logs: ~87 samples per log, as navtrain has on average).
 
     .venv/bin/python benchmarks/bench_build.py [--logs 2] [--frames-per-log 100] [--feature-dim 2048]
-                                               [--workers 1] [--device cpu|auto|cuda] [--repeats 3] [--json out.json]
+                                               [--workers 1] [--device cpu] [--repeats 3] [--json out.json]
 
 Images are rendered at NAVSIM's 1920x1080 so decode and resize cost what they cost on real data.
 """

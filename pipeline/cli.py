@@ -90,7 +90,8 @@ def _parse_size(value: str | None):
 @click.option("--ray-num-cpus", default=None, type=click.FloatRange(min=0),
               help="--executor ray: CPUs per task (default --workers + 1).")
 @click.option("--ray-num-gpus", default=None, type=click.FloatRange(min=0),
-              help="--executor ray: GPUs per task (default 1 with --device cuda, else 0).")
+              help="--executor ray: GPUs per task (default 1 with --device cuda, or auto on a cluster with GPUs; "
+                   "else 0).")
 @_storage_option
 def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
               device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,

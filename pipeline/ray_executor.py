@@ -63,7 +63,8 @@ class RayConfig:
     num_cpus: float | None = None
     """CPUs each task asks for; None -> decode workers + 1 (the teacher and writer threads)."""
     num_gpus: float | None = None
-    """GPUs each task asks for; None -> 1 with --device cuda, else 0. A fraction (0.5) shares a GPU."""
+    """GPUs each task asks for; None -> 1 with --device cuda (or auto on a cluster with GPUs), else 0. A
+    fraction (0.5) shares a GPU."""
 
     def __post_init__(self) -> None:
         if self.max_retries < 0:
