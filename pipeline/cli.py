@@ -66,7 +66,8 @@ def _parse_size(value: str | None):
 @click.option("--teacher-weights", type=click.Path(), help="Local checkpoint (file or folder) of the teacher.")
 @click.option("--teacher-option", "teacher_options", multiple=True, metavar="KEY=VALUE",
               help="Teacher constructor option, repeatable (e.g. feature_dim=64 for tiny).")
-@click.option("--device", default="cpu", show_default=True, help="Teacher device: cpu or cuda.")
+@click.option("--device", default="auto", show_default=True,
+              help="Teacher device: auto (cuda when torch sees a GPU, else cpu), cpu, cuda or cuda:N.")
 @click.option("--batch-size", default=8, show_default=True, type=int, help="Frames per teacher call.")
 @click.option("--workers", default=None, type=int, help="Decode worker processes (default: CPUs - 1, at most 8).")
 @click.option("--num-shards", default=1, show_default=True, type=int,
@@ -90,7 +91,8 @@ def _parse_size(value: str | None):
 @click.option("--ray-num-cpus", default=None, type=click.FloatRange(min=0),
               help="--executor ray: CPUs per task (default --workers + 1).")
 @click.option("--ray-num-gpus", default=None, type=click.FloatRange(min=0),
-              help="--executor ray: GPUs per task (default 1 with --device cuda, else 0).")
+              help="--executor ray: GPUs per task (default 1 with --device cuda, or auto on a cluster with GPUs; "
+                   "else 0).")
 @_storage_option
 def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
               device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,
