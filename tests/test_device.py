@@ -19,7 +19,7 @@ import torch
 from click.testing import CliRunner
 
 from _trainer_cache import FAST, ensure_trainer_cache
-from cache.writer import CacheWriter
+from cache.shard_writer import CacheWriter
 from latentwam.cli import main as wam_train
 from latentwam.config import load_experiment
 from latentwam.train import run
