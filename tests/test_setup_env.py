@@ -29,16 +29,28 @@ def _recorded(stamp: Path) -> dict[str, str]:
     return dict(line.split("=", 1) for line in stamp.read_text().splitlines())
 
 
+def _scripted_suite_venv() -> bool:
+    return all((SUITE_VENV / name).is_file() for name in STAMPS)
+
+
 @pytest.fixture
 def venv(tmp_path) -> Path:
-    """A real, empty venv holding copies of the suite venv's stamps (what a real install wrote)."""
+    """A real, empty venv holding the stamps of a real install: copies of the suite venv's when the suite runs
+    in scripts/test.sh's venv, else the stamps a default install writes (the format the script documents)."""
     v = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(v)], check=True, timeout=120)
-    for name in STAMPS:
-        shutil.copy(SUITE_VENV / name, v / name)
+    if _scripted_suite_venv():
+        for name in STAMPS:
+            shutil.copy(SUITE_VENV / name, v / name)
+    else:
+        torch_rec = "torch_spec=torch==2.13.0\ntorch_index=\n"
+        (v / ".wam-torch").write_text(torch_rec)
+        (v / ".wam-installed-test").write_text(torch_rec + "extras=test\n")
     return v
 
 
+@pytest.mark.skipif(not _scripted_suite_venv(), reason="the suite runs outside scripts/setup_env.sh's venv "
+                    "(e.g. pip install -e '.[test]' into an own environment): there is no install record to check")
 def test_the_suites_own_install_recorded_its_torch_and_extras():
     torch_rec = _recorded(SUITE_VENV / ".wam-torch")
     stamp = _recorded(SUITE_VENV / ".wam-installed-test")
