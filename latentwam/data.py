@@ -13,8 +13,12 @@
 
 from __future__ import annotations
 
+import gc
 import hashlib
+import math
 import os
+import sys
+import weakref
 from dataclasses import dataclass
 from typing import Any, Iterator, Literal, Sequence
 
@@ -54,11 +58,17 @@ class DataConfig:
     persistent_workers: bool = True
     """Keep workers (and their open store) across epochs."""
     shared_batches: bool = True
-    """Workers read images and features straight into preallocated shared-memory slots (prefetch_factor + 2
-    per worker) and hand over only the slot's number, instead of copying every batch into fresh shared memory
-    (the DataLoader's own path: an allocation, page faults and a full copy per batch, 1-1.5 GB/s on the
-    benchmark machine). Costs num_workers x (prefetch_factor + 2) x micro-batch bytes of /dev/shm per rank.
-    On CPU a batch's arrays are reused after the next batch has been returned: keep copies of what you keep."""
+    """Workers read images and features straight into preallocated shared-memory slots and hand over only the
+    slot's number, instead of copying every batch into fresh shared memory (the DataLoader's own path: an
+    allocation, page faults and a full copy per batch, 1-1.5 GB/s on the benchmark machine). The slots are sized
+    within ``shm_budget_gb``; when even the fewest that work do not fit, this run uses the DataLoader's own
+    transfer (one warning line). On CPU a batch's arrays are reused after the next batch has been returned:
+    keep copies of what you keep."""
+    shm_budget_gb: float | None = None
+    """GiB of /dev/shm the shared batch slots of all ranks on this node may take together, split evenly between
+    the node's LOCAL_WORLD_SIZE ranks (torchrun sets it; 1 otherwise); null: SHM_BUDGET_FRACTION of /dev/shm's
+    size. Per worker a rank takes prefetch_factor + 1 micro-batch slots (+ 2 with a single unpinned worker)
+    when they fit, fewer with a lower prefetch_factor when not."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.val_fraction < 1.0:
@@ -67,6 +77,8 @@ class DataConfig:
             raise ConfigError(f"must be >= 0, got {self.num_workers}", key="data.num_workers")
         if self.prefetch_factor < 1:
             raise ConfigError(f"must be >= 1, got {self.prefetch_factor}", key="data.prefetch_factor")
+        if self.shm_budget_gb is not None and not self.shm_budget_gb > 0:
+            raise ConfigError(f"must be > 0 or null, got {self.shm_budget_gb}", key="data.shm_budget_gb")
         if len(set(self.cameras)) != len(self.cameras) or not self.cameras:
             raise ConfigError(f"must be a non-empty list of distinct cameras, got {list(self.cameras)}",
                               key="data.cameras")
@@ -127,6 +139,12 @@ def check_config_consistent(data: DataConfig, model: Any) -> None:
                           f"{model.num_cameras}; make them agree", key="model.num_cameras")
 
 
+SHM_BUDGET_FRACTION = 0.5
+"""Share of /dev/shm's size the batch slots of a node's ranks may take when ``data.shm_budget_gb`` is null: the
+rest stays for what else passes through /dev/shm (the DataLoader's transfer of the small arrays, NCCL's
+intra-node buffers, other processes)."""
+
+
 class SharedBatchSlots:
     """Preallocated shared-memory batches for the bulk arrays: ``arrays[name]`` is (W, slots, B, ...) for W
     DataLoader workers, created by the main process before the workers start and shared with them (torch
@@ -136,34 +154,102 @@ class SharedBatchSlots:
     def __init__(self, shapes: dict[str, tuple[tuple[int, ...], np.dtype]], *, batch_size: int, num_workers: int,
                  slots_per_worker: int, shm_dir: str = "/dev/shm"):
         self.slots_per_worker = slots_per_worker
-        need = sum(num_workers * slots_per_worker * batch_size * int(np.prod(shape)) * np.dtype(dt).itemsize
-                   for shape, dt in shapes.values())
-        check_shared_memory(need, shm_dir)
+        check_shared_memory(num_workers * slots_per_worker * slot_bytes(shapes, batch_size), shm_dir)
         self.arrays = {name: torch.empty((num_workers, slots_per_worker, batch_size, *shape),
                                          dtype=_TORCH_DTYPES[np.dtype(dtype)]).share_memory_()
                        for name, (shape, dtype) in shapes.items()}
         self.generation = torch.full((num_workers, slots_per_worker), -1, dtype=torch.int64).share_memory_()
+        _LIVE_SLOTS.add(self)  # counted against this rank's share while it lives (build_loader)
 
     @property
     def nbytes(self) -> int:
         return sum(a.numel() * a.element_size() for a in self.arrays.values())
 
 
+_LIVE_SLOTS: "weakref.WeakSet[SharedBatchSlots]" = weakref.WeakSet()  # this process's slots (e.g. train + val)
+
+
+def slot_bytes(shapes: dict[str, tuple[tuple[int, ...], np.dtype]], batch_size: int) -> int:
+    """Bytes of one slot: a micro-batch of the bulk arrays."""
+    return sum(batch_size * int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in shapes.values())
+
+
 def check_shared_memory(nbytes: int, shm_dir: str = "/dev/shm") -> None:
     """Refuse slots that do not fit in shared memory now: tmpfs pages are only claimed when first written, so
     an oversized request would otherwise kill a worker with SIGBUS mid-epoch (a container's default /dev/shm
-    is 64 MB)."""
+    is 64 MB). ``build_loader`` sizes its slots within the node's budget first; this is the last guard."""
+    free = shm_space(shm_dir)[1]
+    if free is not None and nbytes > free:
+        raise ConfigError(
+            f"shared batch slots need {nbytes / 2**30:.2f} GiB of shared memory but {shm_dir} has "
+            f"{free / 2**30:.2f} GiB free; enlarge it (docker: --shm-size), lower data.num_workers / "
+            f"data.prefetch_factor / train.micro_batch_size, or set data.shared_batches: false",
+            key="data.shared_batches")
+
+
+def shm_space(shm_dir: str = "/dev/shm") -> tuple[int | None, int | None]:
+    """(size, free bytes) of the shared-memory filesystem; (None, None) where there is none (not Linux: torch
+    picks its own shared memory, nothing to size against)."""
     try:
         st = os.statvfs(shm_dir)
     except OSError:
-        return  # no such filesystem here (not Linux): torch picks its own shared memory
-    free = st.f_bavail * st.f_frsize
-    if nbytes > free:
-        raise ConfigError(
-            f"shared batch slots need {nbytes / 2**30:.2f} GiB of shared memory but {shm_dir} has "
-            f"{free / 2**30:.2f} GiB free (num_workers x (prefetch_factor + 2) x micro-batch bytes); enlarge it "
-            f"(docker: --shm-size), lower data.num_workers / data.prefetch_factor / train.micro_batch_size, or set "
-            f"data.shared_batches: false", key="data.shared_batches")
+        return None, None
+    return st.f_blocks * st.f_frsize, st.f_bavail * st.f_frsize
+
+
+@dataclass(frozen=True)
+class SlotPlan:
+    """How one loader hands batches over: ``slots_per_worker`` shared slots with the DataLoader's
+    ``prefetch_factor`` (0 slots: the DataLoader's own transfer, at the configured prefetch); ``share_bytes``
+    is what this rank could give it, ``min_bytes`` what the fewest working slots take."""
+
+    slots_per_worker: int
+    prefetch_factor: int
+    share_bytes: float
+    min_bytes: int
+
+
+def slots_needed(prefetch_factor: int, num_workers: int, *, pin: bool = False) -> int:
+    """Slots per worker that keep a handed-out batch intact until the batch after the next is requested (what
+    SlotLoader's guard enforces). The DataLoader asks a worker for its batch k + prefetch_factor when it returns
+    that worker's batch k, so the worker writes it while batches k .. k + prefetch_factor - 1 still count:
+    prefetch_factor + 1 slots. A single unpinned worker needs one more, for its batch k - 1, which the caller
+    may still hold; with several workers the held batch is another worker's, and pinning copies it out first."""
+    return prefetch_factor + (2 if num_workers == 1 and not pin else 1)
+
+
+def plan_slots(budget_bytes: float, *, local_world_size: int, slot_bytes: int, num_workers: int,
+               prefetch_factor: int, pin: bool = False, free_bytes: float | None = None,
+               held_bytes: int = 0) -> SlotPlan:
+    """Slots per worker within this rank's share of a node budget: ``budget / local_world_size`` less the
+    slots this process already holds, and at most its share of the free space (every local rank sizes against
+    the same free /dev/shm). The configured prefetch's slots when they fit; else the most that fit, at the
+    prefetch they allow (down to 1); else none."""
+    share = budget_bytes / local_world_size - held_bytes
+    if free_bytes is not None:
+        share = min(share, free_bytes / local_world_size)
+    share = max(share, 0.0)
+    full = slots_needed(prefetch_factor, num_workers, pin=pin)
+    fewest = slots_needed(1, num_workers, pin=pin)
+    per_slot = num_workers * slot_bytes  # one slot on every worker
+    fit = full if math.isinf(share) else int(share // per_slot)
+    if fit >= full:
+        return SlotPlan(full, prefetch_factor, share, fewest * per_slot)
+    if fit >= fewest:
+        return SlotPlan(fit, prefetch_factor - (full - fit), share, fewest * per_slot)
+    return SlotPlan(0, prefetch_factor, share, fewest * per_slot)
+
+
+def local_world_size() -> int:
+    """Ranks on this node (torchrun's LOCAL_WORLD_SIZE; 1 when unset)."""
+    raw = os.environ.get("LOCAL_WORLD_SIZE", "1")
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ConfigError(f"must be a positive integer, got {raw!r}", key="LOCAL_WORLD_SIZE (environment)")
+    return n
 
 
 _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float16): torch.float16,
@@ -199,8 +285,8 @@ class SlotDataset(Dataset):
         if self.slots is None or info is None:
             return self.read_batch(items, None)
         # The DataLoader keeps at most prefetch_factor batches per worker in flight and returns them in
-        # order, so with prefetch_factor + 2 slots, slot n is rewritten only after this worker's batch n + 1
-        # has been returned to the trainer.
+        # order, so with slots_needed(prefetch_factor) slots a batch's slot is rewritten only once the batch
+        # after the next has been requested (build_loader sizes them).
         w, n = info.id, self._calls
         self._calls = n + 1
         s = n % self.slots.slots_per_worker
@@ -340,8 +426,8 @@ class SlotLoader:
     arrays are put back in as views of the slot (zero-copy; on CUDA with pinning, a pinned copy, so the
     slot is free at once). Iterates like the DataLoader it wraps.
 
-    Guard: a slot is rewritten once the batch after it has been returned. If a handed-out view is still
-    referenced two batches later (someone kept it, e.g. ``list(loader)``), iteration stops with
+    Guard: a batch's slot is rewritten once the batch after the next has been requested (``slots_needed``).
+    If a handed-out view is still referenced two batches later (someone kept it, e.g. ``list(loader)``), iteration stops with
     SharedBatchRetainedError instead of letting that data change under its holder unnoticed."""
 
     def __init__(self, loader: DataLoader, slots: SharedBatchSlots, *, pin: bool):
@@ -383,28 +469,82 @@ class SlotLoader:
             yield batch
 
 
+def size_slots(dataset: SlotDataset, *, batch_size: int, cfg: DataConfig, pin: bool,
+               shm_dir: str = "/dev/shm") -> SlotPlan:
+    """The slot plan of a loader of ``dataset`` in this rank's share of ``data.shm_budget_gb``; says so in one
+    line on stderr when it lowers the prefetch or falls back to the DataLoader's own transfer."""
+    size, free = shm_space(shm_dir)
+    if cfg.shm_budget_gb is not None:
+        budget, where = cfg.shm_budget_gb * 2**30, f"data.shm_budget_gb {cfg.shm_budget_gb:g} GiB"
+    elif size is not None:
+        budget, where = SHM_BUDGET_FRACTION * size, f"{SHM_BUDGET_FRACTION:g} x {shm_dir}'s {size / 2**30:.2f} GiB"
+    else:
+        budget, where = math.inf, "unbounded"
+    if _LIVE_SLOTS:
+        gc.collect()  # slots of loaders already dropped but still in a reference cycle are not held
+    held = sum(s.nbytes for s in _LIVE_SLOTS)
+    lws, one = local_world_size(), slot_bytes(dataset.slot_shapes(), batch_size)
+    plan = plan_slots(budget, local_world_size=lws, slot_bytes=one, num_workers=cfg.num_workers,
+                      prefetch_factor=cfg.prefetch_factor, pin=pin, free_bytes=free, held_bytes=held)
+    share = (f"this rank's share is {plan.share_bytes / 2**30:.2f} GiB ({where} / LOCAL_WORLD_SIZE {lws}"
+             + (f", less {held / 2**30:.2f} GiB of this process's other loaders" if held else "")
+             + (f", at most its share of {free / 2**30:.2f} GiB free" if free is not None else "") + ")")
+    W, gib = cfg.num_workers, lambda n: f"{n / 2**30:.2f} GiB"
+    if plan.slots_per_worker and plan.prefetch_factor < cfg.prefetch_factor:
+        _warn(f"data.prefetch_factor lowered from {cfg.prefetch_factor} to {plan.prefetch_factor} for this loader: "
+              f"{plan.slots_per_worker} shared batch slots per worker fit, {share}; raise data.shm_budget_gb or "
+              f"{shm_dir} (docker: --shm-size) for the configured prefetch")
+    elif not plan.slots_per_worker:
+        fewest = slots_needed(1, W, pin=pin)
+        plain = (cfg.prefetch_factor * W + 1) * one  # batches in flight + the one held, each in /dev/shm too
+        short = (f"; the DataLoader's own transfer also keeps ~{gib(plain)} of batches in {shm_dir} "
+                 f"(prefetch_factor x num_workers + 1), more than that free share: lower data.num_workers or "
+                 f"train.micro_batch_size" if free is not None and plain > free / lws else "")
+        _warn(f"data.shared_batches is off for this run (the DataLoader's own transfer instead): shared batch "
+              f"slots need at least {gib(plan.min_bytes)} of {shm_dir} per rank ({W} workers x {fewest} slots x "
+              f"{one / 1e6:.1f} MB micro-batch) but {share}; raise data.shm_budget_gb or {shm_dir} "
+              f"(docker: --shm-size){short}")
+    return plan
+
+
+_WARNED: set[str] = set()
+
+
+def _warn(message: str) -> None:
+    """One line on stderr, once per process (a train and a val loader that fall back alike say it once)."""
+    if message not in _WARNED:
+        _WARNED.add(message)
+        print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
 def build_loader(dataset: Dataset, sampler: Sampler | None, *, batch_size: int, cfg: DataConfig,
-                 device: torch.device, seed: int = 0, drop_last: bool = True) -> DataLoader | SlotLoader:
+                 device: torch.device, seed: int = 0, drop_last: bool = True,
+                 plan: SlotPlan | None = None) -> DataLoader | SlotLoader:
     """The DataLoader with the configured workers, start method, pinning and prefetch; for a SlotDataset
-    (CacheDataset) with workers and ``cfg.shared_batches``, wrapped in a SlotLoader.
+    (CacheDataset) with workers and ``cfg.shared_batches``, wrapped in a SlotLoader with the slots of
+    ``size_slots`` (or of ``plan`` when given), or the plain DataLoader when none fit.
 
     The loader gets its own generator so that creating an iterator never draws from the global torch RNG
     (the base seed of the workers would otherwise consume it and break bit-exact resume).
     """
     workers = cfg.num_workers
     pin = cfg.pin_memory and device.type == "cuda"
+    prefetch = cfg.prefetch_factor
+    slots = None
+    if isinstance(dataset, SlotDataset):
+        dataset.slots = None  # a previous loader's slots are not this one's
+        if workers > 0 and cfg.shared_batches:
+            if plan is None:
+                plan = size_slots(dataset, batch_size=batch_size, cfg=cfg, pin=pin)
+            if plan.slots_per_worker:
+                slots = SharedBatchSlots(dataset.slot_shapes(), batch_size=batch_size, num_workers=workers,
+                                         slots_per_worker=plan.slots_per_worker)
+                prefetch = plan.prefetch_factor
+            dataset.slots = slots
     kwargs: dict[str, Any] = {}
     if workers > 0:
-        kwargs = dict(multiprocessing_context=cfg.start_method, prefetch_factor=cfg.prefetch_factor,
+        kwargs = dict(multiprocessing_context=cfg.start_method, prefetch_factor=prefetch,
                       persistent_workers=cfg.persistent_workers)
-    slots = None
-    if workers > 0 and cfg.shared_batches and isinstance(dataset, SlotDataset):
-        # prefetch_factor batches in flight per worker + the one the trainer holds + the one being returned.
-        slots = SharedBatchSlots(dataset.slot_shapes(), batch_size=batch_size, num_workers=workers,
-                                 slots_per_worker=cfg.prefetch_factor + 2)
-        dataset.slots = slots
-    elif isinstance(dataset, SlotDataset):
-        dataset.slots = None
     loader = DataLoader(
         dataset,
         batch_size=batch_size,
@@ -433,7 +573,7 @@ def steps_per_epoch(num_train_samples: int, world_size: int, samples_per_rank_st
 
 
 __all__ = [
-    "DataConfig", "CacheDataset", "EpochSampler", "SharedBatchRetainedError", "SharedBatchSlots", "SlotDataset",
-    "SlotLoader",
-    "build_loader", "collate", "split_by_log", "steps_per_epoch",
+    "DataConfig", "CacheDataset", "EpochSampler", "SHM_BUDGET_FRACTION", "SharedBatchRetainedError",
+    "SharedBatchSlots", "SlotDataset", "SlotLoader", "SlotPlan",
+    "build_loader", "collate", "plan_slots", "size_slots", "slots_needed", "split_by_log", "steps_per_epoch",
 ]

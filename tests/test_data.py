@@ -105,7 +105,7 @@ def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(cach
         loaders[name] = (build_loader(CacheDataset(str(path), np.arange(ds_n)), sampler, batch_size=4, cfg=c,
                                       device=torch.device("cpu"), drop_last=False), sampler)
     assert isinstance(loaders["slots"][0], SlotLoader) and not isinstance(loaders["plain"][0], SlotLoader)
-    assert loaders["slots"][0].slots.slots_per_worker == prefetch + 2
+    assert loaders["slots"][0].slots.slots_per_worker == prefetch + (2 if workers == 1 else 1)  # slots_needed
     for epoch in range(3):
         got = {}
         for name, (loader, sampler) in loaders.items():
