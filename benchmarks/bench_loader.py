@@ -20,6 +20,9 @@ started first) so that drift of a shared machine falls on all of them alike; "co
 posix_fadvise(DONTNEED), "warm" runs read them from memory. Reported: samples/s and GB/s of delivered tensor
 bytes, and the ratios zarr/raw and zarr/gzip-pickle (of the best and of the median epochs).
 
+Slots table (``--slots-table``, only this part): samples/s of the zarr store's loader against its shared slots per
+worker (the fewest that work, one more, prefetch_factor + 2) and the DataLoader's own transfer, epochs in turn.
+
 Data-wait fraction: a short training run of configs/demo.yaml on the demo cache, from its metrics.jsonl.
 
 GPU (only with CUDA): per-module inference latency of the paper configuration at batch 1 in bf16 (3 warm-up
@@ -27,6 +30,7 @@ passes, mean of 10, as paper App. C) and training samples/s per GPU with synthet
 
     .venv/bin/python benchmarks/bench_loader.py [--logs 4] [--frames-per-log 40] [--workers 2] [--batch 4]
                                                 [--epochs 2] [--train-steps 30] [--json out.json]
+                                                [--slots-table]
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import argparse
 import dataclasses
 import gzip
 import json
+import math
 import os
 import pickle
 import shutil
@@ -52,7 +57,7 @@ sys.path.insert(0, str(REPO))
 from _common import build_demo_cache, describe_machine, evict  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from latentwam.data import (CacheDataset, DataConfig, EpochSampler, SharedBatchSlots, SlotDataset,  # noqa: E402
-                            batch_bytes, build_loader)
+                            SlotPlan, batch_bytes, build_loader, slot_bytes, slots_needed)
 
 PER_FRAME = ("images", "features")
 
@@ -147,10 +152,11 @@ class GzipPickles(torch.utils.data.Dataset):
 class TimedLoader:
     """One store's loader, built as the trainer builds it, its persistent workers started before any timing."""
 
-    def __init__(self, dataset, store: Path, *, batch: int, cfg: DataConfig):
+    def __init__(self, dataset, store: Path, *, batch: int, cfg: DataConfig, plan: SlotPlan | None = None):
         self.store = store
         self.sampler = EpochSampler(len(dataset), seed=0, epoch_length=(len(dataset) // batch) * batch)
-        self.loader = build_loader(dataset, self.sampler, batch_size=batch, cfg=cfg, device=torch.device("cpu"))
+        self.loader = build_loader(dataset, self.sampler, batch_size=batch, cfg=cfg, device=torch.device("cpu"),
+                                   plan=plan)
         # One untimed epoch: starts the workers (as a persistent-worker training run has them) and ends with
         # them idle; a partly consumed epoch would leave them prefetching while another store is timed.
         for _ in self.loader:
@@ -231,6 +237,43 @@ def loader_benchmark(work: Path, cache: Path, cache_zstd: Path, args) -> dict:
         out[mode]["median_ratio_zarr_images_zstd_vs_raw"] = (r["zarr-images-zstd"]["median_samples_per_s"]
                                                             / r["raw"]["median_samples_per_s"])
     return out
+
+
+def slots_table_benchmark(cache: Path, args) -> dict:
+    """samples/s of the trainer's loader on one store against its shared slots per worker: the fewest that work
+    (prefetch 1), one more (the configured prefetch 2: what the budget gives when it fits), prefetch_factor + 2
+    (the count before the budget: one slot the DataLoader never fills), and the DataLoader's own transfer (the
+    fallback when no slots fit). Epochs taken in turn, cold then warm, as ``loader_benchmark``."""
+    cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
+    fewest = slots_needed(1, args.workers)
+    one = slot_bytes(CacheDataset(str(cache)).slot_shapes(), args.batch)
+    rows = {  # name: (slots per worker, prefetch in effect); 0 slots: the DataLoader's own transfer
+        f"{fewest} slots (fewest), prefetch 1": (fewest, 1),
+        f"{fewest + 1} slots, prefetch 2": (fewest + 1, 2),
+        f"{cfg.prefetch_factor + 2} slots (prefetch_factor + 2), prefetch 2": (cfg.prefetch_factor + 2, 2),
+        "DataLoader's own transfer, prefetch 2": (0, 2),
+    }
+    loaders = {}
+    for name, (n, prefetch) in rows.items():
+        c = cfg if n else dataclasses.replace(cfg, shared_batches=False)
+        plan = SlotPlan(n, prefetch, share_bytes=math.inf, min_bytes=0) if n else None
+        loaders[name] = TimedLoader(CacheDataset(str(cache)), cache, batch=args.batch, cfg=c, plan=plan)
+    out: dict = {"micro_batch_bytes": one, "workers": args.workers, "batch": args.batch,
+                 "rows": {name: {"slots_per_worker": n, "prefetch_factor": p, "shm_bytes": n * args.workers * one}
+                          for name, (n, p) in rows.items()}}
+    for mode in ("cold", "warm"):
+        out[mode] = time_interleaved(loaders, epochs=args.epochs, cold=mode == "cold")
+    return out
+
+
+def print_slots_table(r: dict) -> None:
+    print(f"| slots per worker ({r['workers']} workers, batch {r['batch']}) | /dev/shm per rank | cold samples/s "
+          f"| warm samples/s |\n|---|---|---|---|")
+    for name, row in r["rows"].items():
+        cold, warm = r["cold"][name], r["warm"][name]
+        shm = f"{row['shm_bytes'] / 1e6:.0f} MB" if row["slots_per_worker"] else "(per batch)"
+        print(f"| {name} | {shm} | {cold['samples_per_s']:.1f} ({cold['median_samples_per_s']:.1f}) "
+              f"| {warm['samples_per_s']:.1f} ({warm['median_samples_per_s']:.1f}) |")
 
 
 def data_wait_benchmark(work: Path, steps: int) -> dict:
@@ -344,6 +387,8 @@ def main() -> None:
     ap.add_argument("--gpu-train-batch", type=int, default=16)
     ap.add_argument("--skip-loader", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--slots-table", action="store_true",
+                    help="only samples/s against shared slots per worker and the DataLoader's own transfer (zarr store)")
     ap.add_argument("--gpu-smoke-on-cpu", action="store_true",
                     help="run the GPU section's code on CPU with the demo config (checks the code; numbers mean nothing)")
     ap.add_argument("--json", type=Path)
@@ -353,7 +398,12 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     report: dict = {"machine": machine(), "torch_threads": torch.get_num_threads()}
     try:
-        if not args.skip_loader:
+        if args.slots_table:
+            cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
+            os.sync()
+            report["slots_table"] = slots_table_benchmark(cache, args)
+            print_slots_table(report["slots_table"])
+        elif not args.skip_loader:
             t0 = time.perf_counter()
             cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
             report["cache_build_s"] = time.perf_counter() - t0
@@ -368,17 +418,17 @@ def main() -> None:
                                                for k in stores_order)
                       + f"; zarr/raw best {r['ratio_zarr_vs_raw']:.2f} median {r['median_ratio_zarr_vs_raw']:.2f} (images zstd "
                       f"{r['ratio_zarr_images_zstd_vs_raw']:.2f} / {r['median_ratio_zarr_images_zstd_vs_raw']:.2f}), zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
-        if not args.skip_train:
+        if not args.skip_train and not args.slots_table:
             report["data_wait"] = data_wait_benchmark(work, args.train_steps)
             print(f"demo training: data-wait fraction {report['data_wait']['data_wait_frac_mean']:.3f} (mean), "
                   f"{report['data_wait']['data_wait_frac_p90']:.3f} (p90)")
         if args.gpu_smoke_on_cpu:
             report["gpu_smoke_cpu"] = gpu_benchmark(2, 2, config=REPO / "configs/demo.yaml", device="cpu")
             print("gpu code path on cpu (smoke test):", json.dumps(report["gpu_smoke_cpu"]))
-        if torch.cuda.is_available():
+        if torch.cuda.is_available() and not args.slots_table:
             report["gpu"] = gpu_benchmark(args.gpu_train_batch, 10)
             print("gpu:", json.dumps(report["gpu"]))
-        else:
+        elif not args.slots_table:
             report["gpu"] = "not run: CUDA is not available on this machine"
             print("gpu: not run (no CUDA)")
     finally:

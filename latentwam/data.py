@@ -486,9 +486,10 @@ def size_slots(dataset: SlotDataset, *, batch_size: int, cfg: DataConfig, pin: b
     lws, one = local_world_size(), slot_bytes(dataset.slot_shapes(), batch_size)
     plan = plan_slots(budget, local_world_size=lws, slot_bytes=one, num_workers=cfg.num_workers,
                       prefetch_factor=cfg.prefetch_factor, pin=pin, free_bytes=free, held_bytes=held)
+    free_binds = free is not None and free / lws < budget / lws - held
     share = (f"this rank's share is {plan.share_bytes / 2**30:.2f} GiB ({where} / LOCAL_WORLD_SIZE {lws}"
              + (f", less {held / 2**30:.2f} GiB of this process's other loaders" if held else "")
-             + (f", at most its share of {free / 2**30:.2f} GiB free" if free is not None else "") + ")")
+             + (f", capped at its share of {free / 2**30:.2f} GiB free" if free_binds else "") + ")")
     W, gib = cfg.num_workers, lambda n: f"{n / 2**30:.2f} GiB"
     if plan.slots_per_worker and plan.prefetch_factor < cfg.prefetch_factor:
         _warn(f"data.prefetch_factor lowered from {cfg.prefetch_factor} to {plan.prefetch_factor} for this loader: "

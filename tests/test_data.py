@@ -3,7 +3,9 @@ refusal of a cache built for another config."""
 
 from __future__ import annotations
 
+import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -128,6 +130,110 @@ def test_slots_that_do_not_fit_in_shared_memory_are_refused_naming_the_setting(t
         SharedBatchSlots(shapes, batch_size=int(free_samples) + 1, num_workers=1, slots_per_worker=1)
     ok = SharedBatchSlots(shapes, batch_size=1, num_workers=2, slots_per_worker=3)
     assert ok.arrays["features"].is_shared() and ok.nbytes == 6 * 4 * 3 * 512 * 2048 * 2
+
+
+def test_slot_count_is_the_most_that_fit_in_the_ranks_share_of_the_node_budget():
+    from latentwam.data import plan_slots
+
+    def plan(budget, lws=1, workers=2, prefetch=2, **kw):
+        p = plan_slots(budget, local_world_size=lws, slot_bytes=100, num_workers=workers, prefetch_factor=prefetch,
+                       **kw)
+        return p.slots_per_worker, p.prefetch_factor
+
+    # 2 workers x 100-byte slots, prefetch 2: 3 slots per worker (600 bytes) when they fit, never more.
+    assert plan(600) == (3, 2) and plan(10_000) == (3, 2) and plan(math.inf) == (3, 2)
+    assert plan(599) == (2, 1)  # 2 slots work with a prefetch of 1
+    assert plan(399) == (0, 2)  # not even 2 slots: the DataLoader's own transfer at the configured prefetch
+    assert plan_slots(399, local_world_size=1, slot_bytes=100, num_workers=2, prefetch_factor=2).min_bytes == 400
+    assert plan(2400, lws=4) == (3, 2) and plan(2400, lws=8) == (0, 2)  # the node's ranks split the budget
+    assert plan(10_000, lws=4, free_bytes=1200) == (0, 2)  # and the free space: 1200 / 4 < 2 slots
+    assert plan(1000, held_bytes=300) == (3, 2) and plan(1000, held_bytes=500) == (2, 1)  # other loaders' slots
+    # One unpinned worker: the batch its caller still holds is its own, one slot more; pinned copies it out.
+    assert plan(400, workers=1) == (4, 2) and plan(300, workers=1) == (3, 1) and plan(299, workers=1) == (0, 2)
+    assert plan(300, workers=1, pin=True) == (3, 2) and plan(200, workers=1, pin=True) == (2, 1)
+    # The paper config (8 workers, 16 x 28.8 MB micro-batches): a 2 TiB node's 1 TiB /dev/shm at the default
+    # half gives each of 8 ranks 64 GiB, room for 3 slots per worker (11.05 GB); a container's 2 GiB does not.
+    one = 16 * (4 * 3 * 224 * 448 * 3 + 4 * 3 * 512 * 2048 * 2)
+    paper = lambda budget: plan_slots(budget, local_world_size=8, slot_bytes=one, num_workers=8,  # noqa: E731
+                                      prefetch_factor=2)
+    assert paper(0.5 * 2**40).slots_per_worker == 3 and paper(0.5 * 2 * 2**30).slots_per_worker == 0
+
+
+def test_shm_budget_must_be_positive():
+    with pytest.raises(ConfigError, match="data.shm_budget_gb"):
+        DataConfig(shm_budget_gb=0)
+    assert DataConfig(shm_budget_gb=0.5).shm_budget_gb == 0.5 and DataConfig().shm_budget_gb is None
+
+
+@pytest.fixture
+def fresh_slot_accounting(monkeypatch):
+    """No slots of other tests counted against the budget, no warning already said by them."""
+    import weakref
+
+    import latentwam.data as data
+
+    monkeypatch.setattr(data, "_LIVE_SLOTS", weakref.WeakSet())
+    monkeypatch.setattr(data, "_WARNED", set())
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+
+
+def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_one_line_and_same_batches(
+        cache, capsys, monkeypatch, fresh_slot_accounting):
+    """Through the real loader: a budget of 1 KiB falls back to the DataLoader's own transfer and says so in
+    one line (once, however many loaders); 4 local ranks splitting room for 4.5 slots per rank get 2 slots
+    at prefetch 1. Every way gives the batches of the full slot path, epoch after epoch."""
+    from latentwam.data import SlotLoader, size_slots, slot_bytes
+
+    path, _, _ = cache
+    ds_n = 10
+    one = slot_bytes(CacheDataset(str(path)).slot_shapes(), 4)
+    base = DataConfig(num_workers=2, start_method="forkserver", prefetch_factor=2, shared_batches=True)
+    tiny = DataConfig(**{**base.__dict__, "shm_budget_gb": 2**-20})
+    split = DataConfig(**{**base.__dict__, "shm_budget_gb": 4 * 2 * 2.25 * one / 2**30})
+    cpu = torch.device("cpu")
+
+    def make(cfg):
+        sampler = EpochSampler(ds_n, seed=4, epoch_length=ds_n)
+        return build_loader(CacheDataset(str(path), np.arange(ds_n)), sampler, batch_size=4, cfg=cfg, device=cpu,
+                            drop_last=False), sampler
+
+    loaders = {"fallback": make(tiny), "fallback again": make(tiny)}
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1, err
+    assert re.fullmatch(r"warning: data\.shared_batches is off for this run .*need at least 0\.\d\d GiB of /dev/shm "
+                        r"per rank \(2 workers x 2 slots x [\d.]+ MB micro-batch\) but this rank's share is 0\.00 GiB "
+                        r"\(data\.shm_budget_gb 9\.53674e-07 GiB / LOCAL_WORLD_SIZE 1\); raise data\.shm_budget_gb or "
+                        r"/dev/shm \(docker: --shm-size\)", err[0]), err[0]
+    assert not isinstance(loaders["fallback"][0], SlotLoader)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    loaders["4 local ranks"] = make(split)
+    assert loaders["4 local ranks"][0].slots.slots_per_worker == 2 and loaders["4 local ranks"][0].prefetch_factor == 1
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: data.prefetch_factor lowered from 2 to 1 for this loader: "
+                                               "2 shared batch slots per worker fit"), err
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "8")  # room for 1.1 slots: not enough
+    assert size_slots(CacheDataset(str(path)), batch_size=4, cfg=split, pin=False).slots_per_worker == 0
+    # 2 local ranks: room for 4.5 slots per worker, less the 2 x 2 this process holds already (a train loader
+    # beside a val loader): 2.5.
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    assert size_slots(CacheDataset(str(path)), batch_size=4, cfg=split, pin=False).slots_per_worker == 2
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")
+    loaders["slots"] = make(base)
+    assert loaders["slots"][0].slots.slots_per_worker == 3 and loaders["slots"][0].prefetch_factor == 2
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "0")
+    with pytest.raises(ConfigError, match="LOCAL_WORLD_SIZE"):
+        make(base)
+    for epoch in range(2):
+        got = {}
+        for name, (loader, sampler) in loaders.items():
+            sampler.set_state(epoch, 0)
+            got[name] = [{k: v.clone() for k, v in b.items()} for b in loader]  # copies: slots are reused
+        assert [len(b["sample_index"]) for b in got["slots"]] == [4, 4, 2]
+        for name in loaders:
+            assert len(got[name]) == 3 and all(set(a) == set(b) for a, b in zip(got[name], got["slots"]))
+            for a, b in zip(got[name], got["slots"]):
+                for k in a:
+                    assert torch.equal(a[k], b[k]), (name, epoch, k)
 
 
 def test_keeping_slot_batches_is_refused_not_silently_overwritten(cache):

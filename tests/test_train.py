@@ -104,19 +104,33 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
     assert whole.val["val/num_samples"] == 7 and whole.val["val/l2_4s"] > 0
 
 
-def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_path):
+def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_path, capsys, monkeypatch):
     """The training loop on a forkserver worker filling shared batch slots (validation too) sees the same
-    batches as reading in the main process: identical losses and weights after 4 steps across an epoch."""
+    batches as reading in the main process: identical losses and weights after 4 steps across an epoch. So
+    does a run whose /dev/shm budget holds no slots: it trains on the DataLoader's own transfer and says so in
+    one line, for its train and val loaders together."""
+    import latentwam.data as data
+
+    monkeypatch.setattr(data, "_WARNED", set())
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     path, _, test_logs = cache
     ref = run(_experiment(test_logs, "train.max_steps=4"), path, tmp_path / "main", progress=False)
-    got = run(_experiment(test_logs, "train.max_steps=4", "data.num_workers=1", "data.shared_batches=true",
-                          "data.prefetch_factor=1"), path, tmp_path / "workers", progress=False)
-    a, b = load_checkpoint(ref.checkpoint), load_checkpoint(got.checkpoint)
-    for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
+    workers = ("train.max_steps=4", "data.num_workers=1", "data.shared_batches=true", "data.prefetch_factor=1")
+    got = run(_experiment(test_logs, *workers), path, tmp_path / "workers", progress=False)
+    assert "warning" not in capsys.readouterr().err
+    small = run(_experiment(test_logs, *workers, "data.shm_budget_gb=0.000001"), path, tmp_path / "small",
+                progress=False)
+    warnings = [x for x in capsys.readouterr().err.splitlines() if "warning" in x]
+    assert len(warnings) == 1 and warnings[0].startswith("warning: data.shared_batches is off for this run"), warnings
+    assert "data.shm_budget_gb 1e-06 GiB" in warnings[0] and "--shm-size" in warnings[0]
+    a = load_checkpoint(ref.checkpoint)
     losses = lambda p: [r["loss"] for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines()) if "loss" in r]  # noqa: E731
-    assert losses(tmp_path / "main") == losses(tmp_path / "workers") and len(losses(tmp_path / "main")) == 4
-    assert ref.val == got.val
+    for name, res in (("workers", got), ("small", small)):
+        b = load_checkpoint(res.checkpoint)
+        for k in a["model"]:
+            assert torch.equal(a["model"][k], b["model"][k]), (name, k)
+        assert losses(tmp_path / "main") == losses(tmp_path / name) and len(losses(tmp_path / name)) == 4
+        assert ref.val == res.val
 
 
 def test_resume_refuses_a_changed_config_naming_the_field(cache, tmp_path):
