@@ -60,6 +60,7 @@ data:
   pin_memory: false
   persistent_workers: true
   shared_batches: true
+  shm_budget_gb: null                 # the node's ranks split it; null: half of /dev/shm
 
 train:
   global_batch_size: 8

@@ -79,7 +79,8 @@ data:
   start_method: forkserver            # never fork with zarr's I/O thread (storage.md §5.1)
   pin_memory: true
   persistent_workers: true
-  shared_batches: true                # workers fill preallocated /dev/shm slots: 8 x 4 x 16 x 28.8 MB = 14.7 GB per rank
+  shared_batches: true                # workers fill preallocated /dev/shm slots: 8 x 3 x 16 x 28.8 MB = 11.1 GB per rank
+  shm_budget_gb: null                 # the node's ranks split it; null: half of /dev/shm (fewer slots, or none, when short)
 
 train:
   global_batch_size: 512              # §4.1

@@ -67,8 +67,8 @@ class DataConfig:
     shm_budget_gb: float | None = None
     """GiB of /dev/shm the shared batch slots of all ranks on this node may take together, split evenly between
     the node's LOCAL_WORLD_SIZE ranks (torchrun sets it; 1 otherwise); null: SHM_BUDGET_FRACTION of /dev/shm's
-    size. Per worker a rank takes prefetch_factor + 1 micro-batch slots (+ 2 with a single unpinned worker)
-    when they fit, fewer with a lower prefetch_factor when not."""
+    size. Per worker a rank takes prefetch_factor + 1 micro-batch slots (prefetch_factor + 2 for a single
+    unpinned worker) when they fit, fewer with a lower prefetch_factor when not."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.val_fraction < 1.0:
@@ -499,8 +499,9 @@ def size_slots(dataset: SlotDataset, *, batch_size: int, cfg: DataConfig, pin: b
         fewest = slots_needed(1, W, pin=pin)
         plain = (cfg.prefetch_factor * W + 1) * one  # batches in flight + the one held, each in /dev/shm too
         short = (f"; the DataLoader's own transfer also keeps ~{gib(plain)} of batches in {shm_dir} "
-                 f"(prefetch_factor x num_workers + 1), more than that free share: lower data.num_workers or "
-                 f"train.micro_batch_size" if free is not None and plain > free / lws else "")
+                 f"(prefetch_factor x num_workers + 1), more than this rank's share of the {gib(free)} free: its "
+                 f"workers will fail to allocate them; lower data.num_workers or train.micro_batch_size"
+                 if free is not None and plain > free / lws else "")
         _warn(f"data.shared_batches is off for this run (the DataLoader's own transfer instead): shared batch "
               f"slots need at least {gib(plan.min_bytes)} of {shm_dir} per rank ({W} workers x {fewest} slots x "
               f"{one / 1e6:.1f} MB micro-batch) but {share}; raise data.shm_budget_gb or {shm_dir} "
