@@ -388,7 +388,7 @@ def main() -> None:
     ap.add_argument("--skip-loader", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--slots-table", action="store_true",
-                    help="only samples/s against shared slots per worker and the DataLoader's own transfer (zarr store)")
+                    help="only samples/s against shared slots per worker and the DataLoader's own transfer")
     ap.add_argument("--gpu-smoke-on-cpu", action="store_true",
                     help="run the GPU section's code on CPU with the demo config (checks the code; numbers mean nothing)")
     ap.add_argument("--json", type=Path)

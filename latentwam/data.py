@@ -427,8 +427,9 @@ class SlotLoader:
     slot is free at once). Iterates like the DataLoader it wraps.
 
     Guard: a batch's slot is rewritten once the batch after the next has been requested (``slots_needed``).
-    If a handed-out view is still referenced two batches later (someone kept it, e.g. ``list(loader)``), iteration stops with
-    SharedBatchRetainedError instead of letting that data change under its holder unnoticed."""
+    If a handed-out view is still referenced two batches later (someone kept it, e.g. ``list(loader)``),
+    iteration stops with SharedBatchRetainedError instead of letting that data change under its holder
+    unnoticed."""
 
     def __init__(self, loader: DataLoader, slots: SharedBatchSlots, *, pin: bool):
         self.loader, self.slots, self.pin = loader, slots, pin

@@ -38,3 +38,20 @@ def test_gpu_checks_script_refuses_a_machine_without_cuda(tmp_path):
     assert r.returncode != 0
     assert "no CUDA device" in r.stdout + r.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == []
+
+
+@pytest.mark.slow
+def test_slots_table_of_the_loader_benchmark_times_every_slot_count_and_the_fallback(tmp_path):
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "benchmarks/bench_loader.py", "--slots-table", "--logs", "2",
+                        "--frames-per-log", "20", "--feature-dim", "64", "--epochs", "1", "--json", str(out)],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    table = json.loads(out.read_text())["slots_table"]
+    rows = table["rows"]
+    # 2 workers: 2 slots at prefetch 1 are the fewest that work, 3 hold prefetch 2, 4 is prefetch_factor + 2.
+    assert [(x["slots_per_worker"], x["prefetch_factor"]) for x in rows.values()] == [(2, 1), (3, 2), (4, 2), (0, 2)]
+    assert rows["3 slots, prefetch 2"]["shm_bytes"] == 3 * 2 * table["micro_batch_bytes"]
+    for mode in ("cold", "warm"):
+        assert all(table[mode][name]["samples_per_s"] > 0 and len(table[mode][name]["epochs"]) == 1 for name in rows)
+    assert "| DataLoader's own transfer, prefetch 2 | (per batch) |" in r.stdout

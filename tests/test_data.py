@@ -236,6 +236,32 @@ def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_on
                     assert torch.equal(a[k], b[k]), (name, epoch, k)
 
 
+def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(cache, fresh_slot_accounting):
+    """The fewest slots the loader takes (slots_needed) still leave the previous batch unchanged while the
+    caller works on the next one, with the workers given time to fill every slot they may."""
+    import time
+
+    from latentwam.data import slots_needed
+
+    path, _, _ = cache
+    for workers, prefetch in ((1, 2), (2, 2), (2, 1)):
+        cfg = DataConfig(num_workers=workers, prefetch_factor=prefetch, start_method="forkserver")
+        loader = build_loader(CacheDataset(str(path), np.arange(16)), EpochSampler(16, seed=1), batch_size=2,
+                              cfg=cfg, device=torch.device("cpu"))
+        assert loader.slots.slots_per_worker == slots_needed(prefetch, workers) == prefetch + (2 if workers == 1 else 1)
+        prev = kept = None
+        n = 0
+        for b in loader:
+            time.sleep(0.05)  # the workers run ahead as far as the DataLoader lets them
+            if prev is not None:
+                for k in kept:
+                    assert torch.equal(prev[k], kept[k]), (workers, prefetch, n, k)
+            prev, kept = b, {k: b[k].clone() for k in ("images", "features")}
+            n += 1
+        assert n == 8
+        del loader, prev, b
+
+
 def test_keeping_slot_batches_is_refused_not_silently_overwritten(cache):
     from latentwam.data import SharedBatchRetainedError
 
