@@ -89,7 +89,7 @@ def write_raw_and_gzip(cache: Path, work: Path) -> tuple[Path, Path]:
         sample = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader[i].items()}
         with gzip.open(gz / f"{i:06d}.gz", "wb", compresslevel=1) as fh:
             pickle.dump(sample, fh)
-    meta = {"frames": np.asarray(group[schema.SAMPLE_FRAMES][...]).tolist(), "image_shape": [L.num_cameras, *L.image_hw, 3],
+    meta = {"frames": np.asarray(group[schema.SAMPLE_FRAMES][...]).tolist(), "image_shape": [L.num_cameras, *L.crop_hw, 3],
             "feature_shape": [L.num_cameras, L.num_patches, L.feature_dim], "feature_dtype": L.feature_dtype}
     (raw / "meta.json").write_text(json.dumps(meta))
     return raw, gz

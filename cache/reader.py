@@ -234,7 +234,7 @@ class CacheReader:
         out = {}
         needed = np.unique(fr[exists])
         if self.load_images:
-            H, W = L.image_hw
+            H, W = L.crop_hw
             images = self._destination(dst, "images", (B, T, M, H, W, 3), np.uint8)
             self._read_runs(st["images"], st["images_ranged"], st["images_direct"], needed, fr, images)
             images[~exists] = 0

@@ -58,7 +58,7 @@ def render_sample(path: str | Path, sample: str | int, out: str | Path,
     t = int(s["current_index"])
     cams = list(layout.cameras)
     front = cams.index(FRONT_CAMERA) if FRONT_CAMERA in cams else len(cams) // 2
-    H, W = layout.image_hw
+    H, W = layout.crop_hw
     panels = [cv2.cvtColor(s["images"][t, m], cv2.COLOR_RGB2BGR) for m in range(len(cams))]
 
     visible = 0

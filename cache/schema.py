@@ -133,7 +133,8 @@ class CacheLayout:
     num_frames: int
     num_samples: int
     cameras: tuple[str, ...]
-    image_hw: tuple[int, int]
+    crop_hw: tuple[int, int]
+    """(height, width) of the stored crops (the encoder's input); stored as ``image_hw`` in the layout record."""
     num_patches: int
     feature_dim: int
     frame_offsets: tuple[int, ...]
@@ -182,7 +183,7 @@ class CacheLayout:
             "num_frames": self.num_frames,
             "num_samples": self.num_samples,
             "cameras": list(self.cameras),
-            "image_hw": list(self.image_hw),
+            "image_hw": list(self.crop_hw),  # the on-disk key of format 1
             "num_patches": self.num_patches,
             "feature_dim": self.feature_dim,
             "frame_offsets": list(self.frame_offsets),
@@ -197,7 +198,7 @@ class CacheLayout:
             num_frames=int(d["num_frames"]),
             num_samples=int(d["num_samples"]),
             cameras=tuple(d["cameras"]),
-            image_hw=(int(d["image_hw"][0]), int(d["image_hw"][1])),
+            crop_hw=(int(d["image_hw"][0]), int(d["image_hw"][1])),
             num_patches=int(d["num_patches"]),
             feature_dim=int(d["feature_dim"]),
             frame_offsets=tuple(int(o) for o in d["frame_offsets"]),
@@ -238,7 +239,7 @@ class ArraySpec:
 def array_specs(layout: CacheLayout) -> dict[str, ArraySpec]:
     """The arrays of a cache with this layout, in creation order."""
     F, N, M = layout.num_frames, layout.num_samples, layout.num_cameras
-    H, W = layout.image_hw
+    H, W = layout.crop_hw
     S, D, T, P = layout.num_patches, layout.feature_dim, layout.num_offsets, layout.frames_per_shard
     rows = max(1, min(PLAN_CHUNK_ROWS, F))
     srows = max(1, min(PLAN_CHUNK_ROWS, N))

@@ -148,7 +148,7 @@ class CacheWriter:
         """Raise CacheLayoutError unless images, features and statuses are those of shard ``shard`` (``n``
         frames) in this store's layout."""
         L = self.layout
-        H, W = L.image_hw
+        H, W = L.crop_hw
         want_img = (n, L.num_cameras, H, W, 3)
         want_feat = (n, L.num_cameras, L.num_patches, L.feature_dim)
         if images.shape != want_img or images.dtype != np.uint8:

@@ -94,7 +94,7 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
         "frames_per_shard": layout.frames_per_shard,
         "cameras": list(layout.cameras),
         "frame_offsets": list(layout.frame_offsets),
-        "image_hw": list(layout.image_hw),
+        "crop_hw": list(layout.crop_hw),
         "num_patches": layout.num_patches,
         "feature_dim": layout.feature_dim,
         "feature_dtype": layout.feature_dtype,
@@ -124,7 +124,7 @@ def format_summary(d: dict[str, Any]) -> str:
         f"  samples: {d['num_samples']}   frames: {d['num_frames']}   logs: {d['num_logs']}",
         f"  shards done: {d['shards_done']}/{d['shards_total']}  ({d['frames_per_shard']} frames per shard)"
         + (f"   FAILED shards: {', '.join(str(f['shard']) for f in d['failed_shards'])}" if d["failed_shards"] else ""),
-        f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   crop (H, W): {tuple(d['image_hw'])}",
+        f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   crop (H, W): {tuple(d['crop_hw'])}",
         f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']})",
         f"  invalid frames: {d['num_invalid_frames']}   frames without images (expected, NAVSIM ships none for "
         f"future frames): {d['num_frames_without_images']}",

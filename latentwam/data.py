@@ -135,7 +135,7 @@ def check_cache_compatible(path: str, layout: Any, attrs: dict[str, Any], data: 
     check("model.world_model.frame_offsets", list(model.world_model.frame_offsets), list(layout.frame_offsets))
     if model.geometry.mode != "off":
         check("model.geometry.teacher_feature_dim", model.geometry.teacher_feature_dim, layout.feature_dim)
-    check("model.encoder.image_size_hw", list(model.encoder.image_size_hw), list(layout.image_hw))
+    check("model.encoder.image_size_hw", list(model.encoder.image_size_hw), list(layout.crop_hw))
     pre = attrs.get("preprocess") or {}
     check("data.resize_hw", list(data.resize_hw), _hw(pre.get("resize_size_wh")))
     check("data.crop_hw", list(data.crop_hw), _hw(pre.get("crop_size_wh")))
@@ -343,7 +343,7 @@ class CacheDataset(SlotDataset):
 
     def slot_shapes(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         L = self.reader.layout
-        shapes = {"images": ((L.num_offsets, L.num_cameras, *L.image_hw, 3), np.dtype(np.uint8))}
+        shapes = {"images": ((L.num_offsets, L.num_cameras, *L.crop_hw, 3), np.dtype(np.uint8))}
         if self.features:
             shapes["features"] = ((L.num_offsets, L.num_cameras, L.num_patches, L.feature_dim),
                                   np.dtype(L.feature_dtype))

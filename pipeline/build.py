@@ -317,7 +317,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
     T = len(scfg.frame_offsets)
     crop_w, crop_h = cfg.preprocess.crop_size
     layout = schema.CacheLayout(
-        num_frames=F, num_samples=N, cameras=tuple(cameras), image_hw=(crop_h, crop_w), num_patches=num_patches,
+        num_frames=F, num_samples=N, cameras=tuple(cameras), crop_hw=(crop_h, crop_w), num_patches=num_patches,
         feature_dim=int(teacher_info["feature_dim"]), frame_offsets=tuple(scfg.frame_offsets),
         frames_per_shard=cfg.frames_per_shard, feature_dtype=cfg.feature_dtype, image_codec=cfg.image_codec,
     )
@@ -613,7 +613,7 @@ class _ShardBuffers:
 
     def take(self) -> tuple[np.ndarray, np.ndarray]:
         if self.free.empty() and self.made < self.count:
-            L, (H, W) = self.layout, self.layout.image_hw
+            L, (H, W) = self.layout, self.layout.crop_hw
             self.made += 1
             # Every frame of a shard is written before the shard is handed over (images by the decoder or
             # zeroed, features by the teacher or set to NaN), so the features need no fill.

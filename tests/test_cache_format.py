@@ -50,7 +50,7 @@ def make_world(seed: int = 0, log_lengths=(30, 22), fps: int = 4, no_image_frame
     index = {k: i for i, k in enumerate(keys)}
     F, N, M = len(keys), len(samples), len(CAMS)
     fi = np.array([[index[(log, r)] if r is not None else -1 for r in refs] for log, _, refs in samples], np.int32)
-    layout = schema.CacheLayout(num_frames=F, num_samples=N, cameras=CAMS, image_hw=HW, num_patches=S, feature_dim=D,
+    layout = schema.CacheLayout(num_frames=F, num_samples=N, cameras=CAMS, crop_hw=HW, num_patches=S, feature_dim=D,
                                 frame_offsets=OFFSETS, frames_per_shard=fps, feature_dtype=feature_dtype,
                                 image_codec=image_codec)
     tokens = [f"{log}-{i:04d}" for log, i in keys]
