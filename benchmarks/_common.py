@@ -36,7 +36,8 @@ def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: in
     every log in one split, using the tiny teacher at ``feature_dim``."""
     import yaml
 
-    from pipeline.build import BuildConfig, run_build
+    from pipeline.build import run_build
+    from pipeline.build_config import BuildConfig
     from pipeline.demo_world import write_demo_dataset
 
     ds = write_demo_dataset(work / "data", num_logs=logs, frames_per_log=frames_per_log, seed=0, image_size=image_size,

@@ -38,21 +38,22 @@ import zarr
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _common import describe_machine  # noqa: E402
+from cache import sample as contract  # noqa: E402
 from cache import schema  # noqa: E402
 from cache.create import create_store  # noqa: E402
 from cache.plan import FrameStatus  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from cache.shard_writer import CacheWriter  # noqa: E402
 from cache.summary import describe  # noqa: E402
-from pipeline.build import (  # noqa: E402
-    BuildConfig, DecodeTask, _Decoder, build_teacher_for, num_patches_for, plan_build, resolve_inputs, run_build,
-    run_teacher,
-)
+from pipeline.build import run_build  # noqa: E402
+from pipeline.build_config import BuildConfig  # noqa: E402
+from pipeline.build_plan import num_patches_for, plan_build, resolve_inputs  # noqa: E402
+from pipeline.decode import DecodeTask, Decoder  # noqa: E402
+from pipeline.frame_pipeline import build_teacher_for, run_teacher  # noqa: E402
 from pipeline.demo_world import write_demo_dataset  # noqa: E402
-from pipeline.geometry import PreprocessConfig  # noqa: E402
 from wamcore.device import DeviceError, resolve_device  # noqa: E402
 
-CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
+CAMERAS = contract.CAMERAS
 
 
 def machine() -> str:
@@ -63,12 +64,12 @@ def standalone_stages(cfg: BuildConfig, store: Path, work: Path) -> tuple[dict[s
     """Each stage alone over the build's frames: decode+preprocess (same pool), teacher, write."""
     teacher = build_teacher_for(cfg)
     info = teacher.info.to_dict()
-    plan = plan_build(cfg, info, num_patches=num_patches_for(info, cfg.preprocess.crop_size), inputs=resolve_inputs(cfg))
+    plan = plan_build(cfg, info, num_patches=num_patches_for(info, cfg.preprocess.crop_hw), inputs=resolve_inputs(cfg))
     L = plan.cache_plan.layout
     tasks = [DecodeTask(i, f.token, tuple(f.record.cameras[c].data_path for c in L.cameras))
              for i, f in enumerate(plan.frames)]
     t0 = time.perf_counter()
-    dec = _Decoder(tasks, plan.sensor_root, cfg.preprocess, cfg.workers,
+    dec = Decoder(tasks, plan.sensor_root, cfg.preprocess, cfg.workers,
                    cfg.prefetch_frames or max(4 * cfg.batch_size, 4 * cfg.workers), cfg.mp_context)
     parts = np.zeros(2)
     for _ in tasks:
@@ -167,7 +168,7 @@ def main() -> None:
         cfg = BuildConfig(out=str(out), split_file=str(split_file), data_split=ds.data_split, data_root=str(ds.root),
                           teacher="tiny", teacher_options={"feature_dim": args.feature_dim}, device=args.device,
                           batch_size=args.batch_size, workers=args.workers, frames_per_shard=args.frames_per_shard,
-                          preprocess=PreprocessConfig(source_size=ds.image_size), progress=False,
+                          preprocess=ds.preprocess_config(), progress=False,
                           image_codec=args.image_codec, mp_context="spawn")  # spawn: the decode workers are our children, so rusage counts them
         c0, l0 = cpu_s(), os.getloadavg()[0]
         res = run_build(cfg, log=lambda s: None)

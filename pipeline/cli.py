@@ -45,13 +45,12 @@ _storage_option = click.option(
          "FSSPEC_S3_*).")
 
 
-def _parse_size(value: str | None):
-    if value is None:
-        return None
+def _parse_wxh(value: str) -> tuple[int, int]:
+    """A user's ``WIDTHxHEIGHT`` (how image sizes are usually written) as the (height, width) code uses."""
     w, sep, h = value.lower().partition("x")
     if not sep or not w.isdigit() or not h.isdigit():
         raise click.BadParameter(f"expected WIDTHxHEIGHT, e.g. 1920x1080, got {value!r}")
-    return (int(w), int(h))
+    return (int(h), int(w))
 
 
 @main.command("build")
@@ -103,9 +102,9 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
     kept failing (they are listed; re-run to retry them)."""
     import os
 
-    from pipeline.build import BuildConfig, run_build
+    from pipeline.build import run_build
+    from pipeline.build_config import BuildConfig, RayConfig
     from pipeline.geometry import PreprocessConfig
-    from pipeline.ray_executor import RayConfig
 
     if out is None:
         from wamcore.paths import default_cache_path
@@ -113,7 +112,7 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
         out = default_cache_path(teacher, split=split, split_file=split_file)
     if workers is None:
         workers = max(1, min(8, (os.cpu_count() or 2) - 1))
-    pp = PreprocessConfig() if source_size is None else PreprocessConfig(source_size=_parse_size(source_size))
+    pp = PreprocessConfig() if source_size is None else PreprocessConfig(source_hw=_parse_wxh(source_size))
     cfg = BuildConfig(
         out=out, split=split, split_file=split_file, data_split=data_split, data_root=data_root,
         devkit_root=devkit_root, teacher=teacher, teacher_weights=teacher_weights,

@@ -47,6 +47,8 @@ import cv2
 import numpy as np
 import yaml
 
+from wamcore.progress import Progress
+
 from .errors import PipelineError
 from .geometry import (
     PreprocessConfig,
@@ -571,8 +573,9 @@ class DemoDataset:
         return self.root / "sensor_blobs" / self.data_split
 
     def preprocess_config(self, **overrides) -> PreprocessConfig:
-        """The paper's resize + crop for this dataset's image size (source_size = image_size)."""
-        return PreprocessConfig(source_size=self.image_size, **overrides)
+        """The paper's resize + crop for this dataset's images (``image_size`` is (W, H))."""
+        w, h = self.image_size
+        return PreprocessConfig(source_hw=(h, w), **overrides)
 
 
 def _command_index(lateral: float) -> int:
@@ -832,8 +835,6 @@ def write_demo_dataset(
     logs: dict[str, DemoLog] = {}
     bar = None
     if progress:
-        from wamcore.progress import Progress
-
         bar = Progress(num_logs * frames_per_log * len(cameras), "demo-data", unit="images")
     try:
         if workers > 1:

@@ -11,6 +11,7 @@ caller can tell the cases apart by type:
                      calibration, or a K that is not 3x3
 * ``ImageError``     a camera image that is missing, unreadable or of the wrong size
 * ``SampleError``    a sample whose trajectory frames are not in the log
+* ``BuildInputError`` ``--strict``: a bad input frame stops the build
 """
 
 from __future__ import annotations
@@ -69,3 +70,7 @@ class ImageError(PipelineError):
 
 class SampleError(PipelineError):
     """A Latent-WAM sample cannot be built from its log (its trajectory frames are past the log's end)."""
+
+
+class BuildInputError(PipelineError):
+    """``--strict``: a frame of the input is bad (names the file and token)."""

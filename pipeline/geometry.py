@@ -22,18 +22,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from cache.sample import CROP_HW, RESIZE_HW, SOURCE_HW, wrap_angle
 from wamcore.config import ConfigError
 
 from .errors import ImageError
 
 # ---------------------------------------------------------------------------------------------------
 # Angles, SE(2) and quaternions
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Wrap angles to [-pi, pi] the way NAVSIM does (``atan2(sin a, cos a)``)."""
-    angle = np.asarray(angle, dtype=np.float64)
-    return np.arctan2(np.sin(angle), np.cos(angle))
 
 
 def absolute_to_relative_se2(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -189,35 +184,35 @@ _INTERPOLATION = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
 
 @dataclass(frozen=True)
 class PreprocessConfig:
-    """Resize then centre-crop; all sizes are (width, height) pairs in pixels."""
+    """Resize then centre-crop; all sizes are (height, width) pairs in pixels."""
 
-    source_size: tuple[int, int] = (1920, 1080)
-    """(W, H) of the camera images as stored (NAVSIM: 1920x1080); other sizes raise an ImageError."""
-    resize_size: tuple[int, int] = (455, 256)
-    """(W, H) after the resize (paper App. B.1)."""
-    crop_size: tuple[int, int] = (448, 224)
-    """(W, H) of the centre crop (paper App. B.1); must fit inside resize_size."""
+    source_hw: tuple[int, int] = SOURCE_HW
+    """(H, W) of the camera images as stored (NAVSIM: 1080x1920); other sizes raise an ImageError."""
+    resize_hw: tuple[int, int] = RESIZE_HW
+    """(H, W) after the resize (paper App. B.1)."""
+    crop_hw: tuple[int, int] = CROP_HW
+    """(H, W) of the centre crop (paper App. B.1); must fit inside resize_hw."""
     interpolation: str = "area"
     """cv2 resize filter: "area" (default: an anti-aliased box filter, right for a 4.2x downscale;
     it keeps blob centroids exact) or "linear" (samples 2x2 source pixels, aliases at this scale).
     The paper does not say which it used."""
 
     def __post_init__(self) -> None:
-        for name in ("source_size", "resize_size", "crop_size"):
+        for name in ("source_hw", "resize_hw", "crop_hw"):
             value = getattr(self, name)
             if (
                 not isinstance(value, (tuple, list))
                 or len(value) != 2
                 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in value)
             ):
-                raise ConfigError(f"expected a (width, height) pair of positive integers, got {value!r}", key=name)
+                raise ConfigError(f"expected a (height, width) pair of positive integers, got {value!r}", key=name)
             object.__setattr__(self, name, (int(value[0]), int(value[1])))
-        (rw, rh), (cw, ch) = self.resize_size, self.crop_size
+        (rh, rw), (ch, cw) = self.resize_hw, self.crop_hw
         if cw > rw or ch > rh:
             raise ConfigError(
-                f"crop_size {self.crop_size} must fit inside resize_size {self.resize_size}: "
-                "lower crop_size or raise resize_size",
-                key="crop_size",
+                f"crop_hw {self.crop_hw} must fit inside resize_hw {self.resize_hw}: "
+                "lower crop_hw or raise resize_hw",
+                key="crop_hw",
             )
         if self.interpolation not in _INTERPOLATION:
             raise ConfigError(
@@ -227,7 +222,7 @@ class PreprocessConfig:
     @property
     def scale(self) -> tuple[float, float]:
         """(s_x, s_y) = resize / source (paper App. B.2)."""
-        return (self.resize_size[0] / self.source_size[0], self.resize_size[1] / self.source_size[1])
+        return (self.resize_hw[1] / self.source_hw[1], self.resize_hw[0] / self.source_hw[0])
 
 
 def crop_offsets(cfg: PreprocessConfig) -> tuple[int, int]:
@@ -238,30 +233,31 @@ def crop_offsets(cfg: PreprocessConfig) -> tuple[int, int]:
     were actually cut (using 3.5 would put K' half a pixel off the stored pixels). Equal to the paper's
     value whenever resize - crop is even (y: 16).
     """
-    (rw, rh), (cw, ch) = cfg.resize_size, cfg.crop_size
+    (rh, rw), (ch, cw) = cfg.resize_hw, cfg.crop_hw
     return ((rw - cw) // 2, (rh - ch) // 2)
 
 
 def preprocess_image(image: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
-    """Resize a (H, W, 3) uint8 image to ``resize_size`` and centre-crop it to ``crop_size``.
+    """Resize a (H, W, 3) uint8 image to ``resize_hw`` and centre-crop it to ``crop_hw``.
 
     Returns a C-contiguous (crop_h, crop_w, 3) uint8 array.
     """
-    sw, sh = cfg.source_size
+    sh, sw = cfg.source_hw
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ImageError(f"expected a (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
     if image.shape[:2] != (sh, sw):
         raise ImageError(
-            f"expected an image of {sw}x{sh} (source_size), got {image.shape[1]}x{image.shape[0]}: "
-            "set source_size to the size of the stored images"
+            f"expected an image of {sw}x{sh} (the source size), got {image.shape[1]}x{image.shape[0]}: "
+            "set the source size (wam-cache build --source-size WxH) to the size of the stored images"
         )
-    rw, rh = cfg.resize_size
-    if (rw, rh) == (sw, sh):
+    rh, rw = cfg.resize_hw
+    if (rh, rw) == (sh, sw):
         resized = image
     else:
+        # cv2 takes the destination size as (width, height)
         resized = cv2.resize(image, (rw, rh), interpolation=_INTERPOLATION[cfg.interpolation])  # (rh, rw, 3)
     ox, oy = crop_offsets(cfg)
-    cw, ch = cfg.crop_size
+    ch, cw = cfg.crop_hw
     return np.ascontiguousarray(resized[oy : oy + ch, ox : ox + cw])
 
 

@@ -306,13 +306,13 @@ def load_image(
     data_path: str,
     *,
     token: str | None = None,
-    expected_size: tuple[int, int] | None = None,
+    expected_hw: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Decode ``sensor_root / data_path`` to a (H, W, 3) uint8 RGB array (as NAVSIM's PIL load).
 
     Raises ImageError (naming the path and token) when the file is missing, truncated (a JPEG without
     its end marker: decoders would silently fill the rest with grey), undecodable, or not of
-    ``expected_size`` (W, H) when that is given.
+    ``expected_hw`` (height, width) when that is given.
     """
     path = Path(sensor_root) / data_path
     try:
@@ -326,9 +326,9 @@ def load_image(
     bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
         raise ImageError(f"cannot decode image ({len(data)} bytes)", path=path, token=token)
-    if expected_size is not None and (bgr.shape[1], bgr.shape[0]) != tuple(expected_size):
-        raise ImageError(
-            f"expected a {expected_size[0]}x{expected_size[1]} image, got {bgr.shape[1]}x{bgr.shape[0]}",
+    if expected_hw is not None and bgr.shape[:2] != tuple(expected_hw):
+        raise ImageError(  # sizes read WxH here, as image tools and --source-size write them
+            f"expected a {expected_hw[1]}x{expected_hw[0]} image, got {bgr.shape[1]}x{bgr.shape[0]}",
             path=path, token=token,
         )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

@@ -39,42 +39,15 @@ import json
 import os
 import socket
 from collections import Counter
-from dataclasses import dataclass
 from typing import Any, Callable
 
 from cache.location import as_location
 from cache.shard_writer import CacheWriter
+from wamcore.progress import Progress
 
-from .errors import PipelineError
-
-
-@dataclass(frozen=True)
-class RayConfig:
-    """Settings of the Ray executor (``wam-cache build --executor ray``)."""
-
-    address: str | None = None
-    """Cluster to join: None starts a local Ray instance (or uses one this process already started; $RAY_ADDRESS
-    applies), ``auto`` joins the cluster started with ``ray start`` on this machine, ``HEAD_HOST:6379`` that one."""
-    max_retries: int = 2
-    """Times a failed shard is tried again before it is reported failed (2: three attempts in all)."""
-    shards_per_task: int = 4
-    """Shards per Ray task. More amortises the teacher load of a GPU task (a fresh process per task); fewer
-    spreads small builds over more workers. Retries always run one shard per task."""
-    num_cpus: float | None = None
-    """CPUs each task asks for; None -> decode workers + 1 (the teacher and writer threads)."""
-    num_gpus: float | None = None
-    """GPUs each task asks for; None -> 1 with --device cuda (or auto on a cluster with GPUs), else 0. A
-    fraction (0.5) shares a GPU."""
-
-    def __post_init__(self) -> None:
-        if self.max_retries < 0:
-            raise ValueError(f"ray.max_retries must be >= 0, got {self.max_retries}")
-        if self.shards_per_task < 1:
-            raise ValueError(f"ray.shards_per_task must be >= 1, got {self.shards_per_task}")
-        for name in ("num_cpus", "num_gpus"):
-            v = getattr(self, name)
-            if v is not None and v < 0:
-                raise ValueError(f"ray.{name} must be >= 0, got {v}")
+from .build_config import BuildConfig, RayConfig
+from .errors import BuildInputError, PipelineError
+from .frame_pipeline import StageTimes, build_teacher_for, process_shards
 
 
 class RayExecutorError(PipelineError):
@@ -87,28 +60,24 @@ class RayExecutorError(PipelineError):
 _TEACHERS: dict[str, Any] = {}
 
 
-def _teacher(cfg):
+def _teacher(cfg: BuildConfig):
     """The build's teacher, built once per worker process."""
     key = json.dumps([cfg.teacher, cfg.teacher_weights, cfg.device, sorted(cfg.teacher_options.items())],
                      default=str)
     if key not in _TEACHERS:
-        from pipeline.build import build_teacher_for
-
         _TEACHERS.clear()  # one teacher per process
         _TEACHERS[key] = build_teacher_for(cfg)
     return _TEACHERS[key]
 
 
-def teacher_info_task(cfg) -> dict[str, Any]:
+def teacher_info_task(cfg: BuildConfig) -> dict[str, Any]:
     return _teacher(cfg).info.to_dict()
 
 
-def build_shards_task(cfg, inputs, shards: list[int], threads: int) -> dict[str, Any]:
+def build_shards_task(cfg: BuildConfig, inputs, shards: list[int], threads: int) -> dict[str, Any]:
     """One Ray task: build ``shards`` of the store at ``cfg.out`` (skipping any an earlier attempt finished),
     the teacher on ``threads`` CPU threads (the task's CPUs less its decode workers)."""
     import torch
-
-    from pipeline.build import process_shards
 
     torch.set_num_threads(threads)
     writer = CacheWriter(as_location(cfg.out, cfg.storage_options))
@@ -144,7 +113,7 @@ def _error_text(exc: BaseException) -> tuple[str, str]:
 class RayShardExecutor:
     """Connects to Ray, builds the teacher info on a worker, runs shard tasks with retries (see module doc)."""
 
-    def __init__(self, cfg, *, log: Callable[[str], None]):
+    def __init__(self, cfg: BuildConfig, *, log: Callable[[str], None]):
         ray = _import_ray()
         self.ray = ray
         self.cfg = dataclasses.replace(cfg, progress=False)  # what each task gets: no progress bars in workers
@@ -227,75 +196,88 @@ class RayShardExecutor:
     def run(self, plan, writer: CacheWriter, todo: list[int]):
         """Build ``todo`` on the cluster. Returns (frames written, StageTimes, statuses Counter, failed shards:
         shard -> record)."""
-        from wamcore.progress import Progress
-
-        from .build import BuildInputError, StageTimes
-
-        ray, rcfg, cfg = self.ray, self.rcfg, self.driver_cfg
+        ray, cfg = self.ray, self.driver_cfg
         L = writer.layout
-        size = {k: L.shard_range(k)[1] - L.shard_range(k)[0] for k in todo}
-        times = StageTimes(workers=max(1, cfg.workers))
-        counts: Counter = Counter()
-        attempts: Counter = Counter()
-        history: dict[int, list[str]] = {}
-        failed: dict[int, dict[str, Any]] = {}
-        pending: dict[Any, list[int]] = {}
-        frames_done = 0
-        hosts: Counter = Counter()
+        st = _RunState({k: L.shard_range(k)[1] - L.shard_range(k)[0] for k in todo},
+                       StageTimes(workers=max(1, cfg.workers)))
 
         def submit(group: list[int]) -> None:
-            pending[self._build.remote(self.cfg, plan.shard_inputs(group), group, self.threads)] = group
+            st.pending[self._build.remote(self.cfg, plan.shard_inputs(group), group, self.threads)] = group
 
-        for i in range(0, len(todo), rcfg.shards_per_task):
-            submit(todo[i : i + rcfg.shards_per_task])
-        bar = Progress(sum(size.values()), "build", unit="frames", enabled=cfg.progress)
+        for i in range(0, len(todo), self.rcfg.shards_per_task):
+            submit(todo[i : i + self.rcfg.shards_per_task])
+        bar = Progress(sum(st.size.values()), "build", unit="frames", enabled=cfg.progress)
         try:
             with bar:
-                while pending:
-                    ready, _ = ray.wait(list(pending), num_returns=1)
+                while st.pending:
+                    ready, _ = ray.wait(list(st.pending), num_returns=1)
                     for ref in ready:
-                        group = pending.pop(ref)
+                        group = st.pending.pop(ref)
                         try:
                             res = ray.get(ref)
                         except ray.exceptions.RayError as exc:
-                            cause = getattr(exc, "cause", None)
-                            if cfg.strict and isinstance(cause, BuildInputError):
-                                raise cause from None
-                            line, tail = _error_text(exc)
-                            for k in group:
-                                marker = writer.read_marker(k)
-                                if marker is not None:  # finished before the task failed
-                                    frames_done += size[k]
-                                    counts.update(marker["reason"])
-                                    bar.update(size[k])
-                                    continue
-                                attempts[k] += 1
-                                history.setdefault(k, []).append(line)
-                                if attempts[k] > rcfg.max_retries:
-                                    record = {"attempts": attempts[k], "error": line, "errors": history[k],
-                                              "traceback": tail, "failed_utc": _dt.datetime.now(_dt.timezone.utc)
-                                              .isoformat(timespec="seconds")}
-                                    writer.record_failure(k, record)
-                                    failed[k] = {"start": L.shard_range(k)[0], "stop": L.shard_range(k)[1], **record}
-                                    self.log(f"shard {k} failed {attempts[k]} times, giving up on it: {line}")
-                                else:
-                                    self.log(f"shard {k} failed (attempt {attempts[k]} of {rcfg.max_retries + 1}), "
-                                             f"retrying: {line}")
-                                    submit([k])
+                            self._task_failed(exc, group, writer, st, bar, submit)
                         else:
-                            frames_done += res["frames"]
-                            counts.update(res["counts"])
-                            hosts[res["host"]] += len(res["written"])
-                            for name, v in res["times"].items():
-                                if name != "workers":
-                                    setattr(times, name, getattr(times, name) + v)
-                            bar.update(sum(size[k] for k in group))
-                        bar.postfix = f"{len(pending)} tasks in flight" + (f", {len(failed)} shards failed" if failed else "")
+                            st.task_done(res, group, bar)
+                        bar.postfix = (f"{len(st.pending)} tasks in flight"
+                                       + (f", {len(st.failed)} shards failed" if st.failed else ""))
         except BaseException:
-            for ref in pending:
+            for ref in st.pending:
                 ray.cancel(ref)
             raise
-        if hosts:
-            self.log("shards written per node: " + ", ".join(f"{h} {n}" for h, n in sorted(hosts.items())))
-        return frames_done, times, counts, failed
+        if st.hosts:
+            self.log("shards written per node: " + ", ".join(f"{h} {n}" for h, n in sorted(st.hosts.items())))
+        return st.frames_done, st.times, st.counts, st.failed
 
+    def _task_failed(self, exc: BaseException, group: list[int], writer: CacheWriter, st: "_RunState", bar,
+                     submit: Callable[[list[int]], None]) -> None:
+        """A task of ``group`` failed: its shards that finished count as done, the others are retried one by
+        one or, past ``max_retries``, recorded failed. ``--strict`` input errors stop the build."""
+        cause = getattr(exc, "cause", None)
+        if self.driver_cfg.strict and isinstance(cause, BuildInputError):
+            raise cause from None
+        line, tail = _error_text(exc)
+        max_retries = self.rcfg.max_retries
+        for k in group:
+            marker = writer.read_marker(k)
+            if marker is not None:  # finished before the task failed
+                st.frames_done += st.size[k]
+                st.counts.update(marker["reason"])
+                bar.update(st.size[k])
+                continue
+            st.attempts[k] += 1
+            st.history.setdefault(k, []).append(line)
+            if st.attempts[k] > max_retries:
+                record = {"attempts": st.attempts[k], "error": line, "errors": st.history[k], "traceback": tail,
+                          "failed_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+                writer.record_failure(k, record)
+                a, b = writer.layout.shard_range(k)
+                st.failed[k] = {"start": a, "stop": b, **record}
+                self.log(f"shard {k} failed {st.attempts[k]} times, giving up on it: {line}")
+            else:
+                self.log(f"shard {k} failed (attempt {st.attempts[k]} of {max_retries + 1}), retrying: {line}")
+                submit([k])
+
+
+@dataclasses.dataclass
+class _RunState:
+    """The driver's book-keeping over one :meth:`RayShardExecutor.run`."""
+
+    size: dict[int, int]  # shard -> frames
+    times: StageTimes
+    counts: Counter = dataclasses.field(default_factory=Counter)
+    attempts: Counter = dataclasses.field(default_factory=Counter)
+    history: dict[int, list[str]] = dataclasses.field(default_factory=dict)
+    failed: dict[int, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    pending: dict[Any, list[int]] = dataclasses.field(default_factory=dict)  # task ref -> its shards
+    frames_done: int = 0
+    hosts: Counter = dataclasses.field(default_factory=Counter)
+
+    def task_done(self, res: dict[str, Any], group: list[int], bar) -> None:
+        self.frames_done += res["frames"]
+        self.counts.update(res["counts"])
+        self.hosts[res["host"]] += len(res["written"])
+        for name, v in res["times"].items():
+            if name != "workers":
+                setattr(self.times, name, getattr(self.times, name) + v)
+        bar.update(sum(self.size[k] for k in group))

@@ -28,6 +28,7 @@ import numpy as np
 
 from wamcore import scene_filter as _sf
 from wamcore.scene_filter import DEVKIT_ROOT_ENV, SPLIT_CONFIG_DIR, SceneFilter, SceneFilterError
+from wamcore.progress import Progress
 
 from .errors import DataRootError, FrameError, SampleError, SplitError
 from .geometry import absolute_to_relative_se2
@@ -153,8 +154,6 @@ def filter_scenes(
     scenes: dict[str, Scene] = {}
     bar = None
     if progress:
-        from wamcore.progress import Progress
-
         bar = Progress(len(log_files), "scan logs", unit="logs")
     try:
         for log_path in log_files:

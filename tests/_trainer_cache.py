@@ -11,7 +11,8 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.build import BuildConfig, run_build
+from pipeline.build import run_build
+from pipeline.build_config import BuildConfig
 
 FEATURE_DIM = 64
 

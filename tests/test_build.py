@@ -25,7 +25,9 @@ from cache.index import read_frames_table, read_samples_table
 from cache.reader import CacheReader
 from cache.shard_writer import CacheWriter
 from cache.verify import verify_cache
-from pipeline.build import BuildConfig, BuildInputError, run_build
+from pipeline.build import run_build
+from pipeline.build_config import BuildConfig
+from pipeline.errors import BuildInputError
 from pipeline.geometry import adjust_intrinsics, preprocess_image, relative_cam2world
 from pipeline.navsim_logs import load_image
 

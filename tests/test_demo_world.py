@@ -36,7 +36,7 @@ def test_layout_and_split_files(demo_dataset):
     assert len(tokens) == sum(len(t.tokens) for t in ds.logs.values())  # unique
     frame = read_log(ds.logs_dir / f"{ds.test_logs[0]}.pkl", cameras=ALL_CAMERAS)[0]
     for cam in frame.cameras.values():
-        img = load_image(ds.sensor_root, cam.data_path, expected_size=ds.image_size)
+        img = load_image(ds.sensor_root, cam.data_path, expected_hw=ds.image_size[::-1])
         assert img.std() > 10  # a rendered scene, not a blank image
 
 

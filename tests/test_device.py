@@ -23,7 +23,7 @@ from cache.shard_writer import CacheWriter
 from latentwam.cli import main as wam_train
 from latentwam.config import load_experiment
 from latentwam.train import run
-from pipeline.build import BuildConfig
+from pipeline.build_config import BuildConfig
 from pipeline.cli import main as wam_cache
 from wamcore.device import DeviceError, DeviceUnavailableError, parse_device_spec, resolve_device
 

@@ -38,9 +38,9 @@ from wamcore.config import ConfigError, from_dict
 _SIGMA_PX = 5.0  # dot size in source pixels
 
 
-def _render_dots(uv: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def _render_dots(uv: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Gaussian dots centred at continuous (corner-convention) positions uv, as a (H, W, 3) uint8 image."""
-    w, h = size
+    h, w = hw
     img = np.zeros((h, w), np.float64)
     r = int(4 * _SIGMA_PX)
     for u, v in uv:
@@ -70,11 +70,11 @@ def _find_dots(img: np.ndarray) -> np.ndarray:
 
 def _dot_case(cfg: PreprocessConfig, camera: str, tmp_path, seed: int = 0):
     rng = np.random.default_rng(seed)
-    cam = navsim_like_rig(cfg.source_size)[camera]
+    cam = navsim_like_rig(cfg.source_hw[::-1])[camera]  # the rig takes (W, H)
     k, t_ego2cam = cam.intrinsic, ego2cam_matrix(cam.sensor2lidar_rotation, cam.sensor2lidar_translation)
     sx, sy = cfg.scale
     ox, oy = crop_offsets(cfg)
-    cw, ch = cfg.crop_size
+    ch, cw = cfg.crop_hw
     # Source-pixel region that lands inside the crop with a margin, on a jittered grid of dots.
     margin = 6
     u_lo, u_hi = (ox + margin) / sx, (ox + cw - margin) / sx
@@ -91,8 +91,8 @@ def _dot_case(cfg: PreprocessConfig, camera: str, tmp_path, seed: int = 0):
     uv_full, z = project_points(k, t_ego2cam, points_ego)
     assert (z > 0).all()
     path = tmp_path / "dots.png"
-    assert cv2.imwrite(str(path), cv2.cvtColor(_render_dots(uv_full, cfg.source_size), cv2.COLOR_RGB2BGR))
-    crop = preprocess_image(load_image(tmp_path, "dots.png", expected_size=cfg.source_size), cfg)
+    assert cv2.imwrite(str(path), cv2.cvtColor(_render_dots(uv_full, cfg.source_hw), cv2.COLOR_RGB2BGR))
+    crop = preprocess_image(load_image(tmp_path, "dots.png", expected_hw=cfg.source_hw), cfg)
     assert crop.shape == (ch, cw, 3) and crop.dtype == np.uint8
 
     expected, _ = project_points(adjust_intrinsics(k, cfg), t_ego2cam, points_ego)
@@ -110,8 +110,8 @@ def _dot_case(cfg: PreprocessConfig, camera: str, tmp_path, seed: int = 0):
     [
         (PreprocessConfig(), "CAM_L0"),  # the paper's 1920x1080 -> 455x256 -> 448x224
         (PreprocessConfig(), "CAM_F0"),
-        (PreprocessConfig(source_size=(1600, 900), resize_size=(517, 291), crop_size=(500, 280)), "CAM_R0"),
-        (PreprocessConfig(resize_size=(1280, 720), crop_size=(1200, 700), interpolation="linear"), "CAM_F0"),
+        (PreprocessConfig(source_hw=(900, 1600), resize_hw=(291, 517), crop_hw=(280, 500)), "CAM_R0"),
+        (PreprocessConfig(resize_hw=(720, 1280), crop_hw=(700, 1200), interpolation="linear"), "CAM_F0"),
     ],
 )
 def test_dots_land_where_adjusted_intrinsics_project_them(cfg, camera, tmp_path):
@@ -150,26 +150,26 @@ def test_paper_numbers():
 
 
 def test_preprocess_config_validation():
-    with pytest.raises(ConfigError, match="crop_size"):
-        PreprocessConfig(crop_size=(460, 224))
-    with pytest.raises(ConfigError, match="crop_size"):
-        PreprocessConfig(resize_size=(455, 200))
+    with pytest.raises(ConfigError, match="crop_hw"):
+        PreprocessConfig(crop_hw=(224, 460))
+    with pytest.raises(ConfigError, match="crop_hw"):
+        PreprocessConfig(resize_hw=(200, 455))
     with pytest.raises(ConfigError, match="interpolation"):
         PreprocessConfig(interpolation="cubic")
-    with pytest.raises(ConfigError, match="source_size"):
-        PreprocessConfig(source_size=(1920, 0))
+    with pytest.raises(ConfigError, match="source_hw"):
+        PreprocessConfig(source_hw=(0, 1920))
 
 
 def test_preprocess_config_loads_from_yaml_data():
-    # Loads from YAML-style data through the project's strict config loader (lists become (W, H) tuples).
-    cfg = from_dict(PreprocessConfig, {"source_size": [480, 270], "crop_size": [448, 224]})
-    assert cfg.source_size == (480, 270) and cfg.resize_size == (455, 256)
-    with pytest.raises(ConfigError, match="crop_size"):
-        from_dict(PreprocessConfig, {"crop_size": [500, 224]})
+    # Loads from YAML-style data through the project's strict config loader (lists become (H, W) tuples).
+    cfg = from_dict(PreprocessConfig, {"source_hw": [270, 480], "crop_hw": [224, 448]})
+    assert cfg.source_hw == (270, 480) and cfg.resize_hw == (256, 455)
+    with pytest.raises(ConfigError, match="crop_hw"):
+        from_dict(PreprocessConfig, {"crop_hw": [224, 500]})
 
 
 def test_preprocess_rejects_wrong_image_size():
-    with pytest.raises(ImageError, match="source_size"):
+    with pytest.raises(ImageError, match="source size"):
         preprocess_image(np.zeros((270, 480, 3), np.uint8), PreprocessConfig())
     with pytest.raises(ImageError, match="uint8"):
         preprocess_image(np.zeros((1080, 1920, 3), np.float32), PreprocessConfig())

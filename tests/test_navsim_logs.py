@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline.errors import DataRootError, FrameError, ImageError, LogReadError, PipelineError, SplitError
-from pipeline.geometry import absolute_to_relative_se2, quaternion_to_rotation, wrap_angle
+from cache.sample import wrap_angle
+from pipeline.geometry import absolute_to_relative_se2, quaternion_to_rotation
 from pipeline.navsim_logs import (
     ALL_CAMERAS,
     DEFAULT_CAMERAS,
@@ -264,7 +265,7 @@ def test_bad_command_and_missing_keys(raw_frame, demo_dataset):
 def test_images_load_as_rgb_and_bad_images_are_named(demo_dataset, tmp_path):
     frame = read_log(_log_path(demo_dataset))[0]
     sensors = sensor_root(demo_dataset.root, demo_dataset.data_split)
-    img = load_image(sensors, frame.cameras["CAM_F0"].data_path, token=frame.token, expected_size=(480, 270))
+    img = load_image(sensors, frame.cameras["CAM_F0"].data_path, token=frame.token, expected_hw=(270, 480))
     assert img.shape == (270, 480, 3) and img.dtype == np.uint8
     # Channel order: a pure red PNG comes back as RGB (255, 0, 0), as NAVSIM's PIL loading gives.
     red_bgr = np.zeros((8, 8, 3), np.uint8)
@@ -287,7 +288,7 @@ def test_images_load_as_rgb_and_bad_images_are_named(demo_dataset, tmp_path):
     with pytest.raises(ImageError, match="cannot decode"):
         load_image(tmp_path, "empty.jpg")
     with pytest.raises(ImageError, match="expected a 1920x1080 image, got 480x270"):
-        load_image(sensors, frame.cameras["CAM_F0"].data_path, expected_size=(1920, 1080))
+        load_image(sensors, frame.cameras["CAM_F0"].data_path, expected_hw=(1080, 1920))
 
 
 def test_error_types_are_distinguishable():

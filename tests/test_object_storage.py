@@ -26,7 +26,8 @@ from cache.create import check_output_writable, create_store  # noqa: E402
 from cache.errors import CachePlanMismatchError, CacheWriteError  # noqa: E402
 from cache.location import CacheLocation  # noqa: E402
 from cache.reader import CacheReader, contiguous_runs  # noqa: E402
-from pipeline.build import BuildConfig, run_build  # noqa: E402
+from pipeline.build import run_build  # noqa: E402
+from pipeline.build_config import BuildConfig  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 
 from _s3server import s3  # noqa: E402,F401 (s3 is a fixture)

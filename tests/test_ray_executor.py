@@ -25,7 +25,8 @@ from cache.reader import CacheReader  # noqa: E402
 from cache.summary import describe  # noqa: E402
 from cache.verify import verify_cache  # noqa: E402
 from cache.shard_writer import CacheWriter  # noqa: E402
-from pipeline.build import BuildConfig, run_build  # noqa: E402
+from pipeline.build import run_build  # noqa: E402
+from pipeline.build_config import BuildConfig  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 
 from _s3server import s3  # noqa: E402,F401 (s3 is a fixture)

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.errors import DataRootError, SampleError, SplitError
-from pipeline.geometry import wrap_angle
+from cache.sample import wrap_angle
 from pipeline.navsim_logs import read_log
 from pipeline.splits import (
     SampleConfig,

@@ -1,0 +1,312 @@
+"""Planning of a cache build: read every log of the split once, build each sample (frames at
+``frame_offsets`` and the 8-pose target, pipeline.splits.build_sample) and dedupe frames: each unique
+(log, frame) is stored once, in (log, timestamp) order, and samples reference frames by index. Frames whose
+log entry is unusable (missing camera, non-finite pose, bad calibration) are marked invalid here. No image
+is opened. Also which store shards a build process owns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from cache import sample as contract
+from cache import schema
+from cache.index import SampleTable
+from cache.plan import CachePlan, FrameStatus
+from wamcore.progress import Progress
+from wamcore.version import code_version_string
+
+from .build_config import BuildConfig
+from .errors import BuildInputError, FrameError, LogReadError, PipelineError, SampleError
+from .geometry import PreprocessConfig, adjust_intrinsics, cam2ego_matrix
+from .navsim_logs import FrameRecord, load_log, logs_dir, parse_frame, resolve_data_root, sensor_root
+from .splits import Scene, SampleSpec, build_sample, filter_scenes, resolve_split, resolve_split_file
+
+
+@dataclass
+class PlannedFrame:
+    token: str
+    log_name: str
+    log_index: int
+    timestamp: int
+    record: FrameRecord | None  # None when the log entry is unusable
+    reason: str  # schema.REASON_OK or the plan-time problem
+    detail: str
+    needs_images: bool  # referenced at an offset <= 0 by some sample (NAVSIM ships images for those)
+
+
+def strict_error(f: PlannedFrame, st: FrameStatus) -> BuildInputError:
+    """``--strict``'s error for a bad input frame; the detail names the file: the image path for image
+    problems, the log pickle for log-entry problems."""
+    return BuildInputError(f"--strict: bad input frame ({st.reason}): {st.detail or f.log_name}", token=f.token)
+
+
+@dataclass
+class ShardInputs:
+    """What processing some shards needs from the plan, and nothing more (a Ray task gets only its own)."""
+
+    sensor_root: Path
+    code_version: str
+    frames: dict[int, PlannedFrame]  # global frame index -> planned frame
+    intrinsics: dict[int, np.ndarray]  # (M, 3, 3) K' per frame
+    cam2ego: dict[int, np.ndarray]  # (M, 4, 4) per frame
+
+
+@dataclass
+class BuildPlan:
+    data_root: Path
+    data_split: str
+    sensor_root: Path
+    scenes: list[Scene]
+    frames: list[PlannedFrame]
+    cache_plan: CachePlan
+
+    def shard_inputs(self, shards: Sequence[int]) -> ShardInputs:
+        L, cp = self.cache_plan.layout, self.cache_plan
+        idx = [i for k in shards for i in range(*L.shard_range(k))]
+        return ShardInputs(self.sensor_root, cp.code_version, {i: self.frames[i] for i in idx},
+                           {i: cp.intrinsics[i] for i in idx}, {i: cp.cam2ego[i] for i in idx})
+
+
+def _nan_record(raw: dict, log_name: str, index: int) -> FrameRecord:
+    """Placeholder for an unusable log entry: keeps its token/timestamp, NaN everywhere else, so samples
+    that reference it get a NaN target (trajectory_valid False) instead of failing."""
+    token = raw.get("token") if isinstance(raw.get("token"), str) else f"{log_name}#{index}"
+    ts = raw.get("timestamp")
+    return FrameRecord(
+        token=token,
+        log_name=log_name,
+        timestamp=int(ts) if isinstance(ts, (int, np.integer)) else -1,
+        pose=np.full(3, np.nan),
+        velocity=np.full(2, np.nan),
+        acceleration=np.full(2, np.nan),
+        driving_command=np.array([0, 0, 0, 1], np.int64),  # unknown
+        roadblock_ids=(),
+        cameras={},
+    )
+
+
+def _classify_frame_error(raw: dict, cameras: Sequence[str]) -> str:
+    """Why parse_frame refused a log entry, as a frame-table reason."""
+    cams = raw.get("cams")
+    if not isinstance(cams, dict) or any(c not in cams for c in cameras):
+        return schema.REASON_MISSING_CAMERA
+    for key in ("ego2global_translation", "ego2global_rotation"):
+        try:
+            if not np.all(np.isfinite(np.asarray(raw.get(key), dtype=np.float64))):
+                return schema.REASON_NONFINITE_POSE
+        except (TypeError, ValueError):
+            pass
+    return schema.REASON_BAD_FRAME
+
+
+def _parse_log(log_path: Path, cameras: Sequence[str]) -> tuple[list[FrameRecord], dict[int, tuple[str, str]]]:
+    """Typed frames of a log; unusable entries become NaN placeholders listed in the second result."""
+    raw_frames = load_log(log_path)
+    log_name = log_path.name.removesuffix(".pkl")
+    records: list[FrameRecord] = []
+    bad: dict[int, tuple[str, str]] = {}
+    for i, raw in enumerate(raw_frames):
+        try:
+            records.append(parse_frame(raw, log_path=log_path, cameras=cameras, index=i))
+        except FrameError as exc:
+            records.append(_nan_record(raw, log_name, i))
+            bad[i] = (_classify_frame_error(raw, cameras), str(exc))
+    return records, bad
+
+
+def check_logs_exist(logs_folder: Path, log_names: Sequence[str] | None) -> None:
+    if not log_names:
+        return
+    missing = [n for n in log_names if not (logs_folder / f"{n}.pkl").is_file()]
+    if missing:
+        raise LogReadError(
+            f"{len(missing)} log(s) named by the split are missing, e.g. {missing[:3]}", path=logs_folder
+        )
+
+
+def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: int,
+               inputs: tuple | None = None) -> BuildPlan:
+    """Read the split's logs and make the frame/sample plan (no image is opened here)."""
+    data_root, data_split, scene_filter = inputs if inputs is not None else resolve_inputs(cfg)
+    scenes = scan_scenes(cfg, data_root, data_split, scene_filter)
+    sensors = sensor_root(data_root, data_split)
+    frames, samples = _plan_samples(cfg, scenes)
+    # Dedupe + order: each unique frame once, sorted by (log, timestamp); log index breaks ties.
+    ordered = sorted(frames.values(), key=lambda f: (f.log_name, f.timestamp, f.log_index))
+    index_of = {(f.log_name, f.log_index): i for i, f in enumerate(ordered)}
+    scfg = cfg.sample
+    layout = schema.CacheLayout(
+        num_frames=len(ordered), num_samples=len(samples), cameras=tuple(scfg.cameras),
+        crop_hw=cfg.preprocess.crop_hw, num_patches=num_patches, feature_dim=int(teacher_info["feature_dim"]),
+        frame_offsets=tuple(scfg.frame_offsets), frames_per_shard=cfg.frames_per_shard,
+        feature_dtype=cfg.feature_dtype, image_codec=cfg.image_codec,
+    )
+    intrinsics, cam2ego, ego_status, pose = _frame_arrays(ordered, scfg.cameras, cfg.preprocess)
+    cache_plan = CachePlan(
+        layout=layout,
+        frame_tokens=[f.token for f in ordered],
+        frame_logs=[f.log_name for f in ordered],
+        frame_log_index=np.array([f.log_index for f in ordered], np.int32),
+        timestamp=np.array([f.timestamp for f in ordered], np.int64),
+        global_pose=pose,
+        ego_status=ego_status,
+        intrinsics=intrinsics,
+        cam2ego=cam2ego,
+        samples=_sample_table(samples, index_of, layout),
+        teacher=teacher_info,
+        preprocess=preprocess_record(cfg.preprocess),
+        build_config={**cfg.plan_config(), "data_split": data_split},
+        source={"data_root": str(data_root), "data_split": data_split, "split": cfg.split,
+                "split_file": str(cfg.split_file) if cfg.split_file else None, "sensor_root": str(sensors)},
+        code_version=code_version_string(),
+    )
+    return BuildPlan(data_root, data_split, sensors, scenes, ordered, cache_plan)
+
+
+_FrameKey = tuple[str, int]  # (log name, index in the log)
+
+
+def _plan_samples(cfg: BuildConfig, scenes: list[Scene]) -> tuple[dict[_FrameKey, PlannedFrame],
+                                                                   list[tuple[SampleSpec, list[_FrameKey | None]]]]:
+    """Every scene's sample and the frames it references (key per offset, None past the log's start), logs
+    in name order and scenes in log order; each referenced frame planned once."""
+    by_log: dict[Path, list[Scene]] = {}
+    for sc in scenes:
+        by_log.setdefault(sc.log_path, []).append(sc)
+    frames: dict[_FrameKey, PlannedFrame] = {}
+    samples: list[tuple[SampleSpec, list[_FrameKey | None]]] = []
+    with Progress(len(by_log), "plan", unit="logs", enabled=cfg.progress) as bar:
+        for log_path in sorted(by_log, key=lambda p: p.name):
+            samples += _plan_log(log_path, by_log[log_path], cfg, frames)
+            bar.update(1)
+    return frames, samples
+
+
+def _plan_log(log_path: Path, scenes: list[Scene], cfg: BuildConfig,
+              frames: dict[_FrameKey, PlannedFrame]) -> list[tuple[SampleSpec, list[_FrameKey | None]]]:
+    """The samples of one log's scenes; adds the frames they reference to ``frames``."""
+    scfg = cfg.sample
+    records, bad = _parse_log(log_path, scfg.cameras)
+    log_name = log_path.name.removesuffix(".pkl")
+    samples = []
+    for sc in sorted(scenes, key=lambda s: s.current_index):
+        try:
+            spec = build_sample(records, sc.current_index, scfg)
+        except SampleError as exc:
+            raise SampleError(f"{exc.detail} (use a split with num_future_frames >= "
+                              f"{scfg.future_frames_needed})", path=log_path, token=sc.token) from None
+        keys: list[_FrameKey | None] = []
+        for off, li in zip(scfg.frame_offsets, spec.frame_log_indices):
+            if li < 0:
+                keys.append(None)
+                continue
+            key = (log_name, li)
+            if key not in frames:
+                rec = records[li]
+                reason, detail = bad.get(li, (schema.REASON_OK, ""))
+                frames[key] = PlannedFrame(rec.token, log_name, li, rec.timestamp,
+                                           None if li in bad else rec, reason, detail, False)
+            if off <= 0:
+                frames[key].needs_images = True
+            keys.append(key)
+        samples.append((spec, keys))
+    return samples
+
+
+def _frame_arrays(ordered: list[PlannedFrame], cameras: Sequence[str], preprocess: PreprocessConfig):
+    """Per stored frame: K' of the crops (F, M, 3, 3), cam2ego (F, M, 4, 4), ego status (F, NUM_EGO_STATUS)
+    and global pose (F, 3); NaN for frames whose log entry is unusable."""
+    F, M = len(ordered), len(cameras)
+    intrinsics = np.full((F, M, 3, 3), np.nan, np.float32)
+    cam2ego = np.full((F, M, 4, 4), np.nan, np.float32)
+    ego_status = np.full((F, contract.NUM_EGO_STATUS), np.nan, np.float32)
+    pose = np.full((F, 3), np.nan, np.float64)
+    for i, f in enumerate(ordered):
+        if f.record is None:
+            continue
+        r = f.record
+        cams = [r.cameras[c] for c in cameras]
+        intrinsics[i] = adjust_intrinsics(np.stack([c.intrinsic for c in cams]), preprocess)
+        cam2ego[i] = cam2ego_matrix(np.stack([c.sensor2lidar_rotation for c in cams]),
+                                    np.stack([c.sensor2lidar_translation for c in cams]))
+        ego_status[i] = r.ego_status
+        pose[i] = r.pose
+    return intrinsics, cam2ego, ego_status, pose
+
+
+def _sample_table(samples: list[tuple[SampleSpec, list[_FrameKey | None]]], index_of: dict[_FrameKey, int],
+                  layout: schema.CacheLayout) -> SampleTable:
+    """The samples with their frame references turned into stored-frame indices (-1: none)."""
+    N, T = len(samples), len(layout.frame_offsets)
+    fi = np.full((N, T), -1, np.int32)
+    for s, (_spec, keys) in enumerate(samples):
+        for t, key in enumerate(keys):
+            if key is not None:
+                fi[s, t] = index_of[key]
+    return SampleTable(
+        token=[spec.token for spec, _ in samples],
+        log=[spec.log_name for spec, _ in samples],
+        current_frame=fi[:, layout.current_offset_index].astype(np.int64),
+        frame_indices=fi,
+        command=np.array([spec.command for spec, _ in samples], np.int8),
+        trajectory=np.stack([spec.trajectory for spec, _ in samples]).astype(np.float32) if N else
+        np.zeros((0, contract.NUM_TRAJECTORY_POSES, 3), np.float32),
+    )
+
+
+def preprocess_record(pp: PreprocessConfig) -> dict[str, Any]:
+    """The cache's record of the preprocessing (its ``preprocess`` attribute). The ``*_size_wh`` keys are
+    on-disk keys of format 1 and hold (width, height) pairs: they stay as they are so that caches (and the
+    plan fingerprint over this record) keep their bytes; code uses (height, width) ``*_hw`` everywhere else."""
+    return {"source_size_wh": [pp.source_hw[1], pp.source_hw[0]],
+            "resize_size_wh": [pp.resize_hw[1], pp.resize_hw[0]],
+            "crop_size_wh": [pp.crop_hw[1], pp.crop_hw[0]], "interpolation": pp.interpolation,
+            "crop": "centre, integer offsets (resize - crop) // 2", "normalization": "none (uint8 RGB)",
+            "teacher_pose_input": "camera-to-world relative to view 0 (OpenCV axes)"}
+
+
+def resolve_inputs(cfg: BuildConfig):
+    """(data_root, data_split, scene_filter) without reading any log: a missing data root, an unknown split
+    and logs named by the split but absent fail here, at once."""
+    data_root = resolve_data_root(cfg.data_root)
+    if cfg.split is not None:
+        data_split, scene_filter = resolve_split(cfg.split, cfg.devkit_root)
+        if cfg.data_split is not None and cfg.data_split != data_split:
+            raise PipelineError(f"split {cfg.split!r} reads data split {data_split!r}, not --data-split {cfg.data_split!r}")
+    else:
+        data_split, scene_filter = resolve_split_file(cfg.split_file, data_root, cfg.data_split)
+    logs = logs_dir(data_root, data_split)
+    sensor_root(data_root, data_split)
+    check_logs_exist(logs, scene_filter.log_names)
+    return data_root, data_split, scene_filter
+
+
+def scan_scenes(cfg: BuildConfig, data_root: Path, data_split: str, scene_filter) -> list[Scene]:
+    logs = logs_dir(data_root, data_split)
+    scenes = filter_scenes(logs, scene_filter, data_split=data_split, progress=cfg.progress)
+    if not scenes:
+        raise PipelineError("the split selects no scenes", path=logs)
+    return scenes
+
+
+def num_patches_for(teacher_info: dict[str, Any], crop_hw: tuple[int, int]) -> int:
+    """Patch tokens per crop of (height, width) ``crop_hw`` for the teacher's patch size."""
+    p = int(teacher_info["patch_size"])
+    h, w = crop_hw
+    if w % p or h % p:
+        raise PipelineError(f"crop size {w}x{h} is not a multiple of the teacher's patch size {p}")
+    return (w // p) * (h // p)
+
+
+def shards_for_process(num_shards: int, num_processes: int, process_index: int) -> list[int]:
+    """Shards owned by process ``process_index`` of ``num_processes``: round-robin, ``k % N == K`` (keeps the
+    processes' loads even when some logs are longer or slower to decode than others)."""
+    if num_processes < 1:
+        raise ValueError(f"num_shards (processes) must be >= 1, got {num_processes}")
+    if not 0 <= process_index < num_processes:
+        raise ValueError(f"shard_index must be in [0, {num_processes}), got {process_index}")
+    return [k for k in range(num_shards) if k % num_processes == process_index]
