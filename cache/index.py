@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 from cache import schema
 from cache.errors import CacheError, CacheNotFoundError
 from cache.location import CacheLocation, as_location
+from cache.sample import NUM_TRAJECTORY_POSES
 
 
 @dataclass
@@ -120,7 +121,7 @@ def write_samples_table(store: str | Path | CacheLocation, samples: SampleTable,
     n = len(samples)
     T = len(frame_offsets)
     fi = np.asarray(samples.frame_indices, np.int32).reshape(n, T)
-    traj = np.asarray(samples.trajectory, np.float32).reshape(n, schema.NUM_TRAJECTORY_POSES, 3)
+    traj = np.asarray(samples.trajectory, np.float32).reshape(n, NUM_TRAJECTORY_POSES, 3)
     poses = pa.FixedSizeListArray.from_arrays(pa.array(traj.reshape(-1)), 3)
     table = pa.table(
         {
@@ -130,7 +131,7 @@ def write_samples_table(store: str | Path | CacheLocation, samples: SampleTable,
             "current_frame": pa.array(np.asarray(samples.current_frame, np.int64)),
             "frame_indices": pa.FixedSizeListArray.from_arrays(pa.array(fi.reshape(-1)), T),
             "command": pa.array(np.asarray(samples.command, np.int8)),
-            "trajectory": pa.FixedSizeListArray.from_arrays(poses, schema.NUM_TRAJECTORY_POSES),
+            "trajectory": pa.FixedSizeListArray.from_arrays(poses, NUM_TRAJECTORY_POSES),
         },
         metadata={
             b"schema_version": str(schema.SCHEMA_VERSION).encode(),
@@ -152,5 +153,5 @@ def read_samples_table(store: str | Path | CacheLocation) -> SampleTable:
         current_frame=t.column("current_frame").to_numpy().astype(np.int64),
         frame_indices=pc.list_flatten(fi_col).to_numpy().astype(np.int32).reshape(n, T),
         command=t.column("command").to_numpy().astype(np.int8),
-        trajectory=traj_flat.astype(np.float32).reshape(n, schema.NUM_TRAJECTORY_POSES, 3),
+        trajectory=traj_flat.astype(np.float32).reshape(n, NUM_TRAJECTORY_POSES, 3),
     )

@@ -17,6 +17,7 @@ import numpy as np
 
 from cache import schema
 from cache._store import open_root
+from cache.sample import NUM_EGO_STATUS
 from cache.errors import CacheLayoutError, CachePlanMismatchError
 from cache.index import SampleTable
 from cache.location import CacheLocation, as_location
@@ -70,7 +71,7 @@ class CachePlan:
             "frame_log_index": (F,),
             "timestamp": (F,),
             "global_pose": (F, 3),
-            "ego_status": (F, schema.NUM_EGO_STATUS),
+            "ego_status": (F, NUM_EGO_STATUS),
             "intrinsics": (F, M, 3, 3),
             "cam2ego": (F, M, 4, 4),
         }

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from cache.sample import NUM_EGO_STATUS, NUM_TRAJECTORY_POSES
+
 FORMAT_NAME = "latent-wam-cache"
 SCHEMA_VERSION = 1
 """Bump when an array, attribute or file changes meaning; readers refuse other versions."""
@@ -122,8 +124,6 @@ FEATURE_DTYPES = ("float16", "float32")
 """float16 by default: the teacher runs in bf16 on GPU, and fp16 (11-bit mantissa) holds bf16 values (8-bit
 mantissa) exactly within fp16's range, at half the bytes of float32."""
 DEFAULT_FRAMES_PER_SHARD = 32
-NUM_EGO_STATUS = 8
-NUM_TRAJECTORY_POSES = 8
 
 
 @dataclass(frozen=True)

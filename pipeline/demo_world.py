@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 import yaml
 
+from cache import sample as contract
 from wamcore.progress import Progress
 
 from .errors import PipelineError
@@ -57,7 +58,7 @@ from .geometry import (
     quaternion_to_rotation,
     rigid_inverse,
 )
-from .navsim_logs import ALL_CAMERAS, LOG_FRAME_INTERVAL_S
+from .navsim_logs import ALL_CAMERAS
 from .splits import SPLIT_CONFIG_DIR
 
 DEMO_FORMAT_VERSION = 1
@@ -292,7 +293,7 @@ def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) ->
     speed = _Speed(
         v0=rng.uniform(6.0, 9.0), a=rng.uniform(1.0, 2.5), p=rng.uniform(8.0, 16.0), phi=rng.uniform(0, 2 * np.pi)
     )
-    duration = (num_frames - 1) * LOG_FRAME_INTERVAL_S
+    duration = (num_frames - 1) * contract.FRAME_INTERVAL_S
     travel = float(speed.dist(duration))
     length = _START_S + travel + 260.0  # lookahead, lead vehicle and visible road ahead
     road = _make_road(rng, length, first_sign)
@@ -612,7 +613,7 @@ def _write_log(args) -> DemoLog:
     truth = {k: [] for k in ("ts", "pose", "pr", "vel", "acc", "cmd", "lat")}
     data_paths: dict[str, list[str]] = {name: [] for name in ALL_CAMERAS}
     for i in range(num_frames):
-        t = i * LOG_FRAME_INTERVAL_S
+        t = i * contract.FRAME_INTERVAL_S
         ts = t0_us + i * 500_000
         sigma = sigma0 + float(world.speed.dist(t))
         s_e = float(road.s_of_lane_sigma(sigma))

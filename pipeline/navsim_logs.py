@@ -21,17 +21,13 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from cache import sample as contract
+
 from .errors import DataRootError, FrameError, ImageError, LogReadError
 from .geometry import quaternion_yaw
 
-#: The cameras Latent-WAM uses, in its view order (left, front, right; paper §4.1).
-DEFAULT_CAMERAS: tuple[str, ...] = ("CAM_L0", "CAM_F0", "CAM_R0")
 #: The 8 OpenScene camera channels, in the order OpenScene writes them.
 ALL_CAMERAS: tuple[str, ...] = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
-#: Seconds between consecutive frames of a log (OpenScene keeps every 10th 20 Hz lidar sweep).
-LOG_FRAME_INTERVAL_S = 0.5
-#: Driving-command one-hot order (OpenScene ``driving_command``).
-COMMAND_NAMES: tuple[str, ...] = ("left", "forward", "right", "unknown")
 
 DATA_ROOT_ENV = "OPENSCENE_DATA_ROOT"
 
@@ -137,13 +133,13 @@ class FrameRecord:
     pose: np.ndarray  # (3,) float64 global (x, y, yaw) of the rear axle, yaw as pyquaternion
     velocity: np.ndarray  # (2,) float64 (vx, vy) m/s in this frame's ego frame
     acceleration: np.ndarray  # (2,) float64 (ax, ay) m/s^2 in this frame's ego frame
-    driving_command: np.ndarray  # (4,) int64 one-hot (left, forward, right, unknown)
+    driving_command: np.ndarray  # (NUM_COMMANDS,) int64 one-hot in cache.sample.COMMAND_NAMES order
     roadblock_ids: tuple[str, ...]
     cameras: dict[str, CameraRecord] = field(default_factory=dict)
 
     @property
     def command(self) -> int:
-        """Index of the driving command in (left, forward, right, unknown)."""
+        """Index of the driving command in cache.sample.COMMAND_NAMES."""
         return int(np.argmax(self.driving_command))
 
     @property
@@ -152,7 +148,8 @@ class FrameRecord:
 
     @property
     def ego_status(self) -> np.ndarray:
-        """(8,) float32 [command one-hot (4), vx, vy, ax, ay] (NAVSIM EgoStatus / TransFuser order)."""
+        """(NUM_EGO_STATUS,) float32 in the sample contract's layout (cache.sample.EGO_STATUS_FIELDS: command
+        one-hot, vx, vy, ax, ay)."""
         return np.concatenate(
             [
                 self.driving_command.astype(np.float32),
@@ -217,7 +214,7 @@ def parse_frame(
     raw: dict[str, Any],
     *,
     log_path: str | Path,
-    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    cameras: Sequence[str] = contract.CAMERAS,
     index: int | None = None,
 ) -> FrameRecord:
     """Validate one raw frame dict and convert it to a :class:`FrameRecord` with ``cameras`` (in order).
@@ -225,59 +222,20 @@ def parse_frame(
     ``index`` (the frame's position in its log) only makes error messages more precise.
     """
     path = log_path
-    token = raw.get("token") if isinstance(raw, dict) else None
-    if not isinstance(raw, dict):
-        raise FrameError(f"frame {index} is a {type(raw).__name__}, expected a dict", path=path)
-    if not isinstance(token, str) or not token:
-        where = f"frame {index}: " if index is not None else ""
-        raise FrameError(f"{where}missing or invalid 'token': {token!r}", path=path)
-    for key in _REQUIRED_KEYS:
-        if key not in raw:
-            raise FrameError(f"missing key {key!r}", path=path, token=token)
-
+    token = _frame_token(raw, path, index)
     timestamp = raw["timestamp"]
     if isinstance(timestamp, bool) or not isinstance(timestamp, (int, np.integer)):
         raise FrameError(f"timestamp must be an integer (microseconds), got {timestamp!r}", path=path, token=token)
-    translation = _as_array(
-        raw["ego2global_translation"], (3,), "pose (ego2global_translation)", path=path, token=token
-    )
-    quat = _as_array(
-        raw["ego2global_rotation"], (4,), "pose (ego2global_rotation [qw,qx,qy,qz])", path=path, token=token
-    )
-    if np.dot(quat, quat) < 1e-12:
-        raise FrameError(f"pose (ego2global_rotation) is a zero quaternion: {quat.tolist()}", path=path, token=token)
-    pose = np.array([translation[0], translation[1], quaternion_yaw(quat)], dtype=np.float64)
+    pose = _frame_pose(raw, path, token)
     dyn = _as_array(raw["ego_dynamic_state"], (4,), "ego_dynamic_state [vx, vy, ax, ay]", path=path, token=token)
-
-    try:
-        command = np.asarray(raw["driving_command"])
-        valid_command = command.shape == (4,) and np.all((command == 0) | (command == 1)) and int(command.sum()) == 1
-    except (TypeError, ValueError):
-        valid_command = False
-    if not valid_command:
-        raise FrameError(
-            f"driving_command must be a one-hot of 4 (left, forward, right, unknown), got {raw['driving_command']!r}",
-            path=path, token=token,
-        )
+    command = _driving_command(raw, path, token)
     roadblocks = raw["roadblock_ids"]
     if roadblocks is None or isinstance(roadblocks, str) or not hasattr(roadblocks, "__len__"):
         raise FrameError(f"roadblock_ids must be a list of ids, got {roadblocks!r}", path=path, token=token)
-
-    cams_raw = raw["cams"]
-    if not isinstance(cams_raw, dict):
-        raise FrameError(f"'cams' must be a dict of cameras, got {type(cams_raw).__name__}", path=path, token=token)
-    cams: dict[str, CameraRecord] = {}
-    for name in cameras:
-        if name not in cams_raw:
-            raise FrameError(
-                f"frame has no camera {name} (it has: {sorted(cams_raw)})", path=path, token=token, camera=name
-            )
-        cams[name] = _parse_camera(name, cams_raw[name], path=path, token=token)
-
-    log_name = raw["log_name"]
+    cams = _frame_cameras(raw["cams"], cameras, path, token)
     return FrameRecord(
         token=token,
-        log_name=str(log_name),
+        log_name=str(raw["log_name"]),
         timestamp=int(timestamp),
         pose=pose,
         velocity=dyn[:2].copy(),
@@ -288,7 +246,65 @@ def parse_frame(
     )
 
 
-def read_log(pkl_path: str | Path, *, cameras: Sequence[str] = DEFAULT_CAMERAS) -> list[FrameRecord]:
+def _frame_token(raw: Any, path, index: int | None) -> str:
+    """The frame's token, once the entry is a dict with a token and every required key."""
+    token = raw.get("token") if isinstance(raw, dict) else None
+    if not isinstance(raw, dict):
+        raise FrameError(f"frame {index} is a {type(raw).__name__}, expected a dict", path=path)
+    if not isinstance(token, str) or not token:
+        where = f"frame {index}: " if index is not None else ""
+        raise FrameError(f"{where}missing or invalid 'token': {token!r}", path=path)
+    for key in _REQUIRED_KEYS:
+        if key not in raw:
+            raise FrameError(f"missing key {key!r}", path=path, token=token)
+    return token
+
+
+def _frame_pose(raw: dict[str, Any], path, token: str) -> np.ndarray:
+    """(x, y, heading) of the ego in the global frame, heading as NAVSIM takes it (pyquaternion's yaw)."""
+    translation = _as_array(
+        raw["ego2global_translation"], (3,), "pose (ego2global_translation)", path=path, token=token
+    )
+    quat = _as_array(
+        raw["ego2global_rotation"], (4,), "pose (ego2global_rotation [qw,qx,qy,qz])", path=path, token=token
+    )
+    if np.dot(quat, quat) < 1e-12:
+        raise FrameError(f"pose (ego2global_rotation) is a zero quaternion: {quat.tolist()}", path=path, token=token)
+    return np.array([translation[0], translation[1], quaternion_yaw(quat)], dtype=np.float64)
+
+
+def _driving_command(raw: dict[str, Any], path, token: str) -> np.ndarray:
+    """The driving command, a one-hot in the sample contract's command order."""
+    n = contract.NUM_COMMANDS
+    try:
+        command = np.asarray(raw["driving_command"])
+        valid_command = command.shape == (n,) and np.all((command == 0) | (command == 1)) and int(command.sum()) == 1
+    except (TypeError, ValueError):
+        valid_command = False
+    if not valid_command:
+        raise FrameError(
+            f"driving_command must be a one-hot of {n} ({', '.join(contract.COMMAND_NAMES)}), "
+            f"got {raw['driving_command']!r}",
+            path=path, token=token,
+        )
+    return command
+
+
+def _frame_cameras(cams_raw: Any, cameras: Sequence[str], path, token: str) -> dict[str, CameraRecord]:
+    """The configured cameras of the frame, in order; every one must be there."""
+    if not isinstance(cams_raw, dict):
+        raise FrameError(f"'cams' must be a dict of cameras, got {type(cams_raw).__name__}", path=path, token=token)
+    cams: dict[str, CameraRecord] = {}
+    for name in cameras:
+        if name not in cams_raw:
+            raise FrameError(
+                f"frame has no camera {name} (it has: {sorted(cams_raw)})", path=path, token=token, camera=name
+            )
+        cams[name] = _parse_camera(name, cams_raw[name], path=path, token=token)
+    return cams
+
+
+def read_log(pkl_path: str | Path, *, cameras: Sequence[str] = contract.CAMERAS) -> list[FrameRecord]:
     """:func:`load_log` + :func:`parse_frame` for every frame: the typed frames of one log."""
     raw_frames = load_log(pkl_path)
     return [parse_frame(raw, log_path=pkl_path, cameras=cameras, index=i) for i, raw in enumerate(raw_frames)]

@@ -26,13 +26,14 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from cache import sample as contract
 from wamcore import scene_filter as _sf
 from wamcore.scene_filter import DEVKIT_ROOT_ENV, SPLIT_CONFIG_DIR, SceneFilter, SceneFilterError
 from wamcore.progress import Progress
 
 from .errors import DataRootError, FrameError, SampleError, SplitError
 from .geometry import absolute_to_relative_se2
-from .navsim_logs import ALL_CAMERAS, DEFAULT_CAMERAS, LOG_FRAME_INTERVAL_S, FrameRecord, load_log, logs_dir
+from .navsim_logs import ALL_CAMERAS, FrameRecord, load_log, logs_dir
 
 __all__ = ["DEVKIT_ROOT_ENV", "SPLIT_CONFIG_DIR", "SceneFilter", "load_scene_filter", "resolve_devkit_root",
            "available_splits", "resolve_split", "find_data_split", "resolve_split_file", "Scene", "filter_scenes",
@@ -224,10 +225,10 @@ def resolve_scenes(
 
 
 def _steps(seconds: float, name: str) -> int:
-    steps = seconds / LOG_FRAME_INTERVAL_S
+    steps = seconds / contract.FRAME_INTERVAL_S
     if seconds <= 0 or abs(steps - round(steps)) > 1e-9:
         raise SplitError(
-            f"{name} must be a positive multiple of the log's {LOG_FRAME_INTERVAL_S} s frame interval, got {seconds}"
+            f"{name} must be a positive multiple of the log's {contract.FRAME_INTERVAL_S} s frame interval, got {seconds}"
         )
     return int(round(steps))
 
@@ -236,13 +237,13 @@ def _steps(seconds: float, name: str) -> int:
 class SampleConfig:
     """Which frames form a Latent-WAM sample and what its target is."""
 
-    frame_offsets: tuple[int, ...] = (-3, 0, 4, 8)
+    frame_offsets: tuple[int, ...] = contract.FRAME_OFFSETS
     """Frame offsets from the current frame, in units of frame_interval_s (T = 4 frames, paper §4.1)."""
-    num_trajectory_poses: int = 8
+    num_trajectory_poses: int = contract.NUM_TRAJECTORY_POSES
     """Target poses (NAVSIM: 8 poses over 4 s)."""
-    trajectory_interval_s: float = 0.5
-    frame_interval_s: float = 0.5
-    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    trajectory_interval_s: float = contract.POSE_INTERVAL_S
+    frame_interval_s: float = contract.FRAME_INTERVAL_S
+    cameras: tuple[str, ...] = contract.CAMERAS
     """View order of every sample (paper: left, front, right)."""
 
     def __post_init__(self) -> None:
@@ -289,7 +290,7 @@ class SampleSpec:
     current_log_index: int
     frame_log_indices: tuple[int, ...]  # per offset; -1 where the offset falls outside the log
     trajectory: np.ndarray  # (num_trajectory_poses, 3) float64 (x, y, heading) relative to the current pose
-    command: int  # index of the current frame's driving command (left, forward, right, unknown)
+    command: int  # index of the current frame's driving command in cache.sample.COMMAND_NAMES
 
 
 def build_sample(frames: Sequence[FrameRecord], current_index: int, cfg: SampleConfig = SampleConfig()) -> SampleSpec:

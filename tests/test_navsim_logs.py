@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 
 from pipeline.errors import DataRootError, FrameError, ImageError, LogReadError, PipelineError, SplitError
-from cache.sample import wrap_angle
+from cache.sample import CAMERAS, wrap_angle
 from pipeline.geometry import absolute_to_relative_se2, quaternion_to_rotation
 from pipeline.navsim_logs import (
     ALL_CAMERAS,
-    DEFAULT_CAMERAS,
     load_image,
     load_log,
     logs_dir,
@@ -70,7 +69,7 @@ def test_reader_round_trips_the_synthetic_world(demo_dataset):
 
 
 def test_default_cameras_are_left_front_right_in_order(demo_dataset):
-    assert DEFAULT_CAMERAS == ("CAM_L0", "CAM_F0", "CAM_R0")
+    assert CAMERAS == ("CAM_L0", "CAM_F0", "CAM_R0")
     frames = read_log(_log_path(demo_dataset))
     assert list(frames[0].cameras) == ["CAM_L0", "CAM_F0", "CAM_R0"]
 
