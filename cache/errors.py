@@ -52,3 +52,15 @@ class CacheWriteError(CacheError, OSError):
 
 class CacheLayoutError(CacheError):
     """Data handed to the writer does not match the store's layout (shape, dtype, shard range)."""
+
+
+class SampleNotFoundError(CacheError, LookupError):
+    """A sample asked for by index or token is not in the cache: an index out of range or an unknown token.
+    ``sample`` is what was asked for; ``closest`` the most similar tokens of the cache (for a token). A
+    LookupError but not a KeyError, whose str() would quote the whole message."""
+
+    def __init__(self, message: str, *, path: str | None = None, sample: int | str | None = None,
+                 closest: tuple[str, ...] = ()):
+        super().__init__(message, path=path)
+        self.sample = sample
+        self.closest = closest

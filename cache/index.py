@@ -77,8 +77,14 @@ def _read_table(store: str | Path | CacheLocation, key: str) -> pa.Table:
         data = loc.read_bytes(key)
     except CacheNotFoundError:
         raise CacheNotFoundError("index table not found", path=loc.display(key)) from None
+    # The reader reads through an Arrow-owned copy, not the bytes object: Arrow's I/O threads may drop the
+    # last reference after read_table returns, and releasing a Python-owned buffer needs the GIL; at
+    # interpreter exit (a command that fails right after reading the index) that thread is killed inside a
+    # C++ destructor and the process aborts ("terminate called without an active exception").
+    owned = pa.allocate_buffer(len(data))
+    memoryview(owned).cast("B")[:] = data
     try:
-        return pq.read_table(pa.BufferReader(data))
+        return pq.read_table(pa.BufferReader(owned))
     except (pa.ArrowInvalid, OSError) as exc:
         raise CacheError(f"cannot read Parquet table ({exc})", path=loc.display(key)) from None
 

@@ -20,6 +20,7 @@ touches, all of a batch's GETs at once (cache._ranges), instead of zarr's reques
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -28,7 +29,7 @@ import numpy as np
 from cache import schema
 from cache._ranges import FrameRangeReader, LocalFrameReader
 from cache._store import open_array, open_root, read_layout
-from cache.errors import CacheError, CacheIncompleteError, CacheLayoutError
+from cache.errors import CacheError, CacheIncompleteError, CacheLayoutError, SampleNotFoundError
 from cache.index import read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
 
@@ -42,6 +43,13 @@ def contiguous_runs(sorted_unique: np.ndarray, max_gap: int = 0) -> list[tuple[i
     starts = np.concatenate([[0], breaks + 1])
     ends = np.concatenate([breaks, [len(sorted_unique) - 1]])
     return [(int(sorted_unique[a]), int(sorted_unique[b]) + 1) for a, b in zip(starts, ends)]
+
+
+def _sample_extent(n: int) -> str:
+    """How many samples there are and the valid indices, for error messages."""
+    if n == 0:
+        return "the cache has no samples"
+    return f"the cache has {n} sample{'s' if n != 1 else ''} ({'0' if n == 1 else f'0..{n - 1}'})"
 
 
 class CacheReader:
@@ -160,14 +168,42 @@ class CacheReader:
             st["frame_tokens"] = read_frames_table(self.location).token
         return st["frame_tokens"]
 
-    def index_of(self, token: str) -> int:
+    def _token_index(self) -> dict[str, int]:
         st = self._open()
         if "token_index" not in st:
             st["token_index"] = {t: i for i, t in enumerate(self.tokens)}
-        try:
-            return st["token_index"][token]
-        except KeyError:
-            raise KeyError(f"{self.path}: no sample with token {token!r}") from None
+        return st["token_index"]
+
+    def index_of(self, token: str) -> int:
+        """The index of the sample whose token is ``token``; SampleNotFoundError naming the closest tokens."""
+        i = self._token_index().get(token)
+        if i is None:
+            # get_close_matches screens with cheap upper bounds first: about a second over 100k tokens.
+            closest = tuple(difflib.get_close_matches(token, self.tokens, n=3))
+            hint = (f"; closest: {', '.join(closest)}" if closest else
+                    f" (no similar token); {_sample_extent(len(self))}: give a token or an index")
+            raise SampleNotFoundError(f"unknown sample token {token!r}{hint}", path=self.path, sample=token,
+                                      closest=closest)
+        return i
+
+    def resolve_sample(self, sample: int | str) -> int:
+        """The index (0 <= i < len) of a sample given as its token, or as an index: an int or a decimal
+        string, negative counting from the end. A string that is a token of the cache is that token, even if
+        it is also a number. Raises SampleNotFoundError naming the valid range or the closest tokens."""
+        if isinstance(sample, str):
+            if sample in self._token_index():
+                return self._token_index()[sample]
+            text = sample.strip()
+            if not text.removeprefix("-").isdecimal():
+                return self.index_of(sample)  # raises, naming the closest tokens
+            sample = int(text)
+        if isinstance(sample, bool) or not isinstance(sample, (int, np.integer)):
+            raise TypeError(f"a sample is an index or a token, got {type(sample).__name__}")
+        n = len(self)
+        if not -n <= sample < n:
+            raise SampleNotFoundError(f"sample {int(sample)} is out of range: {_sample_extent(n)}", path=self.path,
+                                      sample=int(sample))
+        return int(sample) % n
 
     def __len__(self) -> int:
         return self.layout.num_samples

@@ -34,25 +34,11 @@ def project_trajectory(trajectory: np.ndarray, intrinsics: np.ndarray, cam2ego: 
     return uv, z
 
 
-def resolve_sample(reader: CacheReader, sample: str | int) -> int:
-    """A sample given as token, or as index (``"12"`` / 12)."""
-    if isinstance(sample, (int, np.integer)):
-        return int(sample)
-    try:
-        return reader.index_of(str(sample))
-    except KeyError:
-        if str(sample).lstrip("-").isdigit():
-            return int(sample)
-        raise KeyError(f"{reader.path}: no sample with token {sample!r} (give a token or an index)") from None
-
-
 def render_sample(path: str | Path, sample: str | int, out: str | Path,
                   storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Draw ``sample`` of the cache at ``path`` (a directory or a URL) to the local image file ``out``."""
     reader = CacheReader(path, images=True, features=False, storage_options=storage_options)
-    i = resolve_sample(reader, sample)
-    if not -len(reader) <= i < len(reader):
-        raise IndexError(f"{path}: sample {i} out of range [0, {len(reader)})")
+    i = reader.resolve_sample(sample)  # a token or an index; a clear error naming the range or closest tokens
     s = reader[i]
     layout = reader.layout
     t = int(s["current_index"])

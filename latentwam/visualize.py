@@ -188,16 +188,16 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
     from latentwam.checkpoint import load_trained_model
     from latentwam.evaluate import COMMAND_NAMES, _model_batch
 
-    model, experiment, _ = load_trained_model(checkpoint, device=device)
-    if not experiment.model.encoder.compression:
-        raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.compression is false")
     reader = CacheReader(cache, features=False)
-    if samples:
-        idx = [reader.index_of(s) if isinstance(s, str) and not s.isdigit() else int(s) for s in samples]
+    if samples:  # first: a sample that is not in the cache fails before the model is loaded
+        idx = [reader.resolve_sample(s) for s in samples]
     else:
         import cache.index as cache_index
 
         idx = pick_samples_by_command(cache_index.read_samples_table(cache).command) or [0]
+    model, experiment, _ = load_trained_model(checkpoint, device=device)
+    if not experiment.model.encoder.compression:
+        raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.compression is false")
     batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader.get_batch(idx).items()}
     with torch.no_grad():
         attn = model.attention_maps(_model_batch(batch, experiment, device), num_layers=num_layers)
