@@ -71,7 +71,7 @@ def _parse_size(value: str | None):
 @click.option("--num-shards", default=1, show_default=True, type=int,
               help="Number of cooperating build processes (e.g. a Slurm array's size).")
 @click.option("--shard-index", default=0, show_default=True, type=int,
-              help="This process's index: it fills the store's shards k with k %% num-shards == shard-index.")
+              help="This process's index: it fills the store's shards k with k % num-shards == shard-index.")
 @click.option("--strict", is_flag=True, help="Fail on the first bad input frame instead of recording it invalid.")
 @click.option("--frames-per-shard", default=32, show_default=True, type=int, help="Frames per Zarr shard.")
 @click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "float32"]))
