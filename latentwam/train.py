@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shlex
 import sys
 import time
 from contextlib import nullcontext
@@ -139,6 +140,35 @@ def lr_at(step: int, total_steps: int, cfg: TrainConfig) -> float:
 
 class TrainingError(RuntimeError):
     """Training cannot start or cannot go on (diverged, too little data, incompatible resume)."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped training after ``step`` optimiser steps (None: before the loop began).
+    ``checkpoint`` is the run's latest complete checkpoint (None before the first) and ``checkpoint_step``
+    its step: a resume continues from there. ``str()`` says so and names the command that continues."""
+
+    def __init__(self, out: str, cache: str, step: int | None, checkpoint: str | None,
+                 checkpoint_step: int | None):
+        super().__init__(out, cache, step, checkpoint, checkpoint_step)
+        self.out, self.cache, self.step = out, cache, step
+        self.checkpoint, self.checkpoint_step = checkpoint, checkpoint_step
+
+    @classmethod
+    def at(cls, out: str | Path, cache: str | Path, step: int | None) -> "TrainingInterrupted":
+        """The interruption of the run in ``out`` at ``step``, with the latest checkpoint found on disk."""
+        from latentwam.checkpoint import list_checkpoints
+
+        found = list_checkpoints(Path(out) / "checkpoints")
+        ckpt_step, ckpt = found[-1] if found else (None, None)
+        return cls(str(out), str(cache), step, str(ckpt) if ckpt else None, ckpt_step)
+
+    def __str__(self) -> str:
+        where = "before the first step" if self.step is None else f"at step {self.step}"
+        if self.checkpoint is None:
+            return f"{where}, no checkpoint in {self.out} yet; run the same command again to start over"
+        cmd = f"wam-train run --resume --cache {shlex.quote(self.cache)} --out {shlex.quote(self.out)}"
+        return (f"{where}: latest checkpoint {self.checkpoint} (step {self.checkpoint_step}); continue with "
+                f"`{cmd}`")
 
 
 # ----------------------------------------------------------------------------------------------- distributed
@@ -367,6 +397,10 @@ def run(experiment, cache: str | Path, out: str | Path, *, resume: bool = False,
     dist = init_distributed(experiment.train.device)
     try:
         return _run(experiment, cache, out, dist, resume=resume, progress=progress)
+    except TrainingInterrupted:
+        raise
+    except KeyboardInterrupt:  # before the training loop (loading, building the model, starting workers)
+        raise TrainingInterrupted.at(out, cache, None) from None
     finally:
         shutdown_distributed(dist)
 
@@ -515,73 +549,79 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
     last_ckpt = None
     finished = step >= total_steps
     val: dict[str, float] | None = None
-    while step < total_steps:
-        # 1. learning rate of this step (§4.1: warm-up 10%, cosine to 1e-6)
-        lr = lr_at(step, total_steps, cfg)
-        for g in optimizer.param_groups:
-            g["lr"] = lr
-        t_step = time.perf_counter()
-        wait = 0.0
-        terms: dict[str, float] = {}
-        # 2. micro-steps; DDP all-reduces gradients only on the last one
-        for micro in range(accum):
-            t0 = time.perf_counter()
-            try:
-                batch = next(it)
-            except StopIteration:
-                epoch, position = epoch + 1, 0
-                sampler.set_state(epoch, 0)
-                it = iter(loader)
-                batch = next(it)
-            wait += time.perf_counter() - t0
-            position += int(batch["sample_index"].shape[0])
-            if trace is not None:
-                trace.write(f"{step + 1} " + " ".join(map(str, batch["sample_index"].tolist())) + "\n")
-            batch = _to_device(batch, dist.device)
-            sync = ddp_model.no_sync() if dist.enabled and micro < accum - 1 else nullcontext()
-            with sync:
-                with _autocast(cfg, dist.device):
-                    outputs = ddp_model(batch)
-                    losses = compute_losses(outputs, batch, experiment.loss)
-                (losses["total"] / accum).backward()
-            for k, v in losses.items():
-                terms[k] = terms.get(k, 0.0) + float(v.detach()) / accum  # CPU-GPU sync point (logging)
-        # 3. clip, and stop before the update if anything is not finite (the norm is the same on all ranks)
-        params = [p for g in optimizer.param_groups for p in g["params"]]
-        max_norm = cfg.grad_clip if cfg.grad_clip is not None else float("inf")
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
-        if not math.isfinite(grad_norm):
-            raise TrainingError(f"step {step + 1}: non-finite gradient norm {grad_norm} (rank {dist.rank} losses "
-                                f"{terms}); stopped before the optimiser update; the last checkpoint is intact")
-        # 4. optimiser step, then the EMA target with the model's momentum schedule
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        momentum = ema_momentum(step, total_steps, mcfg.ema)
-        model.update_ema(momentum)
-        step += 1
-        # 5. log
-        dt = time.perf_counter() - t_step
-        if step % cfg.log_every == 0 or step == total_steps:
-            terms = _mean_over_ranks(terms, dist)
-            rec = {"step": step, "epoch": epoch, "lr": lr, "loss": terms.pop("total")}
-            rec.update({f"loss/{k}": v for k, v in terms.items()})
-            rec.update({"grad_norm": grad_norm, "ema_momentum": momentum,
-                        "samples_per_s": cfg.global_batch_size / dt, "data_wait_frac": wait / dt,
-                        "step_time_s": dt, "time": time.time()})
-            log.write(rec)
-            bar.update(1, postfix=f"loss {rec['loss']:.4f} lr {lr:.2e} wait {100 * wait / dt:.0f}%")
-        else:
-            bar.update(1)
-        # 6. validate and checkpoint when due; stop at stop_at_step
-        last = step == total_steps
-        stop = cfg.stop_at_step is not None and step >= cfg.stop_at_step
-        if val_loader is not None and ((cfg.val_every and step % cfg.val_every == 0) or last):
-            val = validate(ddp_model.module if dist.enabled else model, val_loader, experiment.loss, cfg, dist)
-            log.write({"step": step, "event": "val", **val})
-        if manager.due(step, last=last or stop):
-            last_ckpt = save()
-        if stop and not last:
-            break
+    try:
+        while step < total_steps:
+            # 1. learning rate of this step (§4.1: warm-up 10%, cosine to 1e-6)
+            lr = lr_at(step, total_steps, cfg)
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            t_step = time.perf_counter()
+            wait = 0.0
+            terms: dict[str, float] = {}
+            # 2. micro-steps; DDP all-reduces gradients only on the last one
+            for micro in range(accum):
+                t0 = time.perf_counter()
+                try:
+                    batch = next(it)
+                except StopIteration:
+                    epoch, position = epoch + 1, 0
+                    sampler.set_state(epoch, 0)
+                    it = iter(loader)
+                    batch = next(it)
+                wait += time.perf_counter() - t0
+                position += int(batch["sample_index"].shape[0])
+                if trace is not None:
+                    trace.write(f"{step + 1} " + " ".join(map(str, batch["sample_index"].tolist())) + "\n")
+                batch = _to_device(batch, dist.device)
+                sync = ddp_model.no_sync() if dist.enabled and micro < accum - 1 else nullcontext()
+                with sync:
+                    with _autocast(cfg, dist.device):
+                        outputs = ddp_model(batch)
+                        losses = compute_losses(outputs, batch, experiment.loss)
+                    (losses["total"] / accum).backward()
+                for k, v in losses.items():
+                    terms[k] = terms.get(k, 0.0) + float(v.detach()) / accum  # CPU-GPU sync point (logging)
+            # 3. clip, and stop before the update if anything is not finite (the norm is the same on all ranks)
+            params = [p for g in optimizer.param_groups for p in g["params"]]
+            max_norm = cfg.grad_clip if cfg.grad_clip is not None else float("inf")
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+            if not math.isfinite(grad_norm):
+                raise TrainingError(f"step {step + 1}: non-finite gradient norm {grad_norm} (rank {dist.rank} losses "
+                                    f"{terms}); stopped before the optimiser update; the last checkpoint is intact")
+            # 4. optimiser step, then the EMA target with the model's momentum schedule
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            momentum = ema_momentum(step, total_steps, mcfg.ema)
+            model.update_ema(momentum)
+            step += 1
+            # 5. log
+            dt = time.perf_counter() - t_step
+            if step % cfg.log_every == 0 or step == total_steps:
+                terms = _mean_over_ranks(terms, dist)
+                rec = {"step": step, "epoch": epoch, "lr": lr, "loss": terms.pop("total")}
+                rec.update({f"loss/{k}": v for k, v in terms.items()})
+                rec.update({"grad_norm": grad_norm, "ema_momentum": momentum,
+                            "samples_per_s": cfg.global_batch_size / dt, "data_wait_frac": wait / dt,
+                            "step_time_s": dt, "time": time.time()})
+                log.write(rec)
+                bar.update(1, postfix=f"loss {rec['loss']:.4f} lr {lr:.2e} wait {100 * wait / dt:.0f}%")
+            else:
+                bar.update(1)
+            # 6. validate and checkpoint when due; stop at stop_at_step
+            last = step == total_steps
+            stop = cfg.stop_at_step is not None and step >= cfg.stop_at_step
+            if val_loader is not None and ((cfg.val_every and step % cfg.val_every == 0) or last):
+                val = validate(ddp_model.module if dist.enabled else model, val_loader, experiment.loss, cfg, dist)
+                log.write({"step": step, "event": "val", **val})
+            if manager.due(step, last=last or stop):
+                last_ckpt = save()
+            if stop and not last:
+                break
+    except KeyboardInterrupt:
+        bar.close()
+        log.close()
+        # Checkpoints are written to a temporary name and renamed: the latest on disk is complete.
+        raise TrainingInterrupted.at(out, cache, step) from None
     finished = step >= total_steps
     bar.close()
     if dist.enabled:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
+import signal
 import sys
 import threading
 import time
@@ -432,6 +433,9 @@ def _worker_init(sensor: str, preprocess: PreprocessConfig) -> None:
     import cv2
 
     cv2.setNumThreads(1)  # one core per worker: the pool provides the parallelism
+    # Ctrl-C reaches the whole process group; only the main process handles it (it shuts the pool down and
+    # reports what was kept), so a worker does not die mid-task printing its own traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER["sensor"] = sensor
     _WORKER["preprocess"] = preprocess
 
@@ -815,7 +819,46 @@ def num_patches_for(teacher_info: dict[str, Any], crop_size_wh: tuple[int, int])
     return (w // p) * (h // p)
 
 
+class BuildInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped a build. A shard is marked done only after it is written whole, so the done
+    shards stay in the store and the same command run again skips them. ``shards_done`` / ``shards_total``
+    are None when the store did not exist yet. ``str()`` says what was kept and how to go on."""
+
+    def __init__(self, out: str, shards_done: int | None, shards_total: int | None):
+        super().__init__(out, shards_done, shards_total)
+        self.out, self.shards_done, self.shards_total = out, shards_done, shards_total
+
+    def __str__(self) -> str:
+        if self.shards_total is None:
+            return f"before the store {self.out} was created; run the same command again to start"
+        if self.shards_done == self.shards_total:
+            return (f"all {self.shards_total} shards of {self.out} are done, the cache is not finalized; run the "
+                    f"same command again (or `wam-cache finalize {self.out}`) to finish it")
+        return (f"{self.shards_done}/{self.shards_total} shards of {self.out} are done and kept; run the same "
+                "command again to resume")
+
+
+def _interrupted(cfg: BuildConfig) -> BuildInterrupted:
+    out = as_location(cfg.out, cfg.storage_options)
+    try:
+        writer = CacheWriter(out)
+    except (ValueError, OSError):  # no store yet: interrupted while planning (or before create_store ended)
+        return BuildInterrupted(out.display(), None, None)
+    return BuildInterrupted(out.display(), len(writer.done_shards()), writer.num_shards)
+
+
 def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> BuildResult:
+    """Plan, create, fill this process's shards and finalize when all are done (module docstring).
+    Ctrl-C raises BuildInterrupted, which says how many shards are done and kept."""
+    try:
+        return _run_build(cfg, log)
+    except BuildInterrupted:
+        raise
+    except KeyboardInterrupt:
+        raise _interrupted(cfg) from None
+
+
+def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
     t_start = time.perf_counter()
     out = as_location(cfg.out, cfg.storage_options)
     check_output_writable(out)  # before anything slow
