@@ -178,7 +178,7 @@ class CacheReader:
         """The index of the sample whose token is ``token``; SampleNotFoundError naming the closest tokens."""
         i = self._token_index().get(token)
         if i is None:
-            # get_close_matches screens with cheap upper bounds first: about a second over 100k tokens.
+            # get_close_matches screens with cheap upper bounds first: 0.6-1.4 s over 100k 16-hex-digit tokens.
             closest = tuple(difflib.get_close_matches(token, self.tokens, n=3))
             hint = (f"; closest: {', '.join(closest)}" if closest else
                     f" (no similar token); {_sample_extent(len(self))}: give a token or an index")

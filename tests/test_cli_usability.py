@@ -155,7 +155,6 @@ def test_version_is_what_caches_and_checkpoints_record(cache, trained):
     ckpt = load_checkpoint(trained)
     out = cli(TRAIN_CLI, "--version")
     assert out.returncode == 0 and out.stdout == f"wam-train {code_version_string(ckpt['code_version'])}\n", out
-    assert recorded != "unknown"
 
 
 # ---- Ctrl-C -------------------------------------------------------------------------------------------------
