@@ -5,6 +5,7 @@ bounded number in flight. The workers import this module, so it must not import 
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import time
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -45,6 +46,9 @@ def _worker_init(sensor: str, preprocess: PreprocessConfig) -> None:
     import cv2
 
     cv2.setNumThreads(1)  # one core per worker: the pool provides the parallelism
+    # Ctrl-C reaches the whole process group; only the main process handles it (it shuts the pool down and
+    # reports what was kept), so a worker does not die mid-task printing its own traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER["sensor"] = sensor
     _WORKER["preprocess"] = preprocess
 
