@@ -1,6 +1,6 @@
 """Benchmark of the trainer's data path, and (on a GPU) of the model at the paper's size.
 
-Loader throughput, measured in one run with the real DataLoader settings (``latentwam.data.build_loader``:
+Loader throughput, measured in one run with the real DataLoader settings (``latentwam.dataset.build_loader``:
 workers, start method, prefetch, persistent workers, ``__getitems__`` batch reads), on three stores (each also read the DataLoader's way, see below) holding
 the same per-sample tensors:
 
@@ -56,8 +56,10 @@ sys.path.insert(0, str(REPO))
 
 from _common import build_demo_cache, describe_machine, evict  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
-from latentwam.data import (CacheDataset, DataConfig, EpochSampler, SharedBatchSlots, SlotDataset,  # noqa: E402
-                            SlotPlan, batch_bytes, build_loader, slot_bytes, slots_needed)
+from latentwam.config import DataConfig  # noqa: E402
+from latentwam.dataset import CacheDataset, batch_bytes, build_loader  # noqa: E402
+from latentwam.sampling import EpochSampler  # noqa: E402
+from latentwam.shared_slots import SharedBatchSlots, SlotDataset, SlotPlan, slot_bytes, slots_needed  # noqa: E402
 
 PER_FRAME = ("images", "features")
 
@@ -311,7 +313,7 @@ def gpu_benchmark(train_batch: int, train_steps: int, *, config: Path = REPO / "
     torch.manual_seed(0)
     model = build_model(exp.model).to(dev)
     T, M = exp.model.num_frames, exp.model.num_cameras
-    H, W = exp.model.encoder.image_size_hw
+    H, W = exp.model.encoder.crop_hw
     gh, gw = exp.model.encoder.grid_hw
 
     def batch(b: int) -> dict:

@@ -13,7 +13,7 @@ model:
     embed_dim: 64
     num_heads: 2
     mlp_ratio: 2.0
-    image_size_hw: [224, 448]
+    crop_hw: [224, 448]
     compression: true
     num_scene_queries: 4
     projection_hidden_dim: 64
@@ -47,11 +47,7 @@ loss:
   wm_weight: 0.2
   ego_weight: 0.1
 
-data:
-  cameras: [CAM_L0, CAM_F0, CAM_R0]
-  resize_hw: [256, 455]
-  crop_hw: [224, 448]
-  interpolation: area
+data:                                 # camera names, resize, crop and filter: read from the cache's own record
   val_logs: []
   val_split: null                     # or a NAVSIM split name whose scene filter names the held-out logs
   val_scene_filter: null              # or the path of such a scene-filter YAML

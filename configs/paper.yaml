@@ -5,7 +5,7 @@ name: latentwam-paper
 
 model:
   latent_dim: 256                 # D_l (§4.1)
-  num_cameras: 3                  # CAM_L0, CAM_F0, CAM_R0 (§4.1)
+  num_cameras: 3                  # the cache's views, in its order: CAM_L0, CAM_F0, CAM_R0 (§4.1)
   encoder:
     backbone: vitb14              # DINOv2-Base, D_e 768, 86.6M (§4.1); Table 5 ablation: vits14
     pretrained_weights: null      # path to dinov2_vitb14_pretrain.pth or facebook/dinov2-base model.safetensors
@@ -13,7 +13,7 @@ model:
     embed_dim: null               # the variant's own (768)
     num_heads: null               # the variant's own (12)
     mlp_ratio: null               # the variant's own (4)
-    image_size_hw: [224, 448]     # App. B.1; pos-embed interpolated to 16x32
+    crop_hw: [224, 448]           # (H, W) App. B.1, must equal the cache's crop; pos-embed interpolated to 16x32
     compression: true             # scene queries (Table 3)
     num_scene_queries: 16         # N per camera (§4.1)
     projection_hidden_dim: 256    # silent: D_e -> D_l MLP as LLaVA-1.5's 2-layer GELU projector (hidden = D_l)
@@ -67,11 +67,7 @@ loss:
   ego_acceleration_weight: 1.0
   wm_target_layernorm: false      # silent: plain MSE to the EMA world status, as written
 
-data:
-  cameras: [CAM_L0, CAM_F0, CAM_R0]   # §4.1 left, front, right; must equal the cache's camera order
-  resize_hw: [256, 455]               # App. B.1 (H, W); must equal the cache's preprocessing
-  crop_hw: [224, 448]                 # App. B.1 (H, W); = model.encoder.image_size_hw
-  interpolation: area                 # the cache builder's resize filter (paper silent)
+data:                                 # camera names, resize, crop and filter: read from the cache's own record
   val_logs: []                        # e.g. NAVSIM's val_logs (214 of navtrain's 1,192 logs) to hold out
   val_split: null                     # or a NAVSIM split whose scene filter's log_names are held out
   val_scene_filter: null              # or a scene-filter YAML path (at most one of val_* may be set)

@@ -13,7 +13,8 @@ The dict holds everything an exact continuation needs: ``format_version``, ``ste
 unwrapped module's state dict, EMA target included where the model owns it), ``optimizer``, ``schedule``
 (the LR schedule's parameters and position), ``sampler`` (epoch and samples consumed per rank), ``rng``
 (Python, numpy, torch CPU and CUDA states of every rank), ``world_size``, ``config`` (the resolved
-experiment config) and ``code_version``.
+experiment config; ``load_checkpoint`` brings one recorded in an earlier form to the current one) and
+``code_version``.
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from wamcore.config import from_dict
+
+from latentwam.config import ExperimentConfig, migrate_recorded
+from latentwam.model import build_model
 
 FORMAT_VERSION = 1
 _STEP_RE = re.compile(r"^step-(\d{8})\.pt$")
@@ -128,6 +134,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(
             f"{path}: checkpoint format_version {state['format_version']} is not the supported {FORMAT_VERSION}"
         )
+    state["config"] = migrate_recorded(state["config"])  # the current config form, whichever this file holds
     state["path"] = str(path)
     return state
 
@@ -165,11 +172,6 @@ class CheckpointManager:
 def load_trained_model(path: str | Path, *, device: str | torch.device = "cpu"):
     """(model in eval mode on ``device``, its ``ExperimentConfig``, the checkpoint dict without tensors) from
     a training checkpoint. The architecture comes from the checkpoint's recorded config, never from the CLI."""
-    from wamcore.config import from_dict
-
-    from latentwam.config import ExperimentConfig
-    from latentwam.model import build_model
-
     state = load_checkpoint(path, map_location="cpu")
     try:
         experiment = from_dict(ExperimentConfig, state["config"])

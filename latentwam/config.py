@@ -1,19 +1,165 @@
-"""The experiment config: one YAML in configs/ = one ExperimentConfig. Each component owns its section's
-dataclass (model: latentwam.model.config, loss: latentwam.losses, data: latentwam.data, train: latentwam.train)
-and receives only that section.
+"""The experiment config: one YAML in configs/ = one ExperimentConfig of sections. The model and the loss own
+their sections' dataclasses (``latentwam.model.config``, ``latentwam.losses``); the trainer's ``data:`` and
+``train:`` sections are defined here. Each component receives only its own section.
+
+Recorded configs (a checkpoint's ``config``) may be of an older form; ``migrate_recorded`` brings them to this
+one. A user YAML with a retired key gets the usual unknown-key error plus a hint naming what replaced it.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Literal
 
-from wamcore.config import load_config, to_dict
+from wamcore.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
 
-from latentwam.data import DataConfig
 from latentwam.losses import LossConfig
 from latentwam.model.config import ModelConfig
-from latentwam.train import TrainConfig
+
+
+@dataclass
+class DataConfig:
+    """The ``data:`` section: which logs are held out for validation and how the trainer streams the cache.
+    What the cache holds (cameras, resize, crop, filter) is the cache's own record (its layout and
+    ``preprocess`` attributes), never re-declared here."""
+
+    val_logs: tuple[str, ...] = ()
+    """Logs held out for validation (e.g. NAVSIM's val_logs). At most one of val_logs, val_split,
+    val_scene_filter and val_fraction may be set."""
+    val_split: str | None = None
+    """NAVSIM split name whose scene filter names the held-out logs, read from the devkit checkout
+    ($NAVSIM_DEVKIT_ROOT) as `wam-cache build --split` reads it (see split_by_log)."""
+    val_scene_filter: str | None = None
+    """Path of a NAVSIM scene-filter YAML naming the held-out logs (see split_by_log)."""
+    val_fraction: float = 0.0
+    """Fraction of the cache's logs held out, picked by sha256 of the log name."""
+    num_workers: int = 4
+    """DataLoader worker processes per rank (storage.md §5.5: 4-8 per GPU); 0 reads in the main process."""
+    prefetch_factor: int = 2
+    """Micro-batches each worker keeps in flight."""
+    start_method: Literal["spawn", "forkserver"] = "forkserver"
+    """Worker start method; fork is unsafe with zarr's event-loop thread (storage.md §5.1)."""
+    pin_memory: bool = True
+    """Page-locked host batches for asynchronous copies; only used on CUDA."""
+    persistent_workers: bool = True
+    """Keep workers (and their open store) across epochs."""
+    shared_batches: bool = True
+    """Workers read images and features straight into preallocated shared-memory slots and hand over only the
+    slot's number, instead of copying every batch into fresh shared memory (the DataLoader's own path: an
+    allocation, page faults and a full copy per batch, 1-1.5 GB/s on the benchmark machine). The slots are sized
+    within ``shm_budget_gb``; when even the fewest that work do not fit, this run uses the DataLoader's own
+    transfer (one warning line). On CPU a batch's arrays are reused after the next batch has been returned:
+    keep copies of what you keep."""
+    shm_budget_gb: float | None = None
+    """GiB of /dev/shm the shared batch slots of all ranks on this node may take together, split evenly between
+    the node's LOCAL_WORLD_SIZE ranks (torchrun sets it; 1 otherwise); null: SHM_BUDGET_FRACTION of /dev/shm's
+    size. Per worker a rank takes prefetch_factor + 1 micro-batch slots (prefetch_factor + 2 for a single
+    unpinned worker) when they fit, fewer with a lower prefetch_factor when not."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"must be in [0, 1), got {self.val_fraction}", key="data.val_fraction")
+        for key in ("val_split", "val_scene_filter"):
+            if getattr(self, key) == "":
+                raise ConfigError("must be null or a non-empty string", key=f"data.{key}")
+        held_out = [f"data.{key}" for key, on in (
+            ("val_logs", bool(self.val_logs)), ("val_split", self.val_split is not None),
+            ("val_scene_filter", self.val_scene_filter is not None), ("val_fraction", self.val_fraction > 0)) if on]
+        if len(held_out) > 1:
+            raise ConfigError(f"{' and '.join(held_out)} are set together; they are alternative ways to choose "
+                              "the validation logs, set at most one", key=held_out[0])
+        if self.num_workers < 0:
+            raise ConfigError(f"must be >= 0, got {self.num_workers}", key="data.num_workers")
+        if self.prefetch_factor < 1:
+            raise ConfigError(f"must be >= 1, got {self.prefetch_factor}", key="data.prefetch_factor")
+        if self.shm_budget_gb is not None and not self.shm_budget_gb > 0:
+            raise ConfigError(f"must be > 0 or null, got {self.shm_budget_gb}", key="data.shm_budget_gb")
+
+
+@dataclass
+class TrainConfig:
+    """The ``train:`` section."""
+
+    global_batch_size: int = 512
+    """Samples per optimiser step over all ranks (§4.1: total batch 512)."""
+    micro_batch_size: int = 16
+    """Samples per forward pass per rank (§4.1: 512 over 32 A100s = 16); accumulation fills the rest."""
+    epochs: int = 100
+    """§4.1: 100 epochs."""
+    max_steps: int | None = None
+    """Stop after this many optimiser steps; the LR and EMA schedules then span max_steps."""
+    stop_at_step: int | None = None
+    """End this invocation after this step with a checkpoint, schedules unchanged (e.g. to fit a Slurm time
+    slot); ``--resume`` continues exactly. A runtime field: it may change on resume."""
+    lr: float = 2e-4
+    """Peak learning rate (§4.1: AdamW, 2e-4)."""
+    min_lr: float = 1e-6
+    """Cosine annealing end value (§4.1: 1e-6)."""
+    warmup_fraction: float = 0.1
+    """Linear warm-up over the first 10% of the steps (§4.1)."""
+    weight_decay: float = 0.05
+    """AdamW weight decay (§4.1: 0.05)."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW betas; paper silent: PyTorch's defaults."""
+    decay_norms_and_biases: bool = False
+    """Paper silent; the common practice (DINOv2, timm) exempts biases, norms, tokens and queries from decay."""
+    grad_clip: float | None = 1.0
+    """Max global gradient norm (None = off); paper silent: 1.0 as in DINOv2 / most ViT recipes."""
+    precision: Literal["bf16", "fp32"] = "bf16"
+    """§4.1: BF16 mixed precision (autocast; weights and optimiser state stay fp32)."""
+    bf16_on_cpu: bool = False
+    """Autocast to bf16 on CPU too (slow on most CPUs; off by default)."""
+    seed: int = 0
+    """Seeds model init (same on every rank) and the data order."""
+    device: Literal["auto", "cuda", "cpu"] = "auto"
+    """auto = cuda when torch can use a GPU here (each torchrun rank its LOCAL_RANK's GPU), else cpu."""
+    checkpoint_every: int = 1000
+    """Save every N optimiser steps (and always at the end). A runtime field."""
+    keep_checkpoints: int = 3
+    """Keep the latest k checkpoints (0 = all). A runtime field."""
+    log_every: int = 1
+    """Write a metrics line every N steps. A runtime field."""
+    val_every: int | None = None
+    """Validate on the held-out logs every N steps and at the end (None: only at the end). A runtime field."""
+    val_batches: int | None = None
+    """Limit validation to this many micro-batches (None: all). A runtime field."""
+    find_unused_parameters: bool = False
+    """DDP option; needed only by ablations that leave modules without gradient."""
+    trace_samples: bool = False
+    """Write the sample indices each rank consumed to <out>/trace/rank_<r>.txt (debugging the data order)."""
+
+    def __post_init__(self) -> None:
+        positive = ("global_batch_size", "micro_batch_size", "epochs", "log_every")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"must be >= 1, got {getattr(self, name)}", key=f"train.{name}")
+        if self.global_batch_size % self.micro_batch_size:
+            raise ConfigError(
+                f"global_batch_size {self.global_batch_size} is not a multiple of micro_batch_size "
+                f"{self.micro_batch_size}; pick a micro_batch_size that divides it", key="train.micro_batch_size")
+        if not 0.0 <= self.warmup_fraction < 1.0:
+            raise ConfigError(f"must be in [0, 1), got {self.warmup_fraction}", key="train.warmup_fraction")
+        if self.min_lr > self.lr:
+            raise ConfigError(f"min_lr {self.min_lr} exceeds lr {self.lr}", key="train.min_lr")
+        for name in ("max_steps", "stop_at_step", "val_every", "val_batches"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ConfigError(f"must be >= 1 or null, got {v}", key=f"train.{name}")
+        if self.grad_clip is not None and self.grad_clip <= 0:
+            raise ConfigError(f"must be > 0 or null, got {self.grad_clip}", key="train.grad_clip")
+
+    def grad_accum_steps(self, world_size: int) -> int:
+        """global = world_size x micro x accum; raises naming the field to change when it does not divide."""
+        per_step = world_size * self.micro_batch_size
+        if self.global_batch_size % per_step:
+            raise ConfigError(
+                f"global_batch_size {self.global_batch_size} is not divisible by world_size {world_size} x "
+                f"micro_batch_size {self.micro_batch_size} = {per_step}; set train.micro_batch_size so that "
+                f"world_size x micro_batch_size divides {self.global_batch_size}, or change "
+                f"train.global_batch_size", key="train.micro_batch_size")
+        return self.global_batch_size // per_step
 
 
 @dataclass
@@ -25,8 +171,60 @@ class ExperimentConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+# Keys of the earlier config form: dotted key -> what replaced it. Format_version 1 checkpoints written before
+# the trainer took the preprocessing from the cache's own record hold them in their recorded config.
+RETIRED_KEYS: dict[str, str] = {
+    "data.cameras": "the cache's own camera order (its layout) is used; model.num_cameras must match its count",
+    "data.resize_hw": "the cache's own preprocessing record is used; remove the key",
+    "data.crop_hw": "the cache's layout records the crop; set model.encoder.crop_hw to it",
+    "data.interpolation": "the cache's own preprocessing record is used; remove the key",
+    "model.encoder.image_size_hw": "renamed model.encoder.crop_hw",
+}
+
+
+def migrate_recorded(config: dict[str, Any]) -> dict[str, Any]:
+    """A recorded (checkpoint) config in the current form: drops data.cameras / resize_hw / crop_hw /
+    interpolation (the trainer now reads them from the cache) and renames model.encoder.image_size_hw to
+    model.encoder.crop_hw. Checkpoints of format_version 1 written before this change hold the old keys; a
+    current config passes unchanged. Returns a new dict."""
+    out = copy.deepcopy(config)
+    data = out.get("data")
+    if isinstance(data, dict):
+        for key in ("cameras", "resize_hw", "crop_hw", "interpolation"):
+            data.pop(key, None)
+    encoder = out.get("model", {}).get("encoder") if isinstance(out.get("model"), dict) else None
+    if isinstance(encoder, dict) and "image_size_hw" in encoder:
+        encoder.setdefault("crop_hw", encoder.pop("image_size_hw"))
+    return out
+
+
+def _retired_in(data: dict[str, Any]) -> list[str]:
+    found = []
+    for dotted in RETIRED_KEYS:
+        node: Any = data
+        for part in dotted.split("."):
+            node = node.get(part, _MISSING) if isinstance(node, dict) else _MISSING
+        if node is not _MISSING:
+            found.append(dotted)
+    return found
+
+
+_MISSING = object()
+
+
 def load_experiment(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
-    return load_config(ExperimentConfig, path, overrides)
+    """The experiment of a YAML file (defaults when None) with ``a.b=c`` overrides; strict (unknown keys and
+    wrong types are ConfigErrors naming the key), with a hint for keys of an earlier config form."""
+    data = apply_overrides(load_yaml(path) if path is not None else {}, overrides)
+    try:
+        return from_dict(ExperimentConfig, data)
+    except ConfigError as exc:
+        hints = [f"{key}: {RETIRED_KEYS[key]}" for key in _retired_in(data) if key in str(exc)]
+        if not hints and (exc.path is not None or path is None):
+            raise
+        message = str(exc) + "".join(f" (hint: {h})" for h in hints)
+        raise ConfigError(message, path=path if exc.path is None else None) from exc
 
 
-__all__ = ["ExperimentConfig", "load_experiment", "to_dict"]
+__all__ = ["DataConfig", "ExperimentConfig", "RETIRED_KEYS", "TrainConfig", "load_experiment", "migrate_recorded",
+           "to_dict"]

@@ -20,19 +20,25 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
-COMMAND_NAMES = ("left", "forward", "right", "unknown")
+from cache.index import read_samples_table
+from cache.reader import CacheReader
+from cache.sample import (ACCELERATION_SLICE, COMMAND_NAMES, COMMAND_SLICE, NUM_TRAJECTORY_POSES, POSE_INTERVAL_S,
+                          VELOCITY_SLICE, wrap_angle)
+from wamcore.device import resolve_device
+from wamcore.progress import Progress
+
+from latentwam.checkpoint import load_trained_model
+from latentwam.compat import check_cache_compatible
+from latentwam.dataset import CacheDataset, build_loader
+from latentwam.sampling import split_by_log
+
 HORIZONS_S = (1, 2, 3, 4)
-POSE_INTERVAL_S = 0.5
-VELOCITY_SLICE = slice(4, 6)  # ego_status = [command one-hot (4), vx, vy, ax, ay]
-ACCELERATION_SLICE = slice(6, 8)
+"""Seconds ahead at which the L2 displacement is reported."""
 
 
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
-
-
-def constant_velocity_trajectory(ego_status: np.ndarray, num_poses: int = 8,
+def constant_velocity_trajectory(ego_status: np.ndarray, num_poses: int = NUM_TRAJECTORY_POSES,
                                  interval_s: float = POSE_INTERVAL_S) -> np.ndarray:
     """(N, 8) current-frame ego status -> (N, num_poses, 3) NAVSIM constant-velocity poses."""
     speed = np.linalg.norm(ego_status[:, VELOCITY_SLICE].astype(np.float64), axis=-1)  # (N,)
@@ -93,7 +99,7 @@ class EgoStatusAccumulator:
         m = mask.astype(bool)
         if not m.any():
             return
-        cmd_t = target_status[..., :4].argmax(-1)
+        cmd_t = target_status[..., COMMAND_SLICE].argmax(-1)
         self.n += int(m.sum())
         self.cmd_correct += int((cmd_logits.argmax(-1) == cmd_t)[m].sum())
         self.vel_abs += float(np.abs(velocity - target_status[..., VELOCITY_SLICE])[m].mean(-1).sum())
@@ -115,9 +121,6 @@ class EgoStatusAccumulator:
 
 def _subset_indices(cache: str, subset: str, experiment) -> tuple[Any, str]:
     """Sample indices of ``subset``: all samples, or the checkpoint config's held-out (val) / training logs."""
-    from cache.index import read_samples_table
-    from latentwam.data import split_by_log
-
     samples = read_samples_table(cache)
     if subset == "all":
         return np.arange(len(samples.log)), "all samples"
@@ -133,8 +136,6 @@ def _subset_indices(cache: str, subset: str, experiment) -> tuple[Any, str]:
 
 
 def _loader(cache: str, indices, experiment, batch_size: int, device, num_workers: int):
-    from latentwam.data import CacheDataset, build_loader
-
     dcfg = experiment.data
     dcfg.num_workers = num_workers
     dcfg.persistent_workers = False
@@ -142,12 +143,10 @@ def _loader(cache: str, indices, experiment, batch_size: int, device, num_worker
     return build_loader(ds, None, batch_size=batch_size, cfg=dcfg, device=device, drop_last=False)
 
 
-def _model_batch(batch: dict, experiment, device) -> dict:
+def model_batch(batch: dict, experiment, device) -> dict:
     """The batch on ``device`` for ``plan`` / the eval forward. Neither reads teacher features in 'distill'
     mode (only the training loss does), but the model's input check asks for their shape: a stride-0 zero
     view satisfies it without reading 2048-d features from the cache or allocating them."""
-    import torch
-
     out = {k: v.to(device) for k, v in batch.items()}
     mcfg = experiment.model
     if mcfg.geometry.mode == "distill" and "features" not in out:
@@ -163,21 +162,13 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     """Open-loop metrics of the checkpoint's planner and of the constant-velocity baseline on the same
     samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics). ``device``: auto, cpu,
     cuda or cuda:N (wamcore.device)."""
-    import torch
-
-    from cache.reader import CacheReader
-    from latentwam.checkpoint import load_trained_model
-    from latentwam.data import check_cache_compatible
-    from wamcore.device import resolve_device
-    from wamcore.progress import Progress
-
     device = resolve_device(device)  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
     if experiment.model.geometry.mode == "concat":
         raise ValueError("evaluating the geometry 'concat' ablation needs teacher features at inference; "
                          "not supported by `wam-train eval`")
     reader = CacheReader(cache, images=False, features=False)
-    check_cache_compatible(cache, reader.layout, reader.attrs, experiment.data, experiment.model)
+    check_cache_compatible(cache, reader.layout, experiment.model)
     indices, subset_desc = _subset_indices(cache, subset, experiment)
     loader = _loader(cache, indices, experiment, batch_size, device, num_workers)
     preds, gts, cmds, cvs = [], [], [], []
@@ -188,7 +179,7 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
         for batch in loader:
             valid = batch["trajectory_valid"].numpy().astype(bool)
             b = len(valid)
-            batch_d = _model_batch(batch, experiment, device)
+            batch_d = model_batch(batch, experiment, device)
             plan = model.plan(batch_d)["trajectory"].float().cpu().numpy()  # (B, 8, 3) the inference path
             cur = batch["current_index"].numpy()
             status_now = batch["ego_status"].numpy()[np.arange(b), cur]  # (B, 8)
@@ -252,24 +243,16 @@ def format_report(r: dict[str, Any]) -> str:
 def predict(checkpoint: str, cache: str, *, batch_size: int = 8, device: str = "cpu",
             num_workers: int = 0) -> dict[str, np.ndarray]:
     """token -> (8, 3) planned poses for every sample of ``cache`` (the inference path, current frame only)."""
-    import torch
-
-    from cache.reader import CacheReader
-    from latentwam.checkpoint import load_trained_model
-    from latentwam.data import check_cache_compatible
-    from wamcore.device import resolve_device
-    from wamcore.progress import Progress
-
     device = resolve_device(device)
     model, experiment, _ = load_trained_model(checkpoint, device=device)
     reader = CacheReader(cache, images=False, features=False)
-    check_cache_compatible(cache, reader.layout, reader.attrs, experiment.data, experiment.model)
+    check_cache_compatible(cache, reader.layout, experiment.model)
     tokens = reader.tokens
     loader = _loader(cache, np.arange(len(tokens)), experiment, batch_size, device, num_workers)
     out: dict[str, np.ndarray] = {}
     with torch.no_grad(), Progress(len(tokens), "predict", unit="samples") as bar:
         for batch in loader:
-            plan = model.plan(_model_batch(batch, experiment, device))["trajectory"].float().cpu().numpy()
+            plan = model.plan(model_batch(batch, experiment, device))["trajectory"].float().cpu().numpy()
             for i, p in zip(batch["sample_index"].tolist(), plan):
                 out[tokens[i]] = p
             bar.update(len(plan))

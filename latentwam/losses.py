@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from cache.sample import ACCELERATION_SLICE, COMMAND_SLICE, VELOCITY_SLICE
 from wamcore.config import ConfigError
 
 
@@ -92,12 +93,12 @@ def ego_losses(outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
     status = batch["ego_status"][:, 1:].float()  # (B, T-1, 8)
     valid = outputs["world_valid"]  # (B, T-1)
     logits = outputs["ego_command_logits"].float()  # (B, T-1, 4)
-    k = logits.shape[-1]
+    command = status[..., COMMAND_SLICE]
     # Frames without a command (all-zero one-hot, e.g. a missing frame) are left out of the CE.
-    cmd_valid = valid & (status[..., :k].sum(-1) > 0)
-    ce = F.cross_entropy(logits.flatten(0, 1), status[..., :k].argmax(-1).flatten(), reduction="none")
-    vel = (outputs["ego_velocity"].float() - status[..., k : k + 2]).pow(2).mean(-1)
-    acc = (outputs["ego_acceleration"].float() - status[..., k + 2 : k + 4]).pow(2).mean(-1)
+    cmd_valid = valid & (command.sum(-1) > 0)
+    ce = F.cross_entropy(logits.flatten(0, 1), command.argmax(-1).flatten(), reduction="none")
+    vel = (outputs["ego_velocity"].float() - status[..., VELOCITY_SLICE]).pow(2).mean(-1)
+    acc = (outputs["ego_acceleration"].float() - status[..., ACCELERATION_SLICE]).pow(2).mean(-1)
     return {
         "ego_command": _masked_mean(ce.view_as(cmd_valid), cmd_valid),
         "ego_velocity": _masked_mean(vel, valid),

@@ -17,104 +17,39 @@ derived, never configured, and a batch that does not divide says which field to 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import random
 import sys
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, TextIO
 
+import numpy as np
 import torch
+import torch.distributed as tdist
+from torch.nn.parallel import DistributedDataParallel as DDP
 
-from wamcore.config import ConfigError
+from cache.index import read_samples_table
+from cache.reader import CacheReader
+from cache.sample import POSE_INTERVAL_S
 from wamcore.device import resolve_device
+from wamcore.progress import Progress
+from wamcore.version import code_version
 
-
-@dataclass
-class TrainConfig:
-    """The ``train:`` section."""
-
-    global_batch_size: int = 512
-    """Samples per optimiser step over all ranks (§4.1: total batch 512)."""
-    micro_batch_size: int = 16
-    """Samples per forward pass per rank (§4.1: 512 over 32 A100s = 16); accumulation fills the rest."""
-    epochs: int = 100
-    """§4.1: 100 epochs."""
-    max_steps: int | None = None
-    """Stop after this many optimiser steps; the LR and EMA schedules then span max_steps."""
-    stop_at_step: int | None = None
-    """End this invocation after this step with a checkpoint, schedules unchanged (e.g. to fit a Slurm time
-    slot); ``--resume`` continues exactly. A runtime field: it may change on resume."""
-    lr: float = 2e-4
-    """Peak learning rate (§4.1: AdamW, 2e-4)."""
-    min_lr: float = 1e-6
-    """Cosine annealing end value (§4.1: 1e-6)."""
-    warmup_fraction: float = 0.1
-    """Linear warm-up over the first 10% of the steps (§4.1)."""
-    weight_decay: float = 0.05
-    """AdamW weight decay (§4.1: 0.05)."""
-    betas: tuple[float, float] = (0.9, 0.999)
-    """AdamW betas; paper silent: PyTorch's defaults."""
-    decay_norms_and_biases: bool = False
-    """Paper silent; the common practice (DINOv2, timm) exempts biases, norms, tokens and queries from decay."""
-    grad_clip: float | None = 1.0
-    """Max global gradient norm (None = off); paper silent: 1.0 as in DINOv2 / most ViT recipes."""
-    precision: Literal["bf16", "fp32"] = "bf16"
-    """§4.1: BF16 mixed precision (autocast; weights and optimiser state stay fp32)."""
-    bf16_on_cpu: bool = False
-    """Autocast to bf16 on CPU too (slow on most CPUs; off by default)."""
-    seed: int = 0
-    """Seeds model init (same on every rank) and the data order."""
-    device: Literal["auto", "cuda", "cpu"] = "auto"
-    """auto = cuda when torch can use a GPU here (each torchrun rank its LOCAL_RANK's GPU), else cpu."""
-    checkpoint_every: int = 1000
-    """Save every N optimiser steps (and always at the end). A runtime field."""
-    keep_checkpoints: int = 3
-    """Keep the latest k checkpoints (0 = all). A runtime field."""
-    log_every: int = 1
-    """Write a metrics line every N steps. A runtime field."""
-    val_every: int | None = None
-    """Validate on the held-out logs every N steps and at the end (None: only at the end). A runtime field."""
-    val_batches: int | None = None
-    """Limit validation to this many micro-batches (None: all). A runtime field."""
-    find_unused_parameters: bool = False
-    """DDP option; needed only by ablations that leave modules without gradient."""
-    trace_samples: bool = False
-    """Write the sample indices each rank consumed to <out>/trace/rank_<r>.txt (debugging the data order)."""
-
-    def __post_init__(self) -> None:
-        positive = ("global_batch_size", "micro_batch_size", "epochs", "log_every")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ConfigError(f"must be >= 1, got {getattr(self, name)}", key=f"train.{name}")
-        if self.global_batch_size % self.micro_batch_size:
-            raise ConfigError(
-                f"global_batch_size {self.global_batch_size} is not a multiple of micro_batch_size "
-                f"{self.micro_batch_size}; pick a micro_batch_size that divides it", key="train.micro_batch_size")
-        if not 0.0 <= self.warmup_fraction < 1.0:
-            raise ConfigError(f"must be in [0, 1), got {self.warmup_fraction}", key="train.warmup_fraction")
-        if self.min_lr > self.lr:
-            raise ConfigError(f"min_lr {self.min_lr} exceeds lr {self.lr}", key="train.min_lr")
-        for name in ("max_steps", "stop_at_step", "val_every", "val_batches"):
-            v = getattr(self, name)
-            if v is not None and v < 1:
-                raise ConfigError(f"must be >= 1 or null, got {v}", key=f"train.{name}")
-        if self.grad_clip is not None and self.grad_clip <= 0:
-            raise ConfigError(f"must be > 0 or null, got {self.grad_clip}", key="train.grad_clip")
-
-    def grad_accum_steps(self, world_size: int) -> int:
-        """global = world_size x micro x accum; raises naming the field to change when it does not divide."""
-        per_step = world_size * self.micro_batch_size
-        if self.global_batch_size % per_step:
-            raise ConfigError(
-                f"global_batch_size {self.global_batch_size} is not divisible by world_size {world_size} x "
-                f"micro_batch_size {self.micro_batch_size} = {per_step}; set train.micro_batch_size so that "
-                f"world_size x micro_batch_size divides {self.global_batch_size}, or change "
-                f"train.global_batch_size", key="train.micro_batch_size")
-        return self.global_batch_size // per_step
+from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, load_checkpoint,
+                                  restore_rng_state)
+from latentwam.compat import check_cache_compatible
+from latentwam.config import ExperimentConfig, TrainConfig, to_dict
+from latentwam.dataset import CacheDataset, build_loader
+from latentwam.evaluate import HORIZONS_S
+from latentwam.losses import compute_losses
+from latentwam.model import LatentWAM, build_model, ema_momentum
+from latentwam.sampling import EpochSampler, split_by_log, steps_per_epoch
 
 
 # Fields that may differ between an interrupted run and its --resume (they do not change the maths).
@@ -165,8 +100,6 @@ class Dist:
 def init_distributed(device_pref: str) -> Dist:
     """Single process, or one rank of a torchrun job (RANK / WORLD_SIZE / LOCAL_RANK in the environment):
     NCCL with one GPU per rank when CUDA is used, gloo on CPU."""
-    import torch.distributed as tdist
-
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -189,16 +122,12 @@ def init_distributed(device_pref: str) -> Dist:
 
 def shutdown_distributed(dist: Dist) -> None:
     if dist.owns_group:
-        import torch.distributed as tdist
-
         tdist.destroy_process_group()
 
 
 def _all_gather_objects(obj: Any, dist: Dist) -> list[Any]:
     if not dist.enabled:
         return [obj]
-    import torch.distributed as tdist
-
     out: list[Any] = [None] * dist.world_size
     tdist.all_gather_object(out, obj)
     return out
@@ -208,8 +137,6 @@ def _mean_over_ranks(values: dict[str, float], dist: Dist) -> dict[str, float]:
     """Average scalar logs over ranks (one small all-reduce)."""
     if not dist.enabled or not values:
         return values
-    import torch.distributed as tdist
-
     keys = sorted(values)
     t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=dist.device)
     tdist.all_reduce(t)  # SUM (gloo has no AVG)
@@ -218,8 +145,6 @@ def _mean_over_ranks(values: dict[str, float], dist: Dist) -> dict[str, float]:
 
 def parameter_digest(model: torch.nn.Module) -> str:
     """sha256 over every parameter and buffer, in state-dict order (bitwise replica comparison)."""
-    import hashlib
-
     h = hashlib.sha256()
     for name, t in model.state_dict().items():
         h.update(name.encode())
@@ -317,9 +242,6 @@ def _autocast(cfg: TrainConfig, device: torch.device):
 @torch.no_grad()
 def validate(model, loader, loss_cfg, cfg: TrainConfig, dist: Dist) -> dict[str, float]:
     """Mean loss terms and open-loop L2 over the validation samples of all ranks."""
-    from latentwam.evaluate import HORIZONS_S, POSE_INTERVAL_S
-    from latentwam.losses import compute_losses
-
     was_training = model.training
     model.eval()
     sums: dict[str, float] = {}
@@ -343,8 +265,6 @@ def validate(model, loader, loss_cfg, cfg: TrainConfig, dist: Dist) -> dict[str,
     if was_training:
         model.train()
     if dist.enabled:
-        import torch.distributed as tdist
-
         keys = sorted(sums)
         t = torch.tensor([sums.get(k, 0.0) for k in keys] + [n], dtype=torch.float64, device=dist.device)
         tdist.all_reduce(t)
@@ -353,98 +273,128 @@ def validate(model, loader, loss_cfg, cfg: TrainConfig, dist: Dist) -> dict[str,
     return {k: v / n for k, v in sums.items()} | {"val/num_samples": n} if n else {}
 
 
-def run(experiment, cache: str | Path, out: str | Path, *, resume: bool = False,
+# ----------------------------------------------------------------------------------------------- the run
+
+
+@dataclass
+class TrainData:
+    """The run's loaders and how they divide into steps."""
+
+    loader: Any  # DataLoader or SlotLoader of the training samples
+    sampler: EpochSampler
+    val_loader: Any | None
+    train_samples: int
+    val_samples: int
+    samples_without_target: int
+    grad_accum_steps: int
+    steps_per_epoch: int
+    total_steps: int
+
+
+@dataclass
+class TrainState:
+    """What the loop reads and advances: the model and its optimiser, the data, the position in the run."""
+
+    experiment: ExperimentConfig
+    dist: Dist
+    out: Path
+    cache: str
+    resolved: dict[str, Any]  # the experiment as plain data, recorded in every checkpoint
+    data: TrainData
+    model: LatentWAM
+    ddp_model: torch.nn.Module  # the model, wrapped in DDP when there are several ranks
+    optimizer: torch.optim.Optimizer
+    manager: CheckpointManager
+    log: MetricsLog
+    trace: TextIO | None
+    step: int = 0
+    epoch: int = 0
+    position: int = 0  # samples of this epoch this rank has consumed
+    batches: Any = None  # the running iterator over data.loader
+
+    @property
+    def cfg(self) -> TrainConfig:
+        return self.experiment.train
+
+
+def run(experiment: ExperimentConfig, cache: str | Path, out: str | Path, *, resume: bool = False,
         progress: bool = True) -> RunResult:
-    """Train ``experiment`` (a ``latentwam.config.ExperimentConfig``) on the cache at ``cache``; write
-    checkpoints and metrics under ``out``. With ``resume`` the latest checkpoint in ``out`` is continued
-    exactly (same data order, RNG, optimiser and schedule state).
+    """Train ``experiment`` on the cache at ``cache``; write checkpoints and metrics under ``out``. With
+    ``resume`` the latest checkpoint in ``out`` is continued exactly (same data order, RNG, optimiser and
+    schedule state).
 
     Raises:
-        CacheMismatchError: the cache was built with other preprocessing, cameras, offsets or feature size.
+        CacheMismatchError: the cache's camera count, frame offsets, crop or feature size differ from the model.
         TrainingError: too little data for one step, an incompatible resume, or a non-finite gradient.
     """
-    from latentwam.data import check_config_consistent
-
-    check_config_consistent(experiment.data, experiment.model)
     dist = init_distributed(experiment.train.device)
     try:
-        return _run(experiment, cache, out, dist, resume=resume, progress=progress)
+        return _train(experiment, str(cache), Path(out), dist, resume=resume, progress=progress)
     finally:
         shutdown_distributed(dist)
 
 
-def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: bool, progress: bool) -> RunResult:
-    import random
+def _train(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, resume: bool,
+           progress: bool) -> RunResult:
+    # The state (and with it the loaders' persistent workers) goes away on return, before the process group.
+    ts = setup(experiment, cache, out, dist, resume=resume)
+    return train_loop(ts, progress=progress)
 
-    import numpy as np
 
-    from cache.index import read_samples_table
-    from cache.reader import CacheReader
-    from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, load_checkpoint,
-                                      restore_rng_state)
-    from wamcore.version import code_version
-    from latentwam.config import to_dict
-    from latentwam.data import CacheDataset, EpochSampler, build_loader, check_cache_compatible, split_by_log
-    from latentwam.losses import compute_losses
-    from latentwam.model import build_model, ema_momentum
-    from wamcore.progress import Progress
+def read_resume_checkpoint(manager: CheckpointManager, out: Path, cache: str, resolved: dict[str, Any],
+                           dist: Dist, *, resume: bool) -> dict[str, Any] | None:
+    """The checkpoint to continue (None for a fresh run). The checkpoint's config is the run's config: only
+    runtime fields may differ; the number of ranks must be the same."""
+    latest = manager.latest()
+    if not resume:
+        if latest is not None:
+            raise TrainingError(f"{out} already holds checkpoints (latest {latest.name}); continue it with "
+                                "--resume, or train into another --out")
+        return None
+    if latest is None:
+        raise TrainingError(f"--resume: no checkpoint in {manager.directory}; run without --resume to start")
+    state = load_checkpoint(latest)
+    diffs = [k for k in _config_diff(state["config"], resolved) if k not in RUNTIME_FIELDS]
+    if diffs:
+        raise TrainingError(
+            f"--resume: the config differs from the checkpoint {latest} in {diffs}; resume with the same "
+            f"config (only {sorted(RUNTIME_FIELDS)} may change) or start a new --out")
+    if state["world_size"] != dist.world_size:
+        raise TrainingError(f"--resume: checkpoint {latest} was written by {state['world_size']} ranks, this "
+                            f"run has {dist.world_size}; resume with the same number of processes")
+    if str(state.get("cache")) != cache and dist.is_main:
+        print(f"wam-train: note: resuming on cache {cache} (checkpoint trained on {state.get('cache')})",
+              file=sys.stderr)
+    return state
 
+
+def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_steps: int | None = None
+              ) -> TrainData:
+    """Refuse a cache that does not fit the model, carve validation out by log, drop samples without a full
+    target, and build this rank's loaders. ``planned_steps``: the resumed checkpoint's total, which must hold."""
     cfg, dcfg, mcfg = experiment.train, experiment.data, experiment.model
-    out = Path(out)
-    cache = str(cache)
-    resolved = to_dict(experiment)
-
-    # ---- resume: the checkpoint's config is the run's config (only runtime fields may differ)
-    ckpt_dir = out / "checkpoints"
-    manager = CheckpointManager(ckpt_dir, every=cfg.checkpoint_every, keep=cfg.keep_checkpoints)
-    state = None
-    if not resume and manager.latest() is not None:
-        raise TrainingError(f"{out} already holds checkpoints (latest {manager.latest().name}); continue it with "
-                            "--resume, or train into another --out")
-    if resume:
-        latest = manager.latest()
-        if latest is None:
-            raise TrainingError(f"--resume: no checkpoint in {ckpt_dir}; run without --resume to start")
-        state = load_checkpoint(latest)
-        diffs = [k for k in _config_diff(state["config"], resolved) if k not in RUNTIME_FIELDS]
-        if diffs:
-            raise TrainingError(
-                f"--resume: the config differs from the checkpoint {latest} in {diffs}; resume with the same "
-                f"config (only {sorted(RUNTIME_FIELDS)} may change) or start a new --out")
-        if state["world_size"] != dist.world_size:
-            raise TrainingError(f"--resume: checkpoint {latest} was written by {state['world_size']} ranks, this "
-                                f"run has {dist.world_size}; resume with the same number of processes")
-        if str(state.get("cache")) != cache and dist.is_main:
-            print(f"wam-train: note: resuming on cache {cache} (checkpoint trained on {state.get('cache')})",
-                  file=sys.stderr)
-
-    # ---- data: refuse a mismatching cache, carve validation out by log
     reader = CacheReader(cache, images=False, features=False)
-    check_cache_compatible(cache, reader.layout, reader.attrs, dcfg, mcfg)
+    check_cache_compatible(cache, reader.layout, mcfg)
     samples = read_samples_table(cache)
-    logs = samples.log
-    train_idx, val_idx = split_by_log(logs, dcfg, tokens=samples.token)
+    train_idx, val_idx = split_by_log(samples.log, dcfg, tokens=samples.token)
     # A sample whose log ends before +4 s has no full target (the reader zeroes it): never imitate those.
-    has_target = reader.get_batch(np.arange(len(logs)))["trajectory_valid"]  # (N,) bool, plan arrays only
-    no_target = int((~has_target).sum())
+    has_target = reader.get_batch(np.arange(len(samples.log)))["trajectory_valid"]  # (N,) bool, plan arrays only
     train_idx, val_idx = train_idx[has_target[train_idx]], val_idx[has_target[val_idx]]
     accum = cfg.grad_accum_steps(dist.world_size)
     per_rank_step = cfg.micro_batch_size * accum
-    steps_per_epoch = (len(train_idx) // dist.world_size) // per_rank_step
-    if steps_per_epoch == 0:
+    per_epoch = steps_per_epoch(len(train_idx), dist.world_size, per_rank_step)
+    if per_epoch == 0:
         raise TrainingError(
             f"{cache}: {len(train_idx)} training samples are fewer than one global batch of "
             f"{cfg.global_batch_size}; lower train.global_batch_size (and train.micro_batch_size)")
-    total_steps = steps_per_epoch * cfg.epochs
-    if cfg.max_steps is not None:
-        total_steps = min(total_steps, cfg.max_steps)
-    if state is not None and state["schedule"]["total_steps"] != total_steps:
+    total_steps = per_epoch * cfg.epochs if cfg.max_steps is None else min(per_epoch * cfg.epochs, cfg.max_steps)
+    if planned_steps is not None and planned_steps != total_steps:
         raise TrainingError(f"--resume: the run now has {total_steps} steps, the checkpoint planned "
-                            f"{state['schedule']['total_steps']} (has the cache changed?)")
+                            f"{planned_steps} (has the cache changed?)")
     with_features = mcfg.geometry.mode != "off"
     train_set = CacheDataset(cache, train_idx, features=with_features)
     sampler = EpochSampler(len(train_set), rank=dist.rank, world_size=dist.world_size, seed=cfg.seed,
-                           epoch_length=steps_per_epoch * per_rank_step)
+                           epoch_length=per_epoch * per_rank_step)
     loader = build_loader(train_set, sampler, batch_size=cfg.micro_batch_size, cfg=dcfg, device=dist.device,
                           seed=cfg.seed)
     val_loader = None
@@ -453,35 +403,42 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
         val_share = list(range(dist.rank, len(val_set), dist.world_size))
         val_loader = build_loader(val_set, val_share, batch_size=cfg.micro_batch_size, cfg=dcfg,
                                   device=dist.device, seed=cfg.seed, drop_last=False)
+    return TrainData(loader, sampler, val_loader, len(train_idx), len(val_idx), int((~has_target).sum()), accum,
+                     per_epoch, total_steps)
 
-    # ---- model and optimiser: identical init on every rank (seed), then per-rank RNG streams
+
+def build_model_and_optimizer(experiment: ExperimentConfig, dist: Dist) -> tuple[LatentWAM, torch.optim.Optimizer]:
+    """The model (identical init on every rank: seeded) on this rank's device and its AdamW optimiser."""
+    cfg = experiment.train
     torch.manual_seed(cfg.seed)
-    model = build_model(mcfg).to(dist.device)
+    model = build_model(experiment.model).to(dist.device)
     model.reset_target()
     groups = (model.optimizer_param_groups(cfg.weight_decay) if not cfg.decay_norms_and_biases else
               [{"params": [p for p in model.parameters() if p.requires_grad], "weight_decay": cfg.weight_decay}])
-    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas,
-                                  fused=dist.device.type == "cuda" or None)
+    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, fused=dist.device.type == "cuda" or None)
+    return model, optimizer
+
+
+def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, resume: bool) -> TrainState:
+    """Everything the loop needs, in a fixed order (the RNG streams depend on it): the checkpoint to resume,
+    the data, the model and optimiser, per-rank RNG streams, the resumed state, the logs."""
+    cfg = experiment.train
+    resolved = to_dict(experiment)
+    manager = CheckpointManager(out / "checkpoints", every=cfg.checkpoint_every, keep=cfg.keep_checkpoints)
+    state = read_resume_checkpoint(manager, out, cache, resolved, dist, resume=resume)
+    data = load_data(experiment, cache, dist, planned_steps=state["schedule"]["total_steps"] if state else None)
+    model, optimizer = build_model_and_optimizer(experiment, dist)
     random.seed(cfg.seed + dist.rank)
     np.random.seed((cfg.seed + dist.rank) % 2**32)
     torch.manual_seed(cfg.seed + dist.rank)
-    step, epoch, position = 0, 0, 0
-    if state is not None:
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        step = state["step"]
-        epoch, position = state["sampler"]["epoch"], state["sampler"]["position"]
-        restore_rng_state(state["rng"][dist.rank])
-        del state
-    sampler.set_state(epoch, position)
-    ddp_model = model
+    step, epoch, position = restore(model, optimizer, state, dist.rank) if state is not None else (0, 0, 0)
+    del state
+    data.sampler.set_state(epoch, position)
+    ddp_model: torch.nn.Module = model
     if dist.enabled:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
         ddp_model = DDP(model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
                         find_unused_parameters=cfg.find_unused_parameters)
     model.train()
-
     log = MetricsLog(out, enabled=dist.is_main, resume_step=step if resume else None)
     trace = None
     if cfg.trace_samples:
@@ -489,113 +446,170 @@ def _run(experiment, cache: str | Path, out: str | Path, dist: Dist, *, resume: 
         trace = open(out / "trace" / f"rank_{dist.rank}.txt", "a", buffering=1)
     if dist.is_main:
         (out / "config.json").write_text(json.dumps(resolved, indent=1) + "\n")
-        log.write({"event": "start", "step": step, "total_steps": total_steps, "steps_per_epoch": steps_per_epoch,
-                   "world_size": dist.world_size, "grad_accum_steps": accum, "train_samples": len(train_idx),
-                   "val_samples": len(val_idx), "samples_without_target": no_target, "device": str(dist.device),
-                   "resumed": resume})
+        log.write({"event": "start", "step": step, "total_steps": data.total_steps,
+                   "steps_per_epoch": data.steps_per_epoch, "world_size": dist.world_size,
+                   "grad_accum_steps": data.grad_accum_steps, "train_samples": data.train_samples,
+                   "val_samples": data.val_samples, "samples_without_target": data.samples_without_target,
+                   "device": str(dist.device), "resumed": resume})
+    return TrainState(experiment, dist, out, cache, resolved, data, model, ddp_model, optimizer, manager, log, trace,
+                      step, epoch, position)
 
-    def checkpoint_state(rng: list[Any]) -> dict[str, Any]:
-        ep, pos = (epoch + 1, 0) if position >= sampler.epoch_length else (epoch, position)
-        return {"format_version": FORMAT_VERSION, "step": step, "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "schedule": {"total_steps": total_steps, "warmup_fraction": cfg.warmup_fraction, "lr": cfg.lr,
-                             "min_lr": cfg.min_lr},
-                "sampler": {"epoch": ep, "position": pos, "seed": cfg.seed}, "rng": rng,
-                "world_size": dist.world_size, "config": resolved, "code_version": code_version(),
-                "cache": cache}
 
-    def save() -> str | None:
-        rng = _all_gather_objects(capture_rng_state(), dist)  # every rank's streams, for exact resume
-        path = str(manager.save(step, checkpoint_state(rng))) if dist.is_main else None
-        if dist.enabled:
-            import torch.distributed as tdist
+def restore(model: LatentWAM, optimizer: torch.optim.Optimizer, state: dict[str, Any], rank: int
+            ) -> tuple[int, int, int]:
+    """Continue from a checkpoint: weights, optimiser and this rank's RNG streams; (step, epoch, position)."""
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    restore_rng_state(state["rng"][rank])
+    return state["step"], state["sampler"]["epoch"], state["sampler"]["position"]
 
-            tdist.barrier()
-        return path
 
-    bar = Progress(total_steps, "train", unit="steps", initial=step, enabled=progress and dist.is_main)
-    it = iter(loader)
+def next_batch(ts: TrainState) -> dict[str, torch.Tensor]:
+    """The next micro-batch of this rank; at the end of an epoch the sampler moves on to the next one."""
+    try:
+        batch = next(ts.batches)
+    except StopIteration:
+        ts.epoch, ts.position = ts.epoch + 1, 0
+        ts.data.sampler.set_state(ts.epoch, 0)
+        ts.batches = iter(ts.data.loader)
+        batch = next(ts.batches)
+    ts.position += int(batch["sample_index"].shape[0])
+    if ts.trace is not None:
+        ts.trace.write(f"{ts.step + 1} " + " ".join(map(str, batch["sample_index"].tolist())) + "\n")
+    return batch
+
+
+@dataclass
+class StepStats:
+    """What one optimiser step reports to the log."""
+
+    lr: float
+    terms: dict[str, float]  # loss terms of this rank, averaged over the micro-steps
+    grad_norm: float
+    momentum: float
+    data_wait_s: float
+    step_time_s: float
+
+
+def train_step(ts: TrainState) -> StepStats:
+    """One optimiser step (§4.1): set the LR (warm-up 10%, cosine to 1e-6); micro-steps with gradient
+    accumulation (DDP all-reduces gradients only on the last one); clip, stopping before the update if the norm
+    is not finite (it is the same on all ranks); AdamW step; EMA target update with the momentum schedule."""
+    cfg, dist, accum, total = ts.cfg, ts.dist, ts.data.grad_accum_steps, ts.data.total_steps
+    lr = lr_at(ts.step, total, cfg)
+    for g in ts.optimizer.param_groups:
+        g["lr"] = lr
+    t_step = time.perf_counter()
+    wait = 0.0
+    terms: dict[str, float] = {}
+    for micro in range(accum):
+        t0 = time.perf_counter()
+        batch = next_batch(ts)
+        wait += time.perf_counter() - t0
+        batch = _to_device(batch, dist.device)
+        sync = ts.ddp_model.no_sync() if dist.enabled and micro < accum - 1 else nullcontext()
+        with sync:
+            with _autocast(cfg, dist.device):
+                outputs = ts.ddp_model(batch)
+                losses = compute_losses(outputs, batch, ts.experiment.loss)
+            (losses["total"] / accum).backward()
+        for k, v in losses.items():
+            terms[k] = terms.get(k, 0.0) + float(v.detach()) / accum  # CPU-GPU sync point (logging)
+    params = [p for g in ts.optimizer.param_groups for p in g["params"]]
+    max_norm = cfg.grad_clip if cfg.grad_clip is not None else float("inf")
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+    if not math.isfinite(grad_norm):
+        raise TrainingError(f"step {ts.step + 1}: non-finite gradient norm {grad_norm} (rank {dist.rank} losses "
+                            f"{terms}); stopped before the optimiser update; the last checkpoint is intact")
+    ts.optimizer.step()
+    ts.optimizer.zero_grad(set_to_none=True)
+    momentum = ema_momentum(ts.step, total, ts.experiment.model.ema)
+    ts.model.update_ema(momentum)
+    ts.step += 1
+    return StepStats(lr, terms, grad_norm, momentum, wait, time.perf_counter() - t_step)
+
+
+def log_step(ts: TrainState, stats: StepStats, bar: Progress) -> None:
+    """A metrics line every ``log_every`` steps and at the last (loss terms averaged over ranks)."""
+    cfg, dt, wait = ts.cfg, stats.step_time_s, stats.data_wait_s
+    if not (ts.step % cfg.log_every == 0 or ts.step == ts.data.total_steps):
+        bar.update(1)
+        return
+    terms = _mean_over_ranks(stats.terms, ts.dist)
+    rec = {"step": ts.step, "epoch": ts.epoch, "lr": stats.lr, "loss": terms.pop("total")}
+    rec.update({f"loss/{k}": v for k, v in terms.items()})
+    rec.update({"grad_norm": stats.grad_norm, "ema_momentum": stats.momentum,
+                "samples_per_s": cfg.global_batch_size / dt, "data_wait_frac": wait / dt,
+                "step_time_s": dt, "time": time.time()})
+    ts.log.write(rec)
+    bar.update(1, postfix=f"loss {rec['loss']:.4f} lr {stats.lr:.2e} wait {100 * wait / dt:.0f}%")
+
+
+def evaluate_val(ts: TrainState) -> dict[str, float]:
+    """Validation on the held-out logs (all ranks), logged."""
+    val = validate(ts.model, ts.data.val_loader, ts.experiment.loss, ts.cfg, ts.dist)
+    ts.log.write({"step": ts.step, "event": "val", **val})
+    return val
+
+
+def checkpoint_state(ts: TrainState, rng: list[Any]) -> dict[str, Any]:
+    """The checkpoint dict (see latentwam.checkpoint); a finished epoch is saved as the start of the next."""
+    cfg = ts.cfg
+    done = ts.position >= ts.data.sampler.epoch_length
+    epoch, position = (ts.epoch + 1, 0) if done else (ts.epoch, ts.position)
+    return {"format_version": FORMAT_VERSION, "step": ts.step, "model": ts.model.state_dict(),
+            "optimizer": ts.optimizer.state_dict(),
+            "schedule": {"total_steps": ts.data.total_steps, "warmup_fraction": cfg.warmup_fraction, "lr": cfg.lr,
+                         "min_lr": cfg.min_lr},
+            "sampler": {"epoch": epoch, "position": position, "seed": cfg.seed}, "rng": rng,
+            "world_size": ts.dist.world_size, "config": ts.resolved, "code_version": code_version(),
+            "cache": ts.cache}
+
+
+def save(ts: TrainState) -> str | None:
+    """Write a checkpoint (rank 0) with every rank's RNG streams, for exact resume; its path on rank 0."""
+    rng = _all_gather_objects(capture_rng_state(), ts.dist)
+    path = str(ts.manager.save(ts.step, checkpoint_state(ts, rng))) if ts.dist.is_main else None
+    if ts.dist.enabled:
+        tdist.barrier()
+    return path
+
+
+def train_loop(ts: TrainState, *, progress: bool) -> RunResult:
+    """Steps until ``total_steps`` (or ``stop_at_step``): train, log, validate and checkpoint when due."""
+    cfg, total = ts.cfg, ts.data.total_steps
+    bar = Progress(total, "train", unit="steps", initial=ts.step, enabled=progress and ts.dist.is_main)
+    ts.batches = iter(ts.data.loader)
     last_ckpt = None
-    finished = step >= total_steps
     val: dict[str, float] | None = None
-    while step < total_steps:
-        # 1. learning rate of this step (§4.1: warm-up 10%, cosine to 1e-6)
-        lr = lr_at(step, total_steps, cfg)
-        for g in optimizer.param_groups:
-            g["lr"] = lr
-        t_step = time.perf_counter()
-        wait = 0.0
-        terms: dict[str, float] = {}
-        # 2. micro-steps; DDP all-reduces gradients only on the last one
-        for micro in range(accum):
-            t0 = time.perf_counter()
-            try:
-                batch = next(it)
-            except StopIteration:
-                epoch, position = epoch + 1, 0
-                sampler.set_state(epoch, 0)
-                it = iter(loader)
-                batch = next(it)
-            wait += time.perf_counter() - t0
-            position += int(batch["sample_index"].shape[0])
-            if trace is not None:
-                trace.write(f"{step + 1} " + " ".join(map(str, batch["sample_index"].tolist())) + "\n")
-            batch = _to_device(batch, dist.device)
-            sync = ddp_model.no_sync() if dist.enabled and micro < accum - 1 else nullcontext()
-            with sync:
-                with _autocast(cfg, dist.device):
-                    outputs = ddp_model(batch)
-                    losses = compute_losses(outputs, batch, experiment.loss)
-                (losses["total"] / accum).backward()
-            for k, v in losses.items():
-                terms[k] = terms.get(k, 0.0) + float(v.detach()) / accum  # CPU-GPU sync point (logging)
-        # 3. clip, and stop before the update if anything is not finite (the norm is the same on all ranks)
-        params = [p for g in optimizer.param_groups for p in g["params"]]
-        max_norm = cfg.grad_clip if cfg.grad_clip is not None else float("inf")
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
-        if not math.isfinite(grad_norm):
-            raise TrainingError(f"step {step + 1}: non-finite gradient norm {grad_norm} (rank {dist.rank} losses "
-                                f"{terms}); stopped before the optimiser update; the last checkpoint is intact")
-        # 4. optimiser step, then the EMA target with the model's momentum schedule
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        momentum = ema_momentum(step, total_steps, mcfg.ema)
-        model.update_ema(momentum)
-        step += 1
-        # 5. log
-        dt = time.perf_counter() - t_step
-        if step % cfg.log_every == 0 or step == total_steps:
-            terms = _mean_over_ranks(terms, dist)
-            rec = {"step": step, "epoch": epoch, "lr": lr, "loss": terms.pop("total")}
-            rec.update({f"loss/{k}": v for k, v in terms.items()})
-            rec.update({"grad_norm": grad_norm, "ema_momentum": momentum,
-                        "samples_per_s": cfg.global_batch_size / dt, "data_wait_frac": wait / dt,
-                        "step_time_s": dt, "time": time.time()})
-            log.write(rec)
-            bar.update(1, postfix=f"loss {rec['loss']:.4f} lr {lr:.2e} wait {100 * wait / dt:.0f}%")
-        else:
-            bar.update(1)
-        # 6. validate and checkpoint when due; stop at stop_at_step
-        last = step == total_steps
-        stop = cfg.stop_at_step is not None and step >= cfg.stop_at_step
-        if val_loader is not None and ((cfg.val_every and step % cfg.val_every == 0) or last):
-            val = validate(ddp_model.module if dist.enabled else model, val_loader, experiment.loss, cfg, dist)
-            log.write({"step": step, "event": "val", **val})
-        if manager.due(step, last=last or stop):
-            last_ckpt = save()
+    while ts.step < total:
+        stats = train_step(ts)
+        log_step(ts, stats, bar)
+        last = ts.step == total
+        stop = cfg.stop_at_step is not None and ts.step >= cfg.stop_at_step
+        if ts.data.val_loader is not None and ((cfg.val_every and ts.step % cfg.val_every == 0) or last):
+            val = evaluate_val(ts)
+        if ts.manager.due(ts.step, last=last or stop):
+            last_ckpt = save(ts)
         if stop and not last:
             break
-    finished = step >= total_steps
     bar.close()
+    return finish(ts, last_ckpt, val)
+
+
+def finish(ts: TrainState, last_ckpt: str | None, val: dict[str, float] | None) -> RunResult:
+    """Check the replicas agree (several ranks), close the logs and stop the loader's workers."""
+    dist, finished = ts.dist, ts.step >= ts.data.total_steps
     if dist.enabled:
-        digests = _all_gather_objects(parameter_digest(model), dist)
-        log.write({"event": "replicas", "step": step, "param_sha256": digests})
+        digests = _all_gather_objects(parameter_digest(ts.model), dist)
+        ts.log.write({"event": "replicas", "step": ts.step, "param_sha256": digests})
         if len(set(digests)) != 1:
             raise TrainingError(f"replicas diverged: parameter digests per rank {digests}")
-    log.write({"event": "end", "step": step, "finished": finished, "checkpoint": last_ckpt})
-    log.close()
-    if trace is not None:
-        trace.close()
-    del it  # shuts the (persistent) workers down before the process group goes away
-    return RunResult(str(out), step, total_steps, finished, last_ckpt or (str(manager.latest()) if dist.is_main
-                                                                          and manager.latest() else None), val)
+    ts.log.write({"event": "end", "step": ts.step, "finished": finished, "checkpoint": last_ckpt})
+    ts.log.close()
+    if ts.trace is not None:
+        ts.trace.close()
+    ts.batches = None  # shuts the (persistent) workers down before the process group goes away
+    latest = ts.manager.latest() if dist.is_main else None
+    return RunResult(str(ts.out), ts.step, ts.data.total_steps, finished, last_ckpt or (str(latest) if latest else None),
+                     val)

@@ -6,11 +6,21 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import cv2
 import numpy as np
+import torch
+
+from cache.index import read_samples_table
+from cache.reader import CacheReader
+from cache.sample import COMMAND_NAMES
+from wamcore.device import resolve_device
+
+from latentwam.checkpoint import load_trained_model
+from latentwam.evaluate import model_batch
 
 # Distinct BGR colours (Tableau 10) for the curves.
 _PALETTE = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140),
@@ -70,16 +80,33 @@ def _fmt(v: float) -> str:
     return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.2e}"
 
 
-def plot_curves(series: dict[str, np.ndarray], out: str | Path, *, title: str = "loss",
-                size_wh: tuple[int, int] = (1100, 650), log_y: bool | None = None) -> Path:
-    """Draw the series to a PNG: one polyline each, axes with ticks, a legend. Log-scaled y when all values
-    are positive and span more than a factor of 20 (unless ``log_y`` says otherwise)."""
-    series = {k: v for k, v in series.items() if len(v)}
-    if not series:
-        raise PlotError("nothing to plot: no loss values in the metrics log")
+@dataclass(frozen=True)
+class _Axes:
+    """The plot area (pixels) and the data range it shows; ``log_y`` plots log10 of the values."""
+
+    left: int
+    top: int
+    width: int
+    height: int
+    x_lo: float
+    x_hi: float
+    y_lo: float
+    y_hi: float
+    log_y: bool
+
+    def ty(self, v):
+        return np.log10(v) if self.log_y else v
+
+    def px(self, s, v) -> np.ndarray:
+        x = self.left + (np.asarray(s) - self.x_lo) / (self.x_hi - self.x_lo) * self.width
+        y = self.top + (self.y_hi - self.ty(np.asarray(v))) / (self.y_hi - self.y_lo) * self.height
+        return np.stack([x, y], -1)
+
+
+def _fit_axes(series: dict[str, np.ndarray], size_wh: tuple[int, int], log_y: bool | None) -> _Axes:
+    """The axes that show every series with 5% vertical padding (log-scaled y by the rule of plot_curves)."""
     W, H = size_wh
     left, right, top, bottom = 80, 250, 45, 55
-    img = np.full((H, W, 3), 255, np.uint8)
     allv = np.concatenate([v[:, 1] for v in series.values()])
     alls = np.concatenate([v[:, 0] for v in series.values()])
     if log_y is None:
@@ -89,46 +116,62 @@ def plot_curves(series: dict[str, np.ndarray], out: str | Path, *, title: str = 
     if y_hi - y_lo < 1e-12:
         y_lo, y_hi = y_lo - 0.5, y_hi + 0.5
     pad = 0.05 * (y_hi - y_lo)
-    y_lo, y_hi = y_lo - pad, y_hi + pad
     x_lo, x_hi = float(alls.min()), float(alls.max())
     if x_hi <= x_lo:
         x_hi = x_lo + 1
-    pw, ph = W - left - right, H - top - bottom
+    return _Axes(left, top, W - left - right, H - top - bottom, x_lo, x_hi, y_lo - pad, y_hi + pad, log_y)
 
-    def px(s, v):
-        x = left + (np.asarray(s) - x_lo) / (x_hi - x_lo) * pw
-        y = top + (y_hi - ty(np.asarray(v))) / (y_hi - y_lo) * ph
-        return np.stack([x, y], -1)
 
-    # grid and ticks
-    if log_y:
-        yt = [m * 10.0**e for e in range(math.floor(y_lo), math.ceil(y_hi) + 1) for m in (1, 2, 5)
-              if y_lo <= math.log10(m * 10.0**e) <= y_hi]
+def _draw_grid(img: np.ndarray, ax: _Axes, title: str) -> None:
+    """Grid lines with tick labels, the frame, the x label and the title."""
+    if ax.log_y:
+        yt = [m * 10.0**e for e in range(math.floor(ax.y_lo), math.ceil(ax.y_hi) + 1) for m in (1, 2, 5)
+              if ax.y_lo <= math.log10(m * 10.0**e) <= ax.y_hi]
         if len(yt) < 2:  # less than a decade visible: ticks evenly spaced in log space
-            yt = [10.0**e for e in np.linspace(y_lo, y_hi, 5)[1:-1]]
+            yt = [10.0**e for e in np.linspace(ax.y_lo, ax.y_hi, 5)[1:-1]]
     else:
-        yt = _nice_ticks(y_lo, y_hi)
+        yt = _nice_ticks(ax.y_lo, ax.y_hi)
+    left, top, pw, ph = ax.left, ax.top, ax.width, ax.height
     for v in yt:
-        y = int(round(top + (y_hi - ty(v)) / (y_hi - y_lo) * ph))
+        y = int(round(top + (ax.y_hi - ax.ty(v)) / (ax.y_hi - ax.y_lo) * ph))
         cv2.line(img, (left, y), (left + pw, y), (225, 225, 225), 1)
         cv2.putText(img, _fmt(v), (5, y + 4), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
-    for s in _nice_ticks(x_lo, x_hi, 6):
-        x = int(round(left + (s - x_lo) / (x_hi - x_lo) * pw))
+    for s in _nice_ticks(ax.x_lo, ax.x_hi, 6):
+        x = int(round(left + (s - ax.x_lo) / (ax.x_hi - ax.x_lo) * pw))
         cv2.line(img, (x, top), (x, top + ph), (225, 225, 225), 1)
         cv2.putText(img, _fmt(s), (x - 15, top + ph + 20), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    cv2.putText(img, "step", (left + pw // 2 - 15, H - 12), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, title + (" (log scale)" if log_y else ""), (left, 28), _FONT, 0.65, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "step", (left + pw // 2 - 15, img.shape[0] - 12), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, title + (" (log scale)" if ax.log_y else ""), (left, 28), _FONT, 0.65, (0, 0, 0), 1,
+                cv2.LINE_AA)
+
+
+def _draw_series(img: np.ndarray, ax: _Axes, series: dict[str, np.ndarray]) -> None:
+    """One polyline per series (a dot for a single point; the total loss thicker) and its legend entry."""
     for i, (name, v) in enumerate(sorted(series.items())):
         colour = _PALETTE[i % len(_PALETTE)]
-        pts = np.round(px(v[:, 0], v[:, 1])).astype(np.int32)
+        pts = np.round(ax.px(v[:, 0], v[:, 1])).astype(np.int32)
         if len(pts) == 1:
             cv2.circle(img, tuple(int(c) for c in pts[0]), 3, colour, -1, cv2.LINE_AA)
         else:
             cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colour, 2 if name == "loss" else 1, cv2.LINE_AA)
-        ly = top + 18 + 20 * i
-        cv2.line(img, (left + pw + 15, ly - 4), (left + pw + 40, ly - 4), colour, 2)
-        cv2.putText(img, name, (left + pw + 46, ly), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        ly = ax.top + 18 + 20 * i
+        x0 = ax.left + ax.width
+        cv2.line(img, (x0 + 15, ly - 4), (x0 + 40, ly - 4), colour, 2)
+        cv2.putText(img, name, (x0 + 46, ly), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def plot_curves(series: dict[str, np.ndarray], out: str | Path, *, title: str = "loss",
+                size_wh: tuple[int, int] = (1100, 650), log_y: bool | None = None) -> Path:
+    """Draw the series to a PNG: one polyline each, axes with ticks, a legend. Log-scaled y when all values
+    are positive and span more than a factor of 20 (unless ``log_y`` says otherwise)."""
+    series = {k: v for k, v in series.items() if len(v)}
+    if not series:
+        raise PlotError("nothing to plot: no loss values in the metrics log")
+    img = np.full((size_wh[1], size_wh[0], 3), 255, np.uint8)
+    ax = _fit_axes(series, size_wh, log_y)
+    _draw_grid(img, ax, title)
+    _draw_series(img, ax, series)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), img):
@@ -182,13 +225,6 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
     camera crops (paper Fig. 4): one row per sample, the views side by side, averaged over the layers, heads
     and the N scene queries of each view. By default one sample per driving command (straight, right, left).
     """
-    import torch
-
-    from cache.reader import CacheReader
-    from latentwam.checkpoint import load_trained_model
-    from latentwam.evaluate import COMMAND_NAMES, _model_batch
-    from wamcore.device import resolve_device
-
     device = resolve_device(device)  # auto, cpu, cuda or cuda:N; an unusable GPU fails here, in one line
     model, experiment, _ = load_trained_model(checkpoint, device=device)
     if not experiment.model.encoder.compression:
@@ -197,12 +233,10 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
     if samples:
         idx = [reader.index_of(s) if isinstance(s, str) and not s.isdigit() else int(s) for s in samples]
     else:
-        import cache.index as cache_index
-
-        idx = pick_samples_by_command(cache_index.read_samples_table(cache).command) or [0]
+        idx = pick_samples_by_command(read_samples_table(cache).command) or [0]
     batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader.get_batch(idx).items()}
     with torch.no_grad():
-        attn = model.attention_maps(_model_batch(batch, experiment, device), num_layers=num_layers)
+        attn = model.attention_maps(model_batch(batch, experiment, device), num_layers=num_layers)
     attn = attn[:, 0].float().mean(dim=(2, 3, 4)).cpu().numpy()  # (B, M, h, w): mean over layers, heads, queries
     cur = int(batch["current_index"][0])
     images = batch["images"][:, cur].numpy()  # (B, M, H, W, 3)

@@ -13,9 +13,10 @@ import torch
 
 from _trainer_cache import ensure_trainer_cache
 from cache.reader import CacheReader
-from latentwam.config import load_experiment
-from latentwam.data import (CacheDataset, CacheMismatchError, DataConfig, EpochSampler, build_loader,
-                            check_cache_compatible, split_by_log)
+from latentwam.compat import CacheMismatchError, check_cache_compatible
+from latentwam.config import DataConfig, load_experiment
+from latentwam.dataset import CacheDataset, build_loader
+from latentwam.sampling import EpochSampler, split_by_log
 from wamcore.config import ConfigError
 
 
@@ -95,7 +96,7 @@ def test_spawn_worker_loader_matches_main_process(cache):
 def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(cache, workers, prefetch):
     """Workers read into shared slots and send slot numbers; the batches are those of the DataLoader's own
     transfer (values, order, the short last batch), epoch after epoch with persistent workers."""
-    from latentwam.data import SlotLoader
+    from latentwam.shared_slots import SlotLoader
 
     path, _, _ = cache
     ds_n = 10  # batches of 4: the last one of each epoch has 2 samples (drop_last=False)
@@ -121,7 +122,7 @@ def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(cach
 
 
 def test_slots_that_do_not_fit_in_shared_memory_are_refused_naming_the_setting(tmp_path):
-    from latentwam.data import SharedBatchSlots
+    from latentwam.shared_slots import SharedBatchSlots
 
     shapes = {"features": ((4, 3, 512, 2048), np.dtype(np.float16))}  # 25 MB per sample
     st = os.statvfs("/dev/shm")
@@ -133,7 +134,7 @@ def test_slots_that_do_not_fit_in_shared_memory_are_refused_naming_the_setting(t
 
 
 def test_slot_count_is_the_most_that_fit_in_the_ranks_share_of_the_node_budget():
-    from latentwam.data import plan_slots
+    from latentwam.shared_slots import plan_slots
 
     def plan(budget, lws=1, workers=2, prefetch=2, **kw):
         p = plan_slots(budget, local_world_size=lws, slot_bytes=100, num_workers=workers, prefetch_factor=prefetch,
@@ -170,10 +171,10 @@ def fresh_slot_accounting(monkeypatch):
     """No slots of other tests counted against the budget, no warning already said by them."""
     import weakref
 
-    import latentwam.data as data
+    import latentwam.shared_slots as shared_slots
 
-    monkeypatch.setattr(data, "_LIVE_SLOTS", weakref.WeakSet())
-    monkeypatch.setattr(data, "_WARNED", set())
+    monkeypatch.setattr(shared_slots, "_LIVE_SLOTS", weakref.WeakSet())
+    monkeypatch.setattr(shared_slots, "_WARNED", set())
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
 
 
@@ -182,7 +183,7 @@ def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_on
     """Through the real loader: a budget of 1 KiB falls back to the DataLoader's own transfer and says so in
     one line (once, however many loaders); 4 local ranks splitting room for 4.5 slots per rank get 2 slots
     at prefetch 1. Every way gives the batches of the full slot path, epoch after epoch."""
-    from latentwam.data import SlotLoader, size_slots, slot_bytes
+    from latentwam.shared_slots import SlotLoader, size_slots, slot_bytes
 
     path, _, _ = cache
     ds_n = 10
@@ -241,7 +242,7 @@ def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(cache, fresh_
     caller works on the next one, with the workers given time to fill every slot they may."""
     import time
 
-    from latentwam.data import slots_needed
+    from latentwam.shared_slots import slots_needed
 
     path, _, _ = cache
     for workers, prefetch in ((1, 2), (2, 2), (2, 1)):
@@ -263,7 +264,7 @@ def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(cache, fresh_
 
 
 def test_keeping_slot_batches_is_refused_not_silently_overwritten(cache):
-    from latentwam.data import SharedBatchRetainedError
+    from latentwam.shared_slots import SharedBatchRetainedError
 
     path, _, _ = cache
     cfg = DataConfig(num_workers=1, start_method="forkserver", prefetch_factor=1, shared_batches=True)
@@ -281,15 +282,16 @@ def test_cache_built_for_another_config_is_refused_naming_the_field(cache):
     path, _, _ = cache
     reader = CacheReader(path, images=False, features=False)
     exp = load_experiment("configs/demo.yaml")
-    check_cache_compatible(str(path), reader.layout, reader.attrs, exp.data, exp.model)  # the demo config fits
-    cases = {
-        "model.world_model.frame_offsets": ["model.world_model.frame_offsets=[-3,0,2,4]"],
-        "model.geometry.teacher_feature_dim": ["model.geometry.teacher_feature_dim=2048"],
-        "data.cameras": ["data.cameras=[CAM_F0,CAM_L0,CAM_R0]"],
-        "data.resize_hw": ["data.resize_hw=[256,512]"],
+    check_cache_compatible(str(path), reader.layout, exp.model)  # the demo config fits
+    cases = {  # config field: (override, the cache's value the error names)
+        "model.world_model.frame_offsets": ("model.world_model.frame_offsets=[-3,0,2,4]", "[-3, 0, 4, 8]"),
+        "model.geometry.teacher_feature_dim": ("model.geometry.teacher_feature_dim=2048", "64"),
+        "model.num_cameras": ("model.num_cameras=2", "3"),
+        "model.encoder.crop_hw": ("model.encoder.crop_hw=[224,434]", "[224, 448]"),
     }
-    for field, overrides in cases.items():
-        bad = load_experiment("configs/demo.yaml", overrides)
+    for field, (override, cache_value) in cases.items():
+        bad = load_experiment("configs/demo.yaml", [override])
         with pytest.raises(CacheMismatchError, match=field.replace(".", r"\.")) as exc:
-            check_cache_compatible(str(path), reader.layout, reader.attrs, bad.data, bad.model)
+            check_cache_compatible(str(path), reader.layout, bad.model)
         assert [f[0] for f in exc.value.fields] == [field]
+        assert f"cache {cache_value}" in str(exc.value)

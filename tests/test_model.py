@@ -29,7 +29,7 @@ def make_batch(cfg: ModelConfig, b: int = 2, seed: int = 0) -> dict[str, torch.T
     """A batch shaped like CacheReader.get_batch (docs/design.md), as torch tensors."""
     g = torch.Generator().manual_seed(seed)
     t, m = cfg.num_frames, cfg.num_cameras
-    h, w = cfg.encoder.image_size_hw
+    h, w = cfg.encoder.crop_hw
     gh, gw = cfg.encoder.grid_hw
     ego = torch.randn(b, t, 8, generator=g)
     cmd = torch.randint(0, 4, (b, t), generator=g)
@@ -389,8 +389,8 @@ def test_config_cross_checks_name_the_field(demo_cfg):
         with_model(demo_cfg.model, world_model={"frame_offsets": (-3, 4, 8)})
     with pytest.raises(ConfigError, match="rope_dims"):
         with_model(demo_cfg.model, world_model={"rope_dims": (10, 10, 10)})
-    with pytest.raises(ConfigError, match="model.encoder.image_size_hw"):
-        load_experiment(DEMO, ["model.encoder.image_size_hw=[224, 450]"])
+    with pytest.raises(ConfigError, match="model.encoder.crop_hw"):
+        load_experiment(DEMO, ["model.encoder.crop_hw=[224, 450]"])
 
 
 def test_batch_mismatches_are_clear_errors(demo_cfg, demo_model):

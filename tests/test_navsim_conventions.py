@@ -14,8 +14,8 @@ from click.testing import CliRunner
 from _trainer_cache import FAST, FEATURE_DIM, ensure_trainer_cache
 from cache.index import read_samples_table
 from latentwam.cli import main as train_cli
-from latentwam.config import load_experiment
-from latentwam.data import DataConfig, split_by_log
+from latentwam.config import DataConfig, load_experiment
+from latentwam.sampling import split_by_log
 from latentwam.evaluate import _subset_indices
 from pipeline.cli import main as cache_cli
 from wamcore.config import ConfigError

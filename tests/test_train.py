@@ -18,13 +18,13 @@ from click.testing import CliRunner
 
 from _trainer_cache import FAST, ensure_trainer_cache
 from cache.reader import CacheReader
-from latentwam.checkpoint import list_checkpoints, load_checkpoint
+from latentwam.checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
 from latentwam.cli import main as cli
-from latentwam.config import load_experiment
-from latentwam.data import CacheMismatchError
+from latentwam.compat import CacheMismatchError
+from latentwam.config import TrainConfig, load_experiment
 from latentwam.evaluate import constant_velocity_trajectory, trajectory_metrics
 from latentwam.submission import pickle_globals
-from latentwam.train import TrainConfig, lr_at, run
+from latentwam.train import lr_at, run
 from wamcore.config import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -109,9 +109,9 @@ def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_
     batches as reading in the main process: identical losses and weights after 4 steps across an epoch. So
     does a run whose /dev/shm budget holds no slots: it trains on the DataLoader's own transfer and says so in
     one line, for its train and val loaders together."""
-    import latentwam.data as data
+    import latentwam.shared_slots as shared_slots
 
-    monkeypatch.setattr(data, "_WARNED", set())
+    monkeypatch.setattr(shared_slots, "_WARNED", set())
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     path, _, test_logs = cache
     ref = run(_experiment(test_logs, "train.max_steps=4"), path, tmp_path / "main", progress=False)
@@ -255,3 +255,51 @@ def test_cli_run_refuses_to_overwrite_and_resumes_from_the_recorded_config(cache
     res = CliRunner().invoke(cli, ["run", "--cache", str(path), "--out", str(trained), "--resume", "--quiet"])
     assert res.exit_code == 0, res.output
     assert "finished: 2/2 steps" in res.output
+
+
+def _old_form(config: dict) -> dict:
+    """``config`` as checkpoints recorded it before the trainer read the preprocessing from the cache: the
+    data section re-declaring cameras, resize, crop and filter, the encoder's crop named image_size_hw."""
+    old = json.loads(json.dumps(config))
+    old["data"] = {"cameras": ["CAM_L0", "CAM_F0", "CAM_R0"], "resize_hw": [256, 455], "crop_hw": [224, 448],
+                   "interpolation": "area", **old["data"]}
+    old["model"]["encoder"]["image_size_hw"] = old["model"]["encoder"].pop("crop_hw")
+    return old
+
+
+def test_checkpoint_with_a_config_of_the_old_form_still_evaluates_and_resumes(cache, trained, tmp_path):
+    """A checkpoint whose recorded config has the retired data.* keys and model.encoder.image_size_hw loads in
+    the current form: eval gives the same metrics as the checkpoint it was made from, and --resume without a
+    config continues it."""
+    path, _, _ = cache
+    state = load_checkpoint(trained)
+    old = _old_form(state["config"])
+    assert "image_size_hw" in old["model"]["encoder"] and "cameras" in old["data"]
+    out = tmp_path / "old"
+    state = torch.load(state["path"], weights_only=False)
+    state["config"] = old
+    save_checkpoint(out / "checkpoints" / Path(load_checkpoint(trained)["path"]).name, state)
+    loaded = load_checkpoint(out)
+    assert loaded["config"] == load_checkpoint(trained)["config"]  # migrated to the current form
+    args = ["--cache", str(path), "--subset", "val", "--json"]
+    new = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), *args])
+    got = CliRunner().invoke(cli, ["eval", "--checkpoint", str(out), *args])
+    assert new.exit_code == 0 and got.exit_code == 0, got.output
+    drop = lambda r: {k: v for k, v in json.loads(r.stdout).items() if k != "checkpoint"}  # noqa: E731
+    assert drop(got) == drop(new)
+    res = CliRunner().invoke(cli, ["run", "--cache", str(path), "--out", str(out), "--resume", "--quiet"])
+    assert res.exit_code == 0 and "finished: 2/2 steps" in res.output, res.output
+
+
+def test_yaml_with_a_retired_key_is_an_unknown_key_naming_its_replacement(tmp_path):
+    yaml_path = tmp_path / "old.yaml"
+    yaml_path.write_text((REPO / "configs/demo.yaml").read_text().replace("    crop_hw: [224, 448]\n",
+                                                                        "    image_size_hw: [224, 448]\n"))
+    with pytest.raises(ConfigError) as exc:
+        load_experiment(yaml_path)
+    msg = str(exc.value)
+    assert str(yaml_path) in msg and "unknown key(s) ['model.encoder.image_size_hw']" in msg
+    assert "hint: model.encoder.image_size_hw: renamed model.encoder.crop_hw" in msg
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['data.cameras'\].*hint: data.cameras: the cache's own "
+                                          r"camera order"):
+        load_experiment(REPO / "configs/demo.yaml", ["data.cameras=[CAM_L0,CAM_F0,CAM_R0]"])

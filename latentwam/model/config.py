@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from cache.sample import CAMERAS, CROP_HW, FRAME_OFFSETS, NUM_COMMANDS, NUM_EGO_STATUS, NUM_TRAJECTORY_POSES
 from wamcore.config import ConfigError
 
 BackboneName = Literal["vits14", "vitb14", "vitl14", "vits14_reg4", "vitb14_reg4", "vitl14_reg4"]
@@ -34,8 +35,9 @@ class EncoderConfig:
     """Override of the backbone heads (tiny models only)."""
     mlp_ratio: float | None = None
     """Override of the backbone MLP ratio (tiny models only)."""
-    image_size_hw: tuple[int, ...] = (224, 448)
-    """Input crop (App. B.1: 1920x1080 -> 455x256 -> centre crop 448x224); 16x32 patches at /14."""
+    crop_hw: tuple[int, ...] = CROP_HW
+    """(height, width) of the camera crops the encoder sees; must equal the cache's crop (App. B.1: 224 x 448,
+    16 x 32 patches at /14)."""
     compression: bool = True
     """Scene queries on (Table 3 'Compression'); off = the projected patch tokens go straight to the decoder."""
     num_scene_queries: int = 16
@@ -52,12 +54,12 @@ class EncoderConfig:
     """Backbone linears that get LoRA; paper silent: attention projections as in the LoRA paper."""
 
     def __post_init__(self) -> None:
-        if len(self.image_size_hw) != 2:
-            raise ConfigError(f"expected [height, width], got {list(self.image_size_hw)}", key="model.encoder.image_size_hw")
-        h, w = self.image_size_hw
+        if len(self.crop_hw) != 2:
+            raise ConfigError(f"expected [height, width], got {list(self.crop_hw)}", key="model.encoder.crop_hw")
+        h, w = self.crop_hw
         if h % 14 or w % 14:
-            raise ConfigError(f"image_size_hw {self.image_size_hw} must be multiples of the patch size 14",
-                              key="model.encoder.image_size_hw")
+            raise ConfigError(f"crop_hw {self.crop_hw} must be multiples of the patch size 14",
+                              key="model.encoder.crop_hw")
         if self.compression and self.num_scene_queries < 1:
             raise ConfigError("num_scene_queries must be >= 1 (or set compression: false)",
                               key="model.encoder.num_scene_queries")
@@ -71,7 +73,7 @@ class EncoderConfig:
 
     @property
     def grid_hw(self) -> tuple[int, int]:
-        return self.image_size_hw[0] // 14, self.image_size_hw[1] // 14
+        return self.crop_hw[0] // 14, self.crop_hw[1] // 14
 
     def backbone_overrides(self) -> dict:
         names = ("depth", "embed_dim", "num_heads", "mlp_ratio")
@@ -121,7 +123,7 @@ class WorldModelConfig(DecoderConfig):
 
     enabled: bool = True
     """Table 3 'World Model'; off = no DLWM, no EMA target, only the current frame is encoded."""
-    frame_offsets: tuple[int, ...] = (-3, 0, 4, 8)
+    frame_offsets: tuple[int, ...] = FRAME_OFFSETS
     """Frames of a sample in 0.5 s steps (§4.1: T = 4; Table 6 ablates (0, 8) and (-3,-2,-1,0,2,4,6,8)).
     Must equal the cache's offsets; the frame with offset 0 is the current frame."""
     rope_bases: tuple[float, ...] = (50.0, 10.0, 100.0)
@@ -147,9 +149,9 @@ class WorldModelConfig(DecoderConfig):
 class EgoConfig:
     """Ego status encoder (§3.3 'World latent status aggregation') and ego decoders (§3.3 'Ego status supervision')."""
 
-    status_dim: int = 8
-    """[command one-hot (4), vx, vy, ax, ay] (docs/design.md)."""
-    num_commands: int = 4
+    status_dim: int = NUM_EGO_STATUS
+    """[command one-hot (4), vx, vy, ax, ay] (cache.sample's ego-status layout)."""
+    num_commands: int = NUM_COMMANDS
     """left, forward, right, unknown (NAVSIM driving_command)."""
     activation: Literal["gelu", "relu", "silu"] = "gelu"
     """Activation of the one-layer ego encoder; paper silent ('a single-layer MLP'): GELU as in the backbone."""
@@ -165,7 +167,7 @@ class TrajectoryConfig(DecoderConfig):
 
     num_candidates: int = 4
     """K, one candidate per driving command (§3.4); the current command's candidate is the plan."""
-    num_poses: int = 8
+    num_poses: int = NUM_TRAJECTORY_POSES
     """n_p poses (x, y, heading) at 0.5 s steps over 4 s (§3.4, NAVSIM)."""
     head_hidden_dim: int = 256
     """Hidden width of the pose MLP ('a lightweight MLP'); paper silent: D_l."""
@@ -195,8 +197,8 @@ class ModelConfig:
 
     latent_dim: int = 256
     """D_l (§4.1), the width of scene tokens, ego token, DLWM and trajectory decoder."""
-    num_cameras: int = 3
-    """M: CAM_L0, CAM_F0, CAM_R0 in the cache's camera order (§4.1)."""
+    num_cameras: int = len(CAMERAS)
+    """M, the cache's camera count (§4.1: CAM_L0, CAM_F0, CAM_R0); the views come in the cache's order."""
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)

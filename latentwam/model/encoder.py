@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from wamcore.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD, build_dinov2
+from wamcore.nn.dinov2_weights import load_dinov2_weights
 
 from .blocks import MLP
 from .config import EncoderConfig
@@ -62,9 +63,7 @@ class SceneEncoder(nn.Module):
         # requires grad breaks DistributedDataParallel.
         self.backbone.mask_token.requires_grad_(False)
         if load_weights and config.pretrained_weights:
-            # Owned by wamcore (backbone helper); handles the original .pth and the HF safetensors.
-            from wamcore.nn.dinov2_weights import load_dinov2_weights
-
+            # Handles the original .pth and the HF safetensors.
             load_dinov2_weights(self.backbone, config.pretrained_weights)
         d_e = self.backbone.embed_dim
         if config.compression:
@@ -120,11 +119,11 @@ class SceneEncoder(nn.Module):
         if images.dtype != torch.uint8 or images.ndim != 5:
             raise ModelInputError("images", "uint8 (B, T, M, H, W, 3) crops", f"{images.dtype} {tuple(images.shape)}")
         f, m, h, w, c = images.shape
-        if (h, w) != tuple(self.config.image_size_hw) or c != 3 or m != self.num_cameras:
+        if (h, w) != tuple(self.config.crop_hw) or c != 3 or m != self.num_cameras:
             raise ModelInputError(
-                "images", f"{self.num_cameras} views of {tuple(self.config.image_size_hw)} RGB",
+                "images", f"{self.num_cameras} views of {tuple(self.config.crop_hw)} RGB",
                 f"{m} views of {(h, w)} with {c} channels",
-                "set model.num_cameras / model.encoder.image_size_hw to the cache's",
+                "set model.num_cameras / model.encoder.crop_hw to the cache's",
             )
         x = self.normalize(images.reshape(f * m, h, w, c))  # (F*M, 3, H, W)
         extra = None
