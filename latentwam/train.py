@@ -43,8 +43,7 @@ from wamcore.progress import Progress
 from wamcore.version import code_version
 
 from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, list_checkpoints,
-                                  load_checkpoint,
-                                  restore_rng_state)
+                                  load_checkpoint, restore_rng_state)
 from latentwam.compat import check_cache_compatible
 from latentwam.config import ExperimentConfig, TrainConfig, to_dict
 from latentwam.dataset import CacheDataset, build_loader
