@@ -24,7 +24,7 @@ from click.testing import CliRunner
 from _trainer_cache import FAST, ensure_trainer_cache
 from cache import schema
 from cache.reader import CacheReader
-from cache.writer import CacheWriter
+from cache.shard_writer import CacheWriter
 from latentwam.checkpoint import list_checkpoints, load_checkpoint
 from latentwam.config import load_experiment
 from latentwam.train import run as train
