@@ -12,7 +12,7 @@ the same per-sample tensors:
 * ``raw``: the same bytes with no format at all: one flat file per frame (images, then features), a sample
   reads its T frame files with ``readinto`` straight into the same shared slots (the reference the cache must
   approach: target >= 0.8x); ``raw-plain-handoff`` with the DataLoader's own transfer;
-* ``gzip-pickle``: NAVSIM's cache layout (navsim.md §6.2): one ``gzip.open(compresslevel=1)`` pickle of the
+* ``gzip-pickle``: NAVSIM's own feature cache layout (its ``CacheOnlyDataset``): one ``gzip.open(compresslevel=1)`` pickle of the
   sample's torch tensors per sample (target: the cache >= 5x faster).
 
 Each store is read ``--epochs`` times, the stores' epochs taken in turn (persistent workers of every store

@@ -72,9 +72,9 @@ data:                                 # camera names, resize, crop and filter: r
   val_split: null                     # or a NAVSIM split whose scene filter's log_names are held out
   val_scene_filter: null              # or a scene-filter YAML path (at most one of val_* may be set)
   val_fraction: 0.0                   # silent: the paper trains on all of navtrain and tests on navtest
-  num_workers: 8                      # per rank (storage.md §5.5: 4-8 per GPU)
+  num_workers: 8                      # per rank (4-8 per GPU is the usual range for image-heavy loaders)
   prefetch_factor: 2                  # micro-batches in flight per worker
-  start_method: forkserver            # never fork with zarr's I/O thread (storage.md §5.1)
+  start_method: forkserver            # never fork with zarr's I/O thread (a forked child can deadlock)
   pin_memory: true
   persistent_workers: true
   shared_batches: true                # workers fill preallocated /dev/shm slots: 8 x 3 x 16 x 28.8 MB = 11.1 GB per rank

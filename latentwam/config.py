@@ -36,11 +36,13 @@ class DataConfig:
     val_fraction: float = 0.0
     """Fraction of the cache's logs held out, picked by sha256 of the log name."""
     num_workers: int = 4
-    """DataLoader worker processes per rank (storage.md §5.5: 4-8 per GPU); 0 reads in the main process."""
+    """DataLoader worker processes per rank (4-8 per GPU is the usual range for
+    image-heavy loaders); 0 reads in the main process."""
     prefetch_factor: int = 2
     """Micro-batches each worker keeps in flight."""
     start_method: Literal["spawn", "forkserver"] = "forkserver"
-    """Worker start method; fork is unsafe with zarr's event-loop thread (storage.md §5.1)."""
+    """Worker start method; fork is unsafe with zarr's event-loop thread (a forked
+    child inherits the thread's state but not the thread, and can deadlock)."""
     pin_memory: bool = True
     """Page-locked host batches for asynchronous copies; only used on CUDA."""
     persistent_workers: bool = True

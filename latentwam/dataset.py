@@ -58,7 +58,8 @@ class CacheDataset(SlotDataset):
 
     def __getstate__(self) -> dict[str, Any]:
         state = super().__getstate__()
-        state["_reader"] = None  # workers open their own reader (storage.md §5.2)
+        state["_reader"] = None  # workers open their own reader: open files and zarr's
+        # event loop do not survive pickling into another process
         return state
 
 

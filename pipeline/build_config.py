@@ -82,7 +82,8 @@ class BuildConfig:
     strict: bool = False
     """Fail on the first bad input frame instead of recording it invalid."""
     frames_per_shard: int = schema.DEFAULT_FRAMES_PER_SHARD
-    """Frames per Zarr shard (plan); 32 frames of 2048-d fp16 features = 201 MB objects (storage.md §1.7)."""
+    """Frames per Zarr shard (plan); 32 frames of 2048-d fp16 features = 201 MB objects: large enough
+that object stores and file systems serve them at full rate, small enough for one writer to hold a shard."""
     feature_dtype: str = "float16"
     """Stored feature dtype: float16 or float32 (plan)."""
     image_codec: str = "none"
@@ -93,7 +94,8 @@ class BuildConfig:
     """Bound on frames being decoded or waiting for the teacher (~0.9 MB each); None -> max(4 * batch_size,
     4 * workers)."""
     mp_context: str = "forkserver"
-    """Start method of the decode pool: forkserver or spawn (never fork: see storage.md §0.5)."""
+    """Start method of the decode pool: forkserver or spawn (never fork: a forked child inherits
+zarr's event-loop thread and torch's thread pools in an undefined state and can deadlock)."""
     progress: bool = True
     finalize: bool = True
     """Finalize at the end when every shard of the store is done."""

@@ -130,8 +130,8 @@ def run_teacher(teacher, crops: np.ndarray, intrinsics: np.ndarray, cam2ego: np.
     """Teacher on B frames: crops (B, M, H, W, 3) uint8, K' (B, M, 3, 3), cam2ego (B, M, 4, 4) ->
     (B, M, S, D) float32 numpy, or, given ``out`` (B, M, S, D), the features cast into ``out``'s dtype
     (e.g. the cache's float16, rounded to nearest even as numpy's astype does) and ``out`` returned. No grad
-    (teachers are built in eval mode); bf16 autocast on CUDA, as the official models compute on GPU
-    (teacher_backbone.md §1.6)."""
+    (teachers are built in eval mode); bf16 autocast on CUDA, as the official inference scripts run these
+    models on GPU."""
     images, k, c2w = _to_torch_inputs(crops, intrinsics, cam2ego)
     cuda = str(device).startswith("cuda")
     with torch.inference_mode(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):

@@ -5,7 +5,8 @@
   ``defaults: - scene_filter: X`` entry, ``.../train_test_split/scene_filter/X.yaml`` for the filter);
   :func:`resolve_split_file` takes a scene-filter YAML directly. The YAML reading itself is
   ``wamcore.scene_filter`` (shared with the trainer's validation split); its errors become SplitError here.
-* :func:`filter_scenes` reproduces ``navsim.common.dataloader.filter_scenes`` (reference navsim.md §2.2):
+* :func:`filter_scenes` reproduces ``navsim.common.dataloader.filter_scenes`` (navsim's
+  ``SceneFilter`` semantics):
   windows ``frames[i:i+num_frames]`` for i = 0, frame_interval, ...; drop short windows; drop windows
   whose current frame (index num_history_frames-1) has no roadblock_ids when ``has_route``; keep only
   listed current-frame tokens when ``tokens`` is set; a dict keyed by token; stop at ``max_scenes``.
