@@ -81,7 +81,6 @@ class TrainingError(RuntimeError):
 # ----------------------------------------------------------------------------------------------- distributed
 
 
-@dataclass(frozen=True)
 class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C (SIGINT) stopped training after ``step`` optimiser steps (None: before the loop began).
     ``checkpoint`` is the run's latest complete checkpoint (None before the first) and ``checkpoint_step``
@@ -110,6 +109,7 @@ class TrainingInterrupted(KeyboardInterrupt):
                 f"`{cmd}`")
 
 
+@dataclass(frozen=True)
 class Dist:
     rank: int
     world_size: int
