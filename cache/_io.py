@@ -6,14 +6,14 @@ import json
 import os
 import uuid
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import google_crc32c
 
 from cache.errors import CacheError, CacheNotFoundError
 
 
-def atomic_write_bytes(path: str | Path, data: bytes | memoryview | Sequence[Any]) -> None:
+def atomic_write_bytes(path: str | Path, data: bytes | memoryview | list[Any]) -> None:
     """Write ``data`` (bytes, or a list of buffers written back to back with no joining copy) to a temp
     file next to ``path``, fsync it and rename it over ``path``: readers (and a process killed half-way)
     see either the old file or the whole new one, never a torn one."""
@@ -22,9 +22,8 @@ def atomic_write_bytes(path: str | Path, data: bytes | memoryview | Sequence[Any
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, "wb", buffering=0) as f:
-            if isinstance(data, (bytes, bytearray, memoryview)):
-                data = [data]
-            _write_all(f.fileno(), [memoryview(b).cast("B") for b in data])
+            buffers = [data] if isinstance(data, (bytes, bytearray, memoryview)) else data
+            _write_all(f.fileno(), [memoryview(b).cast("B") for b in buffers])
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

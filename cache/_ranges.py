@@ -137,6 +137,13 @@ def shard_segments(runs: list[tuple[int, int]], frames_per_shard: int):
             s = e
 
 
+def _supported(plan: dict[str, Any] | None, name: str) -> dict[str, Any]:
+    """``plan`` of a reader whose ``supports`` is true; reading through one that is not is a caller's bug."""
+    if plan is None:
+        raise AssertionError(f"{name}: not a layout this reader handles (check .supports first)")
+    return plan
+
+
 class FrameRangeReader:
     """Frames ``[a, b)`` of one frame-sharded array of a remote store, one ranged GET per run and shard."""
 
@@ -153,7 +160,7 @@ class FrameRangeReader:
         return self.plan is not None
 
     def _key(self, shard: int) -> str:
-        tail = "/".join(["0"] * len(self.plan["chunk_shape"]))
+        tail = "/".join(["0"] * len(_supported(self.plan, self.name)["chunk_shape"]))
         return self.location.key(f"{self.name}/c/{shard}/{tail}")
 
     def _fetch(self, keys: list[str], starts: list[int], ends: list[int | None]) -> list[bytes | None]:
@@ -161,7 +168,7 @@ class FrameRangeReader:
             return []
         self.requests += len(keys)
         got = self.location.fs.cat_ranges(keys, starts, ends, on_error="return")
-        out = []
+        out: list[bytes | None] = []
         for key, g in zip(keys, got):
             if isinstance(g, FileNotFoundError):
                 out.append(None)
@@ -180,10 +187,13 @@ class FrameRangeReader:
 
     def read(self, runs: list[tuple[int, int]]) -> list[np.ndarray]:
         """One array ``(b - a, *chunk_shape)`` per run ``(a, b)``."""
-        plan = self.plan
+        plan = _supported(self.plan, self.name)
         segments = [(r, k, a, b) for r, run in enumerate(runs) for k, a, b in shard_segments([run], self.P)]
         self._load_indexes([k for _, k, _, _ in segments])
-        keys, starts, ends, spans = [], [], [], []
+        keys: list[str] = []
+        starts: list[int] = []
+        ends: list[int | None] = []
+        spans: list[tuple[int, int] | None] = []  # per segment: (index in keys, first byte offset), or None
         for r, k, a, b in segments:
             idx = self.index[k]
             if idx is None:
@@ -208,11 +218,13 @@ class FrameRangeReader:
             zstd = Zstd()
         for (r, k, a, b), span in zip(segments, spans):
             dst = out[r][a - runs[r][0] : b - runs[r][0]]
-            if span is None or blobs[span[0]] is None:
+            blob = None if span is None else blobs[span[0]]
+            idx = self.index[k]
+            if span is None or blob is None or idx is None:
                 dst[...] = plan["fill"]
                 continue
-            blob, lo = blobs[span[0]], span[1]
-            ent = self.index[k][a - k * self.P : b - k * self.P]
+            lo = span[1]
+            ent = idx[a - k * self.P : b - k * self.P]
             for j, (off, nbytes) in enumerate(ent):
                 if off == _EMPTY:
                     dst[j] = plan["fill"]
@@ -291,7 +303,7 @@ class LocalFrameReader:
         cache holds it (``RWF_NOWAIT``: no cost when the store is warm); then the byte ranges of the groups
         that were not are announced together (``POSIX_FADV_WILLNEED``), so the kernel fetches them all at once
         instead of one blocking read after another, and read."""
-        plan = self.plan
+        plan = _supported(self.plan, self.name)
         flat = out.reshape(-1, *plan["chunk_shape"])  # (B*T, ...) view of out
         slots = fr.reshape(-1)
         used = np.flatnonzero(slots >= 0)
@@ -322,7 +334,7 @@ class LocalFrameReader:
         """Frames [a, b) of shard k (only those in ``first_slot``): fills the slots of frames with no stored
         chunk, and returns ``(fd, path, group)`` for each run of chunks that lie back to back in the shard
         file, ``group`` = [(frame, offset, nbytes), ...]; the opened file is appended to ``fds``."""
-        plan = self.plan
+        plan = _supported(self.plan, self.name)
         wanted = [f for f in range(a, b) if f in first_slot]
         if not wanted:
             return []
@@ -375,7 +387,7 @@ class LocalFrameReader:
     def _read_group(self, fd: int, path: str, group: list[tuple[int, int, int]], first_slot: dict[int, int],
                     flat: np.ndarray, *, nowait: bool) -> bool:
         """Read one group into its slots (False: ``nowait`` and not all of it was cached; nothing decoded)."""
-        plan = self.plan
+        plan = _supported(self.plan, self.name)
         start = group[0][1]
         total = group[-1][1] + group[-1][2] - start
         if not plan["zstd"]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeVar
 
 import zarr
 
@@ -12,8 +12,10 @@ from cache import schema
 from cache.errors import CacheError, CacheNotFoundError, CacheVersionError
 from cache.location import CacheLocation, as_location
 
+T = TypeVar("T")
 
-def open_root(path: str | Path | CacheLocation, mode: str = "r") -> zarr.Group:
+
+def open_root(path: str | Path | CacheLocation, mode: Literal["r", "r+"] = "r") -> zarr.Group:
     """Open the root group of the store at ``path`` (a directory, a URL or a CacheLocation; ``mode`` "r" or
     "r+"), checking format and version. A finished store opens from its consolidated metadata: one read."""
     loc = as_location(path)
@@ -49,8 +51,19 @@ def check_attrs(attrs: dict[str, Any], path: str | Path) -> None:
         )
 
 
+def read_attr(group: zarr.Group, key: str, kind: type[T]) -> T:
+    """Root attribute ``key`` of a store that passed ``check_attrs``, checked to be a ``kind`` (``str``,
+    ``dict``, ...): zarr.json is JSON written by a build, and a hand-edited one gets a CacheError, not a
+    TypeError further on."""
+    value = group.attrs.get(key)
+    if not isinstance(value, kind):
+        raise CacheError(f"root attribute {key!r} has the wrong type", path=str(group.store),
+                         expected=kind.__name__, actual=type(value).__name__)
+    return value
+
+
 def read_layout(group: zarr.Group) -> schema.CacheLayout:
-    return schema.CacheLayout.from_dict(group.attrs[schema.ATTR_LAYOUT])
+    return schema.CacheLayout.from_dict(read_attr(group, schema.ATTR_LAYOUT, dict))
 
 
 def open_array(group: zarr.Group, name: str, path: str | Path) -> zarr.Array:

@@ -28,7 +28,7 @@ from __future__ import annotations
 import os
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping
 
 import google_crc32c
 
@@ -55,18 +55,18 @@ class CacheLocation:
             s = s[len("file://"):]
         self.storage_options = dict(storage_options or {})
         self.is_local = not is_url(s)
+        self._path: Path | None = None
         if self.is_local:
-            self.path = Path(s)
-            self.url = str(self.path)
+            self._path = Path(s)
+            self.url = str(self._path)
             self.protocol = "file"
-            self.root = str(self.path)
+            self.root = str(self._path)
         else:
             self.protocol, _, rest = s.partition("://")
             self.root = rest.rstrip("/")
             if not self.root or self.root.startswith("/"):
                 raise CacheError("a store URL needs a bucket and a path, e.g. s3://bucket/caches/navtrain.zarr", path=s)
             self.url = f"{self.protocol}://{self.root}"
-            self.path = None
         self._fs = None
 
     # -- identity / pickling ---------------------------------------------------------------------------------
@@ -76,7 +76,7 @@ class CacheLocation:
     def __str__(self) -> str:
         return self.url
 
-    def __eq__(self, other) -> bool:
+    def __eq__(self, other: object) -> bool:
         return isinstance(other, CacheLocation) and other.url == self.url
 
     def __hash__(self) -> int:
@@ -86,6 +86,13 @@ class CacheLocation:
         d = self.__dict__.copy()
         d["_fs"] = None  # reconnect in the receiving process (s3fs/aiohttp state is not fork- or pickle-safe)
         return d
+
+    @property
+    def path(self) -> Path:
+        """The directory of a local store; a remote store has none (use ``key``/``display`` there)."""
+        if self._path is None:
+            raise AssertionError(f"{self.url} is on object storage and has no local path")
+        return self._path
 
     @property
     def parent_and_name(self) -> tuple[str, str]:
@@ -203,17 +210,21 @@ class CacheLocation:
             out[k] = v
         return out
 
-    def write_bytes(self, key: str, data: bytes | memoryview | Sequence[Any]) -> None:
+    def write_bytes(self, key: str, data: bytes | memoryview | list[Any]) -> None:
         """Write ``key`` whole: readers see the old or the whole new content (see the module docstring).
         ``data`` may be a list of buffers, stored back to back (locally without joining them)."""
         try:
             if self.is_local:
                 atomic_write_bytes(self.path / key, data)
             else:
-                if not isinstance(data, (bytes, bytearray, memoryview)):
-                    data = b"".join(memoryview(b).cast("B") for b in data)
+                if isinstance(data, bytes):
+                    blob = data
+                elif isinstance(data, (bytearray, memoryview)):
+                    blob = bytes(data)
+                else:
+                    blob = b"".join(memoryview(b).cast("B") for b in data)
                 with self._remote(key, "write"):
-                    self.fs.pipe_file(self.key(key), bytes(data) if not isinstance(data, bytes) else data)
+                    self.fs.pipe_file(self.key(key), blob)
         except CacheError as exc:
             if isinstance(exc, CacheWriteError) or self.is_local:
                 raise
@@ -269,11 +280,11 @@ class CacheLocation:
     def list_files(self, prefix: str = "") -> dict[str, int]:
         """Every file under ``prefix`` (recursive): relative key -> size in bytes."""
         if self.is_local:
-            base = self.path / prefix if prefix else self.path
-            if not base.is_dir():
+            top = self.path / prefix if prefix else self.path
+            if not top.is_dir():
                 return {}
-            out = {}
-            for root, _dirs, files in os.walk(base):
+            out: dict[str, int] = {}
+            for root, _dirs, files in os.walk(top):
                 for f in files:
                     p = Path(root) / f
                     try:

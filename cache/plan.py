@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from cache import schema
-from cache._store import open_root
+from cache._store import open_root, read_attr
 from cache.errors import CacheLayoutError, CachePlanMismatchError
 from cache.index import SampleTable
 from cache.location import CacheLocation, as_location
@@ -139,15 +139,17 @@ def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
     loc = as_location(path)
     group = open_root(loc, mode="r")
     attrs = group.attrs.asdict()
-    if attrs[schema.ATTR_PLAN_SHA256] == plan.fingerprint():
+    stored_sha256 = read_attr(group, schema.ATTR_PLAN_SHA256, str)
+    if stored_sha256 == plan.fingerprint():
         return
-    theirs = attrs.get(schema.ATTR_PLAN_FIELDS, {})
+    # The per-field fingerprint is optional in a store (not in REQUIRED_ATTRS): without it no field is named.
+    theirs = read_attr(group, schema.ATTR_PLAN_FIELDS, dict) if schema.ATTR_PLAN_FIELDS in attrs else {}
     ours = plan.fingerprint_fields()
     differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
     # The settings-like fields are stored whole: name the keys that differ and both values.
     mine = _plain({schema.ATTR_LAYOUT: plan.layout.to_dict(), schema.ATTR_PREPROCESS: plan.preprocess,
                    schema.ATTR_BUILD_CONFIG: plan.build_config})  # as the store's attributes read back
-    named = []
+    named: list[str] = []
     for k in differ:
         stored, asked = attrs.get(k), mine.get(k)
         if isinstance(stored, dict) and isinstance(asked, dict):
@@ -159,6 +161,6 @@ def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
         f"a cache built from a different plan already exists here (differs in: {', '.join(named)}); "
         "use another --out or delete it",
         path=loc.display(),
-        expected=attrs[schema.ATTR_PLAN_SHA256][:16],
+        expected=stored_sha256[:16],
         actual=plan.fingerprint()[:16],
     )

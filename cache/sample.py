@@ -59,5 +59,6 @@ CROP_HW: tuple[int, int] = (224, 448)
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     """Wrap angles to [-pi, pi] the way NAVSIM does (``atan2(sin a, cos a)``), in float64."""
-    angle = np.asarray(angle, dtype=np.float64)
-    return np.arctan2(np.sin(angle), np.cos(angle))
+    a = np.asarray(angle, dtype=np.float64)
+    wrapped: np.ndarray = np.arctan2(np.sin(a), np.cos(a))
+    return wrapped

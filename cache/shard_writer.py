@@ -16,7 +16,7 @@ import numpy as np
 
 from cache import schema
 from cache._ranges import frame_shard_buffers
-from cache._store import open_array, open_root, read_layout
+from cache._store import open_array, open_root, read_attr, read_layout
 from cache.errors import CacheError, CacheLayoutError
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
@@ -35,7 +35,7 @@ class CacheWriter:
         self.group = open_root(self.location, mode="r+")
         self.layout = read_layout(self.group)
         self.specs = schema.array_specs(self.layout)
-        self.plan_sha256 = self.group.attrs[schema.ATTR_PLAN_SHA256]
+        self.plan_sha256 = read_attr(self.group, schema.ATTR_PLAN_SHA256, str)
         # Present (the layout check); shard objects are encoded in memory (frame_shard_buffers, or zarr).
         self._metadata = {name: open_array(self.group, name, self.path).metadata.to_dict()
                           for name in schema.SHARD_ARRAYS}

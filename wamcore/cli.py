@@ -8,12 +8,13 @@ Ctrl-C) passes through untouched: ``click.exceptions.Exit`` is a RuntimeError su
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import click
 
 
 class ErrorReportingGroup(click.Group):
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx: click.Context) -> Any:
         try:
             return super().invoke(ctx)
         except (ValueError, OSError, KeyError, RuntimeError) as exc:

@@ -46,7 +46,7 @@ _Yaml12Loader.add_implicit_resolver(
 )
 
 
-def yaml_load(text: str):
+def yaml_load(text: str) -> Any:
     return yaml.load(text, Loader=_Yaml12Loader)
 
 
@@ -87,7 +87,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if value not in args:
             raise ConfigError(f"expected one of {list(args)}, got {value!r}", key=key)
         return value
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"expected a mapping for section {_type_name(tp)}, got {value!r}", key=key)
         return from_dict(tp, value, prefix=key)

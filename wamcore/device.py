@@ -56,6 +56,7 @@ def resolve_device(spec: str, *, option: str = "--device") -> torch.device:
     import torch
 
     m = _SPEC.fullmatch(parse_device_spec(spec, option=option))
+    assert m is not None  # parse_device_spec raised for anything _SPEC does not match
     if spec == "cpu" or (spec == "auto" and not torch.cuda.is_available()):
         return torch.device("cpu")
     index = int(m.group(1)) if m.group(1) is not None else None

@@ -15,9 +15,14 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Callable, TextIO
+from typing import TYPE_CHECKING, Any, Callable, TextIO
 
 from tqdm import tqdm
+
+if TYPE_CHECKING:  # the stubs make tqdm generic in what it iterates; the class itself is not subscriptable
+    _Tqdm = tqdm[Any]
+else:
+    _Tqdm = tqdm
 
 # Weight of the newest print interval in tqdm's moving average of the rate; its own default. Samples are
 # taken once per printed line (every ``interval`` seconds), so with 10 s in logs the ETA follows roughly
@@ -44,12 +49,12 @@ class _Sink:
         pass
 
 
-class _Engine(tqdm):
+class _Engine(_Tqdm):
     """tqdm with an injectable clock and with its display handed to the owning ``Progress``."""
 
     monitor_interval = 0  # no monitor thread: miniters=0 makes every update check the clock itself
 
-    def __init__(self, owner: "Progress", clock: Callable[[], float], **kw):
+    def __init__(self, owner: "Progress", clock: Callable[[], float], **kw: Any) -> None:
         self._owner = owner
         self._ready = False  # tqdm draws the empty bar while constructing; a log wants no "0/N" line
         super().__init__(**kw)
@@ -62,7 +67,8 @@ class _Engine(tqdm):
     def display(self, msg: str | None = None, pos: int | None = None) -> bool:
         if not self._ready:
             return False
-        return self._owner._show(self, lambda text: super(_Engine, self).display(msg=text, pos=pos))
+        # tqdm's display returns a bool (its stubs say bool | None)
+        return self._owner._show(self, lambda text: bool(super(_Engine, self).display(msg=text, pos=pos)))
 
     def __del__(self) -> None:
         # tqdm's __del__ closes the bar, which would print a final line whenever the garbage collector runs
@@ -120,7 +126,7 @@ class Progress:
             return 0.0
         d = self._bar.format_dict
         if d["rate"]:
-            return d["rate"]
+            return float(d["rate"])
         done, elapsed = self.n - self.initial, d["elapsed"]
         return done / elapsed if done > 0 and elapsed > 0 else 0.0
 
@@ -200,5 +206,5 @@ class Progress:
     def __enter__(self) -> "Progress":
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

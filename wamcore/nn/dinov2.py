@@ -235,6 +235,7 @@ class DinoVisionTransformer(nn.Module):
         first_attn = len(self.blocks) - return_attention_layers
         for i, blk in enumerate(self.blocks):
             if return_attention_layers and i >= first_attn:
+                assert isinstance(blk, Block)  # nn.ModuleList yields plain Modules to the type checker
                 attn_maps.append(blk.attn.attention_probs(blk.norm1(tokens)))
             tokens = blk(tokens)
         tokens = self.norm(tokens)

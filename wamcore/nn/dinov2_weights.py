@@ -29,7 +29,7 @@ import dataclasses
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Mapping
+from typing import Literal, Mapping, TypedDict
 
 import torch
 
@@ -101,13 +101,20 @@ class DinoV2Checkpoint:
         reg = self.state_dict.get("register_tokens")
         return 0 if reg is None else int(reg.shape[1])
 
-    def source_interpolation(self) -> dict[str, object]:
+    def source_interpolation(self) -> SourceInterpolation:
         """The pos-embed interpolation of the model family this file comes from (module docstring)."""
         if self.source_format == HF_FORMAT:
             return {"interpolate_offset": 0.0, "interpolate_antialias": self.num_register_tokens > 0}
         if self.num_register_tokens:
             return {"interpolate_offset": 0.0, "interpolate_antialias": True}
         return {"interpolate_offset": 0.1, "interpolate_antialias": False}
+
+
+class SourceInterpolation(TypedDict):
+    """The ``DinoV2Spec`` fields that say how a model family interpolates its pos-embed grid."""
+
+    interpolate_offset: float
+    interpolate_antialias: bool
 
 
 # ------------------------------------------------------------------------------------------------ reading
