@@ -79,9 +79,8 @@ def _write_new_store(tmp: Path, plan: CachePlan) -> None:
     L = plan.layout
     group = zarr.open_group(str(tmp), mode="w-", zarr_format=3, attributes=plan.attributes())
     specs = schema.array_specs(L)
-    for spec in specs.values():
-        create_array(group, spec)
-    data = {
+    arrays = {name: create_array(group, spec) for name, spec in specs.items()}
+    data: dict[str, np.ndarray] = {
         schema.INTRINSICS: np.asarray(plan.intrinsics, np.float32),
         schema.CAM2EGO: np.asarray(plan.cam2ego, np.float32),
         schema.EGO_STATUS: np.asarray(plan.ego_status, np.float32),
@@ -93,7 +92,7 @@ def _write_new_store(tmp: Path, plan: CachePlan) -> None:
     }
     for name, value in data.items():
         if value.size:
-            group[name][...] = value
+            arrays[name][...] = value
     write_samples_table(tmp, plan.samples, L.frame_offsets)
     F = L.num_frames
     write_frames_table(

@@ -223,7 +223,7 @@ class CacheReader:
         safe = np.where(exists, fr, 0)
         mask = exists & st["frame_valid_np"][safe]  # (B, T)
         traj = np.asarray(st[schema.SAMPLE_TRAJECTORY][idx], np.float32)  # (B, 8, 3)
-        traj_ok = np.isfinite(traj).all(axis=(1, 2))
+        traj_ok = np.asarray(np.isfinite(traj).all(axis=(1, 2)))  # (B,); .all over axes is typed as maybe a scalar
 
         def per_frame(name: str, dtype) -> np.ndarray:
             v = np.asarray(st[name], dtype)[safe]  # (B, T, ...)

@@ -61,13 +61,17 @@ def load_markers(path: str | Path | CacheLocation, num_shards: int, plan_sha256:
 def load_failures(path: str | Path | CacheLocation) -> dict[int, dict[str, Any]]:
     """Records of shards that kept failing (``_failed/``), by shard."""
     loc = as_location(path)
-    keys = {schema.shard_of_record(k): k for k in loc.list_files(schema.FAILED_DIR)}
-    keys.pop(None, None)
+    keys: dict[int, str] = {}
+    for key in loc.list_files(schema.FAILED_DIR):
+        shard = schema.shard_of_record(key)
+        if shard is not None:
+            keys[shard] = key
     got = loc.read_many(keys.values())
-    out = {}
+    out: dict[int, Any] = {}
     for k, key in sorted(keys.items()):
+        blob = got[key]
         try:
-            out[k] = json.loads(got[key]) if got[key] is not None else None
+            out[k] = json.loads(blob) if blob is not None else None
         except ValueError:
             out[k] = {"shard": k, "error": "unreadable failure record"}
     return {k: v for k, v in out.items() if v is not None}

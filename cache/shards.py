@@ -15,11 +15,14 @@ from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import MemoryStore
 
 from cache import schema
+from cache.errors import CacheLayoutError
 
 
 def create_array(group: zarr.Group, spec: schema.ArraySpec) -> zarr.Array:
     """Array ``spec`` in ``group``: the codecs and chunking every store, encoder and decoder of its shards use."""
-    compressors = None if spec.compressor == "none" else ZstdCodec(level=spec.zstd_level)
+    if spec.compressor != "none" and spec.zstd_level is None:
+        raise CacheLayoutError(f"array {spec.name!r} is zstd-compressed but has no zstd level")
+    compressors = None if spec.compressor == "none" or spec.zstd_level is None else ZstdCodec(level=spec.zstd_level)
     return group.create_array(
         spec.name,
         shape=spec.shape,
@@ -84,7 +87,7 @@ def decode_shard(spec: schema.ArraySpec, shard: int, start: int, stop: int, data
     group = zarr.open_group(store=MemoryStore(store_dict=mem), mode="w", zarr_format=3)
     z = create_array(group, spec)
     mem[schema.shard_chunk_key(spec, shard)] = default_buffer_prototype().buffer.from_bytes(data)
-    return z[start:stop]
+    return np.asarray(z[start:stop])
 
 
 def crc32c_buffers(buffers: list) -> str:

@@ -36,9 +36,11 @@ import pickletools
 import sys
 import types
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, TypeVar
 
 import numpy as np
+
+T = TypeVar("T")
 
 TRAJECTORY_MODULE = "navsim.common.dataclasses"
 SAMPLING_MODULE = "nuplan.planning.simulation.trajectory.trajectory_sampling"
@@ -197,6 +199,13 @@ def write_submission(
     return path
 
 
+def _opcode_arg(arg: object, kind: type[T]) -> T:
+    """A pickle opcode's argument, which pickletools decodes to a str or an int by the opcode's definition."""
+    if not isinstance(arg, kind):
+        raise ValueError(f"pickle opcode argument {arg!r} is not a {kind.__name__}")
+    return arg
+
+
 def pickle_globals(data: bytes) -> list[tuple[str, str]]:
     """All (module, name) global references in a pickle, from its opcodes (GLOBAL and STACK_GLOBAL)."""
     out: list[tuple[str, str]] = []
@@ -205,20 +214,20 @@ def pickle_globals(data: bytes) -> list[tuple[str, str]]:
     last: Any = None
     for op, arg, _ in pickletools.genops(data):
         if op.name == "GLOBAL":
-            module, name = arg.split(" ", 1)
+            module, name = _opcode_arg(arg, str).split(" ", 1)
             out.append((module, name))
         elif op.name in ("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE"):
-            strings.append(arg)
+            strings.append(_opcode_arg(arg, str))
             last = arg
             continue
         elif op.name == "MEMOIZE":
             memo[len(memo)] = last
             continue
         elif op.name in ("BINPUT", "LONG_BINPUT", "PUT"):
-            memo[int(arg)] = last
+            memo[_opcode_arg(arg, int)] = last
             continue
         elif op.name in ("BINGET", "LONG_BINGET", "GET"):
-            value = memo.get(int(arg))
+            value = memo.get(_opcode_arg(arg, int))
             if isinstance(value, str):
                 strings.append(value)
                 last = value

@@ -43,6 +43,10 @@ class LoRALinear(nn.Module):
 class SceneEncoder(nn.Module):
     """SCWE: uint8 crops (F, M, H, W, 3) -> scene tokens (F, M, N, D_l) and patch tokens (F, M, S, D_l)."""
 
+    pixel_mean: torch.Tensor  # buffers (register_buffer in __init__): ImageNet mean / std in 0..255
+    pixel_std: torch.Tensor
+    scene_queries: nn.Parameter | None
+
     def __init__(
         self,
         config: EncoderConfig,

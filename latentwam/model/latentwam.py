@@ -47,8 +47,8 @@ class LatentWAM(nn.Module):
         self.geometry_kv = nn.Linear(geo.teacher_feature_dim, d) if geo.mode == "concat" else None
         self.world_model = None
         self.ego_decoders = None
-        self.target_encoder = None
-        self.target_ego_encoder = None
+        self.target_encoder: SceneEncoder | None = None
+        self.target_ego_encoder: EgoEncoder | None = None
         if config.world_model.enabled:
             self.world_model = DynamicLatentWorldModel(
                 config.world_model, latent_dim=d, num_cameras=config.num_cameras,
@@ -93,7 +93,7 @@ class LatentWAM(nn.Module):
                 raise ModelInputError("features", f"{want} (B, T, M, S, D_g)", str(tuple(f.shape)),
                                       "set model.geometry.teacher_feature_dim to the cache's teacher feature size")
 
-    def _world_status(self, enc: dict, ego_status: torch.Tensor, ego_encoder: nn.Module) -> torch.Tensor:
+    def _world_status(self, enc: dict, ego_status: torch.Tensor, ego_encoder: EgoEncoder) -> torch.Tensor:
         """Encoder outputs of B*T' frames + ego status (B, T', 8) -> world status (B, T', L, D_l)."""
         b, t = ego_status.shape[:2]
         scene = enc["scene_tokens"] if "scene_tokens" in enc else enc["patch_tokens"]  # (B*T', M, N, D)
@@ -146,9 +146,10 @@ class LatentWAM(nn.Module):
             pred, valid = self.world_model(world, batch["frame_mask"].bool())
             out["world_pred"] = pred
             out["world_valid"] = valid
+            target_encoder, target_ego_encoder = self._targets()
             with torch.no_grad():
-                tgt = self.target_encoder(images[:, 1:].flatten(0, 1), return_patches=False)
-                out["world_target"] = self._world_status(tgt, ego_status[:, 1:], self.target_ego_encoder).detach()
+                tgt = target_encoder(images[:, 1:].flatten(0, 1), return_patches=False)
+                out["world_target"] = self._world_status(tgt, ego_status[:, 1:], target_ego_encoder).detach()
             if self.ego_decoders is not None:
                 out.update(self.ego_decoders(pred[:, :, -1]))  # predicted ego tokens of frames 1..T-1
         return out
@@ -183,9 +184,16 @@ class LatentWAM(nn.Module):
 
     # ------------------------------------------------------------------------------------------------- EMA
 
+    def _targets(self) -> tuple[SceneEncoder, EgoEncoder]:
+        """The EMA target encoders; they exist exactly when the world model does."""
+        if self.target_encoder is None or self.target_ego_encoder is None:
+            raise AssertionError("the EMA target encoders exist only with the world model enabled")
+        return self.target_encoder, self.target_ego_encoder
+
     def _ema_pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        online = list(chain(self.encoder.parameters(), self.ego_encoder.parameters()))
-        target = list(chain(self.target_encoder.parameters(), self.target_ego_encoder.parameters()))
+        online: list[torch.Tensor] = list(chain(self.encoder.parameters(), self.ego_encoder.parameters()))
+        target_encoder, target_ego_encoder = self._targets()
+        target: list[torch.Tensor] = list(chain(target_encoder.parameters(), target_ego_encoder.parameters()))
         return target, online
 
     @torch.no_grad()
@@ -213,7 +221,8 @@ class LatentWAM(nn.Module):
     def optimizer_param_groups(self, weight_decay: float) -> list[dict]:
         """Trainable parameters in two AdamW groups: matrices decayed; biases, norms, position embedding and
         learnable tokens/queries not decayed (the usual ViT / DINOv2 practice)."""
-        decay, no_decay = [], []
+        decay: list[nn.Parameter] = []
+        no_decay: list[nn.Parameter] = []
         for name, p in self.named_parameters():
             if not p.requires_grad:
                 continue

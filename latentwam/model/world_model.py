@@ -67,6 +67,13 @@ def world_token_positions(num_cameras: int, tokens_per_camera: int) -> torch.Ten
 class DynamicLatentWorldModel(nn.Module):
     """Block-causal transformer decoder predicting the world status of frames 1..T-1 from frames 0..T-2."""
 
+    # buffers (register_buffer in __init__): RoPE tables of the query and key tokens, the block-causal mask
+    q_cos: torch.Tensor
+    q_sin: torch.Tensor
+    k_cos: torch.Tensor
+    k_sin: torch.Tensor
+    causal_mask: torch.Tensor
+
     def __init__(
         self,
         config: WorldModelConfig,
@@ -90,7 +97,8 @@ class DynamicLatentWorldModel(nn.Module):
         # Prediction head: the decoder output is layer-normed; the targets are MLP outputs of free scale
         # (I-JEPA's predictor likewise ends in norm + linear projection).
         self.head = nn.Linear(latent_dim, latent_dim)
-        self.rope = RoPE3D(rope_dims, config.rope_bases)
+        base_t, base_m, base_n = config.rope_bases  # the config checks there are three
+        self.rope = RoPE3D(rope_dims, (base_t, base_m, base_n))
 
         mn = world_token_positions(num_cameras, tokens_per_camera)  # (L, 2)
         blocks = torch.arange(t - 1).repeat_interleave(length)  # block id of every query / key token

@@ -67,7 +67,7 @@ class _TensorSource:
     def __init__(self, teacher: str, path: Path):
         self.path = path
         self._st = None
-        self._sd = None
+        self._sd: dict[str, torch.Tensor] = {}  # the state dict of a torch file (a safetensors file: _st)
         try:
             if path.suffix == ".safetensors":
                 from safetensors import safe_open
@@ -154,8 +154,9 @@ def load_prefixed_weights(
     if any(t.is_meta for t in expected.values()):
         # Built on the meta device (no 10-second random init of a 1B model): allocate, then fill every tensor.
         model.to_empty(device="cpu")
-        if hasattr(model, "reset_constants"):
-            model.reset_constants()  # non-persistent buffers (not in the file)
+        reset_constants = getattr(model, "reset_constants", None)
+        if callable(reset_constants):
+            reset_constants()  # non-persistent buffers (not in the file)
         expected = model.state_dict()
     with torch.no_grad():
         for name, key in wanted.items():

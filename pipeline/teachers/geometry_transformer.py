@@ -144,6 +144,10 @@ def _view_tokens(param: torch.Tensor, b: int, s: int) -> torch.Tensor:
 class VisualGeometryTransformer(nn.Module):
     """Alternating frame/global attention over the views of each sample; see the module docstring."""
 
+    _mean: torch.Tensor  # buffers (register_buffer in __init__): ImageNet mean / std
+    _std: torch.Tensor
+    patch_embed: DinoVisionTransformer | ConvPatchEmbed
+
     def __init__(self, config: GeometryTransformerConfig = GeometryTransformerConfig()):
         super().__init__()
         self.config = c = config
