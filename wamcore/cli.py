@@ -14,6 +14,7 @@ code is 130 (128 + SIGINT), as a shell reports a process ended by Ctrl-C.
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import click
 
@@ -52,7 +53,7 @@ class ErrorReportingGroup(click.Group):
             ["--version"], is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
             help="Print the code version (the one recorded in caches and checkpoints) and exit."))
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx: click.Context) -> Any:
         prog = ctx.info_name or self.name
         try:
             return super().invoke(ctx)
