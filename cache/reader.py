@@ -182,7 +182,7 @@ class CacheReader:
             closest = tuple(difflib.get_close_matches(token, self.tokens, n=3))
             hint = (f"; closest: {', '.join(closest)}" if closest else
                     f" (no similar token); {_sample_extent(len(self))}: give a token or an index")
-            raise SampleNotFoundError(f"unknown sample token {token!r}{hint}", path=self.path, sample=token,
+            raise SampleNotFoundError(f"unknown sample token {token!r}{hint}", path=str(self.path), sample=token,
                                       closest=closest)
         return i
 
@@ -201,7 +201,7 @@ class CacheReader:
             raise TypeError(f"a sample is an index or a token, got {type(sample).__name__}")
         n = len(self)
         if not -n <= sample < n:
-            raise SampleNotFoundError(f"sample {int(sample)} is out of range: {_sample_extent(n)}", path=self.path,
+            raise SampleNotFoundError(f"sample {int(sample)} is out of range: {_sample_extent(n)}", path=str(self.path),
                                       sample=int(sample))
         return int(sample) % n
 

@@ -245,7 +245,8 @@ def array_specs(layout: CacheLayout) -> dict[str, ArraySpec]:
     srows = max(1, min(PLAN_CHUNK_ROWS, N))
     p = P  # the last shard may extend past the last frame (it is then partial)
 
-    def plan(name, shape, dtype, dims, fill, chunk_rows):
+    def plan(name: str, shape: tuple[int, ...], dtype: str, dims: tuple[str, ...], fill: float | int,
+             chunk_rows: int) -> ArraySpec:
         return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims, "plan")
 
     image_level = IMAGE_ZSTD_LEVEL if layout.image_codec == "zstd" else None

@@ -9,7 +9,7 @@ pinning and prefetch, and the shared batch slots of ``latentwam.shared_slots`` w
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence, cast
 
 import numpy as np
 import torch
@@ -27,21 +27,23 @@ class CacheDataset(SlotDataset):
     def __init__(self, path: str, indices: Sequence[int] | np.ndarray | None = None, *, features: bool = True):
         self.path = str(path)
         self.features = features
-        self._reader = None  # opened lazily in the reading process
+        self._reader: CacheReader | None = None  # opened lazily in the reading process
         if indices is None:
             indices = np.arange(len(self.reader), dtype=np.int64)
         self.indices = np.asarray(indices, np.int64)
 
     @property
-    def reader(self):
-        if getattr(self, "_reader", None) is None:
+    def reader(self) -> CacheReader:
+        reader = getattr(self, "_reader", None)
+        if reader is None:
             # features=False (geometry off) never touches the 2048-d feature array, the bulk of the bytes.
-            self._reader = CacheReader(self.path, features=self.features)
-        return self._reader
+            reader = self._reader = CacheReader(self.path, features=self.features)
+        return reader
 
     def slot_shapes(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         L = self.reader.layout
-        shapes = {"images": ((L.num_offsets, L.num_cameras, *L.crop_hw, 3), np.dtype(np.uint8))}
+        shapes: dict[str, tuple[tuple[int, ...], np.dtype]] = {
+            "images": ((L.num_offsets, L.num_cameras, *L.crop_hw, 3), np.dtype(np.uint8))}
         if self.features:
             shapes["features"] = ((L.num_offsets, L.num_cameras, L.num_patches, L.feature_dim),
                                   np.dtype(L.feature_dtype))
@@ -67,7 +69,7 @@ def _as_is(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return batch
 
 
-def build_loader(dataset: Dataset, sampler: Sampler | None, *, batch_size: int, cfg: DataConfig,
+def build_loader(dataset: Dataset, sampler: Sampler | Sequence[int] | None, *, batch_size: int, cfg: DataConfig,
                  device: torch.device, seed: int = 0, drop_last: bool = True,
                  plan: SlotPlan | None = None) -> DataLoader | SlotLoader:
     """The DataLoader with the configured workers, start method, pinning and prefetch; for a SlotDataset
@@ -105,7 +107,8 @@ def build_loader(dataset: Dataset, sampler: Sampler | None, *, batch_size: int, 
         # With slots the worker sends the small arrays as numpy, pickled by value with the slot number: as
         # torch tensors each would get a shared-memory segment and a file descriptor of its own (~10 per
         # batch, a cost the trainer's process pays too). SlotLoader makes them tensors (zero-copy).
-        collate_fn=collate if slots is None else _as_is,
+        # (the DataLoader's annotation says list; with __getitems__ our datasets hand it one batch dict)
+        collate_fn=cast(Callable[[list[Any]], Any], collate if slots is None else _as_is),
         pin_memory=pin and slots is None,
         generator=torch.Generator().manual_seed(seed),
         **kwargs,

@@ -157,12 +157,13 @@ def model_batch(batch: dict, experiment, device) -> dict:
     return out
 
 
-def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: int = 8, device: str = "cpu",
+def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: int = 8,
+             device: str | torch.device = "cpu",
              num_workers: int = 0, ego_status: bool = True) -> dict[str, Any]:
     """Open-loop metrics of the checkpoint's planner and of the constant-velocity baseline on the same
     samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics). ``device``: auto, cpu,
     cuda or cuda:N (wamcore.device)."""
-    device = resolve_device(device)  # first: a GPU this machine cannot give fails before the checkpoint loads
+    device = resolve_device(str(device))  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
     if experiment.model.geometry.mode == "concat":
         raise ValueError("evaluating the geometry 'concat' ablation needs teacher features at inference; "
@@ -240,10 +241,10 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def predict(checkpoint: str, cache: str, *, batch_size: int = 8, device: str = "cpu",
+def predict(checkpoint: str, cache: str, *, batch_size: int = 8, device: str | torch.device = "cpu",
             num_workers: int = 0) -> dict[str, np.ndarray]:
     """token -> (8, 3) planned poses for every sample of ``cache`` (the inference path, current frame only)."""
-    device = resolve_device(device)
+    device = resolve_device(str(device))
     model, experiment, _ = load_trained_model(checkpoint, device=device)
     reader = CacheReader(cache, images=False, features=False)
     check_cache_compatible(cache, reader.layout, experiment.model)

@@ -78,8 +78,8 @@ def split_by_log(logs: Sequence[str], cfg: DataConfig, *, tokens: Sequence[str] 
     max_scenes) describe how scenes are cut from logs, which the cache build already did; they are ignored.
     ``tokens`` (the samples' tokens) is needed when the filter lists tokens.
     """
-    logs = np.asarray(logs, dtype=object)
-    unique = sorted(set(logs.tolist()))
+    log_list = [str(log) for log in logs]
+    unique = sorted(set(log_list))
     val_tokens: set[str] | None = None
     if cfg.val_logs:
         val = set(cfg.val_logs) & set(unique)
@@ -94,14 +94,15 @@ def split_by_log(logs: Sequence[str], cfg: DataConfig, *, tokens: Sequence[str] 
                               key="data.val_fraction")
         val = set(ranked[:n_val])
     elif cfg.val_split is not None or cfg.val_scene_filter is not None:
-        val, val_tokens = _held_out_by_filter(logs.tolist(), tokens, cfg)
+        val, val_tokens = _held_out_by_filter(log_list, tokens, cfg)
     else:
         val = set()
-    in_val_log = np.array([log in val for log in logs.tolist()], dtype=bool)
+    in_val_log = np.array([log in val for log in log_list], dtype=np.bool_)
     is_val = in_val_log
     if val_tokens is not None:
-        is_val = in_val_log & np.array([t in val_tokens for t in tokens], dtype=bool)
-    return np.flatnonzero(~in_val_log), np.flatnonzero(is_val)
+        assert tokens is not None  # _held_out_by_filter refuses a token filter without the tokens
+        is_val = in_val_log & np.array([t in val_tokens for t in tokens], dtype=np.bool_)
+    return np.flatnonzero(np.logical_not(in_val_log)), np.flatnonzero(is_val)
 
 
 def _held_out_by_filter(logs: list[str], tokens: Sequence[str] | None, cfg: DataConfig
@@ -114,6 +115,7 @@ def _held_out_by_filter(logs: list[str], tokens: Sequence[str] | None, cfg: Data
             _, scene_filter = resolve_split(cfg.val_split, hint="or give data.val_scene_filter a scene-filter YAML")
         else:
             where = str(cfg.val_scene_filter)
+            assert cfg.val_scene_filter is not None  # one of the two is set (the caller checks)
             scene_filter = load_scene_filter(cfg.val_scene_filter)
     except SceneFilterError as exc:
         raise ConfigError(str(exc), key=key) from exc
@@ -128,6 +130,7 @@ def _held_out_by_filter(logs: list[str], tokens: Sequence[str] | None, cfg: Data
             raise ConfigError(f"{where}: none of its {len(scene_filter.log_names)} log_names is in the cache "
                               f"(its logs: {shown})", key=key)
     elif listed_tokens is not None:
+        assert tokens is not None  # checked above
         val = {log for log, token in zip(logs, tokens) if token in listed_tokens}
         if not val:
             raise ConfigError(f"{where}: none of its {len(listed_tokens)} tokens is a sample of the cache", key=key)

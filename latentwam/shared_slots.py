@@ -167,9 +167,9 @@ class SlotDataset(Dataset):
     def read_batch(self, items: np.ndarray, out: dict[str, np.ndarray] | None) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
-    def __getitems__(self, items: Sequence[int]) -> dict[str, np.ndarray]:
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
         # One batch read per micro-batch; the DataLoader hands the result to `collate` as is.
-        items = np.asarray(items, np.int64)
+        items = np.asarray(indices, np.int64)
         info = torch.utils.data.get_worker_info()
         if self.slots is None or info is None:
             return self.read_batch(items, None)
@@ -266,7 +266,8 @@ def size_slots(dataset: SlotDataset, *, batch_size: int, cfg: DataConfig, pin: b
     free_binds = free is not None and free / lws < budget / lws - held
     share = (f"this rank's share is {plan.share_bytes / 2**30:.2f} GiB ({where} / LOCAL_WORLD_SIZE {lws}"
              + (f", less {held / 2**30:.2f} GiB of this process's other loaders" if held else "")
-             + (f", capped at its share of {free / 2**30:.2f} GiB free" if free_binds else "") + ")")
+             + (f", capped at its share of {free / 2**30:.2f} GiB free" if free is not None and free_binds else "")
+             + ")")
     W, gib = cfg.num_workers, lambda n: f"{n / 2**30:.2f} GiB"
     if plan.slots_per_worker and plan.prefetch_factor < cfg.prefetch_factor:
         _warn(f"data.prefetch_factor lowered from {cfg.prefetch_factor} to {plan.prefetch_factor} for this loader: "

@@ -287,18 +287,18 @@ def validate(model, loader, loss_cfg, cfg: TrainConfig, dist: Dist) -> dict[str,
             name = "val/loss" if k == "total" else f"val/loss/{k}"
             sums[name] = sums.get(name, 0.0) + float(v) * b
         disp = (outputs["trajectory"].float()[..., :2] - batch["trajectory"].float()[..., :2]).norm(dim=-1)  # (B, 8)
-        for t in HORIZONS_S:
-            sums[f"val/l2_{t}s"] = sums.get(f"val/l2_{t}s", 0.0) + float(disp[:, int(t / POSE_INTERVAL_S) - 1].sum())
+        for h in HORIZONS_S:
+            sums[f"val/l2_{h}s"] = sums.get(f"val/l2_{h}s", 0.0) + float(disp[:, int(h / POSE_INTERVAL_S) - 1].sum())
         sums["val/ade"] = sums.get("val/ade", 0.0) + float(disp.mean(-1).sum())
         n += b
     if was_training:
         model.train()
     if dist.enabled:
         keys = sorted(sums)
-        t = torch.tensor([sums.get(k, 0.0) for k in keys] + [n], dtype=torch.float64, device=dist.device)
-        tdist.all_reduce(t)
-        sums = dict(zip(keys, t[:-1].tolist()))
-        n = int(t[-1].item())
+        totals = torch.tensor([sums.get(k, 0.0) for k in keys] + [n], dtype=torch.float64, device=dist.device)
+        tdist.all_reduce(totals)
+        sums = dict(zip(keys, totals[:-1].tolist()))
+        n = int(totals[-1].item())
     return {k: v / n for k, v in sums.items()} | {"val/num_samples": n} if n else {}
 
 
@@ -331,7 +331,7 @@ class TrainState:
     resolved: dict[str, Any]  # the experiment as plain data, recorded in every checkpoint
     data: TrainData
     model: LatentWAM
-    ddp_model: torch.nn.Module  # the model, wrapped in DDP when there are several ranks
+    ddp_model: LatentWAM | DDP  # the model, wrapped in DDP when there are several ranks
     optimizer: torch.optim.Optimizer
     manager: CheckpointManager
     log: MetricsLog
@@ -467,7 +467,7 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, re
     step, epoch, position = restore(model, optimizer, state, dist.rank) if state is not None else (0, 0, 0)
     del state
     data.sampler.set_state(epoch, position)
-    ddp_model: torch.nn.Module = model
+    ddp_model: LatentWAM | DDP = model
     if dist.enabled:
         ddp_model = DDP(model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
                         find_unused_parameters=cfg.find_unused_parameters)
@@ -540,7 +540,7 @@ def train_step(ts: TrainState) -> StepStats:
         batch = next_batch(ts)
         wait += time.perf_counter() - t0
         batch = _to_device(batch, dist.device)
-        sync = ts.ddp_model.no_sync() if dist.enabled and micro < accum - 1 else nullcontext()
+        sync = ts.ddp_model.no_sync() if isinstance(ts.ddp_model, DDP) and micro < accum - 1 else nullcontext()
         with sync:
             with _autocast(cfg, dist.device):
                 outputs = ts.ddp_model(batch)

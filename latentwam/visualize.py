@@ -220,12 +220,13 @@ def pick_samples_by_command(commands: np.ndarray, order: Sequence[int] = (1, 2, 
 
 
 def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path, *,
-                     samples: Sequence[int | str] | None = None, num_layers: int = 1, device: str = "cpu") -> Path:
+                     samples: Sequence[int | str] | None = None, num_layers: int = 1,
+                     device: str | torch.device = "cpu") -> Path:
     """Scene-query -> patch attention of the last ``num_layers`` encoder blocks over the current frame's
     camera crops (paper Fig. 4): one row per sample, the views side by side, averaged over the layers, heads
     and the N scene queries of each view. By default one sample per driving command (straight, right, left).
     """
-    device = resolve_device(device)  # auto, cpu, cuda or cuda:N; an unusable GPU fails here, in one line
+    device = resolve_device(str(device))  # auto, cpu, cuda or cuda:N; an unusable GPU fails here, in one line
     reader = CacheReader(cache, features=False)
     if samples:  # first: a sample that is not in the cache fails before the model is loaded
         idx = [reader.resolve_sample(s) for s in samples]

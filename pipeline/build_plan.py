@@ -74,7 +74,8 @@ class BuildPlan:
 def _nan_record(raw: dict, log_name: str, index: int) -> FrameRecord:
     """Placeholder for an unusable log entry: keeps its token/timestamp, NaN everywhere else, so samples
     that reference it get a NaN target (trajectory_valid False) instead of failing."""
-    token = raw.get("token") if isinstance(raw.get("token"), str) else f"{log_name}#{index}"
+    raw_token = raw.get("token")
+    token = raw_token if isinstance(raw_token, str) else f"{log_name}#{index}"
     ts = raw.get("timestamp")
     return FrameRecord(
         token=token,
@@ -278,6 +279,7 @@ def resolve_inputs(cfg: BuildConfig):
         if cfg.data_split is not None and cfg.data_split != data_split:
             raise PipelineError(f"split {cfg.split!r} reads data split {data_split!r}, not --data-split {cfg.data_split!r}")
     else:
+        assert cfg.split_file is not None  # BuildConfig requires exactly one of split / split_file
         data_split, scene_filter = resolve_split_file(cfg.split_file, data_root, cfg.data_split)
     logs = logs_dir(data_root, data_split)
     sensor_root(data_root, data_split)

@@ -39,7 +39,7 @@ import json
 import os
 import socket
 from collections import Counter
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 from cache.location import as_location
 from cache.shard_writer import CacheWriter
@@ -179,7 +179,7 @@ class RayShardExecutor:
             self.ray.shutdown()
         self.started = False
 
-    def _raise_cause(self, exc: BaseException):
+    def _raise_cause(self, exc: BaseException) -> NoReturn:
         cause = getattr(exc, "cause", None)
         if isinstance(cause, BaseException):
             raise cause from None

@@ -46,7 +46,7 @@ def _print_version(ctx: click.Context, _param: click.Parameter, value: bool) -> 
 class ErrorReportingGroup(click.Group):
     """The group of a CLI: ``-h``/``--help`` on every command, ``--version``, and the error boundary."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         kwargs["context_settings"] = {**CONTEXT_SETTINGS, **(kwargs.get("context_settings") or {})}
         super().__init__(*args, **kwargs)
         self.params.append(click.Option(
@@ -63,7 +63,7 @@ class ErrorReportingGroup(click.Group):
             click.echo(f"{prog}: error: {error_message(exc)}", err=True)
             sys.exit(2)
         except KeyboardInterrupt as exc:
-            if click.get_text_stream("stderr").isatty():
+            if sys.stderr.isatty():
                 click.echo("", err=True)  # after the terminal's "^C" and a progress bar's open line
             click.echo(f"{prog}: interrupted" + (f": {exc}" if str(exc) else ""), err=True)
             sys.exit(INTERRUPTED_EXIT_CODE)

@@ -258,7 +258,8 @@ class ModelConfig:
 
     def rope_dims(self) -> tuple[int, int, int]:
         if self.world_model.rope_dims is not None:
-            return tuple(self.world_model.rope_dims)
+            t, m, n = self.world_model.rope_dims  # checked to be three in __post_init__
+            return (t, m, n)
         head_dim = self.latent_dim // self.world_model.num_heads
         part = 2 * (head_dim // 6)
         return part, part, head_dim - 2 * part
