@@ -18,15 +18,27 @@ class CacheMismatchError(ValueError):
     def __init__(self, path: str, fields: list[tuple[str, Any, Any]]):
         self.path = path
         self.fields = fields
-        lines = "; ".join(f"{name}: config {want!r}, cache {got!r}" for name, want, got in fields)
+        lines = "; ".join(f"{name}: model {want!r}, cache {got!r}" for name, want, got in fields)
         super().__init__(
-            f"{path}: the cache does not match the config ({lines}); rebuild the cache with matching settings "
-            f"or set these config fields to the cache's values")
+            f"{path}: the cache does not match the model ({lines}); rebuild the cache with the model's settings "
+            f"(or, for model.* fields before training, set them to the cache's values)")
 
 
-def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig) -> None:
+def input_record(layout: CacheLayout, attrs: dict[str, Any]) -> dict[str, Any]:
+    """What a trained model learned to read, from its training cache: the camera order and the preprocessing
+    record (source size, resize, crop, filter). A checkpoint keeps it, so evaluation, prediction and pictures
+    refuse a cache whose views come in another order or were resized differently (the model config records
+    only the camera count and crop size)."""
+    return {"cameras": list(layout.cameras), "preprocess": attrs.get("preprocess")}
+
+
+def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig,
+                           trained_on: dict[str, Any] | None = None, attrs: dict[str, Any] | None = None) -> None:
     """Refuse a cache whose camera count, frame offsets, crop or teacher feature size differ from the model
-    config; the error names every differing config field with its value and the cache's."""
+    config and, given the checkpoint's ``trained_on`` (``input_record`` of its training cache) and this cache's
+    root ``attrs``, whose camera order or preprocessing differ from the training cache's; the error names every
+    differing field with both values. Checkpoints written before the record existed are checked against the
+    model config only."""
     diffs: list[tuple[str, Any, Any]] = []
 
     def check(name: str, want: Any, got: Any) -> None:
@@ -38,8 +50,12 @@ def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig) -
     if model.geometry.mode != "off":
         check("model.geometry.teacher_feature_dim", model.geometry.teacher_feature_dim, layout.feature_dim)
     check("model.encoder.crop_hw", list(model.encoder.crop_hw), list(layout.crop_hw))
+    if trained_on is not None:
+        here = input_record(layout, attrs or {})
+        check("cameras of the training cache", trained_on.get("cameras"), here["cameras"])
+        check("preprocessing of the training cache", trained_on.get("preprocess"), here["preprocess"])
     if diffs:
         raise CacheMismatchError(str(path), diffs)
 
 
-__all__ = ["CacheMismatchError", "check_cache_compatible"]
+__all__ = ["CacheMismatchError", "check_cache_compatible", "input_record"]

@@ -169,7 +169,7 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
         raise ValueError("evaluating the geometry 'concat' ablation needs teacher features at inference; "
                          "not supported by `wam-train eval`")
     reader = CacheReader(cache, images=False, features=False)
-    check_cache_compatible(cache, reader.layout, experiment.model)
+    check_cache_compatible(cache, reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
     indices, subset_desc = _subset_indices(cache, subset, experiment)
     loader = _loader(cache, indices, experiment, batch_size, device, num_workers)
     preds, gts, cmds, cvs = [], [], [], []
@@ -245,9 +245,9 @@ def predict(checkpoint: str, cache: str, *, batch_size: int = 8, device: str | t
             num_workers: int = 0) -> dict[str, np.ndarray]:
     """token -> (8, 3) planned poses for every sample of ``cache`` (the inference path, current frame only)."""
     device = resolve_device(str(device))
-    model, experiment, _ = load_trained_model(checkpoint, device=device)
+    model, experiment, info = load_trained_model(checkpoint, device=device)
     reader = CacheReader(cache, images=False, features=False)
-    check_cache_compatible(cache, reader.layout, experiment.model)
+    check_cache_compatible(cache, reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
     tokens = reader.tokens
     loader = _loader(cache, np.arange(len(tokens)), experiment, batch_size, device, num_workers)
     out: dict[str, np.ndarray] = {}

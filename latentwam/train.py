@@ -44,7 +44,7 @@ from wamcore.version import code_version
 
 from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, list_checkpoints,
                                   load_checkpoint, restore_rng_state)
-from latentwam.compat import check_cache_compatible
+from latentwam.compat import check_cache_compatible, input_record
 from latentwam.config import ExperimentConfig, TrainConfig, to_dict
 from latentwam.dataset import CacheDataset, build_loader
 from latentwam.evaluate import HORIZONS_S
@@ -318,6 +318,7 @@ class TrainData:
     grad_accum_steps: int
     steps_per_epoch: int
     total_steps: int
+    trained_on: dict[str, Any]  # the cache's camera order and preprocessing (compat.input_record)
 
 
 @dataclass
@@ -401,13 +402,14 @@ def read_resume_checkpoint(manager: CheckpointManager, out: Path, cache: str, re
     return state
 
 
-def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_steps: int | None = None
-              ) -> TrainData:
+def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_steps: int | None = None,
+              trained_on: dict[str, Any] | None = None) -> TrainData:
     """Refuse a cache that does not fit the model, carve validation out by log, drop samples without a full
     target, and build this rank's loaders. ``planned_steps``: the resumed checkpoint's total, which must hold."""
     cfg, dcfg, mcfg = experiment.train, experiment.data, experiment.model
     reader = CacheReader(cache, images=False, features=False)
-    check_cache_compatible(cache, reader.layout, mcfg)
+    # A resumed run goes on reading views in the order, and at the preprocessing, it was trained on.
+    check_cache_compatible(cache, reader.layout, mcfg, trained_on, reader.attrs)
     samples = read_samples_table(cache)
     train_idx, val_idx = split_by_log(samples.log, dcfg, tokens=samples.token)
     # A sample whose log ends before +4 s has no full target (the reader zeroes it): never imitate those.
@@ -437,7 +439,7 @@ def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_s
         val_loader = build_loader(val_set, val_share, batch_size=cfg.micro_batch_size, cfg=dcfg,
                                   device=dist.device, seed=cfg.seed, drop_last=False)
     return TrainData(loader, sampler, val_loader, len(train_idx), len(val_idx), int((~has_target).sum()), accum,
-                     per_epoch, total_steps)
+                     per_epoch, total_steps, input_record(reader.layout, reader.attrs))
 
 
 def build_model_and_optimizer(experiment: ExperimentConfig, dist: Dist) -> tuple[LatentWAM, torch.optim.Optimizer]:
@@ -459,7 +461,8 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, re
     resolved = to_dict(experiment)
     manager = CheckpointManager(out / "checkpoints", every=cfg.checkpoint_every, keep=cfg.keep_checkpoints)
     state = read_resume_checkpoint(manager, out, cache, resolved, dist, resume=resume)
-    data = load_data(experiment, cache, dist, planned_steps=state["schedule"]["total_steps"] if state else None)
+    data = load_data(experiment, cache, dist, planned_steps=state["schedule"]["total_steps"] if state else None,
+                     trained_on=state.get("trained_on") if state else None)
     model, optimizer = build_model_and_optimizer(experiment, dist)
     random.seed(cfg.seed + dist.rank)
     np.random.seed((cfg.seed + dist.rank) % 2**32)
@@ -596,7 +599,7 @@ def checkpoint_state(ts: TrainState, rng: list[Any]) -> dict[str, Any]:
                          "min_lr": cfg.min_lr},
             "sampler": {"epoch": epoch, "position": position, "seed": cfg.seed}, "rng": rng,
             "world_size": ts.dist.world_size, "config": ts.resolved, "code_version": code_version(),
-            "cache": ts.cache}
+            "cache": ts.cache, "trained_on": ts.data.trained_on}
 
 
 def save(ts: TrainState) -> str | None:

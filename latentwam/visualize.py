@@ -20,6 +20,7 @@ from cache.sample import COMMAND_NAMES
 from wamcore.device import resolve_device
 
 from latentwam.checkpoint import load_trained_model
+from latentwam.compat import check_cache_compatible
 from latentwam.evaluate import model_batch
 
 # Distinct BGR colours (Tableau 10) for the curves.
@@ -232,7 +233,8 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
         idx = [reader.resolve_sample(s) for s in samples]
     else:
         idx = pick_samples_by_command(read_samples_table(cache).command) or [0]
-    model, experiment, _ = load_trained_model(checkpoint, device=device)
+    model, experiment, info = load_trained_model(checkpoint, device=device)
+    check_cache_compatible(str(cache), reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
     if not experiment.model.encoder.compression:
         raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.compression is false")
     batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader.get_batch(idx).items()}

@@ -143,9 +143,51 @@ def test_resume_refuses_a_changed_config_naming_the_field(cache, tmp_path):
 
 def test_trainer_refuses_a_mismatching_cache_naming_the_field(cache, tmp_path):
     path, _, test_logs = cache
-    with pytest.raises(CacheMismatchError, match=r"model\.geometry\.teacher_feature_dim: config 2048, cache 64"):
+    with pytest.raises(CacheMismatchError, match=r"model\.geometry\.teacher_feature_dim: model 2048, cache 64"):
         run(_experiment(test_logs, "model.geometry.teacher_feature_dim=2048"), path, tmp_path / "x", progress=False)
     assert not (tmp_path / "x" / "checkpoints").exists()  # refused before anything was written
+
+
+def _build_variant(demo_dataset, base: Path, name: str, **build) -> Path:
+    """A cache of the test logs built like the trainer cache but with ``build`` changed (cameras, preprocess)."""
+    from pipeline.build import run_build
+    from pipeline.build_config import BuildConfig
+
+    out = base / f"{name}.zarr"
+    run_build(BuildConfig(out=str(out), split=demo_dataset.test_split, data_root=str(demo_dataset.root),
+                          devkit_root=str(demo_dataset.devkit_root), teacher="tiny",
+                          teacher_options={"feature_dim": 64}, workers=0, progress=False, **build),
+              log=lambda s: None)
+    return out
+
+
+def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_preprocessing(cache, demo_dataset,
+                                                                                          tmp_path):
+    """The model config records only the camera count and crop size; the checkpoint records the training
+    cache's camera order and preprocessing, so a cache with the same shapes but swapped views (the planner
+    would read its left camera as its right one) or another resize filter is refused, naming both values."""
+    from latentwam.evaluate import evaluate, predict
+    from latentwam.visualize import render_attention
+    from pipeline.splits import SampleConfig
+
+    path, _, test_logs = cache
+    run(_experiment(test_logs, "train.max_steps=2", "train.stop_at_step=1"), path, tmp_path / "r", progress=False)
+    same = _build_variant(demo_dataset, tmp_path, "same", preprocess=demo_dataset.preprocess_config())
+    assert evaluate(str(tmp_path / "r"), str(same))["model"]["num_samples"] > 0  # same contract: accepted
+    swapped = _build_variant(demo_dataset, tmp_path, "swapped", preprocess=demo_dataset.preprocess_config(),
+                             sample=SampleConfig(cameras=("CAM_R0", "CAM_F0", "CAM_L0")))
+    linear = _build_variant(demo_dataset, tmp_path, "linear",
+                            preprocess=demo_dataset.preprocess_config(interpolation="linear"))
+    views = r"cameras of the training cache: model \['CAM_L0', 'CAM_F0', 'CAM_R0'\], cache \['CAM_R0', 'CAM_F0', 'CAM_L0'\]"
+    for call in (lambda c: evaluate(str(tmp_path / "r"), str(c)), lambda c: predict(str(tmp_path / "r"), str(c)),
+                 lambda c: render_attention(tmp_path / "r", c, tmp_path / "a.png")):
+        with pytest.raises(CacheMismatchError, match=views):
+            call(swapped)
+        with pytest.raises(CacheMismatchError, match=r"preprocessing of the training cache: .*'interpolation': 'area'"
+                                                      r".*'interpolation': 'linear'"):
+            call(linear)
+    with pytest.raises(CacheMismatchError, match=views):  # a resumed run goes on with the views it learnt
+        run(_experiment(test_logs, "train.max_steps=2"), swapped, tmp_path / "r", resume=True, progress=False)
 
 
 def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(cache, tmp_path):
