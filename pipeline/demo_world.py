@@ -290,6 +290,7 @@ class _World:
 
 
 def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) -> _World:
+    # Every helper draws from ``rng`` in a fixed order: the order of the calls below is part of the output.
     speed = _Speed(
         v0=rng.uniform(6.0, 9.0), a=rng.uniform(1.0, 2.5), p=rng.uniform(8.0, 16.0), phi=rng.uniform(0, 2 * np.pi)
     )
@@ -297,64 +298,9 @@ def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) ->
     travel = float(speed.dist(duration))
     length = _START_S + travel + 260.0  # lookahead, lead vehicle and visible road ahead
     road = _make_road(rng, length, first_sign)
-    hw = ROAD_HALF_WIDTH_M
-
-    static: list[_Box] = []
-    # Roadside posts every ~25 m on both sides.
-    for side in (-1.0, 1.0):
-        for s in np.arange(rng.uniform(0, 25), length, 25.0):
-            xy, th = road.at(s + rng.uniform(-3, 3), side * (hw + 3.0))
-            static.append(_Box(np.array([xy[0], xy[1], 1.25]), float(th), np.array([0.25, 0.25, 2.5]), (120, 120, 118)))
-    # Buildings set back from the road, kept clear of it on curves.
-    for s in np.arange(rng.uniform(0, 30), length, 38.0):
-        side = rng.choice([-1.0, 1.0])
-        lgt, dep, hgt = rng.uniform(10, 24), rng.uniform(8, 16), rng.uniform(5, 16)
-        xy, th = road.at(s, side * (hw + rng.uniform(12, 28) + dep / 2))
-        corners = _box_corners_xy(xy, float(th), lgt, dep)
-        if _distance_to_road(corners, road).min() < hw + 6.0:
-            continue
-        colour = _BUILDING_COLOURS[int(rng.integers(len(_BUILDING_COLOURS)))]
-        static.append(_Box(np.array([xy[0], xy[1], hgt / 2]), float(th), np.array([lgt, dep, hgt]), colour))
-    # Ground patches (dirt / dry grass) off the road: texture and parallax for a geometry teacher.
-    patches = []
-    for s in np.arange(0.0, length, 9.0):
-        side = rng.choice([-1.0, 1.0])
-        xy, _ = road.at(s, side * (hw + rng.uniform(2.0, 25.0)))
-        n = int(rng.integers(5, 9))
-        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
-        rad = rng.uniform(1.5, 5.0, n)
-        poly = xy + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
-        if _distance_to_road(poly, road).min() < hw + 0.5:
-            continue
-        tint = rng.uniform(-25, 25)
-        patches.append((poly, tuple(int(np.clip(c + tint, 0, 255)) for c in (130, 120, 80))))
-
-    vehicles: list[_Vehicle] = []
-
-    def vehicle_size():
-        return np.array([rng.uniform(4.2, 5.0), rng.uniform(1.8, 2.0), rng.uniform(1.45, 1.8)])
-
-    def colour():
-        return _VEHICLE_COLOURS[int(rng.integers(len(_VEHICLE_COLOURS)))]
-
-    if rng.random() < 0.7:
-        vehicles.append(
-            _Vehicle("lead", EGO_LANE_OFFSET_M, 0.0, 0.0, vehicle_size(), colour(), rng.bytes(8).hex(),
-                     gap=(rng.uniform(22.0, 35.0), rng.uniform(2.0, 5.0), rng.uniform(8.0, 14.0)))
-        )
-    oncoming_speed = rng.uniform(5.0, 12.0)  # one speed per log: oncoming vehicles never drive through each other
-    s_oncoming = _START_S + 30.0 + np.cumsum(rng.uniform(25.0, 80.0, int(rng.integers(3, 7))))
-    for s0 in s_oncoming[s_oncoming < length]:
-        vehicles.append(
-            _Vehicle("oncoming", -EGO_LANE_OFFSET_M, float(s0), oncoming_speed, vehicle_size(), colour(),
-                     rng.bytes(8).hex())
-        )
-    for _ in range(int(rng.integers(2, 5))):
-        side = rng.choice([-1.0, 1.0])
-        vehicles.append(
-            _Vehicle("parked", side * (hw + 1.4), rng.uniform(_START_S + 10, length - 40), 0.0,
-                     vehicle_size(), colour(), rng.bytes(8).hex())
-        )
+    static = _roadside_posts(rng, road, length) + _buildings(rng, road, length)
+    patches = _ground_patches(rng, road, length)
+    vehicles = _vehicles(rng, length)
     tone = rng.uniform(-12, 12)
     sun = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0])
     return _World(
@@ -371,6 +317,82 @@ def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) ->
         sky_horizon_rgb=(190, 210, 230),
         sun=sun / np.linalg.norm(sun),
     )
+
+
+def _roadside_posts(rng: np.random.Generator, road: _Road, length: float) -> list[_Box]:
+    """Roadside posts every ~25 m on both sides."""
+    posts = []
+    for side in (-1.0, 1.0):
+        for s in np.arange(rng.uniform(0, 25), length, 25.0):
+            xy, th = road.at(s + rng.uniform(-3, 3), side * (ROAD_HALF_WIDTH_M + 3.0))
+            posts.append(_Box(np.array([xy[0], xy[1], 1.25]), float(th), np.array([0.25, 0.25, 2.5]), (120, 120, 118)))
+    return posts
+
+
+def _buildings(rng: np.random.Generator, road: _Road, length: float) -> list[_Box]:
+    """Buildings set back from the road, kept clear of it on curves."""
+    hw = ROAD_HALF_WIDTH_M
+    buildings = []
+    for s in np.arange(rng.uniform(0, 30), length, 38.0):
+        side = rng.choice([-1.0, 1.0])
+        lgt, dep, hgt = rng.uniform(10, 24), rng.uniform(8, 16), rng.uniform(5, 16)
+        xy, th = road.at(s, side * (hw + rng.uniform(12, 28) + dep / 2))
+        corners = _box_corners_xy(xy, float(th), lgt, dep)
+        if _distance_to_road(corners, road).min() < hw + 6.0:
+            continue
+        colour = _BUILDING_COLOURS[int(rng.integers(len(_BUILDING_COLOURS)))]
+        buildings.append(_Box(np.array([xy[0], xy[1], hgt / 2]), float(th), np.array([lgt, dep, hgt]), colour))
+    return buildings
+
+
+def _ground_patches(rng: np.random.Generator, road: _Road, length: float) -> list:
+    """Ground patches (dirt / dry grass) off the road: texture and parallax for a geometry teacher."""
+    hw = ROAD_HALF_WIDTH_M
+    patches = []
+    for s in np.arange(0.0, length, 9.0):
+        side = rng.choice([-1.0, 1.0])
+        xy, _ = road.at(s, side * (hw + rng.uniform(2.0, 25.0)))
+        n = int(rng.integers(5, 9))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+        rad = rng.uniform(1.5, 5.0, n)
+        poly = xy + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+        if _distance_to_road(poly, road).min() < hw + 0.5:
+            continue
+        tint = rng.uniform(-25, 25)
+        patches.append((poly, tuple(int(np.clip(c + tint, 0, 255)) for c in (130, 120, 80))))
+    return patches
+
+
+def _vehicle_size(rng: np.random.Generator) -> np.ndarray:
+    return np.array([rng.uniform(4.2, 5.0), rng.uniform(1.8, 2.0), rng.uniform(1.45, 1.8)])
+
+
+def _vehicle_colour(rng: np.random.Generator) -> tuple[int, int, int]:
+    return _VEHICLE_COLOURS[int(rng.integers(len(_VEHICLE_COLOURS)))]
+
+
+def _vehicles(rng: np.random.Generator, length: float) -> list[_Vehicle]:
+    """A lead vehicle (70% of logs), a column of oncoming vehicles and a few parked ones."""
+    vehicles: list[_Vehicle] = []
+    if rng.random() < 0.7:
+        vehicles.append(
+            _Vehicle("lead", EGO_LANE_OFFSET_M, 0.0, 0.0, _vehicle_size(rng), _vehicle_colour(rng), rng.bytes(8).hex(),
+                     gap=(rng.uniform(22.0, 35.0), rng.uniform(2.0, 5.0), rng.uniform(8.0, 14.0)))
+        )
+    oncoming_speed = rng.uniform(5.0, 12.0)  # one speed per log: oncoming vehicles never drive through each other
+    s_oncoming = _START_S + 30.0 + np.cumsum(rng.uniform(25.0, 80.0, int(rng.integers(3, 7))))
+    for s0 in s_oncoming[s_oncoming < length]:
+        vehicles.append(
+            _Vehicle("oncoming", -EGO_LANE_OFFSET_M, float(s0), oncoming_speed, _vehicle_size(rng), _vehicle_colour(rng),
+                     rng.bytes(8).hex())
+        )
+    for _ in range(int(rng.integers(2, 5))):
+        side = rng.choice([-1.0, 1.0])
+        vehicles.append(
+            _Vehicle("parked", side * (ROAD_HALF_WIDTH_M + 1.4), rng.uniform(_START_S + 10, length - 40), 0.0,
+                     _vehicle_size(rng), _vehicle_colour(rng), rng.bytes(8).hex())
+        )
+    return vehicles
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -587,10 +609,71 @@ def _command_index(lateral: float) -> int:
     return 1  # forward
 
 
+@dataclass(frozen=True)
+class _LogContext:
+    """Per-log constants every frame of a log reads."""
+
+    out: Path
+    log_name: str
+    log_index: int
+    world: _World
+    rig: dict[str, RigCamera]
+    sky: np.ndarray
+    origin: np.ndarray  # (3,) global position of the log-local origin
+    t0_us: int
+    roadblock_ids: list[str]
+    log_token: str
+    sigma0: float  # ego-lane arc length at the start
+    tokens: list[str]  # one per frame
+    image_size: tuple[int, int]
+    image_cameras: tuple[str, ...]
+    jpeg_quality: int
+
+
+@dataclass(frozen=True)
+class _EgoFrame:
+    """The ego's intended state at one frame (also the ground truth returned in DemoLog)."""
+
+    t: float
+    ts: int
+    sigma: float
+    s_e: float
+    xy: np.ndarray
+    heading: float
+    kappa_lane: float
+    v: float
+    vel: np.ndarray
+    acc: np.ndarray
+    pitch: float
+    roll: float
+    quat: np.ndarray
+    rot: np.ndarray
+    ego_to_world: np.ndarray  # log-local
+    translation: np.ndarray  # global
+    ego2global: np.ndarray
+    lateral: float
+    cmd: int
+
+
 def _write_log(args) -> DemoLog:
     (out, log_name, role, log_index, seed_seq, num_frames, image_size, image_cameras, jpeg_quality) = args
     cv2.setNumThreads(1)
     rng = np.random.default_rng(seed_seq)
+    ctx = _log_context(rng, Path(out), log_name, log_index, num_frames, image_size, image_cameras, jpeg_quality)
+    frames, egos = [], []
+    data_paths: dict[str, list[str]] = {name: [] for name in ALL_CAMERAS}
+    for i in range(num_frames):  # draws from rng in frame order: image file names, then annotation tokens
+        ego = _ego_frame(ctx, i)
+        cams = _write_frame_images(ctx, rng, ego, data_paths)
+        anns = _vehicle_annotations(ctx, rng, ego)
+        frames.append(_frame_record(ctx, i, ego, cams, anns))
+        egos.append(ego)
+    _save_log_pickle(ctx, frames)
+    return _demo_log(ctx, role, egos, data_paths)
+
+
+def _log_context(rng: np.random.Generator, out: Path, log_name: str, log_index: int, num_frames: int,
+                 image_size: tuple[int, int], image_cameras: tuple[str, ...], jpeg_quality: int) -> _LogContext:
     first_sign = 1.0 if log_index % 2 == 0 else -1.0  # alternate so both curve directions occur early
     world = _make_world(rng, num_frames, first_sign)
     road = world.road
@@ -601,151 +684,163 @@ def _write_log(args) -> DemoLog:
     roadblock_ids = [str(int(rng.integers(10_000, 99_999))) for _ in range(int(road.s[-1] // 60) + 1)]
     log_token = rng.bytes(8).hex()
     sigma0 = float(np.interp(_START_S, road.s, road.lane_sigma))
-
-    lidar2ego = np.eye(4)
-    cams_static = {name: rig[name] for name in ALL_CAMERAS}
-    sensor_dir = Path(out) / "sensor_blobs" / DATA_SPLIT / log_name
+    sensor_dir = out / "sensor_blobs" / DATA_SPLIT / log_name
     for name in image_cameras:
         (sensor_dir / name).mkdir(parents=True, exist_ok=True)
-
     tokens = [rng.bytes(8).hex() for _ in range(num_frames)]
-    frames = []
-    truth = {k: [] for k in ("ts", "pose", "pr", "vel", "acc", "cmd", "lat")}
-    data_paths: dict[str, list[str]] = {name: [] for name in ALL_CAMERAS}
-    for i in range(num_frames):
-        t = i * contract.FRAME_INTERVAL_S
-        ts = t0_us + i * 500_000
-        sigma = sigma0 + float(world.speed.dist(t))
-        s_e = float(road.s_of_lane_sigma(sigma))
-        xy, heading = road.at(s_e, EGO_LANE_OFFSET_M)
-        heading = float(heading)
-        kappa_c = float(np.interp(s_e, road.s, road.kappa))
-        kappa_lane = kappa_c / (1.0 - kappa_c * EGO_LANE_OFFSET_M)
-        v, dv = float(world.speed.v(t)), float(world.speed.dv(t))
-        vel = np.array([v, 0.0])  # rear axle: no side slip
-        acc = np.array([dv, v * v * kappa_lane])  # tangential, centripetal
-        pitch = world.pitch[0] + world.pitch[1] * math.sin(2 * math.pi * t / world.pitch[2])
-        roll = world.roll[0] + world.roll[1] * math.sin(2 * math.pi * t / world.roll[2]) - 0.004 * acc[1]
-        quat = quaternion_from_yaw_pitch_roll(heading, pitch, roll)
-        rot = quaternion_to_rotation(quat)
-        ego_to_world = np.eye(4)
-        ego_to_world[:3, :3] = rot
-        ego_to_world[:2, 3] = xy
-        # Driving command as OpenScene: route point 20 m ahead along the route, in the route frame here.
-        p20, _ = road.at(road.s_of_lane_sigma(sigma + COMMAND_LOOKAHEAD_M), EGO_LANE_OFFSET_M)
-        d = p20 - xy
-        lateral = -math.sin(heading) * d[0] + math.cos(heading) * d[1]
-        cmd = _command_index(lateral)
-        command = np.zeros(4, dtype=np.int64)
-        command[cmd] = 1
+    return _LogContext(out=out, log_name=log_name, log_index=log_index, world=world, rig=rig, sky=sky, origin=origin,
+                       t0_us=t0_us, roadblock_ids=roadblock_ids, log_token=log_token, sigma0=sigma0, tokens=tokens,
+                       image_size=image_size, image_cameras=image_cameras, jpeg_quality=jpeg_quality)
 
-        views = _render_frame_views(world, s_e, ego_to_world, t, sigma, rig, image_cameras, image_size, sky)
-        cams = {}
-        for name in ALL_CAMERAS:
-            cam = cams_static[name]
-            data_path = f"{log_name}/{name}/{rng.bytes(8).hex()}.jpg"
-            data_paths[name].append(data_path)
-            if name in views:
-                ok, buf = cv2.imencode(".jpg", views[name], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-                if not ok:
-                    raise DemoDataError("JPEG encoding failed", path=data_path)
-                (Path(out) / "sensor_blobs" / DATA_SPLIT / data_path).write_bytes(buf.tobytes())
-            cams[name] = {
-                "data_path": data_path,
-                "sensor2lidar_rotation": cam.sensor2lidar_rotation.copy(),
-                "sensor2lidar_translation": cam.sensor2lidar_translation.copy(),
-                "cam_intrinsic": cam.intrinsic.copy(),
-                "distortion": cam.distortion.copy(),
-            }
 
-        translation = origin + np.array([xy[0], xy[1], 0.0])
-        ego2global = np.eye(4)
-        ego2global[:3, :3] = rot
-        ego2global[:3, 3] = translation
-        # Vehicle annotations in the ego frame (OpenScene anns), within 80 m.
-        boxes, velocities, track_tokens = [], [], []
-        for veh in world.vehicles:
-            if not veh.on_road(t, road, sigma):
-                continue
-            centre, yaw = veh.pose_at(t, road, sigma)
-            if np.linalg.norm(centre[:2] - xy) > 80.0:
-                continue
-            c_next, _ = veh.pose_at(t + 0.05, road, sigma + float(world.speed.dist(t + 0.05) - world.speed.dist(t)))
-            c_prev, _ = veh.pose_at(t - 0.05, road, sigma - float(world.speed.dist(t) - world.speed.dist(t - 0.05)))
-            vel_world = (c_next - c_prev) / 0.1
-            local = rot.T @ (centre - np.array([xy[0], xy[1], 0.0]))
-            boxes.append([local[0], local[1], local[2], veh.size[0], veh.size[1], veh.size[2], yaw - heading])
-            velocities.append(rot.T @ vel_world)
-            track_tokens.append(veh.track_token)
-        anns = {
-            "gt_boxes": np.array(boxes, dtype=np.float64).reshape(-1, 7),
-            "gt_names": np.array(["vehicle"] * len(boxes)),
-            "gt_velocity_3d": np.array(velocities, dtype=np.float64).reshape(-1, 3),
-            "instance_tokens": [rng.bytes(8).hex() for _ in boxes],
-            "track_tokens": track_tokens,
+def _ego_frame(ctx: _LogContext, i: int) -> _EgoFrame:
+    world, road = ctx.world, ctx.world.road
+    t = i * contract.FRAME_INTERVAL_S
+    sigma = ctx.sigma0 + float(world.speed.dist(t))
+    s_e = float(road.s_of_lane_sigma(sigma))
+    xy, heading = road.at(s_e, EGO_LANE_OFFSET_M)
+    heading = float(heading)
+    kappa_c = float(np.interp(s_e, road.s, road.kappa))
+    kappa_lane = kappa_c / (1.0 - kappa_c * EGO_LANE_OFFSET_M)
+    v, dv = float(world.speed.v(t)), float(world.speed.dv(t))
+    vel = np.array([v, 0.0])  # rear axle: no side slip
+    acc = np.array([dv, v * v * kappa_lane])  # tangential, centripetal
+    pitch = world.pitch[0] + world.pitch[1] * math.sin(2 * math.pi * t / world.pitch[2])
+    roll = world.roll[0] + world.roll[1] * math.sin(2 * math.pi * t / world.roll[2]) - 0.004 * acc[1]
+    quat = quaternion_from_yaw_pitch_roll(heading, pitch, roll)
+    rot = quaternion_to_rotation(quat)
+    ego_to_world = np.eye(4)
+    ego_to_world[:3, :3] = rot
+    ego_to_world[:2, 3] = xy
+    # Driving command as OpenScene: route point 20 m ahead along the route, in the route frame here.
+    p20, _ = road.at(road.s_of_lane_sigma(sigma + COMMAND_LOOKAHEAD_M), EGO_LANE_OFFSET_M)
+    d = p20 - xy
+    lateral = -math.sin(heading) * d[0] + math.cos(heading) * d[1]
+    translation = ctx.origin + np.array([xy[0], xy[1], 0.0])
+    ego2global = np.eye(4)
+    ego2global[:3, :3] = rot
+    ego2global[:3, 3] = translation
+    return _EgoFrame(t=t, ts=ctx.t0_us + i * 500_000, sigma=sigma, s_e=s_e, xy=xy, heading=heading,
+                     kappa_lane=kappa_lane, v=v, vel=vel, acc=acc, pitch=pitch, roll=roll, quat=quat, rot=rot,
+                     ego_to_world=ego_to_world, translation=translation, ego2global=ego2global, lateral=lateral,
+                     cmd=_command_index(lateral))
+
+
+def _write_frame_images(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFrame,
+                        data_paths: dict[str, list[str]]) -> dict[str, dict]:
+    """Render and write this frame's images; return the frame's ``cams`` entry (all 8 cameras)."""
+    views = _render_frame_views(ctx.world, ego.s_e, ego.ego_to_world, ego.t, ego.sigma, ctx.rig, ctx.image_cameras,
+                                ctx.image_size, ctx.sky)
+    cams = {}
+    for name in ALL_CAMERAS:
+        cam = ctx.rig[name]
+        data_path = f"{ctx.log_name}/{name}/{rng.bytes(8).hex()}.jpg"
+        data_paths[name].append(data_path)
+        if name in views:
+            ok, buf = cv2.imencode(".jpg", views[name], [cv2.IMWRITE_JPEG_QUALITY, ctx.jpeg_quality])
+            if not ok:
+                raise DemoDataError("JPEG encoding failed", path=data_path)
+            (ctx.out / "sensor_blobs" / DATA_SPLIT / data_path).write_bytes(buf.tobytes())
+        cams[name] = {
+            "data_path": data_path,
+            "sensor2lidar_rotation": cam.sensor2lidar_rotation.copy(),
+            "sensor2lidar_translation": cam.sensor2lidar_translation.copy(),
+            "cam_intrinsic": cam.intrinsic.copy(),
+            "distortion": cam.distortion.copy(),
         }
-        can_bus = np.zeros(18)
-        can_bus[:3] = translation
-        can_bus[3:7] = quat
-        can_bus[7:9] = acc
-        can_bus[10:12] = vel
-        can_bus[15] = v * kappa_lane  # yaw rate
-        scene_index = i // _SCENE_FRAMES
-        frames.append(
-            {
-                "token": tokens[i],
-                "frame_idx": i % _SCENE_FRAMES,
-                "timestamp": ts,
-                "log_name": log_name,
-                "log_token": log_token,
-                "scene_name": f"log-{log_index:04d}-scene-{scene_index:04d}",
-                "scene_token": f"{log_token[:8]}{scene_index:08x}",
-                "map_location": MAP_LOCATION,
-                "roadblock_ids": list(roadblock_ids),
-                "vehicle_name": "veh-demo",
-                "can_bus": can_bus,
-                "lidar_path": None,
-                "lidar2ego_translation": np.zeros(3),
-                "lidar2ego_rotation": [1.0, 0.0, 0.0, 0.0],
-                "ego2global_translation": translation,
-                "ego2global_rotation": quat,
-                "ego_dynamic_state": [float(vel[0]), float(vel[1]), float(acc[0]), float(acc[1])],
-                "traffic_lights": [],
-                "driving_command": command,
-                "cams": cams,
-                "sample_prev": tokens[i - 1] if i > 0 else None,
-                "sample_next": tokens[i + 1] if i + 1 < num_frames else None,
-                "ego2global": ego2global,
-                "lidar2ego": lidar2ego.copy(),
-                "lidar2global": ego2global.copy(),
-                "anns": anns,
-            }
-        )
-        truth["ts"].append(ts)
-        truth["pose"].append([translation[0], translation[1], heading])
-        truth["pr"].append([pitch, roll])
-        truth["vel"].append(vel)
-        truth["acc"].append(acc)
-        truth["cmd"].append(cmd)
-        truth["lat"].append(lateral)
+    return cams
 
-    # The pickle is written last (atomically): its presence means the log's images are complete.
-    logs_folder = Path(out) / "navsim_logs" / DATA_SPLIT
-    tmp = logs_folder / f".{log_name}.pkl.tmp"
+
+def _vehicle_annotations(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFrame) -> dict:
+    """Vehicle annotations in the ego frame (OpenScene anns), within 80 m."""
+    world, road = ctx.world, ctx.world.road
+    t, sigma, xy, rot = ego.t, ego.sigma, ego.xy, ego.rot
+    boxes, velocities, track_tokens = [], [], []
+    for veh in world.vehicles:
+        if not veh.on_road(t, road, sigma):
+            continue
+        centre, yaw = veh.pose_at(t, road, sigma)
+        if np.linalg.norm(centre[:2] - xy) > 80.0:
+            continue
+        c_next, _ = veh.pose_at(t + 0.05, road, sigma + float(world.speed.dist(t + 0.05) - world.speed.dist(t)))
+        c_prev, _ = veh.pose_at(t - 0.05, road, sigma - float(world.speed.dist(t) - world.speed.dist(t - 0.05)))
+        vel_world = (c_next - c_prev) / 0.1
+        local = rot.T @ (centre - np.array([xy[0], xy[1], 0.0]))
+        boxes.append([local[0], local[1], local[2], veh.size[0], veh.size[1], veh.size[2], yaw - ego.heading])
+        velocities.append(rot.T @ vel_world)
+        track_tokens.append(veh.track_token)
+    return {
+        "gt_boxes": np.array(boxes, dtype=np.float64).reshape(-1, 7),
+        "gt_names": np.array(["vehicle"] * len(boxes)),
+        "gt_velocity_3d": np.array(velocities, dtype=np.float64).reshape(-1, 3),
+        "instance_tokens": [rng.bytes(8).hex() for _ in boxes],
+        "track_tokens": track_tokens,
+    }
+
+
+def _frame_record(ctx: _LogContext, i: int, ego: _EgoFrame, cams: dict, anns: dict) -> dict:
+    """One OpenScene log entry (its keys in OpenScene's order)."""
+    tokens, num_frames = ctx.tokens, len(ctx.tokens)
+    can_bus = np.zeros(18)
+    can_bus[:3] = ego.translation
+    can_bus[3:7] = ego.quat
+    can_bus[7:9] = ego.acc
+    can_bus[10:12] = ego.vel
+    can_bus[15] = ego.v * ego.kappa_lane  # yaw rate
+    command = np.zeros(4, dtype=np.int64)
+    command[ego.cmd] = 1
+    scene_index = i // _SCENE_FRAMES
+    return {
+        "token": tokens[i],
+        "frame_idx": i % _SCENE_FRAMES,
+        "timestamp": ego.ts,
+        "log_name": ctx.log_name,
+        "log_token": ctx.log_token,
+        "scene_name": f"log-{ctx.log_index:04d}-scene-{scene_index:04d}",
+        "scene_token": f"{ctx.log_token[:8]}{scene_index:08x}",
+        "map_location": MAP_LOCATION,
+        "roadblock_ids": list(ctx.roadblock_ids),
+        "vehicle_name": "veh-demo",
+        "can_bus": can_bus,
+        "lidar_path": None,
+        "lidar2ego_translation": np.zeros(3),
+        "lidar2ego_rotation": [1.0, 0.0, 0.0, 0.0],
+        "ego2global_translation": ego.translation,
+        "ego2global_rotation": ego.quat,
+        "ego_dynamic_state": [float(ego.vel[0]), float(ego.vel[1]), float(ego.acc[0]), float(ego.acc[1])],
+        "traffic_lights": [],
+        "driving_command": command,
+        "cams": cams,
+        "sample_prev": tokens[i - 1] if i > 0 else None,
+        "sample_next": tokens[i + 1] if i + 1 < num_frames else None,
+        "ego2global": ego.ego2global,
+        "lidar2ego": np.eye(4),
+        "lidar2global": ego.ego2global.copy(),
+        "anns": anns,
+    }
+
+
+def _save_log_pickle(ctx: _LogContext, frames: list[dict]) -> None:
+    """The pickle is written last (atomically): its presence means the log's images are complete."""
+    logs_folder = ctx.out / "navsim_logs" / DATA_SPLIT
+    tmp = logs_folder / f".{ctx.log_name}.pkl.tmp"
     with open(tmp, "wb") as f:
         pickle.dump(frames, f, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(tmp, logs_folder / f"{log_name}.pkl")
+    os.replace(tmp, logs_folder / f"{ctx.log_name}.pkl")
+
+
+def _demo_log(ctx: _LogContext, role: str, egos: list[_EgoFrame], data_paths: dict[str, list[str]]) -> DemoLog:
     return DemoLog(
-        name=log_name,
+        name=ctx.log_name,
         role=role,
-        tokens=tokens,
-        timestamps=np.array(truth["ts"], dtype=np.int64),
-        poses=np.array(truth["pose"], dtype=np.float64),
-        pitch_roll=np.array(truth["pr"], dtype=np.float64),
-        velocity=np.array(truth["vel"], dtype=np.float64),
-        acceleration=np.array(truth["acc"], dtype=np.float64),
-        commands=np.array(truth["cmd"], dtype=np.int64),
-        lateral_20m=np.array(truth["lat"], dtype=np.float64),
+        tokens=ctx.tokens,
+        timestamps=np.array([e.ts for e in egos], dtype=np.int64),
+        poses=np.array([[e.translation[0], e.translation[1], e.heading] for e in egos], dtype=np.float64),
+        pitch_roll=np.array([[e.pitch, e.roll] for e in egos], dtype=np.float64),
+        velocity=np.array([e.vel for e in egos], dtype=np.float64),
+        acceleration=np.array([e.acc for e in egos], dtype=np.float64),
+        commands=np.array([e.cmd for e in egos], dtype=np.int64),
+        lateral_20m=np.array([e.lateral for e in egos], dtype=np.float64),
         data_paths=data_paths,
     )
 
@@ -800,31 +895,13 @@ def write_demo_dataset(
     Refuses to write into a non-empty folder that is not a demo dataset.
     """
     out = Path(out)
-    if num_logs < 2:
-        raise DemoDataError(f"num_logs must be >= 2 (one train and one held-out test log), got {num_logs}")
-    if frames_per_log < 14:
-        raise DemoDataError(f"frames_per_log must be >= 14 (a NAVSIM scene is 4 + 10 frames), got {frames_per_log}")
+    cameras = _check_demo_arguments(out, num_logs, frames_per_log, image_size, image_cameras)
     w, h = image_size
-    if w < 16 or h < 16:
-        raise DemoDataError(f"image_size must be at least 16x16, got {image_size}")
-    cameras = tuple(ALL_CAMERAS if image_cameras is None else image_cameras)
-    unknown = [c for c in cameras if c not in ALL_CAMERAS]
-    if unknown:
-        raise DemoDataError(f"unknown camera(s) {unknown}; known: {list(ALL_CAMERAS)}")
-    marker = out / "demo_world.json"
-    if out.exists() and any(out.iterdir()) and not marker.is_file():
-        raise DemoDataError("output folder is not empty and holds no demo dataset; choose a new folder", path=out)
-
     names = log_names_for(num_logs, seed)
     num_test = max(1, round(num_logs / 4))
     roles = ["train"] * (num_logs - num_test) + ["test"] * num_test
-    params = {
-        "format_version": DEMO_FORMAT_VERSION, "seed": seed, "num_logs": num_logs, "frames_per_log": frames_per_log,
-        "image_size": [w, h], "image_cameras": list(cameras), "jpeg_quality": jpeg_quality,
-        "data_split": DATA_SPLIT, "train_split": TRAIN_SPLIT, "test_split": TEST_SPLIT,
-        "train_logs": [n for n, r in zip(names, roles) if r == "train"],
-        "test_logs": [n for n, r in zip(names, roles) if r == "test"],
-    }
+    params = _world_params(seed, frames_per_log, (w, h), cameras, jpeg_quality, names, roles)
+    marker = out / "demo_world.json"
     out.mkdir(parents=True, exist_ok=True)
     _atomic_write_text(marker, json.dumps({**params, "complete": False}, indent=2))
     (out / "navsim_logs" / DATA_SPLIT).mkdir(parents=True, exist_ok=True)
@@ -833,29 +910,7 @@ def write_demo_dataset(
     seeds = np.random.SeedSequence(seed).spawn(num_logs)
     jobs = [(str(out), names[i], roles[i], i, seeds[i], frames_per_log, (w, h), cameras, jpeg_quality)
             for i in range(num_logs)]
-    logs: dict[str, DemoLog] = {}
-    bar = None
-    if progress:
-        bar = Progress(num_logs * frames_per_log * len(cameras), "demo-data", unit="images")
-    try:
-        if workers > 1:
-            # fork: works from any caller (stdin, notebooks); the workers only run numpy/cv2 code.
-            methods = multiprocessing.get_all_start_methods()
-            ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            with ProcessPoolExecutor(max_workers=min(workers, num_logs), mp_context=ctx) as pool:
-                for log in pool.map(_write_log, jobs):
-                    logs[log.name] = log
-                    if bar is not None:
-                        bar.update(frames_per_log * len(cameras))
-        else:
-            for job in jobs:
-                log = _write_log(job)
-                logs[log.name] = log
-                if bar is not None:
-                    bar.update(frames_per_log * len(cameras))
-    finally:
-        if bar is not None:
-            bar.close()
+    logs = _run_log_jobs(jobs, workers, frames_per_log * len(cameras), progress)
 
     devkit = out / DEVKIT_DIRNAME
     split_dir = devkit / SPLIT_CONFIG_DIR
@@ -877,3 +932,62 @@ def write_demo_dataset(
         rig=navsim_like_rig((w, h)),
         logs=logs,
     )
+
+
+def _world_params(seed: int, frames_per_log: int, image_size: tuple[int, int], cameras: tuple[str, ...],
+                  jpeg_quality: int, names: list[str], roles: list[str]) -> dict:
+    """The generator's parameters and the split assignment, as ``demo_world.json`` records them."""
+    w, h = image_size
+    return {
+        "format_version": DEMO_FORMAT_VERSION, "seed": seed, "num_logs": len(names), "frames_per_log": frames_per_log,
+        "image_size": [w, h], "image_cameras": list(cameras), "jpeg_quality": jpeg_quality,
+        "data_split": DATA_SPLIT, "train_split": TRAIN_SPLIT, "test_split": TEST_SPLIT,
+        "train_logs": [n for n, r in zip(names, roles) if r == "train"],
+        "test_logs": [n for n, r in zip(names, roles) if r == "test"],
+    }
+
+
+def _check_demo_arguments(out: Path, num_logs: int, frames_per_log: int, image_size: tuple[int, int],
+                          image_cameras: Sequence[str] | None) -> tuple[str, ...]:
+    """DemoDataError for arguments no demo dataset can be written with; returns the cameras to render."""
+    if num_logs < 2:
+        raise DemoDataError(f"num_logs must be >= 2 (one train and one held-out test log), got {num_logs}")
+    if frames_per_log < 14:
+        raise DemoDataError(f"frames_per_log must be >= 14 (a NAVSIM scene is 4 + 10 frames), got {frames_per_log}")
+    w, h = image_size
+    if w < 16 or h < 16:
+        raise DemoDataError(f"image_size must be at least 16x16, got {image_size}")
+    cameras = tuple(ALL_CAMERAS if image_cameras is None else image_cameras)
+    unknown = [c for c in cameras if c not in ALL_CAMERAS]
+    if unknown:
+        raise DemoDataError(f"unknown camera(s) {unknown}; known: {list(ALL_CAMERAS)}")
+    if out.exists() and any(out.iterdir()) and not (out / "demo_world.json").is_file():
+        raise DemoDataError("output folder is not empty and holds no demo dataset; choose a new folder", path=out)
+    return cameras
+
+
+def _run_log_jobs(jobs: list[tuple], workers: int, images_per_log: int, progress: bool) -> dict[str, DemoLog]:
+    """``_write_log`` over ``jobs``, in ``workers`` processes when > 1; the logs by name, in job order."""
+    logs: dict[str, DemoLog] = {}
+    bar = Progress(len(jobs) * images_per_log, "demo-data", unit="images") if progress else None
+    try:
+        if workers > 1:
+            # fork: works from any caller (stdin, notebooks); the workers only run numpy/cv2 code.
+            methods = multiprocessing.get_all_start_methods()
+            ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+                written = pool.map(_write_log, jobs)
+                for log in written:
+                    logs[log.name] = log
+                    if bar is not None:
+                        bar.update(images_per_log)
+        else:
+            for job in jobs:
+                log = _write_log(job)
+                logs[log.name] = log
+                if bar is not None:
+                    bar.update(images_per_log)
+    finally:
+        if bar is not None:
+            bar.close()
+    return logs
