@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
+
+import zarr
 
 from cache import schema
 from cache._store import open_array, open_root, read_layout
@@ -30,13 +32,44 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
     group = open_root(loc, mode="r")
     attrs = group.attrs.asdict()
     layout = read_layout(group)
-    specs = schema.array_specs(layout)
     plan_sha = attrs[schema.ATTR_PLAN_SHA256]
     markers = load_markers(loc, layout.num_shards, plan_sha)
-    files = loc.list_files()  # one listing (object storage: paginated LIST) for every array's bytes
+    arrays = _array_summaries(group, layout, loc)
+    frames = read_frames_table(loc)
+    finalized = loc.isfile(schema.MANIFEST)
+    report = json.loads(loc.read_bytes(schema.BUILD_REPORT)) if loc.isfile(schema.BUILD_REPORT) else None
+    reasons = _count(frames.reason) if finalized else _reasons_from_markers(markers, layout.num_frames)
+    source = attrs.get(schema.ATTR_SOURCE, {})
+    return {
+        "path": loc.display(),
+        "format": attrs.get(schema.ATTR_FORMAT),
+        "schema_version": attrs.get(schema.ATTR_SCHEMA_VERSION),
+        "finalized": finalized,
+        "split": source.get("split") or source.get("split_file"),
+        "source": source,
+        "num_samples": layout.num_samples,
+        "num_frames": layout.num_frames,
+        "num_logs": len(set(frames.log)),
+        **_frame_statuses(reasons, report if finalized else None),
+        "shards_done": len(markers),
+        "shards_total": layout.num_shards,
+        "failed_shards": _failed_shards(loc, markers),
+        **_layout_fields(layout),
+        "teacher": attrs.get(schema.ATTR_TEACHER, {}),
+        "preprocess": attrs.get(schema.ATTR_PREPROCESS, {}),
+        "code_version": attrs.get(schema.ATTR_CODE_VERSION),
+        "plan_sha256": plan_sha,
+        "arrays": arrays,
+        "bytes_stored": sum(a["bytes_stored"] for a in arrays.values()),
+        "bytes_raw": sum(a["bytes_raw"] for a in arrays.values()),
+    }
 
+
+def _array_summaries(group: zarr.Group, layout: schema.CacheLayout, loc: CacheLocation) -> dict[str, Any]:
+    """Shape, chunking, codec and stored/raw bytes of every array."""
+    files = loc.list_files()  # one listing (object storage: paginated LIST) for every array's bytes
     arrays: dict[str, Any] = {}
-    for name, spec in specs.items():
+    for name, spec in schema.array_specs(layout).items():
         arr = open_array(group, name, loc.display())
         compressors = [type(c).__name__ for c in arr.compressors]
         arrays[name] = {
@@ -49,48 +82,46 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
             "bytes_stored": _stored_bytes(files, name),
             "bytes_raw": spec.nbytes,
         }
+    return arrays
 
-    frames = read_frames_table(loc)
-    reasons: dict[str, int] = {}
-    for r in frames.reason:
-        reasons[r] = reasons.get(r, 0) + 1
-    finalized = loc.isfile(schema.MANIFEST)
-    report = json.loads(loc.read_bytes(schema.BUILD_REPORT)) if loc.isfile(schema.BUILD_REPORT) else None
-    if not finalized:
-        # Not finalized yet: gather statuses from the done markers (an unfinished build's report only
-        # lists its failed shards).
-        reasons = {}
-        for m in markers.values():
-            for r in m["reason"]:
-                reasons[r] = reasons.get(r, 0) + 1
-        pending = layout.num_frames - sum(reasons.values())
-        if pending:
-            reasons[PENDING] = pending
-    failures = load_failures(loc)
-    failed = [{"shard": k, "attempts": f.get("attempts"), "error": f.get("error")}
-              for k, f in sorted(failures.items()) if k not in markers]
-    full_report = report if finalized else None
-    num_invalid = sum(v for r, v in reasons.items() if r not in (schema.REASON_OK, PENDING))
-    source = attrs.get(schema.ATTR_SOURCE, {})
-    teacher = attrs.get(schema.ATTR_TEACHER, {})
+
+def _count(values: Iterable[str]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for v in values:
+        counts[v] = counts.get(v, 0) + 1
+    return counts
+
+
+def _reasons_from_markers(markers: dict[int, dict], num_frames: int) -> dict[str, int]:
+    """Frame statuses of a store that is not finalized yet, from its done markers (an unfinished build's
+    report only lists its failed shards); frames of shards not done yet count as PENDING."""
+    reasons = _count(r for m in markers.values() for r in m["reason"])
+    pending = num_frames - sum(reasons.values())
+    if pending:
+        reasons[PENDING] = pending
+    return reasons
+
+
+def _frame_statuses(reasons: dict[str, int], full_report: dict | None) -> dict[str, Any]:
+    """The frame-status fields; ``full_report`` is the finalized build's report (None before that)."""
     return {
-        "path": loc.display(),
-        "format": attrs.get(schema.ATTR_FORMAT),
-        "schema_version": attrs.get(schema.ATTR_SCHEMA_VERSION),
-        "finalized": finalized,
-        "split": source.get("split") or source.get("split_file"),
-        "source": source,
-        "num_samples": layout.num_samples,
-        "num_frames": layout.num_frames,
-        "num_logs": len(set(frames.log)),
-        "num_invalid_frames": num_invalid,
+        "num_invalid_frames": sum(v for r, v in reasons.items() if r not in (schema.REASON_OK, PENDING)),
         "num_frames_without_images": reasons.get(schema.REASON_NO_IMAGES, 0),
         "frames_by_reason": dict(sorted(reasons.items())),
         "bad_input_frames": (full_report or {}).get("bad_input_frames", [])[:20],
         "num_samples_with_masked_frames": (full_report or {}).get("num_samples_with_masked_frames"),
-        "shards_done": len(markers),
-        "shards_total": layout.num_shards,
-        "failed_shards": failed,
+    }
+
+
+def _failed_shards(loc: CacheLocation, markers: dict[int, dict]) -> list[dict[str, Any]]:
+    """Shards whose last attempt failed and that no later attempt finished."""
+    failures = load_failures(loc)
+    return [{"shard": k, "attempts": f.get("attempts"), "error": f.get("error")}
+            for k, f in sorted(failures.items()) if k not in markers]
+
+
+def _layout_fields(layout: schema.CacheLayout) -> dict[str, Any]:
+    return {
         "frames_per_shard": layout.frames_per_shard,
         "cameras": list(layout.cameras),
         "frame_offsets": list(layout.frame_offsets),
@@ -98,13 +129,6 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
         "num_patches": layout.num_patches,
         "feature_dim": layout.feature_dim,
         "feature_dtype": layout.feature_dtype,
-        "teacher": teacher,
-        "preprocess": attrs.get(schema.ATTR_PREPROCESS, {}),
-        "code_version": attrs.get(schema.ATTR_CODE_VERSION),
-        "plan_sha256": plan_sha,
-        "arrays": arrays,
-        "bytes_stored": sum(a["bytes_stored"] for a in arrays.values()),
-        "bytes_raw": sum(a["bytes_raw"] for a in arrays.values()),
     }
 
 

@@ -16,18 +16,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
+import zarr
 
 from cache import schema
 from cache._store import open_array, open_root, read_layout
 from cache.errors import CacheError
-from cache.index import read_frames_table, read_samples_table
+from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
 from cache.records import load_markers
 from cache.shards import crc32c_buffers, decode_shard, finite_frames
 from wamcore.progress import Progress
+
+_Table = TypeVar("_Table")
 
 
 @dataclass
@@ -94,7 +97,29 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
     report.finalized = loc.isfile(schema.MANIFEST)
     if not report.finalized:
         report.add("store", f"not finalized: {schema.MANIFEST} is missing")
+    arrays = _open_arrays(report, group, layout, loc)
+    if arrays is None:
+        return report  # the checks below index these arrays by the layout
+    frames = _read_table(report, "frames", read_frames_table, loc)
+    samples = _read_table(report, "samples", read_samples_table, loc)
+    frame_valid = np.asarray(arrays[schema.FRAME_VALID][...], bool)
+    markers = load_markers(loc, layout.num_shards, plan_sha)
+    bar = Progress(layout.num_shards, "verify", unit="shards", enabled=progress)
+    for k in range(layout.num_shards):
+        _check_shard(report, loc, layout, k, markers.get(k), frame_valid, frames, check_features)
+        bar.update(1)  # a shard without a marker is checked too: the bar must reach the total
+    bar.close()
+    if frames is not None:
+        _check_frame_table(report, layout, frames, arrays, frame_valid)
+    if samples is not None:
+        sf = np.asarray(arrays[schema.SAMPLE_FRAMES][...], np.int64)
+        _check_sample_table(report, layout, samples, sf, arrays)
+        _check_sample_references(report, layout, samples, frames, sf)
+    return report
 
+
+def _open_arrays(report: VerifyReport, group: zarr.Group, layout: schema.CacheLayout, loc: CacheLocation) -> dict[str, Any] | None:
+    """Every array of the schema, or None (after reporting why) when one is missing or not the layout's shape."""
     arrays = {}
     for name in schema.ALL_ARRAYS:
         try:
@@ -106,114 +131,122 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
         if tuple(arr.shape) != specs[name].shape:
             report.add("store", f"array {name} has shape {tuple(arr.shape)}, layout says {specs[name].shape}")
     if len(arrays) != len(schema.ALL_ARRAYS) or any(tuple(a.shape) != specs[n].shape for n, a in arrays.items()):
-        return report  # the checks below index these arrays by the layout
+        return None
+    return arrays
 
+
+def _read_table(report: VerifyReport, check: str, read: Callable[[CacheLocation], _Table],
+                loc: CacheLocation) -> _Table | None:
+    """``read(loc)``, or None after reporting the CacheError it raised."""
     try:
-        frames = read_frames_table(loc)
+        return read(loc)
     except CacheError as exc:
-        report.add("frames", str(exc))
-        frames = None
-    try:
-        samples = read_samples_table(loc)
-    except CacheError as exc:
-        report.add("samples", str(exc))
-        samples = None
+        report.add(check, str(exc))
+        return None
 
-    F, P = layout.num_frames, layout.frames_per_shard
-    frame_valid = np.asarray(arrays[schema.FRAME_VALID][...], bool)
 
-    # -- shards ----------------------------------------------------------------------------------------
-    markers = load_markers(loc, layout.num_shards, plan_sha)
-    bar = Progress(layout.num_shards, "verify", unit="shards", enabled=progress)
-    for k in range(layout.num_shards):
-        a, b = layout.shard_range(k)
-        marker = markers.get(k)
-        if marker is None:
-            report.add("shard", f"shard {k} (frames {a}-{b - 1}): no valid done marker")
-            bar.update(1)  # checked too: the bar must reach the total, not end on an ETA
+def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheLayout, k: int, marker: dict | None,
+                 frame_valid: np.ndarray, frames: FrameTable | None, check_features: bool) -> None:
+    """Shard ``k``: its marker, each object's checksum (and features), frame_valid and the frame tokens."""
+    a, b = layout.shard_range(k)
+    if marker is None:
+        report.add("shard", f"shard {k} (frames {a}-{b - 1}): no valid done marker")
+        return
+    report.shards_checked += 1
+    mvalid = np.asarray(marker.get("valid", []), bool)
+    features_spec = schema.array_specs(layout)[schema.FEATURES]
+    for name, f in marker.get("files", {}).items():
+        try:
+            data = loc.read_bytes(f["key"])
+        except CacheError:
+            report.add("shard", f"shard {k}: {name} object {f['key']} is missing")
             continue
-        report.shards_checked += 1
-        mvalid = np.asarray(marker.get("valid", []), bool)
-        for name, f in marker.get("files", {}).items():
-            try:
-                data = loc.read_bytes(f["key"])
-            except CacheError:
-                report.add("shard", f"shard {k}: {name} object {f['key']} is missing")
-                continue
-            if crc32c_buffers([data]) != f.get("crc32c"):
-                report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
-                                    "after the shard was marked done)")
-            if name == schema.FEATURES and check_features and mvalid.shape == (b - a,):
-                try:
-                    feats = decode_shard(specs[schema.FEATURES], k, a, b, data)  # (n, M, S, D)
-                except Exception as exc:  # noqa: BLE001 - a corrupt shard can fail in the codec in many ways
-                    report.add("features", f"shard {k}: cannot decode features ({type(exc).__name__}: {exc})")
-                else:
-                    finite = finite_frames(feats)
-                    bad = np.flatnonzero(mvalid & ~finite)
-                    if bad.size:
-                        report.add("features", f"shard {k}: non-finite features on valid frames {(bad + a).tolist()[:10]}")
-                    report.frames_checked += b - a
-            del data
-        if mvalid.shape != (b - a,) or (mvalid != frame_valid[a:b]).any():
-            report.add("shard", f"shard {k}: frame_valid array disagrees with the done marker")
-        if frames is not None and marker.get("tokens") != frames.token[a:b]:
-            report.add("frames", f"shard {k}: frame tokens in the marker differ from index/frames.parquet")
-        bar.update(1)
-    bar.close()
+        if crc32c_buffers([data]) != f.get("crc32c"):
+            report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
+                                "after the shard was marked done)")
+        if name == schema.FEATURES and check_features and mvalid.shape == (b - a,):
+            _check_features(report, features_spec, k, a, b, data, mvalid)
+        del data
+    if mvalid.shape != (b - a,) or (mvalid != frame_valid[a:b]).any():
+        report.add("shard", f"shard {k}: frame_valid array disagrees with the done marker")
+    if frames is not None and marker.get("tokens") != frames.token[a:b]:
+        report.add("frames", f"shard {k}: frame tokens in the marker differ from index/frames.parquet")
 
-    # -- frame table -----------------------------------------------------------------------------------
-    if frames is not None:
-        if len(frames) != F:
-            report.add("frames", f"index/frames.parquet has {len(frames)} rows, the arrays have {F} frames")
-        else:
-            ts = np.asarray(arrays[schema.TIMESTAMP][...], np.int64)
-            if (frames.timestamp != ts).any():
-                n = int((frames.timestamp != ts).sum())
-                report.add("frames", f"{n} frame timestamps in index/frames.parquet differ from the timestamp array")
-            order = list(zip(frames.log, frames.timestamp.tolist()))
-            if any(order[i] >= order[i + 1] for i in range(len(order) - 1)):
-                report.add("frames", "frames are not in strictly increasing (log, timestamp) order")
-            if (frames.shard != np.arange(F) // P).any():
-                report.add("frames", "frame table shard column does not match frames_per_shard")
-            if report.finalized and (frames.valid != frame_valid).any():
-                report.add("frames", "frame table 'valid' column disagrees with the frame_valid array")
-            if len(set(frames.token)) != F:
-                report.add("frames", "frame tokens are not unique")
 
-    # -- samples ---------------------------------------------------------------------------------------
-    if samples is not None:
-        N = layout.num_samples
-        sf = np.asarray(arrays[schema.SAMPLE_FRAMES][...], np.int64)
-        if len(samples) != N:
-            report.add("samples", f"index/samples.parquet has {len(samples)} rows, the arrays have {N} samples")
-        else:
-            report.samples_checked = N
-            if (samples.frame_indices != sf).any():
-                rows = np.flatnonzero((samples.frame_indices != sf).any(axis=1))
-                report.add("samples", f"sample_frames array differs from index/samples.parquet in samples {rows.tolist()[:10]}")
-            traj = np.asarray(arrays[schema.SAMPLE_TRAJECTORY][...], np.float32)
-            if not np.array_equal(traj, samples.trajectory, equal_nan=True):
-                report.add("samples", "sample_trajectory array differs from index/samples.parquet")
-            if (np.asarray(arrays[schema.SAMPLE_COMMAND][...]) != samples.command).any():
-                report.add("samples", "sample_command array differs from index/samples.parquet")
-        out_of_range = np.flatnonzero(((sf < -1) | (sf >= F)).any(axis=1))
-        if out_of_range.size:
-            report.add("samples", f"samples {out_of_range.tolist()[:10]} reference frames outside [-1, {F})")
-        cur = sf[:, layout.current_offset_index]
-        if (cur < 0).any():
-            report.add("samples", f"samples {np.flatnonzero(cur < 0).tolist()[:10]} have no current frame")
-        if frames is not None and len(frames) == F and len(samples) == N and not out_of_range.size:
-            flog = np.asarray(frames.log, object)
-            slog = np.asarray(samples.log, object)
-            exists = sf >= 0
-            cross = np.flatnonzero((exists & (flog[np.where(exists, sf, 0)] != slog[:, None])).any(axis=1))
-            if cross.size:
-                report.add("samples", f"samples {cross.tolist()[:10]} reference frames of another log")
-            ftok = np.asarray(frames.token, object)
-            wrong_cur = np.flatnonzero((cur >= 0) & (ftok[np.where(cur >= 0, cur, 0)] != np.asarray(samples.token, object)))
-            if wrong_cur.size:
-                report.add("samples", f"samples {wrong_cur.tolist()[:10]}: offset-0 frame token is not the sample token")
-            if (samples.current_frame != cur).any():
-                report.add("samples", "samples.parquet current_frame differs from the offset-0 column of sample_frames")
-    return report
+def _check_features(report: VerifyReport, spec: schema.ArraySpec, k: int, a: int, b: int, data: bytes, mvalid: np.ndarray) -> None:
+    """Shard ``k``'s features decode and are finite on every frame its marker calls valid."""
+    try:
+        feats = decode_shard(spec, k, a, b, data)  # (n, M, S, D)
+    except Exception as exc:  # noqa: BLE001 - a corrupt shard can fail in the codec in many ways
+        report.add("features", f"shard {k}: cannot decode features ({type(exc).__name__}: {exc})")
+        return
+    finite = finite_frames(feats)
+    bad = np.flatnonzero(mvalid & ~finite)
+    if bad.size:
+        report.add("features", f"shard {k}: non-finite features on valid frames {(bad + a).tolist()[:10]}")
+    report.frames_checked += b - a
+
+
+def _check_frame_table(report: VerifyReport, layout: schema.CacheLayout, frames: FrameTable, arrays: dict[str, Any],
+                       frame_valid: np.ndarray) -> None:
+    F, P = layout.num_frames, layout.frames_per_shard
+    if len(frames) != F:
+        report.add("frames", f"index/frames.parquet has {len(frames)} rows, the arrays have {F} frames")
+        return
+    ts = np.asarray(arrays[schema.TIMESTAMP][...], np.int64)
+    if (frames.timestamp != ts).any():
+        n = int((frames.timestamp != ts).sum())
+        report.add("frames", f"{n} frame timestamps in index/frames.parquet differ from the timestamp array")
+    order = list(zip(frames.log, frames.timestamp.tolist()))
+    if any(order[i] >= order[i + 1] for i in range(len(order) - 1)):
+        report.add("frames", "frames are not in strictly increasing (log, timestamp) order")
+    if (frames.shard != np.arange(F) // P).any():
+        report.add("frames", "frame table shard column does not match frames_per_shard")
+    if report.finalized and (frames.valid != frame_valid).any():
+        report.add("frames", "frame table 'valid' column disagrees with the frame_valid array")
+    if len(set(frames.token)) != F:
+        report.add("frames", "frame tokens are not unique")
+
+
+def _check_sample_table(report: VerifyReport, layout: schema.CacheLayout, samples: SampleTable, sf: np.ndarray,
+                        arrays: dict[str, Any]) -> None:
+    """The sample table against the sample_frames / sample_trajectory / sample_command arrays."""
+    N = layout.num_samples
+    if len(samples) != N:
+        report.add("samples", f"index/samples.parquet has {len(samples)} rows, the arrays have {N} samples")
+        return
+    report.samples_checked = N
+    if (samples.frame_indices != sf).any():
+        rows = np.flatnonzero((samples.frame_indices != sf).any(axis=1))
+        report.add("samples", f"sample_frames array differs from index/samples.parquet in samples {rows.tolist()[:10]}")
+    traj = np.asarray(arrays[schema.SAMPLE_TRAJECTORY][...], np.float32)
+    if not np.array_equal(traj, samples.trajectory, equal_nan=True):
+        report.add("samples", "sample_trajectory array differs from index/samples.parquet")
+    if (np.asarray(arrays[schema.SAMPLE_COMMAND][...]) != samples.command).any():
+        report.add("samples", "sample_command array differs from index/samples.parquet")
+
+
+def _check_sample_references(report: VerifyReport, layout: schema.CacheLayout, samples: SampleTable,
+                             frames: FrameTable | None, sf: np.ndarray) -> None:
+    """Every frame reference in range, in the sample's own log, offset 0 the sample's own token."""
+    F, N = layout.num_frames, layout.num_samples
+    out_of_range = np.flatnonzero(((sf < -1) | (sf >= F)).any(axis=1))
+    if out_of_range.size:
+        report.add("samples", f"samples {out_of_range.tolist()[:10]} reference frames outside [-1, {F})")
+    cur = sf[:, layout.current_offset_index]
+    if (cur < 0).any():
+        report.add("samples", f"samples {np.flatnonzero(cur < 0).tolist()[:10]} have no current frame")
+    if frames is None or len(frames) != F or len(samples) != N or out_of_range.size:
+        return  # the lookups below index the frame table by these references
+    flog = np.asarray(frames.log, object)
+    slog = np.asarray(samples.log, object)
+    exists = sf >= 0
+    cross = np.flatnonzero((exists & (flog[np.where(exists, sf, 0)] != slog[:, None])).any(axis=1))
+    if cross.size:
+        report.add("samples", f"samples {cross.tolist()[:10]} reference frames of another log")
+    ftok = np.asarray(frames.token, object)
+    wrong_cur = np.flatnonzero((cur >= 0) & (ftok[np.where(cur >= 0, cur, 0)] != np.asarray(samples.token, object)))
+    if wrong_cur.size:
+        report.add("samples", f"samples {wrong_cur.tolist()[:10]}: offset-0 frame token is not the sample token")
+    if (samples.current_frame != cur).any():
+        report.add("samples", "samples.parquet current_frame differs from the offset-0 column of sample_frames")
