@@ -140,61 +140,67 @@ def filter_scenes(
     ``data_split`` is recorded in every Scene. Raises DataRootError for a missing folder, LogReadError for
     a bad pickle and FrameError for a frame without ``token`` / ``roadblock_ids``.
     """
-    logs_dir = Path(logs_dir)
+    log_files = _wanted_log_files(Path(logs_dir), scene_filter)
+    tokens = set(scene_filter.tokens) if scene_filter.tokens is not None else None
+    scenes: dict[str, Scene] = {}  # by token: a later window with the same token replaces the earlier one
+    bar = Progress(len(log_files), "scan logs", unit="logs") if progress else None
+    try:
+        for log_path in log_files:
+            full = _add_log_scenes(scenes, log_path, load_log(log_path), scene_filter, tokens, data_split)
+            if bar is not None:
+                bar.update(1)
+            if full:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    return list(scenes.values())
+
+
+def _wanted_log_files(logs_dir: Path, scene_filter: SceneFilter) -> list[Path]:
+    """The ``*.pkl`` logs in ``logs_dir`` the filter's ``log_names`` select (all when None), sorted by name."""
     if not logs_dir.is_dir():
         raise DataRootError("log folder does not exist", path=logs_dir)
     log_files = sorted(p for p in logs_dir.iterdir() if p.name.endswith(".pkl") and p.is_file())
     if scene_filter.log_names is not None:
         wanted = set(scene_filter.log_names)
         log_files = [p for p in log_files if p.name.replace(".pkl", "") in wanted]
-    tokens = set(scene_filter.tokens) if scene_filter.tokens is not None else None
+    return log_files
+
+
+def _add_log_scenes(scenes: dict[str, Scene], log_path: Path, frames: list[dict], scene_filter: SceneFilter,
+                    tokens: set[str] | None, data_split: str | None) -> bool:
+    """Add the scenes of one log (those whose token is in ``tokens``, all when None) to ``scenes``; True once
+    ``scene_filter.max_scenes`` is reached."""
+    log_name = log_path.name.replace(".pkl", "")
     num_frames = scene_filter.num_frames
     cur = scene_filter.current_window_index
-    interval = scene_filter.frame_interval
-
-    scenes: dict[str, Scene] = {}
-    bar = None
-    if progress:
-        bar = Progress(len(log_files), "scan logs", unit="logs")
-    try:
-        for log_path in log_files:
-            frames = load_log(log_path)
-            log_name = log_path.name.replace(".pkl", "")
-            stop = False
-            for start in range(0, len(frames), interval):
-                if start + num_frames > len(frames):
-                    continue  # window shorter than num_frames
-                current = frames[start + cur]
-                try:
-                    # NAVSIM reads roadblock_ids only when has_route is set, then the token.
-                    if scene_filter.has_route and len(current["roadblock_ids"]) == 0:
-                        continue
-                    token = current["token"]
-                except KeyError as exc:
-                    raise FrameError(
-                        f"frame {start + cur} has no {exc.args[0]!r}", path=log_path, token=current.get("token")
-                    ) from exc
-                if tokens is not None and token not in tokens:
-                    continue
-                scenes[token] = Scene(
-                    token=token,
-                    log_name=log_name,
-                    log_path=log_path,
-                    frame_indices=tuple(range(start, start + num_frames)),
-                    current_index=start + cur,
-                    data_split=data_split,
-                )
-                if scene_filter.max_scenes is not None and len(scenes) >= scene_filter.max_scenes:
-                    stop = True
-                    break
-            if bar is not None:
-                bar.update(1)
-            if stop:
-                break
-    finally:
-        if bar is not None:
-            bar.close()
-    return list(scenes.values())
+    for start in range(0, len(frames), scene_filter.frame_interval):
+        if start + num_frames > len(frames):
+            continue  # window shorter than num_frames
+        current = frames[start + cur]
+        try:
+            # NAVSIM reads roadblock_ids only when has_route is set, then the token.
+            if scene_filter.has_route and len(current["roadblock_ids"]) == 0:
+                continue
+            token = current["token"]
+        except KeyError as exc:
+            raise FrameError(
+                f"frame {start + cur} has no {exc.args[0]!r}", path=log_path, token=current.get("token")
+            ) from exc
+        if tokens is not None and token not in tokens:
+            continue
+        scenes[token] = Scene(
+            token=token,
+            log_name=log_name,
+            log_path=log_path,
+            frame_indices=tuple(range(start, start + num_frames)),
+            current_index=start + cur,
+            data_split=data_split,
+        )
+        if scene_filter.max_scenes is not None and len(scenes) >= scene_filter.max_scenes:
+            return True
+    return False
 
 
 def resolve_scenes(
