@@ -68,45 +68,64 @@ def _type_name(tp: Any) -> str:
 def _coerce(value: Any, tp: Any, key: str) -> Any:
     """Convert a YAML value to ``tp``, raising ConfigError when it cannot be done without guessing."""
     origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
     if tp is Any:
         return value
     if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(value, arg, key)
-            except ConfigError as exc:
-                errors.append(str(exc))
-        raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key=key)
+        return _coerce_union(value, tp, key)
     if origin is typing.Literal:
-        if value not in args:
-            raise ConfigError(f"expected one of {list(args)}, got {value!r}", key=key)
+        if value not in typing.get_args(tp):
+            raise ConfigError(f"expected one of {list(typing.get_args(tp))}, got {value!r}", key=key)
         return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"expected a mapping for section {_type_name(tp)}, got {value!r}", key=key)
         return from_dict(tp, value, prefix=key)
     if origin in (tuple, list):
-        if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
-            raise ConfigError(f"expected a list, got {value!r}", key=key)
-        if origin is tuple:
-            if len(args) == 2 and args[1] is Ellipsis:
-                return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
-            if args and len(args) != len(value):
-                raise ConfigError(f"expected {len(args)} items, got {len(value)}", key=key)
-            return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-        inner = args[0] if args else Any
-        return [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
+        return _coerce_sequence(value, tp, key)
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"expected a mapping, got {value!r}", key=key)
-        kt, vt = args if args else (Any, Any)
+        kt, vt = typing.get_args(tp) or (Any, Any)
         return {_coerce(k, kt, key): _coerce(v, vt, f"{key}.{k}") for k, v in value.items()}
+    if tp is bool or tp is int or tp is float or tp is str:
+        return _coerce_scalar(value, tp, key)
+    if isinstance(tp, type) and not isinstance(value, tp):
+        raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key=key)
+    return value
+
+
+def _coerce_union(value: Any, tp: Any, key: str) -> Any:
+    """The first member of the union ``value`` converts to (None only for None)."""
+    args = typing.get_args(tp)
+    if value is None and type(None) in args:
+        return None
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return _coerce(value, arg, key)
+        except ConfigError:
+            pass
+    raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key=key)
+
+
+def _coerce_sequence(value: Any, tp: Any, key: str) -> tuple | list:
+    """A YAML list as ``tuple[X, ...]``, ``tuple[X, Y]`` (exact length) or ``list[X]``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+        raise ConfigError(f"expected a list, got {value!r}", key=key)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if args and len(args) != len(value):
+            raise ConfigError(f"expected {len(args)} items, got {len(value)}", key=key)
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    inner = args[0] if args else Any
+    return [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
+
+
+def _coerce_scalar(value: Any, tp: type, key: str) -> Any:
+    """bool, int, float or str without guessing: no 1 for true, no "3" for 3; an integral float is an int."""
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -121,12 +140,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"expected a number, got {value!r}", key=key)
         return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"expected a string, got {value!r}", key=key)
-        return value
-    if isinstance(tp, type) and not isinstance(value, tp):
-        raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key=key)
+    if not isinstance(value, str):
+        raise ConfigError(f"expected a string, got {value!r}", key=key)
     return value
 
 
