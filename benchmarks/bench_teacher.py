@@ -174,9 +174,18 @@ def bench_gpu(batches: list[int], repeats: int) -> dict:
 
 
 def markdown(res: dict) -> str:
+    lines = _markdown_header(res) + _markdown_cpu(res["cpu"])
+    lines += _markdown_gpu(res["gpu"]) if res.get("gpu") else [
+        "**GPU**: not measured in this run (no CUDA device). The script's GPU branch runs the full "
+        "configuration with a batch sweep when one is available.", ""]
+    return "\n".join(lines)
+
+
+def _markdown_header(res: dict) -> list[str]:
+    """The machine, what is timed, and the FLOP count against the quoted figure."""
     m = res["machine"]
     parts = res["flops"]["analytic_parts_tflop"]
-    lines = [
+    return [
         SECTION,
         "",
         f"`benchmarks/bench_teacher.py`, {res['date']}. Machine: {m['nproc']} CPUs ({m['cpu']}), torch {m['torch']}, "
@@ -199,48 +208,52 @@ def markdown(res: dict) -> str:
         "with each other, so the quote was presumably made differently (e.g. including prediction heads); the quoted "
         "10-15 ms per frame on an H100 corresponds to 210-320 TFLOP/s on our count.",
         "",
+    ]
+
+
+def _markdown_cpu(cpu: dict) -> list[str]:
+    """The CPU table (reduced configuration and tiny teacher) and the full configuration's extrapolated time."""
+    runs = cpu["runs"]
+    lines = [
         "**CPU**. The full configuration is not run on CPU; the reduced one is (256 wide, 4 heads, DINOv2 depth 4, "
-        f"4 block pairs: {res['cpu']['runs'][-1]['gflop_per_frame']:.1f} GFLOP per frame).",
+        f"4 block pairs: {runs[-1]['gflop_per_frame']:.1f} GFLOP per frame).",
         "",
         "| model | torch threads | frames per call | ms / frame | frames / s | achieved GFLOP/s |",
         "|---|---|---|---|---|---|",
     ]
-    for r in res["cpu"]["runs"]:
+    for r in runs:
         gf = f"{r['achieved_gflop_s']:.1f}" if "achieved_gflop_s" in r else "-"
         lines.append(f"| {r['model']} | {r['threads']} | {r['batch_frames']} | {r['ms_per_frame']:.1f} | {r['frames_per_s']:.2f} | {gf} |")
-    runs = res["cpu"]["runs"]
     if runs[1]["threads"] != 1:
         lines += ["", f"Tiny teacher, one frame per call: {runs[0]['ms_per_frame']:.1f} ms on one torch thread vs "
                   f"{runs[1]['ms_per_frame']:.1f} ms on {runs[1]['threads']} (ratio {runs[1]['ms_per_frame'] / runs[0]['ms_per_frame']:.2f}); "
                   "on a busy machine a multi-threaded GEMM waits for its slowest thread."]
-    lines += [
+    return lines + [
         "",
         f"Extrapolated at the best achieved CPU rate, the full configuration would take about "
-        f"{res['cpu']['full_config_extrapolated_s_per_frame']:.0f} s per frame on this machine (an extrapolation, "
+        f"{cpu['full_config_extrapolated_s_per_frame']:.0f} s per frame on this machine (an extrapolation, "
         "not a measurement): caches with the real teacher are built on a GPU.",
         "",
     ]
-    if res.get("gpu"):
-        g = res["gpu"]
-        lines += [
-            f"**GPU** ({g['device']}, full configuration, bf16 autocast, fp32 weights):",
-            "",
-            "| frames per call | ms / frame | frames / s | peak memory GiB | achieved TFLOP/s |",
-            "|---|---|---|---|---|",
-        ]
-        for r in g["runs"]:
-            if "error" in r:
-                lines.append(f"| {r['batch_frames']} | {r['error']} | | | |")
-            else:
-                lines.append(f"| {r['batch_frames']} | {r['ms_per_frame']:.2f} | {r['frames_per_s']:.1f} | "
-                             f"{r['peak_memory_gib']:.2f} | {r['achieved_tflop_s']:.0f} |")
-        a = g["bf16_vs_fp32"]
-        lines += ["", f"bf16 vs fp32 features (random weights): mean cosine {a['mean_cosine']:.5f}, min "
-                  f"{a['min_cosine']:.5f}, max abs diff {a['max_abs_diff']:.3g} (feature std {a['fp32_std']:.3g}).", ""]
-    else:
-        lines += ["**GPU**: not measured in this run (no CUDA device). The script's GPU branch runs the full "
-                  "configuration with a batch sweep when one is available.", ""]
-    return "\n".join(lines)
+
+
+def _markdown_gpu(g: dict) -> list[str]:
+    """The GPU batch sweep and the bf16-vs-fp32 agreement."""
+    lines = [
+        f"**GPU** ({g['device']}, full configuration, bf16 autocast, fp32 weights):",
+        "",
+        "| frames per call | ms / frame | frames / s | peak memory GiB | achieved TFLOP/s |",
+        "|---|---|---|---|---|",
+    ]
+    for r in g["runs"]:
+        if "error" in r:
+            lines.append(f"| {r['batch_frames']} | {r['error']} | | | |")
+        else:
+            lines.append(f"| {r['batch_frames']} | {r['ms_per_frame']:.2f} | {r['frames_per_s']:.1f} | "
+                         f"{r['peak_memory_gib']:.2f} | {r['achieved_tflop_s']:.0f} |")
+    a = g["bf16_vs_fp32"]
+    return lines + ["", f"bf16 vs fp32 features (random weights): mean cosine {a['mean_cosine']:.5f}, min "
+                    f"{a['min_cosine']:.5f}, max abs diff {a['max_abs_diff']:.3g} (feature std {a['fp32_std']:.3g}).", ""]
 
 
 def write_section(path: Path, body: str) -> None:
