@@ -303,64 +303,84 @@ def gpu_benchmark(train_batch: int, train_steps: int, *, config: Path = REPO / "
     """Paper configuration on CUDA: per-module latency (batch 1, bf16) and training samples/s per GPU.
     (``device="cpu"`` with the demo config runs the same code as a smoke test; its numbers mean nothing.)"""
     from latentwam.config import load_experiment
-    from latentwam.losses import compute_losses
     from latentwam.model import build_model
 
     exp = load_experiment(config)
     dev = torch.device(device)
-    cuda = dev.type == "cuda"
-    sync = torch.cuda.synchronize if cuda else (lambda: None)
     torch.manual_seed(0)
     model = build_model(exp.model).to(dev)
+    res: dict = {"device": torch.cuda.get_device_name(0) if dev.type == "cuda" else "cpu", "config": str(config)}
+    res.update(_plan_latency(model, exp, dev))
+    res.update(_train_throughput(model, exp, dev, train_batch, train_steps))
+    return res
+
+
+def _random_batch(exp, dev: torch.device, b: int) -> dict:
+    """A training batch of ``b`` random samples shaped as ``exp``'s model expects."""
     T, M = exp.model.num_frames, exp.model.num_cameras
     H, W = exp.model.encoder.crop_hw
     gh, gw = exp.model.encoder.grid_hw
+    status = torch.zeros(b, T, 8, device=dev)
+    status[..., 1] = 1
+    status[..., 4] = 8.0
+    return {"images": torch.randint(0, 256, (b, T, M, H, W, 3), dtype=torch.uint8, device=dev),
+            "features": torch.randn(b, T, M, gh * gw, exp.model.geometry.teacher_feature_dim, device=dev).half(),
+            "ego_status": status, "frame_mask": torch.ones(b, T, dtype=torch.bool, device=dev),
+            "command": torch.ones(b, dtype=torch.long, device=dev),
+            "current_index": torch.full((b,), exp.model.current_index, dtype=torch.long, device=dev),
+            "trajectory": torch.randn(b, 8, 3, device=dev)}
 
-    def batch(b: int) -> dict:
-        status = torch.zeros(b, T, 8, device=dev)
-        status[..., 1] = 1
-        status[..., 4] = 8.0
-        return {"images": torch.randint(0, 256, (b, T, M, H, W, 3), dtype=torch.uint8, device=dev),
-                "features": torch.randn(b, T, M, gh * gw, exp.model.geometry.teacher_feature_dim, device=dev).half(),
-                "ego_status": status, "frame_mask": torch.ones(b, T, dtype=torch.bool, device=dev),
-                "command": torch.ones(b, dtype=torch.long, device=dev),
-                "current_index": torch.full((b,), exp.model.current_index, dtype=torch.long, device=dev),
-                "trajectory": torch.randn(b, 8, 3, device=dev)}
 
-    def timed(fn, warmup=3, reps=10) -> float:
-        """Mean milliseconds per call after ``warmup`` calls (paper App. C: 3 warm-up, mean of 10)."""
-        for _ in range(warmup):
-            fn()
-        sync()
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            fn()
-        sync()
-        return (time.perf_counter() - t0) / reps * 1e3
+def _timed_ms(fn, dev: torch.device, warmup: int = 3, reps: int = 10) -> float:
+    """Mean milliseconds per call after ``warmup`` calls (paper App. C: 3 warm-up, mean of 10)."""
+    for _ in range(warmup):
+        fn()
+    _sync(dev)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    _sync(dev)
+    return (time.perf_counter() - t0) / reps * 1e3
 
-    def peak_reset():
-        if cuda:
-            torch.cuda.reset_peak_memory_stats()
 
-    def peak_gb():
-        return torch.cuda.max_memory_allocated() / 1e9 if cuda else None
+def _sync(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
 
+
+def _reset_peak_memory(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+
+
+def _peak_memory_gb(dev: torch.device) -> float | None:
+    return torch.cuda.max_memory_allocated() / 1e9 if dev.type == "cuda" else None
+
+
+def _plan_latency(model, exp, dev: torch.device) -> dict:
+    """Batch-1 bf16 latency of the encoder, the trajectory decoder and the whole plan, in eval mode."""
     model.eval()
-    b1 = batch(1)
+    b1 = _random_batch(exp, dev, 1)
     cur = exp.model.current_index
-    res: dict = {"device": torch.cuda.get_device_name(0) if cuda else "cpu", "config": str(config)}
+    res = {}
     with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16):
-        enc = lambda: model.encoder(b1["images"][:, cur])  # noqa: E731
-        res["encoder_ms"] = timed(enc)
+        res["encoder_ms"] = _timed_ms(lambda: model.encoder(b1["images"][:, cur]), dev)
         e = model.encoder(b1["images"][:, cur])
         world = model._world_status(e, b1["ego_status"][:, cur : cur + 1], model.ego_encoder)[:, 0]
-        res["trajectory_decoder_ms"] = timed(lambda: model.trajectory_decoder(world, b1["command"]))
-        peak_reset()
-        res["plan_total_ms"] = timed(lambda: model.plan(b1))
-        res["plan_peak_memory_gb"] = peak_gb()
+        res["trajectory_decoder_ms"] = _timed_ms(lambda: model.trajectory_decoder(world, b1["command"]), dev)
+        _reset_peak_memory(dev)
+        res["plan_total_ms"] = _timed_ms(lambda: model.plan(b1), dev)
+        res["plan_peak_memory_gb"] = _peak_memory_gb(dev)
+    return res
+
+
+def _train_throughput(model, exp, dev: torch.device, train_batch: int, train_steps: int) -> dict:
+    """Training steps (bf16 forward + losses, backward, AdamW, EMA) on one random micro-batch."""
+    from latentwam.losses import compute_losses
+
     model.train()
-    opt = torch.optim.AdamW(model.optimizer_param_groups(0.05), lr=2e-4, fused=cuda or None)
-    bt = batch(train_batch)
+    opt = torch.optim.AdamW(model.optimizer_param_groups(0.05), lr=2e-4, fused=(dev.type == "cuda") or None)
+    bt = _random_batch(exp, dev, train_batch)
 
     def step():
         with torch.autocast(dev.type, dtype=torch.bfloat16):
@@ -370,11 +390,29 @@ def gpu_benchmark(train_batch: int, train_steps: int, *, config: Path = REPO / "
         opt.zero_grad(set_to_none=True)
         model.update_ema(0.996)
 
-    peak_reset()
-    ms = timed(step, warmup=3, reps=train_steps)
-    res.update({"train_micro_batch": train_batch, "train_step_ms": ms, "train_samples_per_s": train_batch / ms * 1e3,
-                "train_peak_memory_gb": peak_gb()})
-    return res
+    _reset_peak_memory(dev)
+    ms = _timed_ms(step, dev, warmup=3, reps=train_steps)
+    return {"train_micro_batch": train_batch, "train_step_ms": ms, "train_samples_per_s": train_batch / ms * 1e3,
+            "train_peak_memory_gb": _peak_memory_gb(dev)}
+
+
+def loader_section(work: Path, args) -> dict:
+    """Build the plain and the images-zstd caches, run loader_benchmark on them and print its rows."""
+    t0 = time.perf_counter()
+    cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
+    part = {"cache_build_s": time.perf_counter() - t0}
+    cache_zstd = build_zarr_cache(work / "loader_zstd", args.logs, args.frames_per_log, args.feature_dim,
+                                  image_codec="zstd")
+    part["loader"] = loader_benchmark(work / "loader", cache, cache_zstd, args)
+    stores_order = ("zarr", "zarr-images-zstd", "zarr-plain-handoff", "raw", "raw-plain-handoff", "gzip-pickle")
+    print("one process, ms per batch (warm):", json.dumps(part["loader"]["in_process_ms_per_batch"]))
+    for mode in ("cold", "warm"):
+        r = part["loader"][mode]
+        print(f"[{mode}] " + ", ".join(f"{k} {r[k]['samples_per_s']:.1f} samples/s {r[k]['gb_per_s']:.2f} GB/s"
+                                       for k in stores_order)
+              + f"; zarr/raw best {r['ratio_zarr_vs_raw']:.2f} median {r['median_ratio_zarr_vs_raw']:.2f} (images zstd "
+              f"{r['ratio_zarr_images_zstd_vs_raw']:.2f} / {r['median_ratio_zarr_images_zstd_vs_raw']:.2f}), zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
+    return part
 
 
 def main() -> None:
@@ -406,20 +444,7 @@ def main() -> None:
             report["slots_table"] = slots_table_benchmark(cache, args)
             print_slots_table(report["slots_table"])
         elif not args.skip_loader:
-            t0 = time.perf_counter()
-            cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
-            report["cache_build_s"] = time.perf_counter() - t0
-            cache_zstd = build_zarr_cache(work / "loader_zstd", args.logs, args.frames_per_log, args.feature_dim,
-                                          image_codec="zstd")
-            report["loader"] = loader_benchmark(work / "loader", cache, cache_zstd, args)
-            stores_order = ("zarr", "zarr-images-zstd", "zarr-plain-handoff", "raw", "raw-plain-handoff", "gzip-pickle")
-            print("one process, ms per batch (warm):", json.dumps(report["loader"]["in_process_ms_per_batch"]))
-            for mode in ("cold", "warm"):
-                r = report["loader"][mode]
-                print(f"[{mode}] " + ", ".join(f"{k} {r[k]['samples_per_s']:.1f} samples/s {r[k]['gb_per_s']:.2f} GB/s"
-                                               for k in stores_order)
-                      + f"; zarr/raw best {r['ratio_zarr_vs_raw']:.2f} median {r['median_ratio_zarr_vs_raw']:.2f} (images zstd "
-                      f"{r['ratio_zarr_images_zstd_vs_raw']:.2f} / {r['median_ratio_zarr_images_zstd_vs_raw']:.2f}), zarr/gzip-pickle {r['ratio_zarr_vs_gzip_pickle']:.1f}")
+            report.update(loader_section(work, args))
         if not args.skip_train and not args.slots_table:
             report["data_wait"] = data_wait_benchmark(work, args.train_steps)
             print(f"demo training: data-wait fraction {report['data_wait']['data_wait_frac_mean']:.3f} (mean), "

@@ -168,64 +168,87 @@ def main() -> None:
     # The loader's spawn workers get only the URL: endpoint and credentials from the standard environment.
     os.environ.update(AWS_ENDPOINT_URL=endpoint, AWS_ACCESS_KEY_ID=KEY, AWS_SECRET_ACCESS_KEY=SECRET,
                       AWS_DEFAULT_REGION="us-east-1")
+    url = "s3://bench/cache.zarr"
     try:
         with tempfile.TemporaryDirectory(prefix="bench-s3-") as d:
             work = Path(d)
             t0 = time.perf_counter()
             local = build_cache(work, args.logs, args.frames_per_log, args.feature_dim)
             info["build_s"] = time.perf_counter() - t0
-            size = sum(p.stat().st_size for p in local.rglob("*") if p.is_file())
-            url = "s3://bench/cache.zarr"
-            fs = CacheLocation(url, opts).fs
-            fs.mkdir("bench")
-            t0 = time.perf_counter()
-            fs.put(str(local) + "/", "bench/cache.zarr", recursive=True)
-            up = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            staged = work / "staged.zarr"
-            fs.get("bench/cache.zarr/", str(staged), recursive=True)
-            down = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            ok = verify_cache(staged).ok
-            ver = time.perf_counter() - t0
-            assert ok, "the staged copy does not verify"
-            info["store"] = {"bytes": size, "samples": len(CacheReader(local)), "shards": CacheReader(local).layout.num_shards,
-                             "upload_MB_per_s": size / up / 1e6, "stage_MB_per_s": size / down / 1e6,
-                             "stage_s": down, "verify_staged_s": ver}
-
-            n = len(CacheReader(local))
-            rng = np.random.default_rng(0)
-            batches = [np.sort(rng.choice(n, args.batch, replace=False)) for _ in range(args.batches + 1)]
-            rows = {}
-            rows["local, warm"] = time_reader(CacheReader(local), batches)
-            evict(local)
-            cold = CacheReader(local)
-            cold.get_batch(batches[0])
-            evict(local)
-            rows["local, cold"] = time_reader_cold(cold, batches, local)
-            rows["s3, ranged"] = time_reader(CacheReader(url, storage_options=opts), batches, GetCounter())
-            rows["s3, zarr slicing"] = time_reader(CacheReader(url, storage_options=opts, ranged_reads=False), batches,
-                                                   GetCounter())
-            if args.workers:
-                rows[f"local, DataLoader {args.workers} spawn workers"] = time_loader(CacheReader(local), batches,
-                                                                                       args.workers)
-                rows[f"s3, ranged, DataLoader {args.workers} spawn workers"] = time_loader(CacheReader(url), batches,
-                                                                                            args.workers)
+            info["store"] = upload_and_stage(local, url, opts, work)
+            rows = time_read_paths(local, url, opts, args)
             info["rows"] = rows
             per_sample = next(iter(rows.values()))["MB_per_s"] / next(iter(rows.values()))["samples_per_s"]
             info["MB_per_sample"] = per_sample
     finally:
         proc.terminate()
         proc.wait()
+    info["ratios"] = read_path_ratios(rows, args.workers)
+    print_report(info, args)
+    if args.json:
+        args.json.write_text(json.dumps(info, indent=1))
 
-    ratio = lambda a, b: rows[a]["samples_per_s"] / rows[b]["samples_per_s"]  # noqa: E731
-    info["ratios"] = {"s3 ranged / local warm": ratio("s3, ranged", "local, warm"),
-                      "s3 ranged / local cold": ratio("s3, ranged", "local, cold"),
-                      "s3 ranged / s3 zarr slicing": ratio("s3, ranged", "s3, zarr slicing")}
+
+def upload_and_stage(local: Path, url: str, opts: dict, work: Path) -> dict:
+    """Upload the store, stage it back to local disk and verify the staged copy: sizes and rates."""
+    size = sum(p.stat().st_size for p in local.rglob("*") if p.is_file())
+    fs = CacheLocation(url, opts).fs
+    fs.mkdir("bench")
+    t0 = time.perf_counter()
+    fs.put(str(local) + "/", "bench/cache.zarr", recursive=True)
+    up = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    staged = work / "staged.zarr"
+    fs.get("bench/cache.zarr/", str(staged), recursive=True)
+    down = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ok = verify_cache(staged).ok
+    ver = time.perf_counter() - t0
+    assert ok, "the staged copy does not verify"
+    return {"bytes": size, "samples": len(CacheReader(local)), "shards": CacheReader(local).layout.num_shards,
+            "upload_MB_per_s": size / up / 1e6, "stage_MB_per_s": size / down / 1e6,
+            "stage_s": down, "verify_staged_s": ver}
+
+
+def time_read_paths(local: Path, url: str, opts: dict, args) -> dict[str, dict]:
+    """The same random batches through every read path: local warm and cold, S3 ranged and zarr slicing, and
+    (with ``args.workers``) DataLoaders over local and S3."""
+    n = len(CacheReader(local))
+    rng = np.random.default_rng(0)
+    batches = [np.sort(rng.choice(n, args.batch, replace=False)) for _ in range(args.batches + 1)]
+    rows = {}
+    rows["local, warm"] = time_reader(CacheReader(local), batches)
+    evict(local)
+    cold = CacheReader(local)
+    cold.get_batch(batches[0])
+    evict(local)
+    rows["local, cold"] = time_reader_cold(cold, batches, local)
+    rows["s3, ranged"] = time_reader(CacheReader(url, storage_options=opts), batches, GetCounter())
+    rows["s3, zarr slicing"] = time_reader(CacheReader(url, storage_options=opts, ranged_reads=False), batches,
+                                           GetCounter())
     if args.workers:
-        info["ratios"]["s3 / local, DataLoader"] = ratio(f"s3, ranged, DataLoader {args.workers} spawn workers",
-                                                         f"local, DataLoader {args.workers} spawn workers")
-    st = info["store"]
+        rows[f"local, DataLoader {args.workers} spawn workers"] = time_loader(CacheReader(local), batches,
+                                                                               args.workers)
+        rows[f"s3, ranged, DataLoader {args.workers} spawn workers"] = time_loader(CacheReader(url), batches,
+                                                                                    args.workers)
+    return rows
+
+
+def read_path_ratios(rows: dict[str, dict], workers: int) -> dict[str, float]:
+    def ratio(a: str, b: str) -> float:
+        return rows[a]["samples_per_s"] / rows[b]["samples_per_s"]
+
+    ratios = {"s3 ranged / local warm": ratio("s3, ranged", "local, warm"),
+              "s3 ranged / local cold": ratio("s3, ranged", "local, cold"),
+              "s3 ranged / s3 zarr slicing": ratio("s3, ranged", "s3, zarr slicing")}
+    if workers:
+        ratios["s3 / local, DataLoader"] = ratio(f"s3, ranged, DataLoader {workers} spawn workers",
+                                                 f"local, DataLoader {workers} spawn workers")
+    return ratios
+
+
+def print_report(info: dict, args) -> None:
+    st, rows = info["store"], info["rows"]
     print(f"machine: {info['machine']}")
     print(f"store: {st['bytes'] / 1e9:.2f} GB, {st['samples']} samples, {st['shards']} shards, "
           f"{info['MB_per_sample']:.1f} MB of tensors per sample; upload {st['upload_MB_per_s']:.0f} MB/s, "
@@ -238,8 +261,6 @@ def main() -> None:
     print()
     for k, v in info["ratios"].items():
         print(f"ratio {k}: {v:.2f}")
-    if args.json:
-        args.json.write_text(json.dumps(info, indent=1))
 
 
 def time_reader_cold(reader: CacheReader, batches: list[np.ndarray], store: Path) -> dict:
