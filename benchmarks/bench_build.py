@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -122,6 +123,39 @@ def read_benchmark(store: Path, batch_size: int, batches: int = 12) -> dict:
 
 
 def main() -> None:
+    args = parse_args()
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_build_"))
+    t0 = time.perf_counter()
+    ds = write_demo_dataset(work / "data", num_logs=args.logs, frames_per_log=args.frames_per_log, seed=0,
+                            image_cameras=CAMERAS, workers=min(args.logs, os.cpu_count() or 1))
+    t_world = time.perf_counter() - t0
+    split_file = write_all_logs_split(ds, work)
+    runs = run_repeats(args, ds, split_file, work)
+    out = runs[0]["out"]
+    for run in runs[1:]:
+        shutil.rmtree(run["out"], ignore_errors=True)
+    read = read_benchmark(out, args.batch_size)
+    counts, sizes = storage_results(out)
+    results = {
+        "machine": machine(),
+        "world": {"logs": args.logs, "frames_per_log": args.frames_per_log, "image_size": list(ds.image_size),
+                  "cameras": list(CAMERAS), "render_s": round(t_world, 1)},
+        "config": {"feature_dim": args.feature_dim, "workers": args.workers, "batch_size": args.batch_size,
+                   "frames_per_shard": args.frames_per_shard, "device": args.device, "feature_dtype": "float16",
+                   "image_codec": args.image_codec},
+        **counts,
+        **timing_results(runs, args.device),
+        "read": read,
+        **sizes,
+    }
+    print(json.dumps(results, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+    if args.workdir is None:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--logs", type=int, default=2)
     ap.add_argument("--frames-per-log", type=int, default=100)
@@ -139,28 +173,26 @@ def main() -> None:
         args.device = str(resolve_device(args.device))
     except DeviceError as exc:
         ap.error(str(exc))
+    return args
 
-    work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_build_"))
-    data = work / "data"
-    t0 = time.perf_counter()
-    ds = write_demo_dataset(data, num_logs=args.logs, frames_per_log=args.frames_per_log, seed=0,
-                            image_cameras=CAMERAS, workers=min(args.logs, os.cpu_count() or 1))
-    t_world = time.perf_counter() - t0
-    # One scene filter over every log of the world (train + test): NAVSIM windows, stride 1.
+
+def write_all_logs_split(ds, work: Path) -> Path:
+    """One scene filter over every log of the world (train + test): NAVSIM windows, stride 1."""
     filt = yaml.safe_load((ds.split_dir / "scene_filter" / f"{ds.train_split}.yaml").read_text())
     filt["log_names"] = list(ds.train_logs) + list(ds.test_logs)
     split_file = work / "all_logs.yaml"
     split_file.write_text(yaml.safe_dump(filt))
+    return split_file
 
-    import resource
 
-    def cpu_s() -> float:
-        a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-        return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime  # children: the decode pool, once it exits
+def cpu_s() -> float:
+    """CPU seconds of this process and its waited-for children (the decode pool, once it exits)."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
-    # Each repeat builds a fresh store and then runs each stage alone on its frames. On a shared VM the
-    # same work varies by +-20% from minute to minute, so the headline ratio is best build wall over best
-    # slowest stage, each the best of the repeats; every repeat's own ratio is reported too.
+
+def run_repeats(args: argparse.Namespace, ds, split_file: Path, work: Path) -> list[dict]:
+    """Each repeat builds a fresh store and then runs each stage alone on its frames."""
     runs = []
     for r in range(args.repeats):
         out = work / f"bench_{r}.zarr"
@@ -176,9 +208,13 @@ def main() -> None:
         standalone, standalone_split = standalone_stages(cfg, out, work)
         runs.append({"res": res, "build_cpu": build_cpu, "load": l0, "standalone": standalone,
                      "split": standalone_split, "out": out})
-    out = runs[0]["out"]
-    for run in runs[1:]:
-        shutil.rmtree(run["out"], ignore_errors=True)
+    return runs
+
+
+def timing_results(runs: list[dict], device: str) -> dict:
+    """Build throughput and stage times. On a shared VM the same work varies by +-20% from minute to minute,
+    so the headline ratio is best build wall over best slowest stage, each the best of the repeats; every
+    repeat's own ratio is reported too."""
     best = min(runs, key=lambda run: run["res"].process_s)
     res, build_cpu, l0 = best["res"], best["build_cpu"], runs[0]["load"]
     st = res.stages
@@ -188,29 +224,12 @@ def main() -> None:
     # With fewer cores than busy stages, the stages cannot all run at full speed at once: the wall time
     # can be no lower than the total standalone work spread over the cores.
     cores = os.cpu_count() or 1
-    lower_bound = max(slowest, sum(standalone.values()) / cores) if args.device == "cpu" else slowest
+    lower_bound = max(slowest, sum(standalone.values()) / cores) if device == "cpu" else slowest
     per_repeat = [{"process_wall_s": round(run["res"].process_s, 2),
                    "slowest_stage_s": round(max(run["standalone"].values()), 2),
                    "wall_over_slowest_stage": round(run["res"].process_s / max(run["standalone"].values()), 3),
                    "load_average_before": round(run["load"], 2)} for run in runs]
-    read = read_benchmark(out, args.batch_size)
-
-    d = describe(out)
-    F, N = d["num_frames"], d["num_samples"]
-    arrays = d["arrays"]
-    per_frame_names = [n for n in arrays if n not in schema.SAMPLE_PLAN_ARRAYS]
-    stored = sum(arrays[n]["bytes_stored"] for n in per_frame_names)
-    raw = sum(arrays[n]["bytes_raw"] for n in per_frame_names)
-    sample_refs = int((zarr.open_group(str(out), mode="r")[schema.SAMPLE_FRAMES][...] >= 0).sum())
-    per_sample = stored / F * sample_refs  # each sample storing its own copies of its frames
-    results = {
-        "machine": machine(),
-        "world": {"logs": args.logs, "frames_per_log": args.frames_per_log, "image_size": list(ds.image_size),
-                  "cameras": list(CAMERAS), "render_s": round(t_world, 1)},
-        "config": {"feature_dim": args.feature_dim, "workers": args.workers, "batch_size": args.batch_size,
-                   "frames_per_shard": args.frames_per_shard, "device": args.device, "feature_dtype": "float16",
-                   "image_codec": args.image_codec},
-        "frames": F, "samples": N, "frame_references": sample_refs,
+    return {
         "frames_per_s": round(res.frames_per_s, 2),
         "process_wall_s": round(res.process_s, 2),
         "stage_s_standalone": {k: round(v, 2) for k, v in {**standalone, **standalone_split}.items()},
@@ -227,18 +246,28 @@ def main() -> None:
         "build_cpu_s": round(build_cpu, 2),
         "build_mean_busy_cores": round(build_cpu / res.wall_s, 2),
         "load_average_before": round(l0, 2),
-        "read": read,
+    }
+
+
+def storage_results(out: Path) -> tuple[dict, dict]:
+    """(frame and sample counts, bytes per stored frame against raw and against storing each sample's frames
+    separately)."""
+    d = describe(out)
+    F = d["num_frames"]
+    arrays = d["arrays"]
+    per_frame_names = [n for n in arrays if n not in schema.SAMPLE_PLAN_ARRAYS]
+    stored = sum(arrays[n]["bytes_stored"] for n in per_frame_names)
+    raw = sum(arrays[n]["bytes_raw"] for n in per_frame_names)
+    sample_refs = int((zarr.open_group(str(out), mode="r")[schema.SAMPLE_FRAMES][...] >= 0).sum())
+    per_sample = stored / F * sample_refs  # each sample storing its own copies of its frames
+    counts = {"frames": F, "samples": d["num_samples"], "frame_references": sample_refs}
+    return counts, {
         "bytes_per_frame_stored": round(stored / F),
         "bytes_per_frame_raw": round(raw / F),
         "stored_over_raw": round(stored / raw, 4),
         "images_stored_over_raw": round(arrays["images"]["bytes_stored"] / arrays["images"]["bytes_raw"], 4),
         "per_sample_storage_over_dedupe": round(per_sample / stored, 3),
     }
-    print(json.dumps(results, indent=1))
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
-    if args.workdir is None:
-        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":
