@@ -13,7 +13,7 @@ from typing import Any, Iterable
 import zarr
 
 from cache import schema
-from cache._store import open_array, open_root, read_layout
+from cache._store import open_array, open_root, read_attr, read_layout
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
 from cache.plan import PENDING
@@ -32,14 +32,15 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
     group = open_root(loc, mode="r")
     attrs = group.attrs.asdict()
     layout = read_layout(group)
-    plan_sha = attrs[schema.ATTR_PLAN_SHA256]
+    plan_sha = read_attr(group, schema.ATTR_PLAN_SHA256, str)
     markers = load_markers(loc, layout.num_shards, plan_sha)
     arrays = _array_summaries(group, layout, loc)
     frames = read_frames_table(loc)
     finalized = loc.isfile(schema.MANIFEST)
     report = json.loads(loc.read_bytes(schema.BUILD_REPORT)) if loc.isfile(schema.BUILD_REPORT) else None
     reasons = _count(frames.reason) if finalized else _reasons_from_markers(markers, layout.num_frames)
-    source = attrs.get(schema.ATTR_SOURCE, {})
+    source = attrs.get(schema.ATTR_SOURCE)
+    source = source if isinstance(source, dict) else {}
     return {
         "path": loc.display(),
         "format": attrs.get(schema.ATTR_FORMAT),
@@ -132,7 +133,8 @@ def _layout_fields(layout: schema.CacheLayout) -> dict[str, Any]:
     }
 
 
-def _human_bytes(n: int) -> str:
+def _human_bytes(nbytes: int) -> str:
+    n = float(nbytes)
     for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
         if abs(n) < 1024 or unit == "TiB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"

@@ -22,7 +22,7 @@ import numpy as np
 import zarr
 
 from cache import schema
-from cache._store import open_array, open_root, read_layout
+from cache._store import open_array, open_root, read_attr, read_layout
 from cache.errors import CacheError
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
@@ -92,7 +92,7 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
     report = VerifyReport(loc.display())
     group = open_root(loc, mode="r")  # no cache / wrong version -> CacheError, nothing else to check
     layout = read_layout(group)
-    plan_sha = group.attrs[schema.ATTR_PLAN_SHA256]
+    plan_sha = read_attr(group, schema.ATTR_PLAN_SHA256, str)
     report.shards_total = layout.num_shards
     report.finalized = loc.isfile(schema.MANIFEST)
     if not report.finalized:

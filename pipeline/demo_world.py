@@ -41,7 +41,7 @@ import pickle
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -312,7 +312,7 @@ def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) ->
         patches=patches,
         vehicles=vehicles,
         dash_s=np.arange(rng.uniform(0, 9), length, 9.0),  # 3 m dash, 6 m gap
-        ground_rgb=tuple(int(np.clip(c + tone, 0, 255)) for c in (112, 122, 78)),
+        ground_rgb=_rgb(c + tone for c in (112, 122, 78)),
         sky_top_rgb=(70, 120, 200),
         sky_horizon_rgb=(190, 210, 230),
         sun=sun / np.linalg.norm(sun),
@@ -438,6 +438,12 @@ def _clip(poly: np.ndarray, planes: np.ndarray) -> np.ndarray:
     return poly
 
 
+
+def _rgb(values: Iterable[float]) -> tuple[int, int, int]:
+    """An RGB colour from three values, clipped to 0..255 and truncated to integers."""
+    r, g, b = (int(np.clip(v, 0, 255)) for v in values)
+    return (r, g, b)
+
 class _Canvas:
     _SHIFT = 4  # cv2 fixed-point fraction bits (1/16 px)
 
@@ -487,7 +493,7 @@ class _Canvas:
                     [face_centre + ua + ub, face_centre - ua + ub, face_centre - ua - ub, face_centre + ua - ub]
                 )
                 shade = 0.6 + 0.4 * max(0.0, float(np.dot(normal, sun)))
-                self.fill(quad, tuple(int(min(255, v * shade)) for v in box.colour))
+                self.fill(quad, _rgb(v * shade for v in box.colour))
 
 
 def _sky(size: tuple[int, int], world: _World) -> np.ndarray:

@@ -176,7 +176,9 @@ def _add_log_scenes(scenes: dict[str, Scene], log_path: Path, frames: list[dict]
     log_name = log_path.name.replace(".pkl", "")
     num_frames = scene_filter.num_frames
     cur = scene_filter.current_window_index
-    for start in range(0, len(frames), scene_filter.frame_interval):
+    step = scene_filter.frame_interval
+    assert step is not None  # SceneFilter fills it in (num_frames when the YAML leaves it out)
+    for start in range(0, len(frames), step):
         if start + num_frames > len(frames):
             continue  # window shorter than num_frames
         current = frames[start + cur]
@@ -222,6 +224,7 @@ def resolve_scenes(
             raise SplitError(f"split {split!r} reads data split {resolved_split!r}, not --data-split {data_split!r}")
         data_split = resolved_split
     else:
+        assert split_file is not None  # exactly one of the two (checked above)
         data_split, scene_filter = resolve_split_file(split_file, data_root, data_split)
     scenes = filter_scenes(logs_dir(data_root, data_split), scene_filter, data_split=data_split, progress=progress)
     return data_split, scene_filter, scenes

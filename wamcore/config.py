@@ -109,7 +109,7 @@ def _coerce_union(value: Any, tp: Any, key: str) -> Any:
     raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key=key)
 
 
-def _coerce_sequence(value: Any, tp: Any, key: str) -> tuple | list:
+def _coerce_sequence(value: Any, tp: Any, key: str) -> tuple[Any, ...] | list[Any]:
     """A YAML list as ``tuple[X, ...]``, ``tuple[X, Y]`` (exact length) or ``list[X]``."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
