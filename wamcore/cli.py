@@ -18,6 +18,8 @@ from typing import Any
 
 import click
 
+from wamcore.version import code_version_string
+
 # -h beside --help on the group and, inherited through click's context, on every sub-command.
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 
@@ -36,8 +38,6 @@ def error_message(exc: BaseException) -> str:
 def _print_version(ctx: click.Context, _param: click.Parameter, value: bool) -> None:
     if not value or ctx.resilient_parsing:
         return
-    from wamcore.version import code_version_string
-
     # The same string a cache records (code_version) and a checkpoint's code_version gives.
     click.echo(f"{ctx.find_root().info_name} {code_version_string()}")
     ctx.exit(0)
