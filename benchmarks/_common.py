@@ -7,6 +7,8 @@ import os
 import platform
 from pathlib import Path
 
+from cache.sample import CAMERAS
+
 
 def cpu_model() -> str:
     try:
@@ -41,7 +43,7 @@ def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: in
     from pipeline.demo_world import write_demo_dataset
 
     ds = write_demo_dataset(work / "data", num_logs=logs, frames_per_log=frames_per_log, seed=0, image_size=image_size,
-                            image_cameras=("CAM_L0", "CAM_F0", "CAM_R0"), workers=2)
+                            image_cameras=CAMERAS, workers=2)
     split = work / "all_logs.yaml"
     split.write_text(yaml.safe_dump({"num_history_frames": 4, "num_future_frames": 10, "frame_interval": 1,
                                      "has_route": True, "log_names": ds.train_logs + ds.test_logs}))

@@ -46,8 +46,7 @@ def absolute_to_relative_se2(poses: np.ndarray, origin: np.ndarray) -> np.ndarra
     out = np.empty(poses.shape, dtype=np.float64)  # (..., 3)
     out[..., 0] = c * dx + s * dy
     out[..., 1] = -s * dx + c * dy
-    dt = poses[..., 2] - t0
-    out[..., 2] = np.arctan2(np.sin(dt), np.cos(dt))
+    out[..., 2] = wrap_angle(poses[..., 2] - t0)
     return out
 
 
