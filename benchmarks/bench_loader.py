@@ -326,6 +326,8 @@ def _random_batch(exp, dev: torch.device, b: int) -> dict:
     return {"images": torch.randint(0, 256, (b, T, M, H, W, 3), dtype=torch.uint8, device=dev),
             "features": torch.randn(b, T, M, gh * gw, exp.model.geometry.teacher_feature_dim, device=dev).half(),
             "ego_status": status, "frame_mask": torch.ones(b, T, dtype=torch.bool, device=dev),
+            "ego_valid": torch.ones(b, T, dtype=torch.bool, device=dev),
+            "trajectory_valid": torch.ones(b, dtype=torch.bool, device=dev),
             "command": torch.ones(b, dtype=torch.long, device=dev),
             "current_index": torch.full((b,), exp.model.current_index, dtype=torch.long, device=dev),
             "trajectory": torch.randn(b, 8, 3, device=dev)}

@@ -57,7 +57,7 @@ class CacheReader:
 
     ``reader[i]`` / ``reader.get_batch(indices)`` return dicts of numpy arrays (see docs/design.md "Reader"):
     ``images`` (T, M, H, W, 3) uint8, ``features`` (T, M, S, D), ``intrinsics``, ``cam2ego``, ``ego_status``,
-    ``frame_mask`` (T,), ``trajectory`` (8, 3), ``trajectory_valid`` (), ``command``, ``current_index``,
+    ``frame_mask`` (T,), ``ego_valid`` (T,), ``trajectory`` (8, 3), ``trajectory_valid`` (), ``command``, ``current_index``,
     ``sample_index``; batches add a leading (B,) axis. ``images=False`` / ``features=False`` leave those keys
     out and never touch their arrays. ``max_gap`` merges runs separated by at most that many frames.
     ``path`` is a directory or an fsspec URL; ``storage_options`` go to fsspec for a URL (endpoint,
@@ -285,6 +285,8 @@ class CacheReader:
         out["intrinsics"] = per_frame(schema.INTRINSICS, np.float32)
         out["cam2ego"] = per_frame(schema.CAM2EGO, np.float32)
         out["ego_status"] = per_frame(schema.EGO_STATUS, np.float32)
+        # Ego status is known for every frame of the log, with or without images (NaN for an unusable entry).
+        out["ego_valid"] = exists & np.isfinite(np.asarray(st[schema.EGO_STATUS])[safe]).all(axis=-1)
         out["frame_mask"] = mask
         out["trajectory"] = np.where(traj_ok[:, None, None], np.nan_to_num(traj, nan=0.0), 0.0).astype(np.float32)
         out["trajectory_valid"] = traj_ok

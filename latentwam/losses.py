@@ -2,21 +2,23 @@
 
     L = w_traj L_traj + w_align L_align + w_wm L_wm + w_ego L_ego,   weights 1.0 / 0.1 / 0.2 / 0.1
 
-* L_traj  = L1 between the current command's candidate and the expert's 8 poses (x, y, heading).
+* L_traj  = L1 between the current command's candidate and the expert's 8 poses (x, y, heading), the heading
+  difference wrapped to [-pi, pi] (targets are wrapped, so +3.1 vs -3.1 is 0.08 rad apart, not 6.2).
 * L_align = 1 - cos(LN(phi(X)), LN(f_g)) per patch token, LayerNorm without affine over channels on both,
-  averaged over the patches of valid frames (``frame_mask``).
-* L_wm    = MSE between predicted and EMA-target world status of frames 1..T-1 (0-based), averaged over
-  valid predictions (target frame valid and some valid context frame: ``outputs["world_valid"]``).
+  averaged over the patches of the frames that have teacher features.
+* L_wm    = MSE between predicted and EMA-target world status of frames 1..T-1 (0-based).
 * L_ego   = CE(command) + MSE(velocity) + MSE(acceleration) on the predicted ego tokens of frames 1..T-1,
-  targets from ``ego_status`` of those frames, same mask as L_wm.
+  targets from ``ego_status`` of those frames.
 
-All terms are computed in float32 (also under bf16 autocast). Terms whose head is absent (an ablation) are
-absent from the returned dict.
+Each term is averaged over exactly the units it has a target for; ``loss_masks`` is the one place that says
+which (docs/design.md "Loss masks"). All terms are computed in float32 (also under bf16 autocast). Terms whose
+head is absent (an ablation) are absent from the returned dict.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -43,12 +45,80 @@ class LossConfig:
     """Weight of L_a inside L_ego (§3.5: 1)."""
     wm_target_layernorm: bool = False
     """Layer-norm the EMA targets before the MSE (I-JEPA does); paper silent, says plain MSE: off."""
+    traj_missing_camera: Literal["drop", "keep"] = "drop"
+    """A sample whose current frame lacks a camera image (missing or corrupt: the build writes black crops)
+    or its teacher features: ``drop`` leaves it out of L_traj, because imitating the expert from black views
+    teaches the planner to ignore its inputs; ``keep`` trains on it anyway. The batch does not say which
+    camera is missing, so ``keep`` keeps every sample whose current frame is invalid."""
 
     def __post_init__(self) -> None:
         for name in ("traj_weight", "align_weight", "wm_weight", "ego_weight", "ego_command_weight",
                      "ego_velocity_weight", "ego_acceleration_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"must be >= 0, got {getattr(self, name)}", key=f"loss.{name}")
+        if self.traj_missing_camera not in ("drop", "keep"):
+            raise ConfigError(f"must be drop or keep, got {self.traj_missing_camera!r}",
+                              key="loss.traj_missing_camera")
+
+
+@dataclass
+class LossMasks:
+    """Which units each term averages over (True: computed on it).
+
+    * ``traj`` (B,): samples.
+    * ``align`` (B, T'): frames the geometric projector predicted (``outputs["geometry_frames"]``).
+    * ``wm`` (B, T-1): predictions of frames 1..T-1.
+    * ``ego`` (B, T-1): predicted ego tokens of frames 1..T-1.
+    """
+
+    traj: torch.Tensor
+    align: torch.Tensor | None
+    wm: torch.Tensor | None
+    ego: torch.Tensor | None
+
+
+def loss_masks(outputs: dict, batch: dict, config: LossConfig) -> LossMasks:
+    """The masks of the four terms, from the batch's validity keys (the one place they are defined).
+
+    ``frame_mask`` (B, T) is True where the frame exists with all camera images decoded and finite teacher
+    features; ``ego_valid`` (B, T) where the frame exists in the log with a finite ego status, images or not.
+
+    * L_traj: a finite target, and (``traj_missing_camera: drop``) a valid current frame.
+    * L_align: the frame has images and teacher features.
+    * L_wm: the target frame has images (its EMA target is encoded from them) and some context frame the
+      prediction attends to (frames before it, block-causal) has images.
+    * L_ego: the target frame's ego status is known; its images are not needed.
+    """
+    valid = batch["frame_mask"].bool()  # (B, T)
+    traj = batch["trajectory_valid"].bool()
+    if config.traj_missing_camera == "drop":
+        cur = batch["current_index"].long()
+        traj = traj & valid.gather(1, cur[:, None])[:, 0]
+    align = None
+    if "geometry_pred" in outputs:
+        align = valid[:, outputs["geometry_frames"]] if "geometry_frames" in outputs else valid
+    wm = ego = None
+    if "world_pred" in outputs:
+        seen = valid[:, :-1].to(torch.int8).cummax(dim=1).values.bool()  # some valid context frame <= i
+        wm = valid[:, 1:] & seen
+    if "ego_command_logits" in outputs:
+        ego = batch["ego_valid"].bool()[:, 1:]
+    return LossMasks(traj, align, wm, ego)
+
+
+def valid_fractions(masks: LossMasks) -> dict[str, float]:
+    """``valid_frac_<term>``: the fraction of the term's units (see ``LossMasks``) it was computed on."""
+    out = {}
+    for name in ("traj", "align", "wm", "ego"):
+        m = getattr(masks, name)
+        if m is not None:
+            out[f"valid_frac_{name}"] = float(m.float().mean()) if m.numel() else 0.0
+    return out
+
+
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """Angles wrapped to [-pi, pi] as atan2(sin a, cos a) (the targets' and the evaluation's convention)."""
+    return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -60,18 +130,20 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return total / mask.sum().clamp(min=1)
 
 
-def trajectory_loss(outputs: dict, batch: dict) -> torch.Tensor:
-    """L1 of the selected candidate to the expert poses, mean over poses and (x, y, heading)."""
-    return F.l1_loss(outputs["trajectory"].float(), batch["trajectory"].float())
+def trajectory_loss(outputs: dict, batch: dict, mask: torch.Tensor) -> torch.Tensor:
+    """L1 of the selected candidate to the expert poses, mean over poses and (x, y, heading) of the samples in
+    ``mask`` (B,); the heading difference is wrapped first."""
+    diff = outputs["trajectory"].float() - batch["trajectory"].float()  # (B, 8, 3)
+    diff = torch.cat([diff[..., :2], wrap_angle(diff[..., 2:])], dim=-1)
+    return _masked_mean(diff.abs(), mask)
 
 
-def alignment_loss(outputs: dict, batch: dict) -> torch.Tensor:
-    """1 - cos(LN(phi(X)), LN(f_g)) per patch, averaged over the patches of valid frames."""
+def alignment_loss(outputs: dict, batch: dict, valid: torch.Tensor) -> torch.Tensor:
+    """1 - cos(LN(phi(X)), LN(f_g)) per patch, averaged over the patches of the frames in ``valid`` (B, T')."""
     pred = outputs["geometry_pred"].float()  # (B, T', M, S, D_g)
-    teacher, valid = batch["features"], batch["frame_mask"].bool()  # (B, T, M, S, D_g), (B, T)
+    teacher = batch["features"]  # (B, T, M, S, D_g)
     if pred.shape[1] != teacher.shape[1]:  # only some frames were encoded (world model off)
-        frames = outputs["geometry_frames"]  # (T',)
-        teacher, valid = teacher[:, frames], valid[:, frames]
+        teacher = teacher[:, outputs["geometry_frames"]]
     teacher = teacher.float()
     teacher = torch.where(valid[..., None, None, None], teacher, torch.zeros((), device=teacher.device))
     d = pred.shape[-1]
@@ -79,22 +151,22 @@ def alignment_loss(outputs: dict, batch: dict) -> torch.Tensor:
     return _masked_mean(1.0 - cos, valid)  # cos (B, T', M, S)
 
 
-def world_model_loss(outputs: dict, config: LossConfig) -> torch.Tensor:
+def world_model_loss(outputs: dict, config: LossConfig, valid: torch.Tensor) -> torch.Tensor:
     pred = outputs["world_pred"].float()  # (B, T-1, L, D)
     target = outputs["world_target"].float().detach()
     if config.wm_target_layernorm:
         target = F.layer_norm(target, (target.shape[-1],))
     err = (pred - target).pow(2).mean(dim=(-2, -1))  # (B, T-1)
-    return _masked_mean(err, outputs["world_valid"])
+    return _masked_mean(err, valid)
 
 
-def ego_losses(outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
-    """CE(command), MSE(v), MSE(a) on frames 1..T-1 against their ego status [cmd(4), vx, vy, ax, ay]."""
+def ego_losses(outputs: dict, batch: dict, valid: torch.Tensor) -> dict[str, torch.Tensor]:
+    """CE(command), MSE(v), MSE(a) on frames 1..T-1 against their ego status [cmd(4), vx, vy, ax, ay], over
+    the frames in ``valid`` (B, T-1)."""
     status = batch["ego_status"][:, 1:].float()  # (B, T-1, 8)
-    valid = outputs["world_valid"]  # (B, T-1)
     logits = outputs["ego_command_logits"].float()  # (B, T-1, 4)
     command = status[..., COMMAND_SLICE]
-    # Frames without a command (all-zero one-hot, e.g. a missing frame) are left out of the CE.
+    # A frame without a command (all-zero one-hot) has no class to predict: left out of the CE.
     cmd_valid = valid & (command.sum(-1) > 0)
     ce = F.cross_entropy(logits.flatten(0, 1), command.argmax(-1).flatten(), reduction="none")
     vel = (outputs["ego_velocity"].float() - status[..., VELOCITY_SLICE]).pow(2).mean(-1)
@@ -111,23 +183,25 @@ def compute_losses(outputs: dict, batch: dict, config: LossConfig) -> dict[str, 
 
     Args:
         outputs: ``LatentWAM.forward(batch)``.
-        batch: the same batch (needs ``trajectory``, ``frame_mask``, ``ego_status``, ``features`` in distill mode).
-        config: weights.
+        batch: the same batch (needs ``trajectory``, ``trajectory_valid``, ``current_index``, ``frame_mask``,
+            ``ego_status``, ``ego_valid``, ``features`` in distill mode).
+        config: weights and the L_traj policy for a current frame with a missing camera.
 
     Returns:
         float32 scalars: ``traj``, ``align`` (distill mode), ``wm`` (world model on), ``ego`` with its parts
         ``ego_command``, ``ego_velocity``, ``ego_acceleration`` (ego supervision on), and ``total``.
     """
-    terms: dict[str, torch.Tensor] = {"traj": trajectory_loss(outputs, batch)}
+    masks = loss_masks(outputs, batch, config)
+    terms: dict[str, torch.Tensor] = {"traj": trajectory_loss(outputs, batch, masks.traj)}
     total = config.traj_weight * terms["traj"]
-    if "geometry_pred" in outputs:
-        terms["align"] = alignment_loss(outputs, batch)
+    if masks.align is not None:
+        terms["align"] = alignment_loss(outputs, batch, masks.align)
         total = total + config.align_weight * terms["align"]
-    if "world_pred" in outputs:
-        terms["wm"] = world_model_loss(outputs, config)
+    if masks.wm is not None:
+        terms["wm"] = world_model_loss(outputs, config, masks.wm)
         total = total + config.wm_weight * terms["wm"]
-    if "ego_command_logits" in outputs:
-        parts = ego_losses(outputs, batch)
+    if masks.ego is not None:
+        parts = ego_losses(outputs, batch, masks.ego)
         terms.update(parts)
         terms["ego"] = (config.ego_command_weight * parts["ego_command"]
                         + config.ego_velocity_weight * parts["ego_velocity"]

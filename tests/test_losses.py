@@ -1,4 +1,4 @@
-"""Latent-WAM losses (paper §3.5): weights, each term's math, and masking of invalid frames."""
+"""Latent-WAM losses (paper §3.5): weights, each term's math, and the masks each term is averaged over."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from cache.sample import wrap_angle
 from latentwam.config import load_experiment
-from latentwam.losses import LossConfig, compute_losses
+from latentwam.losses import LossConfig, compute_losses, loss_masks, valid_fractions
 from wamcore.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,8 +27,11 @@ def fake(seed: int = 0, *, b: int = B) -> tuple[dict, dict]:
         "features": torch.randn(b, T, M, S, DG, generator=g).half(),
         "ego_status": ego,
         "frame_mask": torch.ones(b, T, dtype=torch.bool),
+        "ego_valid": torch.ones(b, T, dtype=torch.bool),
         "trajectory": torch.randn(b, 8, 3, generator=g),
+        "trajectory_valid": torch.ones(b, dtype=torch.bool),
         "command": cmd[:, 1].clone(),
+        "current_index": torch.ones(b, dtype=torch.long),
     }
     cands = torch.randn(b, 4, 8, 3, generator=g, requires_grad=True)
     outputs = {
@@ -37,12 +41,18 @@ def fake(seed: int = 0, *, b: int = B) -> tuple[dict, dict]:
         "geometry_frames": torch.arange(T),
         "world_pred": torch.randn(b, T - 1, L, D, generator=g, requires_grad=True),
         "world_target": torch.randn(b, T - 1, L, D, generator=g),
-        "world_valid": torch.ones(b, T - 1, dtype=torch.bool),
         "ego_command_logits": torch.randn(b, T - 1, 4, generator=g, requires_grad=True),
         "ego_velocity": torch.randn(b, T - 1, 2, generator=g, requires_grad=True),
         "ego_acceleration": torch.randn(b, T - 1, 2, generator=g, requires_grad=True),
     }
     return outputs, batch
+
+
+def _l1(diff: torch.Tensor) -> torch.Tensor:
+    """Reference L_traj of a (..., 8, 3) difference: heading wrapped with numpy, mean of the absolute values."""
+    d = diff.detach().clone()
+    d[..., 2] = torch.from_numpy(wrap_angle(d[..., 2].numpy())).float()
+    return d.abs().mean()
 
 
 def test_paper_weights_and_total():
@@ -67,7 +77,7 @@ def test_paper_weights_and_total():
 def test_trajectory_l1_uses_only_the_selected_candidate():
     out, batch = fake(1)
     terms = compute_losses(out, batch, LossConfig())
-    torch.testing.assert_close(terms["traj"], (out["trajectory"] - batch["trajectory"]).abs().mean())
+    torch.testing.assert_close(terms["traj"], _l1(out["trajectory"] - batch["trajectory"]))
     terms["traj"].backward()
     grad = out["trajectory_candidates"].grad  # (B, K, 8, 3)
     for b in range(B):
@@ -95,10 +105,9 @@ def test_alignment_is_one_minus_cosine_of_layernormed_features():
 def test_invalid_frames_are_masked_everywhere():
     out, batch = fake(4)
     base = compute_losses(out, batch, LossConfig())
-    # Frame 3 (offset +8) of sample 0 is missing: its features are NaN (never written) and its predictions
-    # garbage. The world model marks predictions of that frame invalid (world_valid[:, 2]).
+    # Frame 3 (offset +8) of sample 0 has no images: its features are NaN (never written) and its predictions
+    # garbage. Its ego status is still known (the log has the frame).
     batch["frame_mask"][0, 3] = False
-    out["world_valid"] = batch["frame_mask"][:, 1:].clone()
     batch["features"][0, 3] = float("nan")
     terms = compute_losses(out, batch, LossConfig())
     assert all(torch.isfinite(v) for v in terms.values())
@@ -106,11 +115,12 @@ def test_invalid_frames_are_masked_everywhere():
     cos = F.cosine_similarity(F.layer_norm(pred, (DG,)), F.layer_norm(tea, (DG,)), dim=-1)  # (B, T, M, S)
     valid = batch["frame_mask"][:, :, None, None].expand_as(cos)
     torch.testing.assert_close(terms["align"], (1 - cos)[valid].mean())
+    wm_valid = batch["frame_mask"][:, 1:]
     err = (out["world_pred"] - out["world_target"]).pow(2).mean(dim=(-2, -1))  # (B, T-1)
-    torch.testing.assert_close(terms["wm"], err[out["world_valid"]].mean())
+    torch.testing.assert_close(terms["wm"], err[wm_valid].mean())
     vel = (out["ego_velocity"] - batch["ego_status"][:, 1:, 4:6]).pow(2).mean(-1)
-    torch.testing.assert_close(terms["ego_velocity"], vel[out["world_valid"]].mean())
-    assert terms["traj"] == base["traj"]  # the trajectory target is always present
+    torch.testing.assert_close(terms["ego_velocity"], vel.mean())  # images are not needed for L_ego
+    assert terms["traj"] == base["traj"] and terms["ego"] == base["ego"]
     # masked entries receive no gradient and cannot make gradients NaN
     terms["total"].backward()
     for name in ("geometry_pred", "world_pred", "ego_velocity", "ego_command_logits"):
@@ -118,13 +128,108 @@ def test_invalid_frames_are_masked_everywhere():
         assert torch.isfinite(g).all(), name
     assert out["geometry_pred"].grad[0, 3].abs().sum() == 0
     assert out["world_pred"].grad[0, 2].abs().sum() == 0
-    assert out["ego_velocity"].grad[0, 2].abs().sum() == 0
+    assert out["ego_velocity"].grad[0, 2].abs().sum() > 0
     # changing masked predictions does not change the loss
     with torch.no_grad():
         out["world_pred"][0, 2] += 100.0
         out["geometry_pred"][0, 3] *= -1
     again = compute_losses(out, batch, LossConfig())
     torch.testing.assert_close(again["total"], terms["total"])
+
+
+# (batch edit, prediction whose gradient must vanish, terms that must change): one validity bit off each.
+_PRED = {"traj": "trajectory_candidates", "align": "geometry_pred", "wm": "world_pred", "ego": "ego_velocity"}
+
+
+def _off_target(batch):
+    batch["trajectory_valid"][0] = False  # sample 0's log ends before the 4 s target
+
+
+def _off_current_frame(batch):
+    batch["frame_mask"][0, 1] = False  # sample 0's current frame has a missing camera
+
+
+def _off_future_images(batch):
+    batch["frame_mask"][0, 3] = False  # sample 0's +8 frame has no images
+
+
+def _off_ego(batch):
+    batch["ego_valid"][0, 3] = False  # sample 0's +8 frame is not in the log
+
+
+CASES = [
+    (_off_target, {"traj": (0,)}),
+    (_off_current_frame, {"traj": (0,), "align": (0, 1), "wm": (0, 0)}),
+    (_off_future_images, {"align": (0, 3), "wm": (0, 2)}),
+    (_off_ego, {"ego": (0, 2)}),
+]
+
+
+def _grads(out, batch, cfg=LossConfig()):
+    terms = compute_losses(out, batch, cfg)
+    grads = {}
+    for name, key in _PRED.items():
+        out[key].grad = None
+        terms[name].backward(retain_graph=True)
+        g = out[key].grad
+        grads[name] = g[torch.arange(B), batch["command"]] if name == "traj" else g
+    return {k: v.detach() for k, v in terms.items()}, grads
+
+
+@pytest.mark.parametrize("edit,masked", CASES, ids=lambda c: getattr(c, "__name__", ""))
+def test_one_validity_bit_changes_exactly_its_terms(edit, masked):
+    out, batch = fake(8)
+    base, _ = _grads(out, batch)
+    edit(batch)
+    terms, grads = _grads(out, batch)
+    for name in _PRED:
+        if name not in masked:
+            torch.testing.assert_close(terms[name], base[name], msg=name)
+            continue
+        assert terms[name] != base[name], name
+        g = grads[name]
+        assert g[masked[name]].abs().sum() == 0, name  # the masked unit gets no gradient
+        keep = torch.ones(g.shape[:len(masked[name])], dtype=torch.bool)
+        keep[masked[name]] = False
+        assert (g[keep].flatten(1).abs().sum(-1) > 0).all(), name  # every other unit does
+
+
+def test_traj_missing_camera_policy():
+    out, batch = fake(9)
+    _off_current_frame(batch)
+    drop = compute_losses(out, batch, LossConfig())["traj"]
+    keep = compute_losses(out, batch, LossConfig(traj_missing_camera="keep"))["traj"]
+    diff = out["trajectory"] - batch["trajectory"]
+    torch.testing.assert_close(drop, _l1(diff[1]))
+    torch.testing.assert_close(keep, _l1(diff))
+    batch["trajectory_valid"][0] = False  # a sample without a target is out whatever the policy
+    torch.testing.assert_close(compute_losses(out, batch, LossConfig(traj_missing_camera="keep"))["traj"],
+                               _l1(diff[1]))
+    with pytest.raises(ConfigError, match="loss.traj_missing_camera"):
+        LossConfig(traj_missing_camera="black")
+
+
+def test_heading_difference_is_wrapped():
+    out, batch = fake(10)
+    pred = batch["trajectory"].clone()
+    pred[..., 2] = -3.1
+    batch["trajectory"][..., 2] = 3.1
+    out["trajectory"] = pred.requires_grad_(True)
+    # only the heading differs: the L1 is a third of |wrap(-3.1 - 3.1)| = 2 pi - 6.2 = 0.083 rad
+    traj = compute_losses(out, batch, LossConfig())["traj"]
+    assert 3 * traj.item() == pytest.approx(2 * torch.pi - 6.2, abs=1e-5)
+    traj.backward()
+    # descent goes the short way round: it lowers -3.1 towards -pi (= +pi), not up through 0 to +3.1
+    assert (out["trajectory"].grad[..., 2] > 0).all()
+
+
+def test_valid_fractions_count_the_units_each_term_averages_over():
+    out, batch = fake(11)
+    _off_current_frame(batch)
+    _off_ego(batch)
+    frac = valid_fractions(loss_masks(out, batch, LossConfig()))
+    assert frac == pytest.approx({"valid_frac_traj": 1 / 2, "valid_frac_align": 7 / 8, "valid_frac_wm": 5 / 6,
+                                  "valid_frac_ego": 5 / 6})
 
 
 def test_ego_command_cross_entropy_and_missing_commands():

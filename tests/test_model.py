@@ -40,7 +40,9 @@ def make_batch(cfg: ModelConfig, b: int = 2, seed: int = 0) -> dict[str, torch.T
         "features": torch.randn(b, t, m, gh * gw, cfg.geometry.teacher_feature_dim, generator=g).half(),
         "ego_status": ego,
         "frame_mask": torch.ones(b, t, dtype=torch.bool),
+        "ego_valid": torch.ones(b, t, dtype=torch.bool),
         "trajectory": torch.randn(b, 8, 3, generator=g),
+        "trajectory_valid": torch.ones(b, dtype=torch.bool),
         "command": cmd[:, cur].clone(),
         "current_index": torch.full((b,), cur, dtype=torch.long),
     }
