@@ -48,7 +48,7 @@ from latentwam.compat import check_cache_compatible, input_record
 from latentwam.config import ExperimentConfig, TrainConfig, to_dict
 from latentwam.dataset import CacheDataset, build_loader
 from latentwam.evaluate import HORIZONS_S
-from latentwam.losses import compute_losses
+from latentwam.losses import compute_losses, loss_masks, valid_fractions
 from latentwam.model import LatentWAM, build_model, ema_momentum
 from latentwam.sampling import EpochSampler, split_by_log, steps_per_epoch
 
@@ -521,6 +521,8 @@ class StepStats:
 
     lr: float
     terms: dict[str, float]  # loss terms of this rank, averaged over the micro-steps
+    valid_fracs: dict[str, float]  # valid_frac_<term>: fraction of the term's units it was computed on, averaged
+    # over the micro-steps (units: samples for traj, frames for align, predicted frames for wm and ego)
     grad_norm: float
     momentum: float
     data_wait_s: float
@@ -538,6 +540,7 @@ def train_step(ts: TrainState) -> StepStats:
     t_step = time.perf_counter()
     wait = 0.0
     terms: dict[str, float] = {}
+    fracs: dict[str, float] = {}
     for micro in range(accum):
         t0 = time.perf_counter()
         batch = next_batch(ts)
@@ -551,6 +554,8 @@ def train_step(ts: TrainState) -> StepStats:
             (losses["total"] / accum).backward()
         for k, v in losses.items():
             terms[k] = terms.get(k, 0.0) + float(v.detach()) / accum  # CPU-GPU sync point (logging)
+        for k, f in valid_fractions(loss_masks(outputs, batch, ts.experiment.loss)).items():
+            fracs[k] = fracs.get(k, 0.0) + f / accum
     params = [p for g in ts.optimizer.param_groups for p in g["params"]]
     max_norm = cfg.grad_clip if cfg.grad_clip is not None else float("inf")
     grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
@@ -562,7 +567,7 @@ def train_step(ts: TrainState) -> StepStats:
     momentum = ema_momentum(ts.step, total, ts.experiment.model.ema)
     ts.model.update_ema(momentum)
     ts.step += 1
-    return StepStats(lr, terms, grad_norm, momentum, wait, time.perf_counter() - t_step)
+    return StepStats(lr, terms, fracs, grad_norm, momentum, wait, time.perf_counter() - t_step)
 
 
 def log_step(ts: TrainState, stats: StepStats, bar: Progress) -> None:
@@ -574,6 +579,7 @@ def log_step(ts: TrainState, stats: StepStats, bar: Progress) -> None:
     terms = _mean_over_ranks(stats.terms, ts.dist)
     rec = {"step": ts.step, "epoch": ts.epoch, "lr": stats.lr, "loss": terms.pop("total")}
     rec.update({f"loss/{k}": v for k, v in terms.items()})
+    rec.update(_mean_over_ranks(stats.valid_fracs, ts.dist))
     rec.update({"grad_norm": stats.grad_norm, "ema_momentum": stats.momentum,
                 "samples_per_s": cfg.global_batch_size / dt, "data_wait_frac": wait / dt,
                 "step_time_s": dt, "time": time.time()})

@@ -69,6 +69,12 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
     # 14 training samples / 4 per step = 3 steps per epoch: stopping at step 2 is mid-epoch, 5 crosses an epoch.
     whole = run(_experiment(test_logs), path, tmp_path / "whole", progress=False)
     assert whole.finished and whole.step == 5
+    rows = [json.loads(line) for line in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    steps = [r for r in rows if "event" not in r]
+    assert [r["step"] for r in steps] == [1, 2, 3, 4, 5]
+    for r in steps:  # the share of the batch each loss term was computed on
+        fracs = [r[f"valid_frac_{t}"] for t in ("traj", "align", "wm", "ego")]
+        assert all(0.0 <= f <= 1.0 for f in fracs), r
     part = run(_experiment(test_logs, "train.stop_at_step=2"), path, tmp_path / "part", progress=False)
     assert not part.finished and part.step == 2
     assert [s for s, _ in list_checkpoints(tmp_path / "part" / "checkpoints")] == [2]
