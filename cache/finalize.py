@@ -20,12 +20,24 @@ import numpy as np
 import zarr
 
 from cache import schema
+from cache.coverage import coverage_arrays, frame_offset_coverage, future_images_warning, supervision_coverage
 from cache.errors import CacheError, CacheIncompleteError
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table, write_frames_table
 from cache.location import CacheLocation, as_location
 from cache.plan import PENDING
 from cache.records import json_bytes, load_failures
 from cache.shard_writer import CacheWriter
+
+
+def _coverage_fields(frames: FrameTable, samples: SampleTable, frame_valid: np.ndarray, ego_status: np.ndarray,
+                     frame_offsets: tuple[int, ...]) -> dict[str, Any]:
+    """The report's coverage: per offset, per loss term (cache.coverage), and the warnings they call for."""
+    arrays = coverage_arrays(frame_offsets, samples.frame_indices, frame_valid, frames.reason, ego_status,
+                             samples.trajectory)
+    offsets = frame_offset_coverage(arrays)
+    warning = future_images_warning(offsets)
+    return {"frame_offset_coverage": offsets, "supervision_coverage": supervision_coverage(arrays),
+            "warnings": [warning] if warning else []}
 
 
 def _build_report(frames: FrameTable, samples: SampleTable, frame_valid: np.ndarray) -> dict[str, Any]:
@@ -139,6 +151,8 @@ def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
                         timestamp=frames.timestamp, shard=frames.shard, valid=valid, reason=reason, detail=detail)
     write_frames_table(loc, frames)
     report = _build_report(frames, samples, valid)
+    ego_status = np.asarray(w.group[schema.EGO_STATUS][...])
+    report.update(_coverage_fields(frames, samples, valid, ego_status, w.layout.frame_offsets))
     loc.write_bytes(schema.BUILD_REPORT, json_bytes(report))
     _remove_stale_temporaries(loc)
     with warnings.catch_warnings():

@@ -13,6 +13,7 @@ from typing import Any, Iterable
 import zarr
 
 from cache import schema
+from cache.coverage import frame_offset_coverage, read_coverage_arrays, supervision_coverage
 from cache._store import open_array, open_root, read_attr, read_layout
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
@@ -56,6 +57,7 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
         "shards_total": layout.num_shards,
         "failed_shards": _failed_shards(loc, markers),
         **_layout_fields(layout),
+        **_coverage(loc, finalized),
         "teacher": attrs.get(schema.ATTR_TEACHER, {}),
         "preprocess": attrs.get(schema.ATTR_PREPROCESS, {}),
         "code_version": attrs.get(schema.ATTR_CODE_VERSION),
@@ -114,6 +116,27 @@ def _frame_statuses(reasons: dict[str, int], full_report: dict | None) -> dict[s
     }
 
 
+def _coverage(loc: CacheLocation, finalized: bool) -> dict[str, Any]:
+    """Per-offset and per-loss-term coverage of the samples (cache.coverage); None before finalize."""
+    if not finalized:
+        return {"frame_offset_coverage": None, "supervision_coverage": None}
+    arrays = read_coverage_arrays(loc)
+    return {"frame_offset_coverage": frame_offset_coverage(arrays), "supervision_coverage": supervision_coverage(arrays)}
+
+
+def _coverage_lines(d: dict[str, Any]) -> list[str]:
+    """The coverage table of ``format_summary``."""
+    offsets, terms = d.get("frame_offset_coverage"), d.get("supervision_coverage")
+    if offsets is None or terms is None:
+        return ["  coverage: not available until the cache is finalized"]
+    lines = [f"  samples whose frame at each offset   {'offset':>7} {'exists':>7} {'images':>7} {'features':>8}"]
+    for off, c in offsets.items():
+        lines.append(f"  {'':<36} {int(off):>+7d} {c['exists']:>7.1%} {c['images']:>7.1%} {c['features']:>8.1%}")
+    lines.append("  samples that get each loss term (world model on): "
+                 + "   ".join(f"L_{k} {v:.1%}" for k, v in terms.items()))
+    return lines
+
+
 def _failed_shards(loc: CacheLocation, markers: dict[int, dict]) -> list[dict[str, Any]]:
     """Shards whose last attempt failed and that no later attempt finished."""
     failures = load_failures(loc)
@@ -161,6 +184,7 @@ def format_summary(d: dict[str, Any]) -> str:
         lines.append(f"    bad input: frame {f['frame']} token {f['token']} ({f['log']}): {f['reason']} {f['detail']}")
     for f in d["failed_shards"][:10]:
         lines.append(f"    failed shard {f['shard']} after {f['attempts']} attempts: {f['error']}")
+    lines += _coverage_lines(d)
     lines.append(f"  teacher: {t.get('name')}  source {t.get('source')}  D={t.get('feature_dim')}  layer {t.get('layer')}")
     lines.append(f"    license: {t.get('license_name')}   weights sha256: {t.get('weights_sha256')}")
     lines.append(f"  code version: {d['code_version']}")

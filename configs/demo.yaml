@@ -77,3 +77,4 @@ train:
   keep_checkpoints: 2
   log_every: 1
   val_every: null
+  allow_missing_supervision: false  # true: train even when a weighted loss term covers no sample

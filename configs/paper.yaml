@@ -102,4 +102,5 @@ train:
   val_every: 2000                     # only when data.val_logs / val_fraction hold logs out
   val_batches: null
   find_unused_parameters: false
+  allow_missing_supervision: false  # true: train even when a weighted loss term covers no sample
   trace_samples: false

@@ -129,6 +129,9 @@ class TrainConfig:
     """Limit validation to this many micro-batches (None: all). A runtime field."""
     find_unused_parameters: bool = False
     """DDP option; needed only by ablations that leave modules without gradient."""
+    allow_missing_supervision: bool = False
+    """Start even when a loss term with non-zero weight has no training sample to be computed on (e.g. L_wm on
+    a cache whose future frames have no images); by default the trainer refuses, naming the term."""
     trace_samples: bool = False
     """Write the sample indices each rank consumed to <out>/trace/rank_<r>.txt (debugging the data order)."""
 

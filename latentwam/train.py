@@ -35,6 +35,7 @@ import torch
 import torch.distributed as tdist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
+from cache.coverage import frame_offset_coverage, read_coverage_arrays, supervision_coverage
 from cache.index import read_samples_table
 from cache.reader import CacheReader
 from cache.sample import POSE_INTERVAL_S
@@ -56,7 +57,7 @@ from latentwam.sampling import EpochSampler, split_by_log, steps_per_epoch
 # Fields that may differ between an interrupted run and its --resume (they do not change the maths).
 RUNTIME_FIELDS = frozenset({
     "train.stop_at_step", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
-    "train.val_every", "train.val_batches", "train.trace_samples", "train.device",
+    "train.val_every", "train.val_batches", "train.trace_samples", "train.device", "train.allow_missing_supervision",
     "data.num_workers", "data.prefetch_factor", "data.start_method", "data.pin_memory", "data.persistent_workers",
 })
 
@@ -415,6 +416,7 @@ def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_s
     # A sample whose log ends before +4 s has no full target (the reader zeroes it): never imitate those.
     has_target = reader.get_batch(np.arange(len(samples.log)))["trajectory_valid"]  # (N,) bool, plan arrays only
     train_idx, val_idx = train_idx[has_target[train_idx]], val_idx[has_target[val_idx]]
+    check_supervision(experiment, cache, train_idx, dist)
     accum = cfg.grad_accum_steps(dist.world_size)
     per_rank_step = cfg.micro_batch_size * accum
     per_epoch = steps_per_epoch(len(train_idx), dist.world_size, per_rank_step)
@@ -440,6 +442,44 @@ def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_s
                                   device=dist.device, seed=cfg.seed, drop_last=False)
     return TrainData(loader, sampler, val_loader, len(train_idx), len(val_idx), int((~has_target).sum()), accum,
                      per_epoch, total_steps, input_record(reader.layout, reader.attrs))
+
+
+def active_terms(experiment: ExperimentConfig) -> dict[str, str]:
+    """The loss terms this run computes with a non-zero weight: term -> its weight's config key."""
+    loss, mcfg = experiment.loss, experiment.model
+    terms = {"traj": ("loss.traj_weight", loss.traj_weight, True),
+             "align": ("loss.align_weight", loss.align_weight, mcfg.geometry.mode == "distill"),
+             "wm": ("loss.wm_weight", loss.wm_weight, mcfg.world_model.enabled),
+             "ego": ("loss.ego_weight", loss.ego_weight, mcfg.world_model.enabled and mcfg.ego.supervision)}
+    return {t: key for t, (key, weight, on) in terms.items() if on and weight > 0}
+
+
+def check_supervision(experiment: ExperimentConfig, cache: str, train_idx: np.ndarray, dist: Dist) -> None:
+    """Print (main rank) which share of the training samples gets each loss term, and refuse a run in which
+    a weighted term would get none (the term would silently be 0), unless train.allow_missing_supervision."""
+    arrays = read_coverage_arrays(cache)
+    world_model = experiment.model.world_model.enabled
+    got = supervision_coverage(arrays, train_idx, world_model=world_model,
+                               traj_missing_camera=experiment.loss.traj_missing_camera)
+    active = active_terms(experiment)
+    if dist.is_main:
+        images = frame_offset_coverage(arrays, train_idx)
+        print(f"wam-train: {len(train_idx)} training samples get " + ", ".join(
+            f"L_{t} {got[t]:.1%}" for t in active) + "; frames with images per offset: " + ", ".join(
+            f"{int(o):+d} {c['images']:.0%}" for o, c in images.items()), file=sys.stderr)
+    empty = [t for t in active if got[t] == 0.0]
+    if not empty or experiment.train.allow_missing_supervision:
+        return
+    names = ", ".join(f"L_{t} ({active[t]} = {_weight(experiment, active[t])})" for t in empty)
+    raise TrainingError(
+        f"{cache}: no training sample gets {names}: their frames lack images or teacher features (see "
+        f"`wam-cache inspect {cache}`); set {' and '.join(active[t] for t in empty)} to 0, fetch the missing "
+        "sensor data (future frames come from the full trainval sensor blobs) and rebuild the cache, or "
+        "train anyway with --set train.allow_missing_supervision=true")
+
+
+def _weight(experiment: ExperimentConfig, key: str) -> float:
+    return getattr(experiment.loss, key.removeprefix("loss."))
 
 
 def build_model_and_optimizer(experiment: ExperimentConfig, dist: Dist) -> tuple[LatentWAM, torch.optim.Optimizer]:

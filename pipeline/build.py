@@ -29,6 +29,7 @@ Bad input never stops a build unless ``strict``: the frame is stored invalid wit
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections import Counter
@@ -68,6 +69,8 @@ class BuildResult:
     executor: str = "local"
     failed_shards: dict[int, dict[str, Any]] = field(default_factory=dict)
     """Shards that kept failing (Ray executor): shard -> {attempts, error, ...}; the build is not finalized."""
+    warnings: list[str] = field(default_factory=list)
+    """The finalized build report's warnings (e.g. future frames without images), printed last."""
 
     @property
     def frames_per_s(self) -> float:
@@ -106,6 +109,7 @@ class BuildResult:
         elif not self.finalized and self.shards_done < self.shards_total:
             lines.append(f"  {self.shards_total - self.shards_done} shards remain (other --shard-index processes); "
                          f"when all are done run: wam-cache finalize {self.out}")
+        lines += [f"  WARNING: {w}" for w in self.warnings]
         return "\n".join(lines)
 
 
@@ -191,9 +195,16 @@ def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
         shards_skipped=len(owned) - len(todo), shards_written=len(todo) - len(failed), frames_written=frames_done,
         statuses=dict(counts), finalized=finalized, shards_done=len(done), wall_s=time.perf_counter() - t_start,
         process_s=process_s, stages=times.as_dict(), teacher=info, executor=cfg.executor, failed_shards=failed,
+        warnings=_report_warnings(out) if finalized else [],
     )
     log(result.summary())
     return result
+
+
+def _report_warnings(out: CacheLocation) -> list[str]:
+    """The warnings of the finalized store's build report (absent from reports of older builds)."""
+    report = json.loads(out.read_bytes(schema.BUILD_REPORT))
+    return [str(w) for w in report.get("warnings", [])]
 
 
 def _plan(cfg: BuildConfig, info: dict[str, Any], inputs: tuple, log: Callable[[str], None]) -> BuildPlan:
