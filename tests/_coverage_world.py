@@ -47,13 +47,19 @@ def build_config(demo_dataset, root: Path, out: Path, *, frame_offsets: tuple[in
                        workers=0, preprocess=demo_dataset.preprocess_config(), progress=False, sample=sample)
 
 
-def delete_future_only_images(cfg: BuildConfig) -> list[str]:
-    """Delete every camera image of the frames the build's plan marks as future-only; their tokens."""
+def delete_future_only_images(cfg: BuildConfig, break_frames: tuple[int, ...] = ()) -> list[str]:
+    """Delete every camera image of the frames the build's plan marks as future-only; their tokens. Also
+    delete the first used camera's image of the frames ``break_frames`` (indices into the store's frame
+    order): a bad input frame the build stores invalid (``missing_image``)."""
     info = build_teacher_for(cfg).info.to_dict()
     plan = plan_build(cfg, info, num_patches=num_patches_for(info, cfg.preprocess.crop_hw))
     deleted = []
-    for f in plan.frames:
-        if f.needs_images or f.record is None:
+    for i, f in enumerate(plan.frames):
+        if f.record is None:
+            continue
+        if i in break_frames:
+            (plan.sensor_root / f.record.cameras[cfg.sample.cameras[0]].data_path).unlink(missing_ok=True)
+        if f.needs_images:
             continue
         for cam in f.record.cameras.values():
             (plan.sensor_root / cam.data_path).unlink(missing_ok=True)
@@ -61,13 +67,15 @@ def delete_future_only_images(cfg: BuildConfig) -> list[str]:
     return deleted
 
 
-def build_without_future_images(demo_dataset, base: Path, name: str, *, log=lambda s: None, **split) -> Path:
-    """A finished cache ``base/<name>.zarr`` of a world whose future-only frames have no images (module doc);
-    ``split`` goes to ``build_config``. Built once per ``base``/``name``."""
+def build_without_future_images(demo_dataset, base: Path, name: str, *, log=lambda s: None,
+                                break_frames: tuple[int, ...] = (), **split) -> Path:
+    """A finished cache ``base/<name>.zarr`` of a world whose future-only frames have no images (module doc),
+    ``break_frames`` as in ``delete_future_only_images``; ``split`` goes to ``build_config``. Built once per
+    ``base``/``name``."""
     out = base / f"{name}.zarr"
     if not (out / "manifest.json").exists():
         root = copy_world(demo_dataset, base / f"{name}_world")
         cfg = build_config(demo_dataset, root, out, **split)
-        assert delete_future_only_images(cfg), "the split has no future-only frames"
+        assert delete_future_only_images(cfg, break_frames), "the split has no future-only frames"
         run_build(cfg, log=log)
     return out
