@@ -185,6 +185,52 @@ def verify_cmd(path, as_json, skip_features, storage_options) -> None:
         sys.exit(1)
 
 
+@main.command("needed-images")
+@click.option("--split", help="NAVSIM split name (navtrain, navtest, ...), read from the devkit checkout.")
+@click.option("--split-file", type=click.Path(dir_okay=False), help="A scene-filter YAML instead of --split.")
+@click.option("--data-split", help="navsim_logs/ subfolder for --split-file (default: inferred from its logs).")
+@click.option("--data-root", type=click.Path(file_okay=False), help="OpenScene data root (default $OPENSCENE_DATA_ROOT).")
+@click.option("--devkit-root", type=click.Path(file_okay=False), help="NAVSIM devkit checkout (default $NAVSIM_DEVKIT_ROOT).")
+@click.option("--missing-only", is_flag=True, help="List only the images absent under the data root.")
+@click.option("--out", type=click.Path(dir_okay=False),
+              help="Write the list to this file instead of stdout: plain member paths, one a line, for tar -T.")
+@click.option("--archive-prefix", default="openscene-v1.1/sensor_blobs/", show_default=True,
+              help="Prefix of every path in --out: the folder OpenScene's sensor archives hold the data splits in "
+                   "(check with tar -tzf ARCHIVE | head -1); '' writes paths relative to sensor_blobs/.")
+def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, missing_only, out,
+                      archive_prefix) -> None:
+    """List the camera images the split's Latent-WAM samples need (cameras L0/F0/R0 at every frame offset,
+    -3, 0, +4, +8), sorted, each once, and which are absent under the data root.
+
+    NAVSIM's navtrain sensor download holds only the current and history frames; the +4/+8 frames the world
+    model predicts come from the full trainval camera archives. Without --out, stdout gets one path a line
+    relative to $OPENSCENE_DATA_ROOT/sensor_blobs (e.g. trainval/LOG/CAM_F0/FILE.jpg), a tab and "missing"
+    after absent ones, and the summary goes to stderr. With --out the file holds only paths, each with
+    --archive-prefix in front, and stdout gets the summary. Fetch the missing images with
+
+    \b
+      wam-cache needed-images --split navtrain --missing-only --out list.txt
+      for k in $(seq 0 199); do tar -xzf openscene_sensor_trainval_camera_$k.tgz \\
+          -C "$OPENSCENE_DATA_ROOT" --strip-components=1 -T list.txt; done
+
+    (--strip-components=1 drops "openscene-v1.1/", so the images land in $OPENSCENE_DATA_ROOT/sensor_blobs/
+    trainval/; tar says "Not found in archive" for listed images that are in another archive and exits 2.)
+    Run it again to check that nothing is missing."""
+    from .needed_images import format_summary, needed_images, write_list
+
+    result = needed_images(split=split, split_file=split_file, data_split=data_split, data_root=data_root,
+                           devkit_root=devkit_root, progress=True)
+    listed = result.missing if missing_only else result.images
+    if out is not None:
+        write_list(out, listed, archive_prefix)
+        click.echo(format_summary(result))
+        click.echo(f"wrote {len(listed)} paths to {out}")
+        return
+    for im in listed:
+        click.echo(f"{im.path}\tmissing" if im.missing else im.path)
+    click.echo(format_summary(result), err=True)
+
+
 @main.command("demo-data")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--logs", "num_logs", type=click.IntRange(min=2), default=4, show_default=True, help="Number of logs.")
@@ -192,7 +238,12 @@ def verify_cmd(path, as_json, skip_features, storage_options) -> None:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed; the data is a pure function of it.")
 @click.option("--image-size", default="1920x1080", show_default=True, help="Rendered image size WxH.")
 @click.option("--workers", type=click.IntRange(min=1), default=None, help="Processes (default: CPU count, at most --logs).")
-def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_size: str, workers: int | None) -> None:
+@click.option("--navtrain-style-images", is_flag=True,
+              help="Write the train logs' images only for their scenes' current and history frames, as NAVSIM's "
+                   "navtrain sensor download holds them (the test logs keep every image); recorded in "
+                   "demo_world.json.")
+def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_size: str, workers: int | None,
+              navtrain_style_images: bool) -> None:
     """Write a synthetic dataset in NAVSIM/OpenScene's exact layout to OUT (logs, 8-camera images, split files)."""
     import os
     import time
@@ -208,10 +259,11 @@ def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_si
         workers = max(1, min(cpus, num_logs))
     start = time.perf_counter()
     ds = write_demo_dataset(out, num_logs=num_logs, frames_per_log=frames_per_log, seed=seed, image_size=(w, h),
-                            workers=workers, progress=True)
+                            workers=workers, progress=True, navtrain_style_images=navtrain_style_images)
     elapsed = time.perf_counter() - start
-    images = num_logs * frames_per_log * len(ds.image_cameras)
-    click.echo(f"wrote {num_logs} logs x {frames_per_log} frames, {images} images ({w}x{h}) to {ds.root} "
+    images = ds.num_images
+    style = " (train logs: current and history frames only, navtrain-style)" if navtrain_style_images else ""
+    click.echo(f"wrote {num_logs} logs x {frames_per_log} frames, {images} images ({w}x{h}){style} to {ds.root} "
                f"in {elapsed:.1f} s")
     click.echo(f"splits: {ds.train_split} ({len(ds.train_logs)} logs), {ds.test_split} ({len(ds.test_logs)} logs), "
                f"data split {ds.data_split!r}")

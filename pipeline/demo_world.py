@@ -16,6 +16,13 @@
 * ``demo_world.json``: the generator's parameters and the split assignment (written first with
   ``complete: false`` and last with ``complete: true``).
 
+With ``navtrain_style_images`` the train logs get image files only for the frames that are the current or a
+history frame of some train scene, as NAVSIM's navtrain sensor download ships them (the test logs keep every
+image: navtest is a filter over the test split, whose full sensor data NAVSIM's test download holds). The
+logs still list every frame's camera paths, so the +4/+8 frames a Latent-WAM sample needs are missing files,
+as with a real navtrain download. ``demo_world.json`` then records ``"navtrain_style_images": true``; the
+key is absent for a world with every image, so such worlds keep the bytes they always had.
+
 So ``OPENSCENE_DATA_ROOT=<out>`` and ``NAVSIM_DEVKIT_ROOT=<out>/navsim_devkit`` work as with real data.
 
 The ego drives in the right lane (y = -1.8 m from the centre line) with a smoothly varying speed through
@@ -76,6 +83,11 @@ COMMAND_THRESHOLD_M = 2.0  # ... with a +-2 m lateral threshold
 _START_S = 80.0  # centre-line arc length where the ego starts (road behind it for the rear cameras)
 _DS = 0.25  # centre-line sampling [m]
 _SCENE_FRAMES = 20  # frames per nuPlan-style scene_token
+# The demo split files' scene filter (NAVSIM's navtrain / navtest windows: 4 history frames incl. the current
+# one, 10 future frames, a scene starting at every frame).
+_NUM_HISTORY_FRAMES = 4
+_NUM_FUTURE_FRAMES = 10
+_SCENE_FRAME_INTERVAL = 1
 
 
 class DemoDataError(PipelineError):
@@ -574,6 +586,7 @@ class DemoLog:
     commands: np.ndarray  # (N,) int64 index (left, forward, right, unknown)
     lateral_20m: np.ndarray  # (N,) float64 lateral offset of the route point 20 m ahead
     data_paths: dict[str, list[str]]  # camera -> per-frame data_path
+    image_frames: tuple[int, ...] = ()  # the frames whose images were written (all, unless navtrain-style)
 
 
 @dataclass
@@ -592,6 +605,12 @@ class DemoDataset:
     image_cameras: tuple[str, ...]
     rig: dict[str, RigCamera]
     logs: dict[str, DemoLog] = field(default_factory=dict)
+    navtrain_style_images: bool = False  # train logs have images only for scenes' current and history frames
+
+    @property
+    def num_images(self) -> int:
+        """Image files written (frames with images x image cameras, over all logs)."""
+        return sum(len(log.image_frames) for log in self.logs.values()) * len(self.image_cameras)
 
     @property
     def logs_dir(self) -> Path:
@@ -634,6 +653,7 @@ class _LogContext:
     image_size: tuple[int, int]
     image_cameras: tuple[str, ...]
     jpeg_quality: int
+    image_frames: frozenset[int]  # frames that get image files
 
 
 @dataclass(frozen=True)
@@ -662,15 +682,16 @@ class _EgoFrame:
 
 
 def _write_log(args) -> DemoLog:
-    (out, log_name, role, log_index, seed_seq, num_frames, image_size, image_cameras, jpeg_quality) = args
+    (out, log_name, role, log_index, seed_seq, num_frames, image_size, image_cameras, jpeg_quality, image_frames) = args
     cv2.setNumThreads(1)
     rng = np.random.default_rng(seed_seq)
-    ctx = _log_context(rng, Path(out), log_name, log_index, num_frames, image_size, image_cameras, jpeg_quality)
+    ctx = _log_context(rng, Path(out), log_name, log_index, num_frames, image_size, image_cameras, jpeg_quality,
+                       frozenset(image_frames))
     frames, egos = [], []
     data_paths: dict[str, list[str]] = {name: [] for name in ALL_CAMERAS}
     for i in range(num_frames):  # draws from rng in frame order: image file names, then annotation tokens
         ego = _ego_frame(ctx, i)
-        cams = _write_frame_images(ctx, rng, ego, data_paths)
+        cams = _write_frame_images(ctx, rng, ego, data_paths, write=i in ctx.image_frames)
         anns = _vehicle_annotations(ctx, rng, ego)
         frames.append(_frame_record(ctx, i, ego, cams, anns))
         egos.append(ego)
@@ -679,7 +700,8 @@ def _write_log(args) -> DemoLog:
 
 
 def _log_context(rng: np.random.Generator, out: Path, log_name: str, log_index: int, num_frames: int,
-                 image_size: tuple[int, int], image_cameras: tuple[str, ...], jpeg_quality: int) -> _LogContext:
+                 image_size: tuple[int, int], image_cameras: tuple[str, ...], jpeg_quality: int,
+                 image_frames: frozenset[int]) -> _LogContext:
     first_sign = 1.0 if log_index % 2 == 0 else -1.0  # alternate so both curve directions occur early
     world = _make_world(rng, num_frames, first_sign)
     road = world.road
@@ -696,7 +718,8 @@ def _log_context(rng: np.random.Generator, out: Path, log_name: str, log_index: 
     tokens = [rng.bytes(8).hex() for _ in range(num_frames)]
     return _LogContext(out=out, log_name=log_name, log_index=log_index, world=world, rig=rig, sky=sky, origin=origin,
                        t0_us=t0_us, roadblock_ids=roadblock_ids, log_token=log_token, sigma0=sigma0, tokens=tokens,
-                       image_size=image_size, image_cameras=image_cameras, jpeg_quality=jpeg_quality)
+                       image_size=image_size, image_cameras=image_cameras, jpeg_quality=jpeg_quality,
+                       image_frames=image_frames)
 
 
 def _ego_frame(ctx: _LogContext, i: int) -> _EgoFrame:
@@ -733,10 +756,11 @@ def _ego_frame(ctx: _LogContext, i: int) -> _EgoFrame:
 
 
 def _write_frame_images(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFrame,
-                        data_paths: dict[str, list[str]]) -> dict[str, dict]:
-    """Render and write this frame's images; return the frame's ``cams`` entry (all 8 cameras)."""
+                        data_paths: dict[str, list[str]], *, write: bool = True) -> dict[str, dict]:
+    """Render and write this frame's images (when ``write``); return the frame's ``cams`` entry (all 8
+    cameras). The file names are drawn either way, so the logs do not depend on which images are written."""
     views = _render_frame_views(ctx.world, ego.s_e, ego.ego_to_world, ego.t, ego.sigma, ctx.rig, ctx.image_cameras,
-                                ctx.image_size, ctx.sky)
+                                ctx.image_size, ctx.sky) if write else {}
     cams = {}
     for name in ALL_CAMERAS:
         cam = ctx.rig[name]
@@ -848,6 +872,7 @@ def _demo_log(ctx: _LogContext, role: str, egos: list[_EgoFrame], data_paths: di
         commands=np.array([e.cmd for e in egos], dtype=np.int64),
         lateral_20m=np.array([e.lateral for e in egos], dtype=np.float64),
         data_paths=data_paths,
+        image_frames=tuple(sorted(ctx.image_frames)),
     )
 
 
@@ -860,9 +885,9 @@ def _scene_filter_yaml(log_names: list[str]) -> str:
     body = {
         "_target_": "navsim.common.dataclasses.SceneFilter",
         "_convert_": "all",
-        "num_history_frames": 4,
-        "num_future_frames": 10,
-        "frame_interval": 1,
+        "num_history_frames": _NUM_HISTORY_FRAMES,
+        "num_future_frames": _NUM_FUTURE_FRAMES,
+        "frame_interval": _SCENE_FRAME_INTERVAL,
         "has_route": True,
         "max_scenes": None,
         "log_names": list(log_names),
@@ -876,6 +901,14 @@ def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def navtrain_style_frames(num_frames: int) -> tuple[int, ...]:
+    """The frames of a demo log that are the current or a history frame of some scene of the demo split files
+    (every frame has a route, so every full window is a scene): those NAVSIM's navtrain download has images of."""
+    window = _NUM_HISTORY_FRAMES + _NUM_FUTURE_FRAMES
+    starts = range(0, num_frames - window + 1, _SCENE_FRAME_INTERVAL)
+    return tuple(sorted({s + k for s in starts for k in range(_NUM_HISTORY_FRAMES)}))
 
 
 def log_names_for(num_logs: int, seed: int) -> list[str]:
@@ -893,20 +926,27 @@ def write_demo_dataset(
     jpeg_quality: int = 90,
     workers: int = 1,
     progress: bool = False,
+    navtrain_style_images: bool = False,
 ) -> DemoDataset:
     """Write the synthetic NAVSIM-format dataset to ``out`` and return what it holds (with ground truth).
 
     ``image_cameras`` limits which cameras get image files (default: all 8; the pickles always carry all
     8 calibrations). ``workers`` > 1 writes logs in parallel processes; the output does not depend on it.
-    Refuses to write into a non-empty folder that is not a demo dataset.
+    ``navtrain_style_images`` writes the train logs' images only for the current and history frames of their
+    scenes (:func:`navtrain_style_frames`), as NAVSIM's navtrain sensor download holds them.
+    Refuses to write into a non-empty folder that is not a demo dataset, or one written with the other
+    ``navtrain_style_images`` (its images would be left there).
     """
     out = Path(out)
     cameras = _check_demo_arguments(out, num_logs, frames_per_log, image_size, image_cameras)
+    _check_image_style(out, navtrain_style_images)
     w, h = image_size
     names = log_names_for(num_logs, seed)
     num_test = max(1, round(num_logs / 4))
     roles = ["train"] * (num_logs - num_test) + ["test"] * num_test
     params = _world_params(seed, frames_per_log, (w, h), cameras, jpeg_quality, names, roles)
+    if navtrain_style_images:  # only then: a world with every image keeps its demo_world.json bytes
+        params["navtrain_style_images"] = True
     marker = out / "demo_world.json"
     out.mkdir(parents=True, exist_ok=True)
     _atomic_write_text(marker, json.dumps({**params, "complete": False}, indent=2))
@@ -914,9 +954,12 @@ def write_demo_dataset(
     (out / "sensor_blobs" / DATA_SPLIT).mkdir(parents=True, exist_ok=True)
 
     seeds = np.random.SeedSequence(seed).spawn(num_logs)
-    jobs = [(str(out), names[i], roles[i], i, seeds[i], frames_per_log, (w, h), cameras, jpeg_quality)
-            for i in range(num_logs)]
-    logs = _run_log_jobs(jobs, workers, frames_per_log * len(cameras), progress)
+    navtrain_frames = navtrain_style_frames(frames_per_log)
+    image_frames = [navtrain_frames if navtrain_style_images and r == "train" else tuple(range(frames_per_log))
+                    for r in roles]
+    jobs = [(str(out), names[i], roles[i], i, seeds[i], frames_per_log, (w, h), cameras, jpeg_quality,
+             image_frames[i]) for i in range(num_logs)]
+    logs = _run_log_jobs(jobs, workers, len(cameras), progress)
 
     devkit = out / DEVKIT_DIRNAME
     split_dir = devkit / SPLIT_CONFIG_DIR
@@ -937,6 +980,7 @@ def write_demo_dataset(
         image_cameras=cameras,
         rig=navsim_like_rig((w, h)),
         logs=logs,
+        navtrain_style_images=navtrain_style_images,
     )
 
 
@@ -972,10 +1016,27 @@ def _check_demo_arguments(out: Path, num_logs: int, frames_per_log: int, image_s
     return cameras
 
 
-def _run_log_jobs(jobs: list[tuple], workers: int, images_per_log: int, progress: bool) -> dict[str, DemoLog]:
+def _check_image_style(out: Path, navtrain_style_images: bool) -> None:
+    """DemoDataError when ``out`` holds a demo world written with the other ``navtrain_style_images``."""
+    marker = out / "demo_world.json"
+    if not marker.is_file():
+        return
+    try:
+        existing = bool(json.loads(marker.read_text()).get("navtrain_style_images", False))
+    except (OSError, ValueError, AttributeError) as exc:
+        raise DemoDataError(f"cannot read the existing demo_world.json ({exc}); choose a new folder",
+                            path=marker) from exc
+    if existing != navtrain_style_images:
+        have = "navtrain-style" if existing else "all"
+        raise DemoDataError(f"the folder holds a demo world with {have} images; write the other kind to a new folder",
+                            path=out)
+
+
+def _run_log_jobs(jobs: list[tuple], workers: int, cameras_per_frame: int, progress: bool) -> dict[str, DemoLog]:
     """``_write_log`` over ``jobs``, in ``workers`` processes when > 1; the logs by name, in job order."""
     logs: dict[str, DemoLog] = {}
-    bar = Progress(len(jobs) * images_per_log, "demo-data", unit="images") if progress else None
+    total = sum(len(job[-1]) for job in jobs) * cameras_per_frame  # job[-1]: the frames that get images
+    bar = Progress(total, "demo-data", unit="images") if progress else None
     try:
         if workers > 1:
             # fork: works from any caller (stdin, notebooks); the workers only run numpy/cv2 code.
@@ -986,13 +1047,13 @@ def _run_log_jobs(jobs: list[tuple], workers: int, images_per_log: int, progress
                 for log in written:
                     logs[log.name] = log
                     if bar is not None:
-                        bar.update(images_per_log)
+                        bar.update(len(log.image_frames) * cameras_per_frame)
         else:
             for job in jobs:
                 log = _write_log(job)
                 logs[log.name] = log
                 if bar is not None:
-                    bar.update(images_per_log)
+                    bar.update(len(log.image_frames) * cameras_per_frame)
     finally:
         if bar is not None:
             bar.close()
