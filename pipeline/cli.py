@@ -213,9 +213,11 @@ def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, mis
       for k in $(seq 0 199); do tar -xzf openscene_sensor_trainval_camera_$k.tgz \\
           -C "$OPENSCENE_DATA_ROOT" --strip-components=1 -T list.txt; done
 
-    (--strip-components=1 drops "openscene-v1.1/", so the images land in $OPENSCENE_DATA_ROOT/sensor_blobs/
-    trainval/; tar says "Not found in archive" for listed images that are in another archive and exits 2.)
-    Run it again to check that nothing is missing."""
+    --strip-components=1 drops "openscene-v1.1/", so the images land in $OPENSCENE_DATA_ROOT/sensor_blobs/,
+    beside the navtrain download's; tar says "Not found in archive" for the listed images another archive
+    holds, and exits 2. Run needed-images again to check that nothing is missing."""
+    import os
+
     from .needed_images import format_summary, needed_images, write_list
 
     result = needed_images(split=split, split_file=split_file, data_split=data_split, data_root=data_root,
@@ -226,8 +228,12 @@ def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, mis
         click.echo(format_summary(result))
         click.echo(f"wrote {len(listed)} paths to {out}")
         return
-    for im in listed:
-        click.echo(f"{im.path}\tmissing" if im.missing else im.path)
+    try:
+        for im in listed:
+            click.echo(f"{im.path}\tmissing" if im.missing else im.path)
+    except BrokenPipeError:  # the reader stopped early (| head): not an error of this command
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit-time flush cannot fail
+        sys.exit(0)
     click.echo(format_summary(result), err=True)
 
 

@@ -199,3 +199,16 @@ def test_errors_are_one_line(demo_dataset, args, message):
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("wam-cache: error: ") and message in lines[0], out.stderr
+
+
+def test_without_any_sensor_folder_every_image_is_missing(demo_dataset, tmp_path):
+    """A data root with the logs but no images yet (the trainval logs before any sensor download) is not an
+    error: the list is the whole download to make."""
+    root = tmp_path / "logs_only"
+    shutil.copytree(demo_dataset.root / "navsim_logs", root / "navsim_logs")
+    shutil.copytree(demo_dataset.devkit_root, root / "navsim_devkit")
+    expected = _expected_by_offset(root, demo_dataset.train_split)
+    code, stdout, stderr = _cli("needed-images", *_split_args(root, demo_dataset.train_split), "--missing-only")
+    assert code == 0, stderr
+    assert stdout.splitlines() == [f"{p}\tmissing" for p in sorted(expected)]
+    assert f"{len(expected)} images needed" in stderr and f"{len(expected)} missing" in stderr
