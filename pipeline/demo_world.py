@@ -953,12 +953,7 @@ def write_demo_dataset(
     (out / "navsim_logs" / DATA_SPLIT).mkdir(parents=True, exist_ok=True)
     (out / "sensor_blobs" / DATA_SPLIT).mkdir(parents=True, exist_ok=True)
 
-    seeds = np.random.SeedSequence(seed).spawn(num_logs)
-    navtrain_frames = navtrain_style_frames(frames_per_log)
-    image_frames = [navtrain_frames if navtrain_style_images and r == "train" else tuple(range(frames_per_log))
-                    for r in roles]
-    jobs = [(str(out), names[i], roles[i], i, seeds[i], frames_per_log, (w, h), cameras, jpeg_quality,
-             image_frames[i]) for i in range(num_logs)]
+    jobs = _log_jobs(out, names, roles, seed, frames_per_log, (w, h), cameras, jpeg_quality, navtrain_style_images)
     logs = _run_log_jobs(jobs, workers, len(cameras), progress)
 
     devkit = out / DEVKIT_DIRNAME
@@ -982,6 +977,18 @@ def write_demo_dataset(
         logs=logs,
         navtrain_style_images=navtrain_style_images,
     )
+
+
+def _log_jobs(out: Path, names: list[str], roles: list[str], seed: int, frames_per_log: int,
+              image_size: tuple[int, int], cameras: tuple[str, ...], jpeg_quality: int,
+              navtrain_style_images: bool) -> list[tuple]:
+    """One ``_write_log`` argument tuple per log; the last item is the frames that get image files."""
+    seeds = np.random.SeedSequence(seed).spawn(len(names))
+    navtrain_frames = navtrain_style_frames(frames_per_log)
+    every_frame = tuple(range(frames_per_log))
+    return [(str(out), name, role, i, seeds[i], frames_per_log, image_size, cameras, jpeg_quality,
+             navtrain_frames if navtrain_style_images and role == "train" else every_frame)
+            for i, (name, role) in enumerate(zip(names, roles))]
 
 
 def _world_params(seed: int, frames_per_log: int, image_size: tuple[int, int], cameras: tuple[str, ...],
