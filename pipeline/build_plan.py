@@ -135,7 +135,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
     data_root, data_split, scene_filter = inputs if inputs is not None else resolve_inputs(cfg)
     scenes = scan_scenes(cfg, data_root, data_split, scene_filter)
     sensors = sensor_root(data_root, data_split)
-    frames, samples = _plan_samples(cfg, scenes)
+    frames, samples = plan_samples(cfg, scenes)
     # Dedupe + order: each unique frame once, sorted by (log, timestamp); log index breaks ties.
     ordered = sorted(frames.values(), key=lambda f: (f.log_name, f.timestamp, f.log_index))
     index_of = {(f.log_name, f.log_index): i for i, f in enumerate(ordered)}
@@ -171,7 +171,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
 _FrameKey = tuple[str, int]  # (log name, index in the log)
 
 
-def _plan_samples(cfg: BuildConfig, scenes: list[Scene]) -> tuple[dict[_FrameKey, PlannedFrame],
+def plan_samples(cfg: BuildConfig, scenes: list[Scene]) -> tuple[dict[_FrameKey, PlannedFrame],
                                                                    list[tuple[SampleSpec, list[_FrameKey | None]]]]:
     """Every scene's sample and the frames it references (key per offset, None past the log's start), logs
     in name order and scenes in log order; each referenced frame planned once."""

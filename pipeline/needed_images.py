@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Sequence
 
 from .build_config import BuildConfig
-from .build_plan import _plan_samples, check_logs_exist, scan_scenes
+from .build_plan import plan_samples, check_logs_exist, scan_scenes
 from .errors import SplitError
 from .navsim_logs import logs_dir, resolve_data_root
 from .splits import SampleConfig, SceneFilter, resolve_split, resolve_split_file
@@ -87,7 +87,7 @@ def needed_images(*, split: str | None = None, split_file: str | Path | None = N
     resolved_split, scene_filter = _resolve(cfg, root)
     check_logs_exist(logs_dir(root, resolved_split), scene_filter.log_names)
     scenes = scan_scenes(cfg, root, resolved_split, scene_filter)
-    frames, samples = _plan_samples(cfg, scenes)
+    frames, samples = plan_samples(cfg, scenes)
     offsets_of: dict[str, set[int]] = {}
     unusable: set[tuple[str, int]] = set()
     for _spec, keys in samples:
