@@ -87,8 +87,8 @@ def coverage_arrays(frame_offsets: tuple[int, ...], sample_frames: np.ndarray, f
         sample_frames=np.asarray(sample_frames, np.int64),
         frame_valid=np.asarray(frame_valid, bool),
         frame_has_images=np.isin(np.asarray(frame_reasons, dtype=object), IMAGE_REASONS).astype(bool),
-        ego_finite=np.isfinite(np.asarray(ego_status, np.float32)).all(axis=-1),
-        trajectory_finite=np.isfinite(traj.reshape(len(traj), -1)).all(axis=1),
+        ego_finite=np.asarray(np.isfinite(np.asarray(ego_status, np.float32)).all(axis=-1)),
+        trajectory_finite=np.asarray(np.isfinite(traj.reshape(len(traj), -1)).all(axis=1)),
     )
 
 
@@ -133,7 +133,7 @@ def supervision_coverage(arrays: CoverageArrays, samples: np.ndarray | None = No
     ``world_model=False``: only the current frame is aligned (``wm`` and ``ego`` are still computed as if
     the world model ran; without it those terms do not exist)."""
     units = supervision_units(arrays, samples, world_model=world_model, traj_missing_camera=traj_missing_camera)
-    got = {k: (v if v.ndim == 1 else v.any(axis=1)) for k, v in units.items()}
+    got = {k: (v if v.ndim == 1 else np.asarray(v.any(axis=1))) for k, v in units.items()}
     return {k: _fraction(got[k]) for k in TERMS}
 
 

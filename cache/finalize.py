@@ -20,6 +20,7 @@ import numpy as np
 import zarr
 
 from cache import schema
+from cache._store import open_array
 from cache.coverage import coverage_arrays, frame_offset_coverage, future_images_warning, supervision_coverage
 from cache.errors import CacheError, CacheIncompleteError
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table, write_frames_table
@@ -151,7 +152,7 @@ def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
                         timestamp=frames.timestamp, shard=frames.shard, valid=valid, reason=reason, detail=detail)
     write_frames_table(loc, frames)
     report = _build_report(frames, samples, valid)
-    ego_status = np.asarray(w.group[schema.EGO_STATUS][...])
+    ego_status = np.asarray(open_array(w.group, schema.EGO_STATUS, loc.display())[...])
     report.update(_coverage_fields(frames, samples, valid, ego_status, w.layout.frame_offsets))
     loc.write_bytes(schema.BUILD_REPORT, json_bytes(report))
     _remove_stale_temporaries(loc)
