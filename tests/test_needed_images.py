@@ -212,3 +212,48 @@ def test_without_any_sensor_folder_every_image_is_missing(demo_dataset, tmp_path
     assert code == 0, stderr
     assert stdout.splitlines() == [f"{p}\tmissing" for p in sorted(expected)]
     assert f"{len(expected)} images needed" in stderr and f"{len(expected)} missing" in stderr
+
+
+def test_cache_of_a_navtrain_style_world_reports_the_coverage_its_windows_give(tmp_path):
+    """What a user who downloads only navtrain's sensor data gets: the cache built from such a world reports,
+    per frame offset, the share of samples whose frame exists and has images; counted here independently
+    from the split's windows and the frames the world wrote images for (current and history frames only)."""
+    root = tmp_path / "navtrain_style"
+    code, _, stderr = _cli("demo-data", str(root), "--logs", "3", "--frames-per-log", "20", "--image-size", "64x36",
+                           "--workers", "1", "--navtrain-style-images")
+    assert code == 0, stderr
+    params = json.loads((root / "demo_world.json").read_text())
+    out = tmp_path / "train.zarr"
+    code, _, stderr = _cli("build", *_split_args(root, params["train_split"]), "--out", str(out), "--teacher", "tiny",
+                           "--teacher-option", "feature_dim=16", "--source-size", "64x36", "--workers", "0",
+                           "--device", "cpu")
+    assert code == 0, stderr
+    assert "WARNING" in stderr and "needed-images" in stderr  # the build says what is missing and what to do
+    code, stdout, stderr = _cli("inspect", str(out), "--json")
+    assert code == 0, stderr
+    report = json.loads(stdout)
+
+    split_dir = root / "navsim_devkit" / SPLIT_CONFIG_DIR
+    top = yaml.safe_load((split_dir / f"{params['train_split']}.yaml").read_text())
+    sf = yaml.safe_load((split_dir / "scene_filter" / f"{top['defaults'][0]['scene_filter']}.yaml").read_text())
+    window, history = sf["num_history_frames"] + sf["num_future_frames"], set(navtrain_style_frames(20))
+    exists = {off: 0 for off in contract.FRAME_OFFSETS}
+    images = dict(exists)
+    samples = 0
+    for log in sf["log_names"]:
+        n = len(pickle.loads((root / "navsim_logs" / top["data_split"] / f"{log}.pkl").read_bytes()))
+        for start in range(0, n - window + 1, sf["frame_interval"]):
+            samples += 1
+            current = start + sf["num_history_frames"] - 1
+            for off in contract.FRAME_OFFSETS:
+                i = current + off
+                exists[off] += 0 <= i < n
+                images[off] += 0 <= i < n and i in history
+    assert report["num_samples"] == samples
+    got = report["frame_offset_coverage"]
+    assert set(got) == {str(off) for off in contract.FRAME_OFFSETS}
+    for off in contract.FRAME_OFFSETS:
+        assert got[str(off)]["exists"] == pytest.approx(exists[off] / samples), off
+        assert got[str(off)]["images"] == pytest.approx(images[off] / samples), off
+        assert got[str(off)]["features"] == pytest.approx(images[off] / samples), off  # the teacher ran on each
+    assert got["8"]["images"] == 0 and got["0"]["images"] == 1  # navtrain's download: no +4 s frame at all
