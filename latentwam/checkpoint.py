@@ -15,6 +15,11 @@ unwrapped module's state dict, EMA target included where the model owns it), ``o
 (Python, numpy, torch CPU and CUDA states of every rank), ``world_size``, ``config`` (the resolved
 experiment config; ``load_checkpoint`` brings one recorded in an earlier form to the current one) and
 ``code_version``.
+
+Loading never runs code from the file: ``torch.load(weights_only=True)`` unpickles only tensors, containers
+and plain values. Everything a checkpoint holds is of those kinds (the numpy RNG state is stored as a tensor);
+files written before that (numpy arrays in the RNG state) load with numpy's array reconstruction allowed too,
+which builds arrays and nothing else.
 """
 
 from __future__ import annotations
@@ -38,15 +43,23 @@ _STEP_RE = re.compile(r"^step-(\d{8})\.pt$")
 REQUIRED_KEYS = ("format_version", "step", "model", "config")
 
 
+# What unpickling a numpy array needs (checkpoints written before the numpy RNG state became a tensor): the
+# array reconstruction and the dtype, which build data and call nothing else.
+_OLD_FORMAT_GLOBALS: list[Any] = [np.ndarray, np.dtype, type(np.dtype(np.uint32)),
+                                  getattr(np, "_core", np).multiarray._reconstruct]
+
+
 class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable, of another format version, or incompatible with the run."""
 
 
 def capture_rng_state() -> dict[str, Any]:
     """This process's RNG states (Python, numpy, torch CPU, and CUDA when initialised)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
     state = {
         "python": random.getstate(),
-        "numpy": np.random.get_state(),
+        # numpy's Mersenne-Twister key as a tensor: a checkpoint holds only what weights_only loading accepts
+        "numpy": (kind, torch.from_numpy(np.asarray(keys, np.uint32).astype(np.int64)), pos, has_gauss, gauss),
         "torch": torch.get_rng_state(),
     }
     if torch.cuda.is_available() and torch.cuda.is_initialized():
@@ -55,8 +68,10 @@ def capture_rng_state() -> dict[str, Any]:
 
 
 def restore_rng_state(state: dict[str, Any]) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    random.setstate(tuple(s if not isinstance(s, list) else tuple(s) for s in state["python"]))
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    keys = keys.numpy() if isinstance(keys, torch.Tensor) else keys  # a tensor, or an array in older files
+    np.random.set_state((kind, np.asarray(keys, np.uint32), pos, has_gauss, gauss))
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -124,8 +139,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     """Read a checkpoint written by :func:`save_checkpoint`; errors name the file and the problem."""
     path = resolve_checkpoint(path)
     try:
-        # weights_only=False: the state holds RNG tuples and numpy RNG state, written by this project.
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        # Only tensors, containers and plain values (and, for files written before the numpy RNG state was
+        # a tensor, numpy arrays): a crafted pickle that would run code is refused, not run.
+        with torch.serialization.safe_globals(_OLD_FORMAT_GLOBALS):
+            state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several unrelated types for a corrupt file
         raise CheckpointError(f"{path}: cannot read checkpoint: {exc}") from exc
     if not isinstance(state, dict) or any(k not in state for k in REQUIRED_KEYS):
