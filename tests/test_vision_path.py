@@ -49,6 +49,16 @@ EGO_STATUS = (0.0, 1.0, 0.0, 0.0, 5.0, 0.0, 0.0, 0.0)
 FORWARD = 1
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One intra-op thread: these tensors are tiny, and extra threads competing for busy cores made the file
+    ~15x slower (4 minutes instead of 15 s with 2 threads on a loaded 2-core machine)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny_model_config(*overrides: str):
     return load_experiment(DEMO, [*TINY, *overrides]).model
 
@@ -195,3 +205,63 @@ def test_planner_fits_a_world_only_the_images_explain(compression, sabotage, mon
     else:
         assert loss > 0.9 * floor, report
         assert float(gaps.max()) < SAME, report
+
+
+# -------------------------------------------------------------------------------------- the world model
+
+
+def wm_fit(model: LatentWAM, batch: dict, loss_cfg: LossConfig) -> tuple[float, float]:
+    """(L_wm, variance of its EMA targets across samples), both averaged over frames, tokens and channels.
+
+    An image-blind prediction is one value per coordinate for all samples; the best such value is the
+    targets' mean, whose MSE is their variance: ``L_wm / variance`` >= 1 for any image-blind predictor."""
+    with torch.no_grad():
+        out = model(batch)
+        loss = float(compute_losses(out, batch, loss_cfg)["wm"])
+        variance = float(out["world_target"].float().var(dim=0, unbiased=False).mean())
+    return loss, variance
+
+
+WM_STEPS, WM_LR = 150, 3e-3
+WM_FIT_RATIO = 0.25  # trained L_wm / target variance must be below this; image-blind predictors are >= 1
+NO_COLLAPSE = 0.2  # the targets' spread across samples must keep at least this fraction of its start value
+
+
+@pytest.fixture(scope="module")
+def world_model_runs():
+    """Two identical training runs of the world model alone (L_wm the only loss) on samples whose frame 1
+    (+2 s) is their frame 0 pattern shifted one patch to the right: 'normal' sees frame 0's images,
+    'grey_current' has frame 0 replaced by mid-grey for every sample, so its prediction cannot depend on
+    the sample. Returns {run: (L_wm before, variance before, L_wm after, variance after)}."""
+    cfg = tiny_model_config("model.world_model.frame_offsets=[0,4]")
+    loss_cfg = LossConfig(traj_weight=0.0, wm_weight=1.0, ego_weight=0.0, align_weight=0.0)
+    runs = {}
+    for name in ("normal", "grey_current"):
+        batch = make_batch(cfg, frame_shifts=(0, 14))
+        if name == "grey_current":
+            batch["images"][:, cfg.current_index] = 128
+        torch.manual_seed(0)
+        model = LatentWAM(cfg, load_weights=False)
+        start = wm_fit(model, batch, loss_cfg)
+        train(model, batch, loss_cfg, steps=WM_STEPS, lr=WM_LR, term="wm")
+        runs[name] = (*start, *wm_fit(model, batch, loss_cfg))
+        print(name, "L_wm %.5f var %.5f -> L_wm %.5f var %.5f" % runs[name])
+    return runs
+
+
+def test_world_model_predicts_the_next_frame_from_the_images(world_model_runs):
+    wm0, var0, wm1, var1 = world_model_runs["normal"]
+    # The EMA targets still tell the samples apart: a collapsed (constant) encoder would make L_wm small
+    # without predicting anything, and would also shrink this variance towards 0.
+    assert var1 > NO_COLLAPSE * var0 > 0, (var0, var1)
+    assert wm1 < WM_FIT_RATIO * var1, (wm1, var1)
+    assert wm1 < 0.25 * wm0, (wm0, wm1)
+    sab_wm1 = world_model_runs["grey_current"][2]
+    assert wm1 < 0.5 * sab_wm1, (wm1, sab_wm1)
+
+
+def test_world_model_cannot_predict_without_the_current_images(world_model_runs):
+    """The sabotaged run shows the ratio above is a real test: with the context frame grey it stays >= 1."""
+    _wm0, var0, wm1, var1 = world_model_runs["grey_current"]
+    assert var1 > NO_COLLAPSE * var0 > 0, (var0, var1)
+    assert wm1 > 0.9 * var1, (wm1, var1)
