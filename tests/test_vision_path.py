@@ -17,7 +17,6 @@ thresholds can fail: cutting the vision path in the library makes the un-sabotag
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
@@ -189,8 +188,9 @@ def test_planner_fits_a_world_only_the_images_explain(compression, sabotage, mon
 
     torch.manual_seed(0)
     model = LatentWAM(cfg, load_weights=False)
-    if SABOTAGE[sabotage] is not None:
-        SABOTAGE[sabotage](model, monkeypatch)
+    cut = SABOTAGE[sabotage]
+    if cut is not None:
+        cut(model, monkeypatch)
     loss_cfg = LossConfig()
     train(model, batch, loss_cfg, steps=PLAN_STEPS, lr=PLAN_LR, term="traj")
     with torch.no_grad():
