@@ -84,15 +84,22 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
 @click.option("--batch-size", default=8, show_default=True, type=int)
 @click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 @click.option("--workers", default=0, show_default=True, type=int, help="DataLoader workers.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, num_samples).")
-def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json) -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, "
+              "images_grey, images_shuffled, vision_reliance, ego_mlp, num_samples).")
+@click.option("--no-vision-check", is_flag=True, help="Skip the planner's runs with grey crops and with other "
+              "samples' crops (images_grey, images_shuffled, vision_reliance).")
+@click.option("--fit-ego-baseline", "ego_cache", type=click.Path(), default=None, metavar="TRAIN_CACHE",
+              help="Fit the ego-status MLP baseline on this (training) cache and report it (ego_mlp).")
+def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json, no_vision_check, ego_cache) -> None:
     """Open-loop L2 at 1-4 s, ADE/FDE, heading error, per command and ego-status decoder accuracy, beside the
-    constant-velocity baseline on the same samples."""
+    constant-velocity baseline on the same samples; how much worse the planner gets without its cameras; with
+    --fit-ego-baseline, an ego-status-only MLP beside them."""
     import json
 
     from latentwam.evaluate import evaluate, format_report
 
-    r = evaluate(checkpoint, cache, subset=subset, batch_size=batch_size, device=device, num_workers=workers)
+    r = evaluate(checkpoint, cache, subset=subset, batch_size=batch_size, device=device, num_workers=workers,
+                 vision_check=not no_vision_check, ego_baseline_cache=ego_cache)
     click.echo(json.dumps(r, indent=1) if as_json else format_report(r))
 
 

@@ -11,7 +11,15 @@ Metrics on the (x, y) of the 8 poses at 0.5..4.0 s, in metres, local to the curr
   predicts (command accuracy, velocity and acceleration mean absolute error), where those frames exist.
 
 The baseline is NAVSIM's ``ConstantVelocityAgent`` (navsim/agents/constant_velocity_agent.py): straight ahead
-along x at the current frame's speed |(vx, vy)|, heading 0.
+along x at the current frame's speed |(vx, vy)|, heading 0. With a training cache, a second baseline sees the
+ego status only: ``ego_mlp``, a small MLP on velocity, acceleration and command (latentwam.ego_baseline).
+
+Vision-reliance check (on by default): the same checkpoint plans the same samples twice more with its camera
+input replaced, ``images_grey`` (every crop uint8 128) and ``images_shuffled`` (each sample sees the crops of
+another evaluated sample; its ego status, command and target stay its own). ``vision_reliance`` = 1 -
+L2@4s(model) / L2@4s(images_shuffled): about 0 for a planner that ignores its cameras, towards 1 the more the
+cameras help. The replacement happens in the batch, never in the store: no extra cache reads (see
+``shuffled_crop_sources`` for which sample sees whose crops).
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ from cache.sample import (ACCELERATION_SLICE, COMMAND_NAMES, COMMAND_SLICE, NUM_
 from wamcore.device import resolve_device
 from wamcore.progress import Progress
 
+from latentwam import ego_baseline
 from latentwam.checkpoint import load_trained_model
 from latentwam.compat import check_cache_compatible
 from latentwam.dataset import CacheDataset, build_loader
@@ -36,6 +45,12 @@ from latentwam.sampling import split_by_log
 
 HORIZONS_S = (1, 2, 3, 4)
 """Seconds ahead at which the L2 displacement is reported."""
+
+GREY = 128
+"""The uint8 value of every crop in the ``images_grey`` variant (mid-grey: no edges, no colour)."""
+
+VISION_CHECK_SEED = 0
+"""Seed of the order in which the vision check reads the evaluated samples (``shuffled_crop_sources``)."""
 
 
 def constant_velocity_trajectory(ego_status: np.ndarray, num_poses: int = NUM_TRAJECTORY_POSES,
@@ -157,12 +172,116 @@ def model_batch(batch: dict, experiment, device) -> dict:
     return out
 
 
+# ----------------------------------------------------------------------------------------------- vision check
+
+
+def shuffled_crop_sources(num_samples: int, batch_size: int,
+                          seed: int = VISION_CHECK_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """(order, source) of the ``images_shuffled`` variant over ``num_samples`` evaluated samples.
+
+    ``batch_size`` >= 2 (``evaluate`` reads at least 2 samples per batch with the vision check on).
+    ``order`` (a seeded permutation) is the order in which the evaluation reads the samples, so that a loader
+    batch of ``batch_size`` holds samples from all over the cache rather than neighbouring frames of one log
+    (whose crops look alike). ``source[p]`` is the read position whose crops the sample read at position ``p``
+    sees: within each batch a cyclic shift (position i takes the crops of i + 1, the last those of the first),
+    so the samples of a batch swap crops among themselves and no image is read twice. A last batch of one
+    sample takes the crops of the previous batch's first sample (the one sample whose crops are seen twice).
+    No position is its own source; with a single evaluated sample there is no other sample and ``source`` is
+    empty. Deterministic: the same (num_samples, batch_size, seed) give the same arrays.
+    """
+    if batch_size < 2:
+        raise ValueError(f"the shuffled-crops check needs batches of at least 2 samples, got {batch_size}")
+    order = np.random.default_rng(seed).permutation(num_samples)
+    if num_samples < 2:
+        return order, np.zeros(0, np.int64)
+    source = np.empty(num_samples, np.int64)
+    for start in range(0, num_samples, batch_size):
+        b = min(batch_size, num_samples - start)
+        source[start:start + b] = start + (np.arange(b) + 1) % b if b > 1 else start - batch_size
+    return order, source
+
+
+def grey_images(batch: dict) -> dict:
+    """``batch`` with every crop of every frame replaced by uint8 ``GREY`` (the other keys shared)."""
+    return {**batch, "images": torch.full_like(batch["images"], GREY)}
+
+
+def swapped_images(batch: dict, source: np.ndarray, previous: torch.Tensor | None = None) -> dict:
+    """``batch`` whose sample i has the crops (all frames) of sample ``source[i]`` of the batch; a negative
+    ``source[i]`` takes ``previous`` (one sample's crops, (1, T, M, H, W, 3)) instead. The other keys (ego
+    status, command, target) are the batch's own."""
+    images = batch["images"]
+    if (source < 0).any():
+        if previous is None:
+            raise ValueError("a negative crop source needs the previous batch's crops")
+        images = torch.cat([images, previous.to(images.device)])
+        source = np.where(source < 0, len(batch["images"]), source)
+    return {**batch, "images": images[torch.from_numpy(source).to(images.device)]}
+
+
+@dataclass
+class _Collected:
+    """Per-batch outputs of the evaluation loop, concatenated at the end (valid samples only)."""
+
+    preds: list[np.ndarray]
+    grey: list[np.ndarray]
+    shuffled: list[np.ndarray]
+    gts: list[np.ndarray]
+    cmds: list[np.ndarray]
+    status: list[np.ndarray]
+    skipped: int = 0
+
+
+def _run_loader(loader, model, experiment, device, source: np.ndarray | None, use_ego: bool,
+                ego: EgoStatusAccumulator, bar: Progress) -> _Collected:
+    """Plan every batch (and the vision-check variants when ``source`` is given: read positions in
+    ``shuffled_crop_sources`` order); each batch is read from the cache once."""
+    c = _Collected([], [], [], [], [], [])
+    start, previous = 0, None
+    for batch in loader:
+        valid = batch["trajectory_valid"].numpy().astype(bool)
+        b = len(valid)
+        batch_d = model_batch(batch, experiment, device)
+        c.preds.append(model.plan(batch_d)["trajectory"].float().cpu().numpy()[valid])  # the inference path
+        if source is not None:
+            c.grey.append(model.plan(grey_images(batch_d))["trajectory"].float().cpu().numpy()[valid])
+            local = source[start:start + b] - start  # negative: the previous batch's first sample
+            if len(local):  # empty with a single evaluated sample
+                shuffled = swapped_images(batch_d, local, previous)
+                c.shuffled.append(model.plan(shuffled)["trajectory"].float().cpu().numpy()[valid])
+            if len(source) - (start + b) == 1:  # the next batch is one sample: it takes this batch's first crops
+                previous = batch_d["images"][:1].clone()  # a copy: a loader may reuse this batch's memory
+        cur = batch["current_index"].numpy()
+        c.status.append(batch["ego_status"].numpy()[np.arange(b), cur][valid])  # (B', 8) current frame
+        c.gts.append(batch["trajectory"].numpy()[valid])
+        c.cmds.append(batch["command"].numpy()[valid])
+        c.skipped += int((~valid).sum())
+        if use_ego:
+            out = model(batch_d)
+            ego.add(out["ego_command_logits"].float().cpu().numpy(), out["ego_velocity"].float().cpu().numpy(),
+                    out["ego_acceleration"].float().cpu().numpy(), batch["ego_status"].numpy()[:, 1:],
+                    out["world_valid"].cpu().numpy())
+        start += b
+        bar.update(b)
+    return c
+
+
+def vision_reliance(model_l2_4s: float, shuffled_l2_4s: float) -> float | None:
+    """1 - L2@4s(model) / L2@4s(images_shuffled); None when the shuffled L2 is 0 (nothing to compare)."""
+    return 1.0 - model_l2_4s / shuffled_l2_4s if shuffled_l2_4s > 0 else None
+
+
 def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: int = 8,
-             device: str | torch.device = "cpu",
-             num_workers: int = 0, ego_status: bool = True) -> dict[str, Any]:
+             device: str | torch.device = "cpu", num_workers: int = 0, ego_status: bool = True,
+             vision_check: bool = True, ego_baseline_cache: str | None = None) -> dict[str, Any]:
     """Open-loop metrics of the checkpoint's planner and of the constant-velocity baseline on the same
     samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics). ``device``: auto, cpu,
-    cuda or cuda:N (wamcore.device)."""
+    cuda or cuda:N (wamcore.device).
+
+    ``vision_check`` adds ``images_grey``, ``images_shuffled`` and ``vision_reliance``: two more ``plan``
+    passes per batch on the batch already read (zero extra cache reads; the samples are read in the seeded
+    order of ``shuffled_crop_sources``). ``ego_baseline_cache`` fits ``ego_mlp`` on that cache's samples
+    (ego status, command and targets only) and adds its metrics on the same samples."""
     device = resolve_device(str(device))  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
     if experiment.model.geometry.mode == "concat":
@@ -171,43 +290,67 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     reader = CacheReader(cache, images=False, features=False)
     check_cache_compatible(cache, reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
     indices, subset_desc = _subset_indices(cache, subset, experiment)
+    ego_fit = ego_baseline.fit(*ego_baseline.training_arrays(ego_baseline_cache)) if ego_baseline_cache else None
+    source = None
+    if vision_check:
+        batch_size = max(batch_size, 2)  # a batch of one has no other sample to swap crops with
+        order, source = shuffled_crop_sources(len(indices), batch_size)
+        indices = np.asarray(indices)[order]
     loader = _loader(cache, indices, experiment, batch_size, device, num_workers)
-    preds, gts, cmds, cvs = [], [], [], []
     ego = EgoStatusAccumulator()
     use_ego = ego_status and model.ego_decoders is not None
-    skipped = 0
     with torch.no_grad(), Progress(len(indices), "eval", unit="samples") as bar:
-        for batch in loader:
-            valid = batch["trajectory_valid"].numpy().astype(bool)
-            b = len(valid)
-            batch_d = model_batch(batch, experiment, device)
-            plan = model.plan(batch_d)["trajectory"].float().cpu().numpy()  # (B, 8, 3) the inference path
-            cur = batch["current_index"].numpy()
-            status_now = batch["ego_status"].numpy()[np.arange(b), cur]  # (B, 8)
-            preds.append(plan[valid])
-            gts.append(batch["trajectory"].numpy()[valid])
-            cmds.append(batch["command"].numpy()[valid])
-            cvs.append(constant_velocity_trajectory(status_now[valid]))
-            skipped += int((~valid).sum())
-            if use_ego:
-                out = model(batch_d)
-                ego.add(out["ego_command_logits"].float().cpu().numpy(), out["ego_velocity"].float().cpu().numpy(),
-                        out["ego_acceleration"].float().cpu().numpy(), batch["ego_status"].numpy()[:, 1:],
-                        out["world_valid"].cpu().numpy())
-            bar.update(b)
-    pred, gt, cmd, cv = (np.concatenate(x) for x in (preds, gts, cmds, cvs))
+        c = _run_loader(loader, model, experiment, device, source, use_ego, ego, bar)
+    gt, cmd, status = (np.concatenate(x) for x in (c.gts, c.cmds, c.status))
     result: dict[str, Any] = {
         "checkpoint": info["path"],
         "step": info["step"],
         "cache": str(cache),
         "subset": subset_desc,
         "num_samples": int(len(gt)),
-        "skipped_without_target": skipped,
-        "model": metrics_by_command(pred, gt, cmd),
-        "constant_velocity": metrics_by_command(cv, gt, cmd),
+        "skipped_without_target": c.skipped,
+        "model": metrics_by_command(np.concatenate(c.preds), gt, cmd),
+        "constant_velocity": metrics_by_command(constant_velocity_trajectory(status), gt, cmd),
     }
     result["model"]["ego_status"] = ego.result() if use_ego else None
+    _add_variants(result, c, gt, cmd, status, ego_fit, ego_baseline_cache, vision_check)
     return result
+
+
+def _add_variants(result: dict[str, Any], c: _Collected, gt, cmd, status, ego_fit, ego_cache, vision_check) -> None:
+    """The vision-check variants and the ego-status MLP, each with the keys of ``result["model"]``
+    (``ego_status``: the world model's decoders, not measured for these: null)."""
+    if vision_check:
+        result["images_grey"] = {**metrics_by_command(np.concatenate(c.grey), gt, cmd), "ego_status": None}
+        shuffled = None
+        if c.shuffled:
+            shuffled = {**metrics_by_command(np.concatenate(c.shuffled), gt, cmd), "ego_status": None}
+        result["images_shuffled"] = shuffled  # null with fewer than 2 samples: no other sample's crops
+        m4, s4 = result["model"].get("l2_4s"), (shuffled or {}).get("l2_4s")
+        result["vision_reliance"] = vision_reliance(m4, s4) if m4 is not None and s4 is not None else None
+    result["ego_mlp"] = None
+    if ego_fit is not None:
+        pred = ego_baseline.predict(ego_fit, status, cmd)
+        result["ego_mlp"] = {**metrics_by_command(pred, gt, cmd), "ego_status": None}
+        result["ego_mlp_fit"] = {"cache": str(ego_cache), "num_samples": ego_fit.num_samples,
+                                 "final_loss": ego_fit.final_loss, "hidden": ego_baseline.HIDDEN,
+                                 "steps": ego_baseline.STEPS}
+
+
+def _vision_line(r: dict[str, Any]) -> str | None:
+    """One sentence on how much worse the planner gets without its cameras (None when not checked)."""
+    if "images_shuffled" not in r:
+        return None
+    m4, sh = r["model"].get("l2_4s"), r["images_shuffled"]
+    if not sh or not m4 or r.get("vision_reliance") is None:
+        return ("vision check: no comparison (fewer than 2 samples, so no other sample's crops to swap in, or an "
+                "L2@4s of 0)")
+    change = sh["l2_4s"] / m4 - 1
+    grey = r["images_grey"]["l2_4s"] / m4 - 1
+    word = "worse" if change >= 0 else "better"
+    gword = "worse" if grey >= 0 else "better"
+    return (f"without its cameras (crops of other samples) the planner's L2@4s is {abs(change):.1%} {word} "
+            f"(vision_reliance {r['vision_reliance']:.2f}); with grey crops {abs(grey):.1%} {gword}")
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -225,6 +368,11 @@ def format_report(r: dict[str, Any]) -> str:
 
     lines.append(row("Latent-WAM", r["model"]))
     lines.append(row("constant velocity", r["constant_velocity"]))
+    if r.get("ego_mlp"):
+        lines.append(row("ego-status MLP", r["ego_mlp"]))
+    for name, key in (("model, grey crops", "images_grey"), ("model, others' crops", "images_shuffled")):
+        if r.get(key):
+            lines.append(row(name, r[key]))
     for c in COMMAND_NAMES:
         if c in r["model"]["per_command"]:
             mm, cc = r["model"]["per_command"][c], r["constant_velocity"]["per_command"][c]
@@ -238,6 +386,14 @@ def format_report(r: dict[str, Any]) -> str:
     m4, c4 = r["model"]["l2_4s"], r["constant_velocity"]["l2_4s"]
     lines.append(f"L2@4s: model {m4:.3f} m vs constant velocity {c4:.3f} m "
                  f"({'better' if m4 < c4 else 'NOT better'}, ratio {m4 / c4 if c4 else float('nan'):.2f})")
+    if r.get("ego_mlp"):
+        e4 = r["ego_mlp"]["l2_4s"]
+        lines.append(f"L2@4s: model {m4:.3f} m vs ego-status MLP {e4:.3f} m ({'better' if m4 < e4 else 'NOT better'})")
+    else:
+        lines.append("ego-status MLP baseline: not fitted (add --fit-ego-baseline TRAIN_CACHE)")
+    vision = _vision_line(r)
+    if vision:
+        lines.append(vision)
     return "\n".join(lines)
 
 

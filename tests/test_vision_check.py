@@ -1,0 +1,244 @@
+"""How much a trained planner uses its cameras (`wam-train eval`'s vision check: grey crops, other samples'
+crops) and the ego-status MLP baseline, on the session's tiny trainer cache and on synthetic arrays whose
+target is a known function of the ego status."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+import latentwam.dataset as dataset_module
+from _trainer_cache import FAST, ensure_trainer_cache
+from cache.reader import CacheReader
+from latentwam import ego_baseline
+from latentwam.cli import main as cli
+from latentwam.config import load_experiment
+from latentwam.evaluate import (GREY, constant_velocity_trajectory, evaluate, grey_images, shuffled_crop_sources,
+                                swapped_images, trajectory_metrics)
+from latentwam.train import run
+
+REPO = Path(__file__).resolve().parents[1]
+VARIANTS = ("images_grey", "images_shuffled")
+
+
+@pytest.fixture(scope="module")
+def cache(demo_dataset, tmp_path_factory):
+    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="module")
+def trained(cache, tmp_path_factory):
+    path, _, test_logs = cache
+    out = tmp_path_factory.mktemp("vision_trained")
+    experiment = load_experiment(REPO / "configs/demo.yaml",
+                                 [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=2"])
+    run(experiment, path, out, progress=False)
+    return out
+
+
+def _eval_json(trained, path, *extra):
+    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--device", "cpu",
+                                   "--batch-size", "3", "--json", *extra])
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+# ------------------------------------------------------------------------------------------ the derangement
+
+
+@pytest.mark.parametrize("n,batch", [(2, 2), (7, 3), (9, 4), (16, 8), (17, 8), (5, 2)])
+def test_crop_sources_have_no_fixed_point_and_stay_in_or_before_their_batch(n, batch):
+    order, source = shuffled_crop_sources(n, batch)
+    assert sorted(order.tolist()) == list(range(n))  # every sample read exactly once
+    pos = np.arange(n)
+    assert (source != pos).all()
+    assert ((source >= 0) & (source < n)).all()
+    first = (pos // batch) * batch
+    in_batch = (source >= first) & (source < first + batch)
+    # Only a last batch of one sample looks outside its batch: at the previous batch's first sample.
+    outside = np.flatnonzero(~in_batch)
+    if n % batch == 1:
+        assert outside.tolist() == [n - 1] and source[n - 1] == n - 1 - batch
+    else:
+        assert outside.size == 0
+        assert sorted(source.tolist()) == list(range(n))  # a permutation: every crop seen exactly once
+
+
+def test_crop_sources_are_deterministic_and_seeded():
+    a, b = shuffled_crop_sources(50, 8), shuffled_crop_sources(50, 8)
+    assert (a[0] == b[0]).all() and (a[1] == b[1]).all()
+    assert not (shuffled_crop_sources(50, 8, seed=1)[0] == a[0]).all()
+    assert shuffled_crop_sources(1, 8)[1].size == 0  # one sample: no other sample's crops
+    with pytest.raises(ValueError, match="at least 2"):
+        shuffled_crop_sources(10, 1)
+
+
+# -------------------------------------------------------------------------------- the batch transformations
+
+
+def _batch(b=3, t=2):
+    g = torch.Generator().manual_seed(0)
+    return {"images": torch.randint(0, 256, (b, t, 2, 4, 6, 3), dtype=torch.uint8, generator=g),
+            "ego_status": torch.arange(b * t * 8, dtype=torch.float32).reshape(b, t, 8),
+            "command": torch.arange(b)}
+
+
+def test_grey_batch_is_128_in_every_crop_of_every_frame_and_keeps_the_rest():
+    batch = _batch()
+    grey = grey_images(batch)
+    assert grey["images"].dtype == torch.uint8 and grey["images"].shape == batch["images"].shape
+    assert (grey["images"] == GREY).all() and GREY == 128
+    assert grey["ego_status"] is batch["ego_status"] and grey["command"] is batch["command"]
+    assert not (batch["images"] == 128).all()  # the input batch is not modified
+
+
+def test_swapped_batch_gives_each_sample_the_named_samples_crops_and_its_own_status():
+    batch = _batch()
+    sw = swapped_images(batch, np.array([1, 2, 0]))
+    for i, s in enumerate([1, 2, 0]):
+        assert torch.equal(sw["images"][i], batch["images"][s])  # all frames, all cameras
+    assert sw["ego_status"] is batch["ego_status"] and sw["command"] is batch["command"]
+    single = {k: v[:1] for k, v in batch.items()}
+    prev = batch["images"][2:3].clone()
+    out = swapped_images(single, np.array([-1]), prev)
+    assert torch.equal(out["images"][0], prev[0]) and not torch.equal(out["images"][0], single["images"][0])
+    with pytest.raises(ValueError, match="previous"):
+        swapped_images(single, np.array([-1]))
+
+
+# --------------------------------------------------------------------------------------- the eval command
+
+
+def test_eval_json_reports_the_vision_check_with_the_models_keys(cache, trained):
+    path, _, _ = cache
+    r = _eval_json(trained, path, "--subset", "val")
+    for side in VARIANTS:
+        assert set(r[side]) == set(r["model"]), side
+        assert r[side]["num_samples"] == r["model"]["num_samples"] == r["num_samples"] > 0
+        assert set(r[side]["per_command"]) == set(r["model"]["per_command"])
+    assert {"l2_1s", "l2_4s", "ade", "fde", "num_samples"} <= set(r["constant_velocity"])
+    assert r["vision_reliance"] == pytest.approx(1 - r["model"]["l2_4s"] / r["images_shuffled"]["l2_4s"])
+    assert r["ego_mlp"] is None
+    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val",
+                                    "--device", "cpu", "--batch-size", "3"])  # the JSON run's derangement
+    assert text.exit_code == 0, text.output
+    assert "without its cameras (crops of other samples) the planner's L2@4s is" in text.stdout
+    assert f"(vision_reliance {r['vision_reliance']:.2f})" in text.stdout
+    assert "--fit-ego-baseline TRAIN_CACHE" in text.stdout
+
+
+def test_the_vision_check_changes_the_planners_input_not_the_model_row(cache, trained):
+    """Grey and shuffled crops really reach the planner (its L2 changes), while the model row, the baseline
+    and the samples stay those of an evaluation without the check."""
+    path, _, _ = cache
+    on = _eval_json(trained, path)
+    off = _eval_json(trained, path, "--no-vision-check")
+    for key in ("images_grey", "images_shuffled", "vision_reliance"):
+        assert key not in off
+    assert off["num_samples"] == on["num_samples"]
+    for side in ("model", "constant_velocity"):
+        for key in ("l2_1s", "l2_4s", "ade", "fde", "heading_error"):
+            assert on[side][key] == pytest.approx(off[side][key], rel=1e-4)  # only the read order differs
+    assert on["images_grey"]["l2_4s"] != pytest.approx(on["model"]["l2_4s"], rel=1e-6)
+    assert on["images_shuffled"]["l2_4s"] != pytest.approx(on["model"]["l2_4s"], rel=1e-6)
+
+
+class CountingReader(CacheReader):
+    """The real reader, counting the samples it reads with images."""
+
+    samples_read: list[int] = []
+
+    def get_batch(self, indices, out=None):
+        if self.load_images:
+            CountingReader.samples_read.extend(np.asarray(indices).tolist())
+        return super().get_batch(indices, out=out)
+
+
+def test_the_vision_check_reads_each_sample_once(cache, trained, monkeypatch):
+    path, _, _ = cache
+    monkeypatch.setattr(dataset_module, "CacheReader", CountingReader)
+    counts = {}
+    for check in (True, False):
+        CountingReader.samples_read = []
+        r = evaluate(str(trained), str(path), batch_size=4, vision_check=check, ego_status=False)
+        counts[check] = sorted(CountingReader.samples_read)
+        assert len(counts[check]) == len(set(counts[check])) == r["num_samples"] + r["skipped_without_target"]
+    assert counts[True] == counts[False]  # zero extra reads for the two variants
+
+
+def test_eval_with_the_ego_baseline_reports_ego_mlp(cache, trained):
+    path, _, _ = cache
+    r = _eval_json(trained, path, "--subset", "val", "--fit-ego-baseline", str(path), "--no-vision-check")
+    assert set(r["ego_mlp"]) == set(r["model"]) and r["ego_mlp"]["num_samples"] == r["num_samples"]
+    assert r["ego_mlp_fit"]["num_samples"] > r["num_samples"]  # fitted on every sample of the training cache
+    # The same prediction recomputed here from the cache's arrays: fit on all, predict the val samples.
+    model = ego_baseline.fit(*ego_baseline.training_arrays(path))
+    from cache.index import read_samples_table
+
+    logs = read_samples_table(path).log
+    idx = [i for i, log in enumerate(logs) if log in cache[2]]
+    b = CacheReader(path, images=False, features=False).get_batch(idx)
+    status = b["ego_status"][np.arange(len(idx)), b["current_index"]]
+    v = b["trajectory_valid"]
+    expect = trajectory_metrics(ego_baseline.predict(model, status[v], b["command"][v]), b["trajectory"][v])
+    assert r["ego_mlp"]["l2_4s"] == pytest.approx(expect["l2_4s"], rel=1e-5)
+    bad = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--device", "cpu",
+                                   "--fit-ego-baseline", str(path.parent / "no_such.zarr")])
+    assert bad.exit_code == 2 and "Traceback" not in bad.output
+
+
+# ------------------------------------------------------------------------------- the ego MLP learns the curve
+
+
+def _synthetic(n, seed):
+    """Ego status with speed 0-15 m/s and a command; the target drives at that speed with a lateral offset
+    growing as t^2 whose side and size depend on the command (left +, right -, forward/unknown 0)."""
+    rng = np.random.default_rng(seed)
+    status = np.zeros((n, 8), np.float32)
+    cmd = rng.integers(0, 4, n)
+    status[np.arange(n), cmd] = 1
+    status[:, 4] = rng.uniform(0, 15, n)
+    t = 0.5 * np.arange(1, 9)
+    side = np.array([1.0, 0.0, -1.0, 0.0])[cmd]
+    traj = np.zeros((n, 8, 3))
+    traj[..., 0] = status[:, 4, None] * t
+    traj[..., 1] = side[:, None] * (0.1 * status[:, 4, None]) * t ** 2
+    traj[..., 2] = np.arctan2(2 * side[:, None] * 0.1 * status[:, 4, None] * t, status[:, 4, None] + 1e-3)
+    return status, cmd, traj
+
+
+def _l2_4s(model, status, cmd, traj):
+    return trajectory_metrics(ego_baseline.predict(model, status, cmd), traj)["l2_4s"]
+
+
+def test_the_ego_mlp_learns_speed_and_command_far_better_than_constant_velocity():
+    status, cmd, traj = _synthetic(1000, seed=0)
+    test_status, test_cmd, test_traj = _synthetic(500, seed=1)
+    cv = trajectory_metrics(constant_velocity_trajectory(test_status), test_traj)["l2_4s"]
+    model = ego_baseline.fit(status, cmd, traj)
+    assert _l2_4s(model, test_status, test_cmd, test_traj) < 0.25 * cv
+    again = ego_baseline.fit(status, cmd, traj)  # deterministic
+    for p, q in zip(model.net.parameters(), again.net.parameters()):
+        assert torch.equal(p, q)
+
+
+def test_the_ego_mlp_claim_fails_when_its_input_is_zeroed():
+    """Sabotage: without speed and command the same fit can only learn the mean trajectory, and the claim
+    of the test above goes red."""
+    status, cmd, traj = _synthetic(1000, seed=0)
+    test_status, test_cmd, test_traj = _synthetic(500, seed=1)
+    cv = trajectory_metrics(constant_velocity_trajectory(test_status), test_traj)["l2_4s"]
+    blind = ego_baseline.fit(np.zeros_like(status), np.zeros_like(cmd), traj)
+    assert not _l2_4s(blind, np.zeros_like(test_status), np.zeros_like(test_cmd), test_traj) < 0.25 * cv
+
+
+def test_the_ego_mlp_refuses_no_samples_and_bad_shapes():
+    with pytest.raises(ego_baseline.EgoBaselineError, match="no training samples"):
+        ego_baseline.fit(np.zeros((0, 8)), np.zeros(0, np.int64), np.zeros((0, 8, 3)))
+    with pytest.raises(ego_baseline.EgoBaselineError, match="targets must be"):
+        ego_baseline.fit(np.zeros((3, 8)), np.zeros(3, np.int64), np.zeros((3, 8, 2)))
