@@ -250,7 +250,7 @@ def _run_loader(loader, model, experiment, device, source: np.ndarray | None, us
                 shuffled = swapped_images(batch_d, local, previous)
                 c.shuffled.append(model.plan(shuffled)["trajectory"].float().cpu().numpy()[valid])
             if len(source) - (start + b) == 1:  # the next batch is one sample: it takes this batch's first crops
-                previous = batch_d["images"][:1].clone()  # a copy: a loader may reuse this batch's memory
+                previous = batch_d["images"][:1].clone()  # a copy: the batch may live in a loader's reused slot
         cur = batch["current_index"].numpy()
         c.status.append(batch["ego_status"].numpy()[np.arange(b), cur][valid])  # (B', 8) current frame
         c.gts.append(batch["trajectory"].numpy()[valid])

@@ -148,6 +148,18 @@ def test_the_vision_check_changes_the_planners_input_not_the_model_row(cache, tr
     assert on["images_shuffled"]["l2_4s"] != pytest.approx(on["model"]["l2_4s"], rel=1e-6)
 
 
+def test_the_vision_check_is_the_same_through_loader_workers(cache, trained):
+    """7 held-out samples in batches of 3: the last batch is one sample, which takes a kept copy of the
+    previous batch's first crops; read by a worker into shared batch slots, the numbers are the same."""
+    path, _, _ = cache
+    main = _eval_json(trained, path, "--subset", "val")
+    workers = _eval_json(trained, path, "--subset", "val", "--workers", "1")
+    assert main["num_samples"] % 3 == 1  # the single-sample last batch is exercised
+    for side in ("model", *VARIANTS):
+        for key in ("l2_1s", "l2_4s", "ade", "heading_error"):
+            assert workers[side][key] == pytest.approx(main[side][key], rel=1e-6), (side, key)
+
+
 class CountingReader(CacheReader):
     """The real reader, counting the samples it reads with images."""
 
