@@ -388,7 +388,9 @@ def format_report(r: dict[str, Any]) -> str:
                  f"({'better' if m4 < c4 else 'NOT better'}, ratio {m4 / c4 if c4 else float('nan'):.2f})")
     if r.get("ego_mlp"):
         e4 = r["ego_mlp"]["l2_4s"]
-        lines.append(f"L2@4s: model {m4:.3f} m vs ego-status MLP {e4:.3f} m ({'better' if m4 < e4 else 'NOT better'})")
+        same = r.get("ego_mlp_fit", {}).get("cache") == r["cache"]  # fitted on the samples it is scored on
+        lines.append(f"L2@4s: model {m4:.3f} m vs ego-status MLP {e4:.3f} m ({'better' if m4 < e4 else 'NOT better'})"
+                     + (" (the MLP was fitted on this cache itself: optimistic)" if same else ""))
     else:
         lines.append("ego-status MLP baseline: not fitted (add --fit-ego-baseline TRAIN_CACHE)")
     vision = _vision_line(r)

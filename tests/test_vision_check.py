@@ -18,8 +18,8 @@ from cache.reader import CacheReader
 from latentwam import ego_baseline
 from latentwam.cli import main as cli
 from latentwam.config import load_experiment
-from latentwam.evaluate import (GREY, constant_velocity_trajectory, evaluate, grey_images, shuffled_crop_sources,
-                                swapped_images, trajectory_metrics)
+from latentwam.evaluate import (GREY, constant_velocity_trajectory, evaluate, format_report, grey_images,
+                                shuffled_crop_sources, swapped_images, trajectory_metrics, vision_reliance)
 from latentwam.train import run
 
 REPO = Path(__file__).resolve().parents[1]
@@ -111,6 +111,26 @@ def test_swapped_batch_gives_each_sample_the_named_samples_crops_and_its_own_sta
         swapped_images(single, np.array([-1]))
 
 
+def _metrics(l2_4s):
+    m = {k: 1.0 for k in ("l2_1s", "l2_2s", "l2_3s", "ade", "fde", "heading_error")}
+    return {**m, "l2_4s": l2_4s, "num_samples": 5, "per_command": {}, "ego_status": None}
+
+
+def test_report_says_in_words_how_much_worse_the_planner_gets_without_its_cameras():
+    r = {"checkpoint": "c.pt", "step": 1, "cache": "x.zarr", "subset": "all samples", "num_samples": 5,
+         "skipped_without_target": 0, "model": _metrics(1.0), "constant_velocity": _metrics(2.0),
+         "images_grey": _metrics(1.5), "images_shuffled": _metrics(1.38), "ego_mlp": None,
+         "vision_reliance": vision_reliance(1.0, 1.38)}
+    assert r["vision_reliance"] == pytest.approx(1 - 1.0 / 1.38)
+    text = format_report(r)
+    assert ("without its cameras (crops of other samples) the planner's L2@4s is 38.0% worse "
+            "(vision_reliance 0.28); with grey crops 50.0% worse") in text
+    assert "not fitted (add --fit-ego-baseline TRAIN_CACHE)" in text
+    r["images_shuffled"], r["vision_reliance"] = _metrics(0.8), vision_reliance(1.0, 0.8)
+    assert "L2@4s is 20.0% better (vision_reliance -0.25)" in format_report(r)
+    assert vision_reliance(1.0, 0.0) is None
+
+
 # --------------------------------------------------------------------------------------- the eval command
 
 
@@ -199,6 +219,10 @@ def test_eval_with_the_ego_baseline_reports_ego_mlp(cache, trained):
     v = b["trajectory_valid"]
     expect = trajectory_metrics(ego_baseline.predict(model, status[v], b["command"][v]), b["trajectory"][v])
     assert r["ego_mlp"]["l2_4s"] == pytest.approx(expect["l2_4s"], rel=1e-5)
+    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--device", "cpu",
+                                    "--subset", "val", "--fit-ego-baseline", str(path), "--no-vision-check"])
+    assert "ego-status MLP" in text.stdout and "fitted on this cache itself: optimistic" in text.stdout
+    assert "without its cameras" not in text.stdout
     bad = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--device", "cpu",
                                    "--fit-ego-baseline", str(path.parent / "no_such.zarr")])
     assert bad.exit_code == 2 and "Traceback" not in bad.output
