@@ -280,7 +280,8 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
 
     ``vision_check`` adds ``images_grey``, ``images_shuffled`` and ``vision_reliance``: two more ``plan``
     passes per batch on the batch already read (zero extra cache reads; the samples are read in the seeded
-    order of ``shuffled_crop_sources``). ``ego_baseline_cache`` fits ``ego_mlp`` on that cache's samples
+    order of ``shuffled_crop_sources``: the same bytes as in cache order, in more and shorter runs per batch;
+    ``vision_check`` in the result records the seed and batch size that define who sees whose crops). ``ego_baseline_cache`` fits ``ego_mlp`` on that cache's samples
     (ego status, command and targets only) and adds its metrics on the same samples."""
     device = resolve_device(str(device))  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
@@ -313,6 +314,8 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
         "constant_velocity": metrics_by_command(constant_velocity_trajectory(status), gt, cmd),
     }
     result["model"]["ego_status"] = ego.result() if use_ego else None
+    if vision_check:
+        result["vision_check"] = {"seed": VISION_CHECK_SEED, "batch_size": batch_size}
     _add_variants(result, c, gt, cmd, status, ego_fit, ego_baseline_cache, vision_check)
     return result
 

@@ -144,6 +144,7 @@ def test_eval_json_reports_the_vision_check_with_the_models_keys(cache, trained)
     assert {"l2_1s", "l2_4s", "ade", "fde", "num_samples"} <= set(r["constant_velocity"])
     assert r["vision_reliance"] == pytest.approx(1 - r["model"]["l2_4s"] / r["images_shuffled"]["l2_4s"])
     assert r["ego_mlp"] is None
+    assert r["vision_check"] == {"seed": 0, "batch_size": 3}
     text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val",
                                     "--device", "cpu", "--batch-size", "3"])  # the JSON run's derangement
     assert text.exit_code == 0, text.output
@@ -158,7 +159,7 @@ def test_the_vision_check_changes_the_planners_input_not_the_model_row(cache, tr
     path, _, _ = cache
     on = _eval_json(trained, path)
     off = _eval_json(trained, path, "--no-vision-check")
-    for key in ("images_grey", "images_shuffled", "vision_reliance"):
+    for key in ("images_grey", "images_shuffled", "vision_reliance", "vision_check"):
         assert key not in off
     assert off["num_samples"] == on["num_samples"]
     for side in ("model", "constant_velocity"):
