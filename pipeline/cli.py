@@ -6,6 +6,7 @@ Library errors (all rooted in builtin exception types) become one clear line on 
 from __future__ import annotations
 
 import sys
+from typing import Any, Callable
 from pathlib import Path
 
 import click
@@ -53,12 +54,23 @@ def _parse_wxh(value: str) -> tuple[int, int]:
     return (int(h), int(w))
 
 
+def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Which samples: a NAVSIM split (or a scene-filter YAML) of an OpenScene data root; build and needed-images."""
+    for option in reversed([
+        click.option("--split", help="NAVSIM split name (navtrain, navtest, ...), read from the devkit checkout."),
+        click.option("--split-file", type=click.Path(dir_okay=False), help="A scene-filter YAML instead of --split."),
+        click.option("--data-split", help="navsim_logs/ subfolder for --split-file (default: inferred from its logs)."),
+        click.option("--data-root", type=click.Path(file_okay=False),
+                     help="OpenScene data root (default $OPENSCENE_DATA_ROOT)."),
+        click.option("--devkit-root", type=click.Path(file_okay=False),
+                     help="NAVSIM devkit checkout (default $NAVSIM_DEVKIT_ROOT)."),
+    ]):
+        command = option(command)
+    return command
+
+
 @main.command("build")
-@click.option("--split", help="NAVSIM split name (navtrain, navtest, ...), read from the devkit checkout.")
-@click.option("--split-file", type=click.Path(dir_okay=False), help="A scene-filter YAML instead of --split.")
-@click.option("--data-split", help="navsim_logs/ subfolder for --split-file (default: inferred from its logs).")
-@click.option("--data-root", type=click.Path(file_okay=False), help="OpenScene data root (default $OPENSCENE_DATA_ROOT).")
-@click.option("--devkit-root", type=click.Path(file_okay=False), help="NAVSIM devkit checkout (default $NAVSIM_DEVKIT_ROOT).")
+@_split_options
 @click.option("--out", type=click.Path(),
               help="Output store (default $NAVSIM_EXP_ROOT/caches/<split>_<teacher>.zarr; ./caches/ when unset).")
 @click.option("--teacher", default="worldmirror", show_default=True, help="Registered teacher: worldmirror, vggt, tiny.")
@@ -186,11 +198,7 @@ def verify_cmd(path, as_json, skip_features, storage_options) -> None:
 
 
 @main.command("needed-images")
-@click.option("--split", help="NAVSIM split name (navtrain, navtest, ...), read from the devkit checkout.")
-@click.option("--split-file", type=click.Path(dir_okay=False), help="A scene-filter YAML instead of --split.")
-@click.option("--data-split", help="navsim_logs/ subfolder for --split-file (default: inferred from its logs).")
-@click.option("--data-root", type=click.Path(file_okay=False), help="OpenScene data root (default $OPENSCENE_DATA_ROOT).")
-@click.option("--devkit-root", type=click.Path(file_okay=False), help="NAVSIM devkit checkout (default $NAVSIM_DEVKIT_ROOT).")
+@_split_options
 @click.option("--missing-only", is_flag=True, help="List only the images absent under the data root.")
 @click.option("--out", type=click.Path(dir_okay=False),
               help="Write the list to this file instead of stdout: plain member paths, one a line, for tar -T.")
