@@ -256,8 +256,11 @@ def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, mis
               help="Write the train logs' images only for their scenes' current and history frames, as NAVSIM's "
                    "navtrain sensor download holds them (the test logs keep every image); recorded in "
                    "demo_world.json.")
+@click.option("--world", type=click.Choice(["events", "cruise"]), default="events", show_default=True,
+              help="events: stop gates and obstacles that only the cameras show shape the ego's future; cruise: the "
+                   "first demo world (no events; the speed varies in slow waves). Recorded in demo_world.json.")
 def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_size: str, workers: int | None,
-              navtrain_style_images: bool) -> None:
+              navtrain_style_images: bool, world: str) -> None:
     """Write a synthetic dataset in NAVSIM/OpenScene's exact layout to OUT (logs, 8-camera images, split files)."""
     import os
     import time
@@ -273,12 +276,12 @@ def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_si
         workers = max(1, min(cpus, num_logs))
     start = time.perf_counter()
     ds = write_demo_dataset(out, num_logs=num_logs, frames_per_log=frames_per_log, seed=seed, image_size=(w, h),
-                            workers=workers, progress=True, navtrain_style_images=navtrain_style_images)
+                            workers=workers, progress=True, navtrain_style_images=navtrain_style_images, world=world)
     elapsed = time.perf_counter() - start
     images = ds.num_images
     style = " (train logs: current and history frames only, navtrain-style)" if navtrain_style_images else ""
-    click.echo(f"wrote {num_logs} logs x {frames_per_log} frames, {images} images ({w}x{h}){style} to {ds.root} "
-               f"in {elapsed:.1f} s")
+    click.echo(f"wrote {num_logs} logs x {frames_per_log} frames of the {world} world, {images} images ({w}x{h}){style} "
+               f"to {ds.root} in {elapsed:.1f} s")
     click.echo(f"splits: {ds.train_split} ({len(ds.train_logs)} logs), {ds.test_split} ({len(ds.test_logs)} logs), "
                f"data split {ds.data_split!r}")
     click.echo(f"use it with: export OPENSCENE_DATA_ROOT={ds.root.resolve()} NAVSIM_DEVKIT_ROOT={ds.devkit_root.resolve()}")

@@ -9,12 +9,12 @@
   non-empty roadblock_ids, calibration for all 8 cameras, vehicle annotations;
 * ``sensor_blobs/demo/<log>/CAM_*/<id>.jpg``: images rendered by pinhole projection of a 3-D scene
   (sky, ground with patches, a two-lane road along a smooth random curve with solid edge lines and a
-  dashed centre line, roadside posts, buildings and other vehicles as 3-D boxes);
+  dashed centre line, roadside posts, buildings, other vehicles, stop gates and obstacles as 3-D boxes);
 * ``navsim_devkit/navsim/planning/script/config/common/train_test_split/{demo_train,demo_test}.yaml`` and
   ``.../scene_filter/{demo_train,demo_test}.yaml``: split files in NAVSIM's YAML format, the test split
   held out by log, each scene filter listing its log_names (as navtrain does);
-* ``demo_world.json``: the generator's parameters and the split assignment (written first with
-  ``complete: false`` and last with ``complete: true``).
+* ``demo_world.json``: the generator's parameters (``world``, and the events' constants under ``events``) and
+  the split assignment (written first with ``complete: false`` and last with ``complete: true``).
 
 With ``navtrain_style_images`` the train logs get image files only for the frames that are the current or a
 history frame of some train scene, as NAVSIM's navtrain sensor download ships them (the test logs keep every
@@ -25,15 +25,21 @@ key is absent for a world with every image, so such worlds keep the bytes they a
 
 So ``OPENSCENE_DATA_ROOT=<out>`` and ``NAVSIM_DEVKIT_ROOT=<out>/navsim_devkit`` work as with real data.
 
-The ego drives in the right lane (y = -1.8 m from the centre line) with a smoothly varying speed through
-alternating left and right curves, so every command except "unknown" occurs. Its pose is the rear axle
+Two worlds share the road, the rig and the renderer. In the default **events** world (``demo_events``) the
+ego cruises at a constant speed per log and its next 4 s are shaped by what only the cameras show: stop gates
+(red: brake to a stop before the barrier, wait, go on once green; green: drive through) and obstacles in the
+ego lane (change to the left lane and back), besides the road's own curves; other vehicles are parked on
+the shoulders. In the **cruise** world (``world="cruise"``, the first demo world) the ego drives in the right
+lane with a smoothly varying speed, behind a lead vehicle in most logs, with oncoming traffic. In both the
+road runs through alternating left and right curves, so every command except "unknown" occurs. Its pose is the rear axle
 on the ground; the quaternion is composed as R_x(roll) R_y(pitch) R_z(yaw), which pyquaternion's yaw
 inverts exactly, so the NAVSIM heading of every frame is the generator's intended heading. The ego moves
 without side slip, so ego_dynamic_state = [v, 0, dv/dt, v^2 * kappa] in its own frame.
 
 Deliberate differences from real data, all documented: images are ideal pinhole renders, so
 ``distortion`` is all zeros; there is no LiDAR (``lidar_path`` is None, as in NAVSIM's private test
-data); ``map_location`` is "demo-synthetic" (no nuPlan map exists for it); traffic_lights is empty.
+data); ``map_location`` is "demo-synthetic" (no nuPlan map exists for it); ``traffic_lights`` lists the
+events world's gates from 10 m behind to 100 m ahead as (gate id, is red), empty in the cruise world.
 Everything is deterministic from ``seed`` (per-log generators are spawned from it, so the number of
 worker processes does not matter).
 """
@@ -57,6 +63,8 @@ import yaml
 from cache import sample as contract
 from wamcore.progress import Progress
 
+from . import demo_events
+from .demo_events import EgoPath, Events, LaneOffset, StopGo
 from .errors import PipelineError
 from .geometry import (
     PreprocessConfig,
@@ -68,7 +76,8 @@ from .geometry import (
 from .navsim_logs import ALL_CAMERAS
 from .splits import SPLIT_CONFIG_DIR
 
-DEMO_FORMAT_VERSION = 1
+DEMO_FORMAT_VERSION = 2  # 2: the events world (stop gates, obstacles) and the "world" key
+WORLDS = ("events", "cruise")  # events: the default; cruise: the first demo world (no events, speed waves)
 DATA_SPLIT = "demo"
 TRAIN_SPLIT = "demo_train"
 TEST_SPLIT = "demo_test"
@@ -288,7 +297,9 @@ def _box_corners_xy(centre_xy: np.ndarray, yaw: float, length: float, width: flo
 @dataclass
 class _World:
     road: _Road
-    speed: _Speed
+    speed: _Speed | StopGo
+    path: EgoPath  # the ego's path over the road (lane changes included)
+    events: Events  # stop gates and obstacles (none in the cruise world)
     pitch: tuple[float, float, float]  # mean, amplitude, period
     roll: tuple[float, float, float]
     static_boxes: list[_Box]
@@ -301,23 +312,37 @@ class _World:
     sun: np.ndarray  # (3,) unit vector towards the sun
 
 
-def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float) -> _World:
+def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float, kind: str) -> _World:
     # Every helper draws from ``rng`` in a fixed order: the order of the calls below is part of the output.
-    speed = _Speed(
-        v0=rng.uniform(6.0, 9.0), a=rng.uniform(1.0, 2.5), p=rng.uniform(8.0, 16.0), phi=rng.uniform(0, 2 * np.pi)
-    )
     duration = (num_frames - 1) * contract.FRAME_INTERVAL_S
-    travel = float(speed.dist(duration))
+    if kind == "cruise":
+        speed: _Speed | StopGo = _Speed(v0=rng.uniform(6.0, 9.0), a=rng.uniform(1.0, 2.5), p=rng.uniform(8.0, 16.0),
+                                        phi=rng.uniform(0, 2 * np.pi))
+        travel = float(speed.dist(duration))
+    else:
+        cruise_speed = rng.uniform(*demo_events.CRUISE_SPEED_RANGE)
+        travel = cruise_speed * duration  # an upper bound: stops only shorten it
     length = _START_S + travel + 260.0  # lookahead, lead vehicle and visible road ahead
     road = _make_road(rng, length, first_sign)
     static = _roadside_posts(rng, road, length) + _buildings(rng, road, length)
     patches = _ground_patches(rng, road, length)
-    vehicles = _vehicles(rng, length)
+    vehicles = _vehicles(rng, length) if kind == "cruise" else _parked_vehicles(rng, length)
+    if kind == "cruise":
+        events = Events()
+        path = EgoPath.build(road.s, road.theta, road.kappa, LaneOffset(EGO_LANE_OFFSET_M))
+    else:
+        # Events up to 60 m before the road's end: those beyond the ego's reach are still seen ahead.
+        events = demo_events.plan_events(rng, _START_S, length - 60.0, cruise_speed)
+        offset = demo_events.obstacle_lane_offset(EGO_LANE_OFFSET_M, LANE_WIDTH_M, events.obstacles)
+        path = EgoPath.build(road.s, road.theta, road.kappa, offset)
+        speed = demo_events.schedule_stops(events.gates, path, _START_S, cruise_speed)
     tone = rng.uniform(-12, 12)
     sun = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0])
     return _World(
         road=road,
         speed=speed,
+        path=path,
+        events=events,
         pitch=(rng.uniform(-0.01, 0.01), rng.uniform(0.003, 0.012), rng.uniform(3.0, 7.0)),
         roll=(rng.uniform(-0.005, 0.005), rng.uniform(0.002, 0.008), rng.uniform(4.0, 9.0)),
         static_boxes=static,
@@ -398,13 +423,71 @@ def _vehicles(rng: np.random.Generator, length: float) -> list[_Vehicle]:
             _Vehicle("oncoming", -EGO_LANE_OFFSET_M, float(s0), oncoming_speed, _vehicle_size(rng), _vehicle_colour(rng),
                      rng.bytes(8).hex())
         )
+    return vehicles + _parked_vehicles(rng, length)
+
+
+def _parked_vehicles(rng: np.random.Generator, length: float) -> list[_Vehicle]:
+    """A few vehicles parked on the shoulders (the events world's only other vehicles: moving traffic would
+    have to take part in its stops and lane changes)."""
+    parked = []
     for _ in range(int(rng.integers(2, 5))):
         side = rng.choice([-1.0, 1.0])
-        vehicles.append(
+        parked.append(
             _Vehicle("parked", side * (ROAD_HALF_WIDTH_M + 1.4), rng.uniform(_START_S + 10, length - 40), 0.0,
                      _vehicle_size(rng), _vehicle_colour(rng), rng.bytes(8).hex())
         )
-    return vehicles
+    return parked
+
+
+# ---------------------------------------------------------------------------------------------------
+# The events world's objects
+
+
+_GATE_POST_OFFSET_M = ROAD_HALF_WIDTH_M + 2.0  # portal posts well clear of the road edge
+_SIGNAL_RED = (230, 30, 25)
+_SIGNAL_GREEN = (30, 205, 70)
+_ARM_COLOURS = ((225, 35, 30), (245, 245, 240))  # the barrier arm's red and white stripes
+_ARM_STRIPES = 4
+_OBSTACLE_COLOUR = (250, 125, 15)  # construction orange
+_SIGNAL_HEIGHT_M = 4.6  # centre of the signal panel above the road
+
+
+def _event_boxes(world: _World, t: float) -> list[tuple[_Box, str | None, int]]:
+    """The gates' and obstacles' boxes at time ``t``, each with its NAVSIM annotation class (None: not an
+    annotated object) and a number that stays the box's own over time (its track). A gate: two posts and a crossbar, a signal panel over the ego lane (red or green) and,
+    while red, a striped barrier arm across the ego lane at the stop line."""
+    road = world.road
+    out: list[tuple[_Box, str | None, int]] = []
+    for gate in world.events.gates:
+        _, th = road.at(gate.s_line)
+        th = float(th)
+        for side in (-1.0, 1.0):
+            xy, _ = road.at(gate.s_line, side * _GATE_POST_OFFSET_M)
+            out.append((_Box(np.array([xy[0], xy[1], 3.1]), th, np.array([0.35, 0.35, 6.2]), (90, 90, 95)), None, -1))
+        xy, _ = road.at(gate.s_line)
+        out.append((_Box(np.array([xy[0], xy[1], 6.0]), th, np.array([0.4, 2 * _GATE_POST_OFFSET_M, 0.4]),
+                         (90, 90, 95)), None, -1))
+        xy, _ = road.at(gate.s_line, EGO_LANE_OFFSET_M)
+        red = gate.is_red(t)
+        out.append((_Box(np.array([xy[0], xy[1], _SIGNAL_HEIGHT_M]), th, np.array([0.3, 2.8, 2.2]),
+                         _SIGNAL_RED if red else _SIGNAL_GREEN), None, -1))
+        if red:
+            width = LANE_WIDTH_M - 0.2
+            for k in range(_ARM_STRIPES):
+                off = -0.1 - (k + 0.5) * width / _ARM_STRIPES
+                xy, _ = road.at(gate.s_line, off)
+                out.append((_Box(np.array([xy[0], xy[1], 1.0]), th, np.array([0.25, width / _ARM_STRIPES, 0.35]),
+                                 _ARM_COLOURS[k % 2]), "barrier", gate.gate_id * 16 + k))
+    for ob in world.events.obstacles:
+        xy, th = road.at(ob.s, EGO_LANE_OFFSET_M)
+        out.append((_Box(np.array([xy[0], xy[1], ob.size[2] / 2]), float(th), np.array(ob.size), _OBSTACLE_COLOUR),
+                    "generic_object", ob.obstacle_id * 16))
+    return out
+
+
+def _traffic_lights(world: _World, s_e: float, t: float) -> list[tuple[int, bool]]:
+    """OpenScene's traffic_lights for the gates from 10 m behind to 100 m ahead: (lane connector id, is red)."""
+    return [(gate.gate_id, gate.is_red(t)) for gate in world.events.gates if -10.0 <= gate.s_line - s_e <= 100.0]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -553,6 +636,7 @@ def _render_frame_views(world: _World, ego_s: float, ego_to_world: np.ndarray, t
         centre, yaw = veh.pose_at(t, road, ego_sigma)
         if np.linalg.norm(centre[:2] - ego_xy) < 200.0:
             boxes.append(_Box(centre, yaw, veh.size, veh.colour))
+    boxes += [box for box, _, _ in _event_boxes(world, t) if np.linalg.norm(box.centre[:2] - ego_xy) < 250.0]
 
     views = {}
     for name in cameras:
@@ -587,6 +671,9 @@ class DemoLog:
     lateral_20m: np.ndarray  # (N,) float64 lateral offset of the route point 20 m ahead
     data_paths: dict[str, list[str]]  # camera -> per-frame data_path
     image_frames: tuple[int, ...] = ()  # the frames whose images were written (all, unless navtrain-style)
+    lane_offset: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) lateral offset from the centre line
+    future_event: tuple[str, ...] = ()  # (N,) what shapes each frame's next 4 s (one of FUTURE_EVENTS)
+    events: tuple[dict, ...] = ()  # gates and obstacles (global position on the ego lane, gate state over time)
 
 
 @dataclass
@@ -662,8 +749,9 @@ class _EgoFrame:
 
     t: float
     ts: int
-    sigma: float
-    s_e: float
+    sigma: float  # path length driven (log-local origin at the road's start)
+    s_e: float  # centre-line arc length
+    offset: float  # lateral offset from the centre line (left +)
     xy: np.ndarray
     heading: float
     kappa_lane: float
@@ -682,17 +770,18 @@ class _EgoFrame:
 
 
 def _write_log(args) -> DemoLog:
-    (out, log_name, role, log_index, seed_seq, num_frames, image_size, image_cameras, jpeg_quality, image_frames) = args
+    (out, log_name, role, log_index, seed_seq, num_frames, image_size, image_cameras, jpeg_quality, kind,
+     image_frames) = args
     cv2.setNumThreads(1)
     rng = np.random.default_rng(seed_seq)
     ctx = _log_context(rng, Path(out), log_name, log_index, num_frames, image_size, image_cameras, jpeg_quality,
-                       frozenset(image_frames))
+                       kind, frozenset(image_frames))
     frames, egos = [], []
     data_paths: dict[str, list[str]] = {name: [] for name in ALL_CAMERAS}
     for i in range(num_frames):  # draws from rng in frame order: image file names, then annotation tokens
         ego = _ego_frame(ctx, i)
         cams = _write_frame_images(ctx, rng, ego, data_paths, write=i in ctx.image_frames)
-        anns = _vehicle_annotations(ctx, rng, ego)
+        anns = _annotations(ctx, rng, ego)
         frames.append(_frame_record(ctx, i, ego, cams, anns))
         egos.append(ego)
     _save_log_pickle(ctx, frames)
@@ -700,10 +789,10 @@ def _write_log(args) -> DemoLog:
 
 
 def _log_context(rng: np.random.Generator, out: Path, log_name: str, log_index: int, num_frames: int,
-                 image_size: tuple[int, int], image_cameras: tuple[str, ...], jpeg_quality: int,
+                 image_size: tuple[int, int], image_cameras: tuple[str, ...], jpeg_quality: int, kind: str,
                  image_frames: frozenset[int]) -> _LogContext:
     first_sign = 1.0 if log_index % 2 == 0 else -1.0  # alternate so both curve directions occur early
-    world = _make_world(rng, num_frames, first_sign)
+    world = _make_world(rng, num_frames, first_sign, kind)
     road = world.road
     rig = navsim_like_rig(image_size)
     sky = _sky(image_size, world)
@@ -711,7 +800,7 @@ def _log_context(rng: np.random.Generator, out: Path, log_name: str, log_index: 
     t0_us = int(1.62e15) + log_index * 3_600_000_000 + int(rng.integers(0, 1_000_000))
     roadblock_ids = [str(int(rng.integers(10_000, 99_999))) for _ in range(int(road.s[-1] // 60) + 1)]
     log_token = rng.bytes(8).hex()
-    sigma0 = float(np.interp(_START_S, road.s, road.lane_sigma))
+    sigma0 = float(world.path.lam_of(_START_S))
     sensor_dir = out / "sensor_blobs" / DATA_SPLIT / log_name
     for name in image_cameras:
         (sensor_dir / name).mkdir(parents=True, exist_ok=True)
@@ -725,12 +814,13 @@ def _log_context(rng: np.random.Generator, out: Path, log_name: str, log_index: 
 def _ego_frame(ctx: _LogContext, i: int) -> _EgoFrame:
     world, road = ctx.world, ctx.world.road
     t = i * contract.FRAME_INTERVAL_S
-    sigma = ctx.sigma0 + float(world.speed.dist(t))
-    s_e = float(road.s_of_lane_sigma(sigma))
-    xy, heading = road.at(s_e, EGO_LANE_OFFSET_M)
-    heading = float(heading)
-    kappa_c = float(np.interp(s_e, road.s, road.kappa))
-    kappa_lane = kappa_c / (1.0 - kappa_c * EGO_LANE_OFFSET_M)
+    path = world.path
+    sigma = ctx.sigma0 + float(world.speed.dist(t))  # the ego's path length
+    s_e = float(path.s_of(sigma))
+    offset = float(path.offset.value(s_e))
+    xy, _ = road.at(s_e, offset)
+    heading = path.heading_at(s_e)
+    kappa_lane = path.curvature_at(s_e)
     v, dv = float(world.speed.v(t)), float(world.speed.dv(t))
     vel = np.array([v, 0.0])  # rear axle: no side slip
     acc = np.array([dv, v * v * kappa_lane])  # tangential, centripetal
@@ -741,18 +831,30 @@ def _ego_frame(ctx: _LogContext, i: int) -> _EgoFrame:
     ego_to_world = np.eye(4)
     ego_to_world[:3, :3] = rot
     ego_to_world[:2, 3] = xy
-    # Driving command as OpenScene: route point 20 m ahead along the route, in the route frame here.
-    p20, _ = road.at(road.s_of_lane_sigma(sigma + COMMAND_LOOKAHEAD_M), EGO_LANE_OFFSET_M)
-    d = p20 - xy
-    lateral = -math.sin(heading) * d[0] + math.cos(heading) * d[1]
+    lateral = _route_lateral_20m(world, s_e, offset)
     translation = ctx.origin + np.array([xy[0], xy[1], 0.0])
     ego2global = np.eye(4)
     ego2global[:3, :3] = rot
     ego2global[:3, 3] = translation
-    return _EgoFrame(t=t, ts=ctx.t0_us + i * 500_000, sigma=sigma, s_e=s_e, xy=xy, heading=heading,
+    return _EgoFrame(t=t, ts=ctx.t0_us + i * 500_000, sigma=sigma, s_e=s_e, offset=offset, xy=xy, heading=heading,
                      kappa_lane=kappa_lane, v=v, vel=vel, acc=acc, pitch=pitch, roll=roll, quat=quat, rot=rot,
                      ego_to_world=ego_to_world, translation=translation, ego2global=ego2global, lateral=lateral,
                      cmd=_command_index(lateral))
+
+
+def _route_lateral_20m(world: _World, s_e: float, offset: float) -> float:
+    """OpenScene's driving command input: the route's lane centre line 20 m ahead, expressed in the frame of the
+    current centre-line pose. The route is the road; its lane is the one the ego is in (a lane change around an
+    obstacle does not change the route, so it does not show in the command)."""
+    road = world.road
+    lane = EGO_LANE_OFFSET_M if offset < 0 else -EGO_LANE_OFFSET_M
+    stretch = 1.0 - road.kappa * lane  # arc length along the lane centre line per centre-line metre
+    along = np.concatenate([[0.0], np.cumsum(0.5 * (stretch[1:] + stretch[:-1]) * _DS)])
+    s20 = float(np.interp(np.interp(s_e, road.s, along) + COMMAND_LOOKAHEAD_M, along, road.s))
+    here, theta = road.at(s_e, lane)
+    ahead, _ = road.at(s20, lane)
+    d = ahead - here
+    return float(-math.sin(theta) * d[0] + math.cos(theta) * d[1])
 
 
 def _write_frame_images(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFrame,
@@ -781,11 +883,12 @@ def _write_frame_images(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFra
     return cams
 
 
-def _vehicle_annotations(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFrame) -> dict:
-    """Vehicle annotations in the ego frame (OpenScene anns), within 80 m."""
+def _annotations(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFrame) -> dict:
+    """Annotations in the ego frame (OpenScene anns), within 80 m: vehicles, and the events world's obstacles
+    (generic_object) and closed barrier arms (barrier)."""
     world, road = ctx.world, ctx.world.road
     t, sigma, xy, rot = ego.t, ego.sigma, ego.xy, ego.rot
-    boxes, velocities, track_tokens = [], [], []
+    boxes, velocities, track_tokens, names = [], [], [], []
     for veh in world.vehicles:
         if not veh.on_road(t, road, sigma):
             continue
@@ -799,9 +902,18 @@ def _vehicle_annotations(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFr
         boxes.append([local[0], local[1], local[2], veh.size[0], veh.size[1], veh.size[2], yaw - ego.heading])
         velocities.append(rot.T @ vel_world)
         track_tokens.append(veh.track_token)
+        names.append("vehicle")
+    for box, name, track in _event_boxes(world, t):
+        if name is None or np.linalg.norm(box.centre[:2] - xy) > 80.0:
+            continue
+        local = rot.T @ (box.centre - np.array([xy[0], xy[1], 0.0]))
+        boxes.append([local[0], local[1], local[2], box.size[0], box.size[1], box.size[2], box.yaw - ego.heading])
+        velocities.append(np.zeros(3))
+        track_tokens.append(f"{ctx.log_token[:8]}{track:08x}")
+        names.append(name)
     return {
         "gt_boxes": np.array(boxes, dtype=np.float64).reshape(-1, 7),
-        "gt_names": np.array(["vehicle"] * len(boxes)),
+        "gt_names": np.array(names),
         "gt_velocity_3d": np.array(velocities, dtype=np.float64).reshape(-1, 3),
         "instance_tokens": [rng.bytes(8).hex() for _ in boxes],
         "track_tokens": track_tokens,
@@ -838,7 +950,7 @@ def _frame_record(ctx: _LogContext, i: int, ego: _EgoFrame, cams: dict, anns: di
         "ego2global_translation": ego.translation,
         "ego2global_rotation": ego.quat,
         "ego_dynamic_state": [float(ego.vel[0]), float(ego.vel[1]), float(ego.acc[0]), float(ego.acc[1])],
-        "traffic_lights": [],
+        "traffic_lights": _traffic_lights(ctx.world, ego.s_e, ego.t),
         "driving_command": command,
         "cams": cams,
         "sample_prev": tokens[i - 1] if i > 0 else None,
@@ -873,7 +985,46 @@ def _demo_log(ctx: _LogContext, role: str, egos: list[_EgoFrame], data_paths: di
         lateral_20m=np.array([e.lateral for e in egos], dtype=np.float64),
         data_paths=data_paths,
         image_frames=tuple(sorted(ctx.image_frames)),
+        lane_offset=np.array([e.offset for e in egos], dtype=np.float64),
+        future_event=tuple(_future_event(ctx, e) for e in egos),
+        events=_event_truth(ctx),
     )
+
+
+def _event_truth(ctx: _LogContext) -> tuple[dict, ...]:
+    """The log's gates and obstacles in global coordinates: where they are and, for gates, when they are red."""
+    road, out = ctx.world.road, []
+    for gate in ctx.world.events.gates:
+        xy, th = road.at(gate.s_line, EGO_LANE_OFFSET_M)
+        green_from = ctx.t0_us + round(gate.t_green * 1e6) if gate.red and math.isfinite(gate.t_green) else None
+        out.append({"kind": "gate", "id": gate.gate_id, "xy": ctx.origin[:2] + xy, "heading": float(th),
+                    "red": gate.red, "green_from_us": green_from, "signal_height_m": _SIGNAL_HEIGHT_M})
+    for ob in ctx.world.events.obstacles:
+        xy, th = road.at(ob.s, EGO_LANE_OFFSET_M)
+        out.append({"kind": "obstacle", "id": ob.obstacle_id, "xy": ctx.origin[:2] + xy, "heading": float(th),
+                    "size": ob.size})
+    return tuple(out)
+
+
+FUTURE_EVENTS = ("stop_gate", "lane_change", "green_gate", "curve", "none")
+_HORIZON_S = 4.0  # the planning horizon: 8 poses at 2 Hz
+
+
+def _future_event(ctx: _LogContext, ego: _EgoFrame) -> str:
+    """What shapes the ego's next 4 s (the first that applies, in FUTURE_EVENTS order): a speed change for a red
+    gate, a lane change, a green gate driven through, a change of road curvature, or nothing."""
+    world, path = ctx.world, ctx.world.path
+    taus = ego.t + np.arange(0.0, _HORIZON_S + 1e-9, 0.1)
+    s = path.s_of(np.array([ctx.sigma0 + world.speed.dist(tau) for tau in taus]))
+    if max(abs(world.speed.v(tau) - ego.v) for tau in taus) > 0.1:
+        return "stop_gate"
+    if np.abs(path.offset.value(s) - ego.offset).max() > 0.05:
+        return "lane_change"
+    if any(not g.red and s[0] <= g.s_line <= s[-1] + 20.0 for g in world.events.gates):
+        return "green_gate"
+    if np.abs(np.interp(s, path.s, path.curvature) - ego.kappa_lane).max() > 0.01:
+        return "curve"
+    return "none"
 
 
 def _split_yaml(scene_filter_name: str, data_split: str) -> str:
@@ -927,6 +1078,7 @@ def write_demo_dataset(
     workers: int = 1,
     progress: bool = False,
     navtrain_style_images: bool = False,
+    world: str = "events",
 ) -> DemoDataset:
     """Write the synthetic NAVSIM-format dataset to ``out`` and return what it holds (with ground truth).
 
@@ -934,17 +1086,19 @@ def write_demo_dataset(
     8 calibrations). ``workers`` > 1 writes logs in parallel processes; the output does not depend on it.
     ``navtrain_style_images`` writes the train logs' images only for the current and history frames of their
     scenes (:func:`navtrain_style_frames`), as NAVSIM's navtrain sensor download holds them.
+    ``world`` is ``"events"`` (stop gates and obstacles that only the cameras show; see ``demo_events``) or
+    ``"cruise"`` (the first demo world: no events, the speed varies in slow waves).
     Refuses to write into a non-empty folder that is not a demo dataset, or one written with the other
     ``navtrain_style_images`` (its images would be left there).
     """
     out = Path(out)
-    cameras = _check_demo_arguments(out, num_logs, frames_per_log, image_size, image_cameras)
+    cameras = _check_demo_arguments(out, num_logs, frames_per_log, image_size, image_cameras, world)
     _check_image_style(out, navtrain_style_images)
     w, h = image_size
     names = log_names_for(num_logs, seed)
     num_test = max(1, round(num_logs / 4))
     roles = ["train"] * (num_logs - num_test) + ["test"] * num_test
-    params = _world_params(seed, frames_per_log, (w, h), cameras, jpeg_quality, names, roles)
+    params = _world_params(seed, frames_per_log, (w, h), cameras, jpeg_quality, names, roles, world)
     if navtrain_style_images:  # only then: a world with every image keeps its demo_world.json bytes
         params["navtrain_style_images"] = True
     marker = out / "demo_world.json"
@@ -953,7 +1107,8 @@ def write_demo_dataset(
     (out / "navsim_logs" / DATA_SPLIT).mkdir(parents=True, exist_ok=True)
     (out / "sensor_blobs" / DATA_SPLIT).mkdir(parents=True, exist_ok=True)
 
-    jobs = _log_jobs(out, names, roles, seed, frames_per_log, (w, h), cameras, jpeg_quality, navtrain_style_images)
+    jobs = _log_jobs(out, names, roles, seed, frames_per_log, (w, h), cameras, jpeg_quality, world,
+                     navtrain_style_images)
     logs = _run_log_jobs(jobs, workers, len(cameras), progress)
 
     devkit = out / DEVKIT_DIRNAME
@@ -980,23 +1135,24 @@ def write_demo_dataset(
 
 
 def _log_jobs(out: Path, names: list[str], roles: list[str], seed: int, frames_per_log: int,
-              image_size: tuple[int, int], cameras: tuple[str, ...], jpeg_quality: int,
+              image_size: tuple[int, int], cameras: tuple[str, ...], jpeg_quality: int, world: str,
               navtrain_style_images: bool) -> list[tuple]:
     """One ``_write_log`` argument tuple per log; the last item is the frames that get image files."""
     seeds = np.random.SeedSequence(seed).spawn(len(names))
     navtrain_frames = navtrain_style_frames(frames_per_log)
     every_frame = tuple(range(frames_per_log))
-    return [(str(out), name, role, i, seeds[i], frames_per_log, image_size, cameras, jpeg_quality,
+    return [(str(out), name, role, i, seeds[i], frames_per_log, image_size, cameras, jpeg_quality, world,
              navtrain_frames if navtrain_style_images and role == "train" else every_frame)
             for i, (name, role) in enumerate(zip(names, roles))]
 
 
 def _world_params(seed: int, frames_per_log: int, image_size: tuple[int, int], cameras: tuple[str, ...],
-                  jpeg_quality: int, names: list[str], roles: list[str]) -> dict:
+                  jpeg_quality: int, names: list[str], roles: list[str], world: str) -> dict:
     """The generator's parameters and the split assignment, as ``demo_world.json`` records them."""
     w, h = image_size
+    events = {"events": demo_events.event_parameters()} if world == "events" else {}
     return {
-        "format_version": DEMO_FORMAT_VERSION, "seed": seed, "num_logs": len(names), "frames_per_log": frames_per_log,
+        "format_version": DEMO_FORMAT_VERSION, "world": world, **events, "seed": seed, "num_logs": len(names), "frames_per_log": frames_per_log,
         "image_size": [w, h], "image_cameras": list(cameras), "jpeg_quality": jpeg_quality,
         "data_split": DATA_SPLIT, "train_split": TRAIN_SPLIT, "test_split": TEST_SPLIT,
         "train_logs": [n for n, r in zip(names, roles) if r == "train"],
@@ -1005,8 +1161,10 @@ def _world_params(seed: int, frames_per_log: int, image_size: tuple[int, int], c
 
 
 def _check_demo_arguments(out: Path, num_logs: int, frames_per_log: int, image_size: tuple[int, int],
-                          image_cameras: Sequence[str] | None) -> tuple[str, ...]:
+                          image_cameras: Sequence[str] | None, world: str) -> tuple[str, ...]:
     """DemoDataError for arguments no demo dataset can be written with; returns the cameras to render."""
+    if world not in WORLDS:
+        raise DemoDataError(f"unknown world {world!r}; choose one of {list(WORLDS)}")
     if num_logs < 2:
         raise DemoDataError(f"num_logs must be >= 2 (one train and one held-out test log), got {num_logs}")
     if frames_per_log < 14:

@@ -83,9 +83,13 @@ def test_future_trajectory_is_visible_on_the_road(demo_dataset):
                 cuv, cz = project_points(cam.intrinsic, e2c, corners @ rz.T + [x, y, zc])
                 if (cz > 0).all():
                     occluders.append((cuv.min(0) - 3, cuv.max(0) + 3))
-            for (u, v), depth, dist in zip(uv, z, np.linalg.norm(ground, axis=1)):
+            # Lateral offset of each target pose from the centre line: a lane change crosses its dashes.
+            offsets = ds.logs[name].lane_offset[i + 1:i + 9]
+            for (u, v), depth, dist, offset in zip(uv, z, np.linalg.norm(ground, axis=1), offsets):
                 if depth <= 0 or not (2 <= u < w - 2 and 2 <= v < h - 2) or dist > 30.0:
                     continue  # outside the image, or far enough that a roadside post could hide it
+                if abs(offset) < 0.5:
+                    continue  # on the dashed centre line (white paint), halfway through a lane change
                 if any((lo <= (u, v)).all() and ((u, v) <= hi).all() for lo, hi in occluders):
                     continue  # on or next to a vehicle in the image (anti-aliased, JPEG-blurred edges)
                 pixel = img[int(v), int(u)].astype(int)

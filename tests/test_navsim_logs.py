@@ -98,9 +98,14 @@ def test_ego_dynamic_state_is_consistent_with_the_poses(demo_dataset):
             local = absolute_to_relative_se2(poses[[i - 1, i + 1]], poses[i])
             v_fd = (local[1, :2] - local[0, :2]) / 1.0
             np.testing.assert_allclose(v_fd, frames[i].velocity, atol=0.2)
-            yaw_rate = wrap_angle(poses[i + 1, 2] - poses[i - 1, 2]) / 1.0
-            vx = frames[i].velocity[0]
-            assert abs(yaw_rate * vx - frames[i].acceleration[1]) < 0.25  # centripetal a_y = v * yaw rate
+            # Centripetal a_y = v * yaw rate: the heading change over the two intervals is the integral of the
+            # yaw rate a_y / v, by Simpson's rule over frames i-1, i, i+1 (error ~ h^5 max|d4 yaw rate|, far
+            # below 0.02 rad for paths whose curvature changes over tens of metres; lane changes on curves
+            # make the plain central difference too coarse for a fixed a_y tolerance).
+            rate = [frames[k].acceleration[1] / frames[k].velocity[0] if frames[k].velocity[0] > 0.1 else 0.0
+                    for k in (i - 1, i, i + 1)]
+            turned = wrap_angle(poses[i + 1, 2] - poses[i - 1, 2])
+            assert abs(turned - 0.5 / 3 * (rate[0] + 4 * rate[1] + rate[2])) < 0.02, (truth.name, i)
 
 
 def test_driving_command_follows_the_route_20m_ahead(demo_dataset):

@@ -171,6 +171,15 @@ class TrajectoryConfig(DecoderConfig):
     """n_p poses (x, y, heading) at 0.5 s steps over 4 s (§3.4, NAVSIM)."""
     head_hidden_dim: int = 256
     """Hidden width of the pose MLP ('a lightweight MLP'); paper silent: D_l."""
+    pose_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Multipliers of the head's (x, y, heading) outputs; paper silent. Poses at 4 s are tens of metres: a scale
+    of that order lets a short run reach them (for Adam, a larger step size of the head's last layer)."""
+
+    def __post_init__(self) -> None:
+        if len(self.pose_scale) != 3 or not all(float(v) > 0 for v in self.pose_scale):
+            raise ConfigError(f"must be three positive numbers (x, y, heading), got {list(self.pose_scale)}",
+                              key="model.trajectory.pose_scale")
+        self.pose_scale = tuple(float(v) for v in self.pose_scale)  # type: ignore[assignment]
 
 
 @dataclass

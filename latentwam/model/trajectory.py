@@ -24,6 +24,8 @@ class TrajectoryDecoder(nn.Module):
             latent_dim, config.num_layers, config.num_heads, config.ffn_dim, config.dropout, config.norm_first
         )
         self.head = MLP(latent_dim, config.head_hidden_dim, 3)
+        # Not persistent: it is the config's value, and checkpoints from before it existed load unchanged.
+        self.register_buffer("pose_scale", torch.tensor(config.pose_scale), persistent=False)  # (3,)
 
     def forward(self, memory: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Args: memory (B, L, D_l) current world status (plus any extra key/value tokens); command (B,) long.
@@ -34,6 +36,6 @@ class TrajectoryDecoder(nn.Module):
         k, p = self.config.num_candidates, self.config.num_poses
         queries = self.pose_queries.to(memory.dtype).unsqueeze(0).expand(b, -1, -1)  # (B, K*n_p, D)
         out = self.decoder(queries, memory)  # no masks: every pose query sees the whole current world status
-        candidates = self.head(out).view(b, k, p, 3)
+        candidates = self.head(out).view(b, k, p, 3) * self.pose_scale.to(out.dtype)
         plan = candidates[torch.arange(b, device=candidates.device), command]
         return candidates, plan
