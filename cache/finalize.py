@@ -41,6 +41,22 @@ def _coverage_fields(frames: FrameTable, samples: SampleTable, frame_valid: np.n
             "warnings": [warning] if warning else []}
 
 
+def _input_fields(frames: FrameTable, ego_status: np.ndarray, excluded: Any) -> dict[str, Any]:
+    """What the build left out or could not use of its input beyond the frame reasons: the scenes excluded
+    from the samples (the store's ``excluded_samples`` attribute), and the frames without an ego status (NaN
+    dynamics or command: L_ego masks them), each with the problem the build recorded."""
+    excluded = [dict(e) for e in excluded] if isinstance(excluded, list) else []
+    no_ego = np.flatnonzero(~np.isfinite(ego_status).all(axis=1))
+    return {
+        "num_excluded_samples": len(excluded),
+        "excluded_samples_by_reason": dict(sorted(Counter(str(e.get("reason")) for e in excluded).items())),
+        "excluded_samples": excluded,
+        "num_frames_without_ego_status": int(no_ego.size),
+        "frames_without_ego_status": [{"frame": int(i), "token": frames.token[i], "log": frames.log[i],
+                                       "reason": frames.reason[i], "detail": frames.detail[i]} for i in no_ego],
+    }
+
+
 def _build_report(frames: FrameTable, samples: SampleTable, frame_valid: np.ndarray) -> dict[str, Any]:
     reasons = Counter(frames.reason)
     invalid = [
@@ -154,6 +170,7 @@ def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
     report = _build_report(frames, samples, valid)
     ego_status = np.asarray(open_array(w.group, schema.EGO_STATUS, loc.display())[...])
     report.update(_coverage_fields(frames, samples, valid, ego_status, w.layout.frame_offsets))
+    report.update(_input_fields(frames, ego_status, w.group.attrs.get(schema.ATTR_EXCLUDED_SAMPLES)))
     loc.write_bytes(schema.BUILD_REPORT, json_bytes(report))
     _remove_stale_temporaries(loc)
     with warnings.catch_warnings():

@@ -61,6 +61,9 @@ class CachePlan:
     build_config: dict[str, Any] = field(default_factory=dict)
     source: dict[str, Any] = field(default_factory=dict)
     code_version: str = "unknown"
+    excluded_samples: list[dict[str, str]] = field(default_factory=list)
+    """Scenes of the split left without a sample, ``{token, log, reason, detail}`` (reason from
+    schema.SAMPLE_EXCLUSION_REASONS). Follows from the logs like the samples do, so it is not fingerprinted."""
 
     def __post_init__(self) -> None:
         L = self.layout
@@ -79,6 +82,11 @@ class CachePlan:
             got = np.shape(getattr(self, name)) if not isinstance(getattr(self, name), list) else (len(getattr(self, name)),)
             if tuple(got) != shape:
                 raise CacheLayoutError(f"plan field {name} has the wrong shape", expected=shape, actual=tuple(got))
+        unknown = sorted({e.get("reason") for e in self.excluded_samples} - set(schema.SAMPLE_EXCLUSION_REASONS),
+                         key=str)
+        if unknown:
+            raise CacheLayoutError("unknown sample exclusion reason", expected=schema.SAMPLE_EXCLUSION_REASONS,
+                                   actual=unknown)
         s = self.samples
         if len(s) != N or np.shape(s.frame_indices) != (N, T):
             raise CacheLayoutError("plan samples do not match the layout", expected=(N, T), actual=np.shape(s.frame_indices))
@@ -126,6 +134,8 @@ class CachePlan:
             schema.ATTR_PLAN_SHA256: self.fingerprint(),
             schema.ATTR_PLAN_FIELDS: self.fingerprint_fields(),
         }
+        if self.excluded_samples:  # only then: the attributes of a build that excludes none stay as they were
+            attrs[schema.ATTR_EXCLUDED_SAMPLES] = self.excluded_samples
         # Round trip through canonical JSON: sorted keys, plain types -> identical zarr.json from any process.
         return json.loads(schema.canonical_json(attrs))
 

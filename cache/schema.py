@@ -97,6 +97,7 @@ REASON_MISSING_CAMERA = "missing_camera"
 REASON_NONFINITE_POSE = "nonfinite_pose"
 REASON_NONFINITE_FEATURES = "nonfinite_features"
 REASON_BAD_FRAME = "bad_frame"  # any other unusable log entry (bad calibration, missing key)
+REASON_IMAGE_OUTSIDE_SENSOR_ROOT = "image_outside_sensor_root"  # absolute or '..' camera path: never read
 EXPECTED_REASONS = (REASON_OK, REASON_NO_IMAGES)
 """Reasons that are not bad input (``--strict`` does not fail on them)."""
 ERROR_REASONS = (
@@ -106,7 +107,17 @@ ERROR_REASONS = (
     REASON_NONFINITE_POSE,
     REASON_NONFINITE_FEATURES,
     REASON_BAD_FRAME,
+    REASON_IMAGE_OUTSIDE_SENSOR_ROOT,
 )
+
+# ---- why a scene's sample was left out of the cache (build report ``excluded_samples``) ------------------
+SAMPLE_REASON_TIMESTAMP_STEP = "timestamp_step"
+"""Two consecutive log frames inside the sample's window are not one log step (0.5 s) apart: a gap, a jump
+or a swap would label frames seconds apart as 0.5 s steps and put the targets at the wrong times."""
+SAMPLE_EXCLUSION_REASONS = (SAMPLE_REASON_TIMESTAMP_STEP,)
+ATTR_EXCLUDED_SAMPLES = "excluded_samples"
+"""Root attribute: the scenes of the split left without a sample, ``[{token, log, reason, detail}]``; written
+only when there are some (older stores, and builds that exclude none, have no such attribute)."""
 
 # ---- codecs and chunking ----------------------------------------------------------------------------------
 IMAGE_CODECS = ("none", "zstd")

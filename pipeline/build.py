@@ -45,7 +45,9 @@ from cache.shard_writer import CacheWriter
 from wamcore.device import resolve_device
 
 from .build_config import BuildConfig
-from .build_plan import BuildPlan, num_patches_for, plan_build, resolve_inputs, shards_for_process, strict_error
+from .errors import BuildInputError
+from .build_plan import (BuildPlan, excluded_summary, num_patches_for, plan_build, resolve_inputs, shards_for_process,
+                         strict_error)
 from .frame_pipeline import StageTimes, build_teacher_for, process_shards
 from .ray_executor import RayShardExecutor
 
@@ -210,13 +212,19 @@ def _report_warnings(out: CacheLocation) -> list[str]:
 def _plan(cfg: BuildConfig, info: dict[str, Any], inputs: tuple, log: Callable[[str], None]) -> BuildPlan:
     """The build plan, logged; ``--strict`` refuses a plan with unusable log entries."""
     plan = plan_build(cfg, info, num_patches=num_patches_for(info, cfg.preprocess.crop_hw), inputs=inputs)
-    bad = [f for f in plan.frames if f.record is None]
+    bad = [f for f in plan.frames if f.record is None or f.detail]  # an unusable entry or field
     if cfg.strict and bad:
-        raise strict_error(bad[0], FrameStatus(False, bad[0].reason, bad[0].detail))
+        raise strict_error(bad[0], FrameStatus(bad[0].reason == schema.REASON_OK, bad[0].reason, bad[0].detail))
+    if cfg.strict and plan.cache_plan.excluded_samples:
+        e = plan.cache_plan.excluded_samples[0]
+        raise BuildInputError(f"--strict: scene excluded ({e['reason']}): {e['detail']}", token=e["token"])
     L = plan.cache_plan.layout
     refs = int((plan.cache_plan.samples.frame_indices >= 0).sum())
+    excluded = plan.cache_plan.excluded_samples
     log(f"plan: {L.num_samples} samples, {L.num_frames} unique frames for {refs} frame references, "
-        f"{L.num_shards} shards of {L.frames_per_shard} frames")
+        f"{L.num_shards} shards of {L.frames_per_shard} frames"
+        + (f"; {len(excluded)} scenes excluded ({excluded_summary(excluded)}, listed in {schema.BUILD_REPORT}), "
+           f"e.g. {excluded[0]['token']}: {excluded[0]['detail']}" if excluded else ""))
     return plan
 
 

@@ -1,8 +1,14 @@
 """Planning of a cache build: read every log of the split once, build each sample (frames at
 ``frame_offsets`` and the 8-pose target, pipeline.splits.build_sample) and dedupe frames: each unique
-(log, frame) is stored once, in (log, timestamp) order, and samples reference frames by index. Frames whose
-log entry is unusable (missing camera, non-finite pose, bad calibration) are marked invalid here. No image
-is opened. Also which store shards a build process owns."""
+(log, frame) is stored once, in (log, timestamp) order, and samples reference frames by index. No image
+is opened. Also which store shards a build process owns.
+
+A bad field of a log entry invalidates only what depends on it: a bad token, timestamp or pose makes the
+whole entry unusable (NaN pose, so trajectories through it are masked); bad cameras (missing, bad
+calibration, a path outside the sensor root) leave the frame without images (marked invalid here) but keep
+its pose and ego status; bad dynamics or command leave it without ego status (NaN) but keep its pose and
+images. Samples whose window has a timestamp step off the log's 0.5 s are left out, with their reason, in
+the plan's ``excluded_samples``."""
 
 from __future__ import annotations
 
@@ -22,8 +28,10 @@ from wamcore.version import code_version_string
 from .build_config import BuildConfig
 from .errors import BuildInputError, FrameError, LogReadError, PipelineError, SampleError
 from .geometry import PreprocessConfig, adjust_intrinsics, cam2ego_matrix
-from .navsim_logs import FrameRecord, load_log, logs_dir, parse_frame, resolve_data_root, sensor_root
-from .splits import Scene, SampleSpec, build_sample, filter_scenes, resolve_split, resolve_split_file
+from .navsim_logs import (FrameRecord, ImagePathError, MissingCameraError, load_log, logs_dir, parse_frame_parts,
+                          resolve_data_root, sensor_root)
+from .splits import (Scene, SampleSpec, build_sample, filter_scenes, resolve_split, resolve_split_file,
+                     sample_timestamp_problem)
 
 
 @dataclass
@@ -32,10 +40,11 @@ class PlannedFrame:
     log_name: str
     log_index: int
     timestamp: int
-    record: FrameRecord | None  # None when the log entry is unusable
+    record: FrameRecord | None  # None when the frame has no images to decode (unusable entry or cameras)
     reason: str  # schema.REASON_OK or the plan-time problem
-    detail: str
+    detail: str  # the problems of the entry; for an ok frame those that cost it its ego status or route
     needs_images: bool  # referenced at an offset <= 0 by some sample (NAVSIM ships images for those)
+    entry: FrameRecord | None = None  # what the log entry gives (pose, ego status), NaN where unusable
 
 
 def strict_error(f: PlannedFrame, st: FrameStatus) -> BuildInputError:
@@ -90,11 +99,8 @@ def _nan_record(raw: dict, log_name: str, index: int) -> FrameRecord:
     )
 
 
-def _classify_frame_error(raw: dict, cameras: Sequence[str]) -> str:
-    """Why parse_frame refused a log entry, as a frame-table reason."""
-    cams = raw.get("cams")
-    if not isinstance(cams, dict) or any(c not in cams for c in cameras):
-        return schema.REASON_MISSING_CAMERA
+def _classify_frame_error(raw: dict) -> str:
+    """Why an entry's core (token, timestamp, pose) is unusable, as a frame-table reason."""
     for key in ("ego2global_translation", "ego2global_rotation"):
         try:
             if not np.all(np.isfinite(np.asarray(raw.get(key), dtype=np.float64))):
@@ -104,19 +110,36 @@ def _classify_frame_error(raw: dict, cameras: Sequence[str]) -> str:
     return schema.REASON_BAD_FRAME
 
 
-def _parse_log(log_path: Path, cameras: Sequence[str]) -> tuple[list[FrameRecord], dict[int, tuple[str, str]]]:
-    """Typed frames of a log; unusable entries become NaN placeholders listed in the second result."""
-    raw_frames = load_log(log_path)
+def _camera_reason(problem: FrameError) -> str:
+    if isinstance(problem, ImagePathError):
+        return schema.REASON_IMAGE_OUTSIDE_SENSOR_ROOT
+    if isinstance(problem, MissingCameraError):
+        return schema.REASON_MISSING_CAMERA
+    return schema.REASON_BAD_FRAME
+
+
+@dataclass(frozen=True)
+class _LogEntry:
+    record: FrameRecord  # NaN where the entry is unusable
+    images: bool  # the entry's cameras are usable (its images can be decoded)
+    reason: str  # schema.REASON_OK, or why the frame has no images
+    detail: str  # every problem of the entry
+
+
+def _parse_log(log_path: Path, cameras: Sequence[str]) -> list[_LogEntry]:
+    """Every entry of a log, with what of it is usable."""
     log_name = log_path.name.removesuffix(".pkl")
-    records: list[FrameRecord] = []
-    bad: dict[int, tuple[str, str]] = {}
-    for i, raw in enumerate(raw_frames):
+    entries = []
+    for i, raw in enumerate(load_log(log_path)):
         try:
-            records.append(parse_frame(raw, log_path=log_path, cameras=cameras, index=i))
-        except FrameError as exc:
-            records.append(_nan_record(raw, log_name, i))
-            bad[i] = (_classify_frame_error(raw, cameras), str(exc))
-    return records, bad
+            parsed = parse_frame_parts(raw, log_path=log_path, cameras=cameras, index=i)
+        except FrameError as exc:  # token, timestamp or pose: nothing of the entry is usable
+            entries.append(_LogEntry(_nan_record(raw, log_name, i), False, _classify_frame_error(raw), str(exc)))
+            continue
+        cam = parsed.camera_problem
+        entries.append(_LogEntry(parsed.record, cam is None, _camera_reason(cam) if cam else schema.REASON_OK,
+                                 "; ".join(str(p) for p in parsed.problems)))
+    return entries
 
 
 def check_logs_exist(logs_folder: Path, log_names: Sequence[str] | None) -> None:
@@ -135,7 +158,11 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
     data_root, data_split, scene_filter = inputs if inputs is not None else resolve_inputs(cfg)
     scenes = scan_scenes(cfg, data_root, data_split, scene_filter)
     sensors = sensor_root(data_root, data_split)
-    frames, samples = plan_samples(cfg, scenes)
+    sample_plan = plan_samples(cfg, scenes)
+    frames, samples = sample_plan.frames, sample_plan.samples
+    if not samples:
+        raise PipelineError(f"none of the split's {len(scenes)} scenes gives a sample: all are excluded "
+                            f"({excluded_summary(sample_plan.excluded)}), e.g. {sample_plan.excluded[0]['detail']}")
     # Dedupe + order: each unique frame once, sorted by (log, timestamp); log index breaks ties.
     ordered = sorted(frames.values(), key=lambda f: (f.log_name, f.timestamp, f.log_index))
     index_of = {(f.log_name, f.log_index): i for i, f in enumerate(ordered)}
@@ -164,82 +191,94 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
         source={"data_root": str(data_root), "data_split": data_split, "split": cfg.split,
                 "split_file": str(cfg.split_file) if cfg.split_file else None, "sensor_root": str(sensors)},
         code_version=code_version_string(),
+        excluded_samples=sample_plan.excluded,
     )
     return BuildPlan(data_root, data_split, sensors, scenes, ordered, cache_plan)
 
 
 _FrameKey = tuple[str, int]  # (log name, index in the log)
+_PlannedSample = tuple[SampleSpec, list[_FrameKey | None]]
 
 
-def plan_samples(cfg: BuildConfig, scenes: list[Scene]) -> tuple[dict[_FrameKey, PlannedFrame],
-                                                                   list[tuple[SampleSpec, list[_FrameKey | None]]]]:
+@dataclass
+class SamplePlan:
+    """The samples of a split's scenes and the frames they reference (see :func:`plan_samples`)."""
+
+    frames: dict[_FrameKey, PlannedFrame]
+    samples: list[_PlannedSample]
+    excluded: list[dict[str, str]]  # scenes left without a sample: {token, log, reason, detail}
+
+
+def plan_samples(cfg: BuildConfig, scenes: list[Scene]) -> SamplePlan:
     """Every scene's sample and the frames it references (key per offset, None past the log's start), logs
-    in name order and scenes in log order; each referenced frame planned once."""
+    in name order and scenes in log order; each referenced frame planned once. Scenes whose sample window
+    has a timestamp step off the log's are excluded (``SamplePlan.excluded``), their frames not planned."""
     by_log: dict[Path, list[Scene]] = {}
     for sc in scenes:
         by_log.setdefault(sc.log_path, []).append(sc)
-    frames: dict[_FrameKey, PlannedFrame] = {}
-    samples: list[tuple[SampleSpec, list[_FrameKey | None]]] = []
+    plan = SamplePlan({}, [], [])
     with Progress(len(by_log), "plan", unit="logs", enabled=cfg.progress) as bar:
         for log_path in sorted(by_log, key=lambda p: p.name):
-            samples += _plan_log(log_path, by_log[log_path], cfg, frames)
+            _plan_log(log_path, by_log[log_path], cfg, plan)
             bar.update(1)
-    return frames, samples
+    return plan
 
 
-def _plan_log(log_path: Path, scenes: list[Scene], cfg: BuildConfig,
-              frames: dict[_FrameKey, PlannedFrame]) -> list[tuple[SampleSpec, list[_FrameKey | None]]]:
-    """The samples of one log's scenes; adds the frames they reference to ``frames``."""
+def _plan_log(log_path: Path, scenes: list[Scene], cfg: BuildConfig, plan: SamplePlan) -> None:
+    """The samples of one log's scenes into ``plan``, with the frames they reference."""
     scfg = cfg.sample
-    records, bad = _parse_log(log_path, scfg.cameras)
+    entries = _parse_log(log_path, scfg.cameras)
+    records = [e.record for e in entries]
     log_name = log_path.name.removesuffix(".pkl")
-    samples = []
     for sc in sorted(scenes, key=lambda s: s.current_index):
         try:
             spec = build_sample(records, sc.current_index, scfg)
         except SampleError as exc:
             raise SampleError(f"{exc.detail} (use a split with num_future_frames >= "
                               f"{scfg.future_frames_needed})", path=log_path, token=sc.token) from None
+        problem = sample_timestamp_problem(records, spec, scfg)
+        if problem is not None:
+            plan.excluded.append({"token": spec.token, "log": log_name, "reason": schema.SAMPLE_REASON_TIMESTAMP_STEP,
+                                  "detail": f"{log_path}: {problem}"})
+            continue
         keys: list[_FrameKey | None] = []
         for off, li in zip(scfg.frame_offsets, spec.frame_log_indices):
             if li < 0:
                 keys.append(None)
                 continue
             key = (log_name, li)
-            if key not in frames:
-                rec = records[li]
-                reason, detail = bad.get(li, (schema.REASON_OK, ""))
-                frames[key] = PlannedFrame(rec.token, log_name, li, rec.timestamp,
-                                           None if li in bad else rec, reason, detail, False)
+            if key not in plan.frames:
+                e = entries[li]
+                plan.frames[key] = PlannedFrame(e.record.token, log_name, li, e.record.timestamp,
+                                                e.record if e.images else None, e.reason, e.detail, False, e.record)
             if off <= 0:
-                frames[key].needs_images = True
+                plan.frames[key].needs_images = True
             keys.append(key)
-        samples.append((spec, keys))
-    return samples
+        plan.samples.append((spec, keys))
 
 
 def _frame_arrays(ordered: list[PlannedFrame], cameras: Sequence[str], preprocess: PreprocessConfig):
     """Per stored frame: K' of the crops (F, M, 3, 3), cam2ego (F, M, 4, 4), ego status (F, NUM_EGO_STATUS)
-    and global pose (F, 3); NaN for frames whose log entry is unusable."""
+    and global pose (F, 3); NaN where the log entry does not give them (cameras, dynamics, pose)."""
     F, M = len(ordered), len(cameras)
     intrinsics = np.full((F, M, 3, 3), np.nan, np.float32)
     cam2ego = np.full((F, M, 4, 4), np.nan, np.float32)
     ego_status = np.full((F, contract.NUM_EGO_STATUS), np.nan, np.float32)
     pose = np.full((F, 3), np.nan, np.float64)
     for i, f in enumerate(ordered):
+        if f.entry is not None:
+            ego_status[i] = f.entry.ego_status
+            pose[i] = f.entry.pose
         if f.record is None:
             continue
-        r = f.record
-        cams = [r.cameras[c] for c in cameras]
+        cams = [f.record.cameras[c] for c in cameras]
         intrinsics[i] = adjust_intrinsics(np.stack([c.intrinsic for c in cams]), preprocess)
         cam2ego[i] = cam2ego_matrix(np.stack([c.sensor2lidar_rotation for c in cams]),
                                     np.stack([c.sensor2lidar_translation for c in cams]))
-        ego_status[i] = r.ego_status
-        pose[i] = r.pose
     return intrinsics, cam2ego, ego_status, pose
 
 
-def _sample_table(samples: list[tuple[SampleSpec, list[_FrameKey | None]]], index_of: dict[_FrameKey, int],
+def _sample_table(samples: list[_PlannedSample], index_of: dict[_FrameKey, int],
                   layout: schema.CacheLayout) -> SampleTable:
     """The samples with their frame references turned into stored-frame indices (-1: none)."""
     N, T = len(samples), len(layout.frame_offsets)
@@ -293,6 +332,14 @@ def scan_scenes(cfg: BuildConfig, data_root: Path, data_split: str, scene_filter
     if not scenes:
         raise PipelineError("the split selects no scenes", path=logs)
     return scenes
+
+
+def excluded_summary(excluded: list[dict[str, str]]) -> str:
+    """"<reason> <count>, ..." of excluded samples."""
+    counts: dict[str, int] = {}
+    for e in excluded:
+        counts[e["reason"]] = counts.get(e["reason"], 0) + 1
+    return ", ".join(f"{r} {n}" for r, n in sorted(counts.items()))
 
 
 def num_patches_for(teacher_info: dict[str, Any], crop_hw: tuple[int, int]) -> int:

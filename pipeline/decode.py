@@ -20,7 +20,7 @@ from cache.plan import FrameStatus
 
 from .errors import ImageError
 from .geometry import PreprocessConfig, preprocess_image
-from .navsim_logs import load_image
+from .navsim_logs import image_path_problem, load_image
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ class DecodeTask:
 class DecodedFrame:
     frame: int
     crops: np.ndarray | None  # (M, H, W, 3) uint8; zeros for cameras that failed
-    camera_status: list[tuple[str, str]]  # per camera: ("ok"|"missing"|"corrupt", detail)
+    camera_status: list[tuple[str, str]]  # per camera: ("ok"|"missing"|"corrupt"|"outside", detail)
     decode_s: float
     preprocess_s: float
 
@@ -63,6 +63,10 @@ def decode_frame(task: DecodeTask, sensor: str | None = None, preprocess: Prepro
     t_dec = t_pre = 0.0
     for m, rel in enumerate(task.image_paths):
         path = Path(sensor) / rel
+        outside = image_path_problem(rel)
+        if outside:  # the plan leaves such frames out; checked here too so that no such path is ever opened
+            status.append(("outside", f"{path}: {outside}"))
+            continue
         if not path.is_file():
             status.append(("missing", str(path)))
             continue
@@ -89,6 +93,9 @@ def frame_status(decoded: DecodedFrame, needs_images: bool) -> FrameStatus:
         return FrameStatus(True)
     if all(k == "missing" for k in kinds) and not needs_images:
         return FrameStatus(False, schema.REASON_NO_IMAGES, "")
+    for k, detail in decoded.camera_status:
+        if k == "outside":
+            return FrameStatus(False, schema.REASON_IMAGE_OUTSIDE_SENSOR_ROOT, detail)
     for k, detail in decoded.camera_status:
         if k == "corrupt":
             return FrameStatus(False, schema.REASON_CORRUPT_IMAGE, detail)

@@ -9,7 +9,10 @@ caller can tell the cases apart by type:
 * ``LogReadError``   a log pickle that is truncated, unreadable or not a list of frame dicts
 * ``FrameError``     a frame that lacks a configured camera or a key, has a non-finite pose or
                      calibration, or a K that is not 3x3
-* ``ImageError``     a camera image that is missing, unreadable or of the wrong size
+* ``MissingCameraError`` a frame without a configured camera (a ``FrameError``)
+* ``ImagePathError`` a camera ``data_path`` that points outside the sensor root (a ``FrameError``)
+* ``DuplicateTokenError`` two log entries with one token (a ``LogReadError``; names both)
+* ``ImageError``     a camera image that is missing, unreadable, corrupt or of the wrong size
 * ``SampleError``    a sample whose trajectory frames are not in the log
 * ``BuildInputError`` ``--strict``: a bad input frame stops the build
 """
@@ -64,8 +67,32 @@ class FrameError(PipelineError):
         self.camera = camera
 
 
+class MissingCameraError(FrameError):
+    """A frame lacks a configured camera (or its ``cams`` entry is not a dict of cameras)."""
+
+
+class ImagePathError(FrameError):
+    """A camera's ``data_path`` is absolute or climbs out of the sensor root with ``..``: never read."""
+
+
+class DuplicateTokenError(LogReadError):
+    """Two log entries carry the same token: a token must name one frame. ``path``/``index`` are the first
+    entry, ``other_path``/``other_index`` the second (the same file for a duplicate inside one log)."""
+
+    def __init__(self, token: str, *, path: str | Path, index: int, other_path: str | Path, other_index: int):
+        where = (f"entries {index} and {other_index} of this log" if str(path) == str(other_path)
+                 else f"entry {index} of this log and entry {other_index} of {other_path}")
+        super().__init__(f"token {token} is used twice, by {where}; a token must name one frame", path=path)
+        self.token = token
+        self.index = index
+        self.other_path = str(other_path)
+        self.other_index = other_index
+        self.expected = "unique frame tokens"
+        self.actual = f"{path}[{index}], {other_path}[{other_index}]"
+
+
 class ImageError(PipelineError):
-    """A camera image is missing, cannot be decoded, or has an unexpected size."""
+    """A camera image is missing, cannot be decoded (corrupt data included), or has an unexpected size."""
 
 
 class SampleError(PipelineError):

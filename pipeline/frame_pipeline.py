@@ -189,6 +189,8 @@ class _ShardFiller:
         self.times.decode_s += dec.decode_s
         self.times.preprocess_s += dec.preprocess_s
         st = frame_status(dec, f.needs_images)
+        if f.detail and not st.detail:  # an ok entry's lost ego status / route stays on record
+            st = FrameStatus(st.valid, st.reason, f.detail)
         dst[...] = dec.crops
         return st
 

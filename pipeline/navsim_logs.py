@@ -20,10 +20,11 @@ from typing import Any, Sequence
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from cache import sample as contract
 
-from .errors import DataRootError, FrameError, ImageError, LogReadError
+from .errors import DataRootError, FrameError, ImageError, ImagePathError, LogReadError, MissingCameraError
 from .geometry import quaternion_yaw
 
 #: The 8 OpenScene camera channels, in the order OpenScene writes them.
@@ -136,6 +137,8 @@ class FrameRecord:
     driving_command: np.ndarray  # (NUM_COMMANDS,) int64 one-hot in cache.sample.COMMAND_NAMES order
     roadblock_ids: tuple[str, ...]
     cameras: dict[str, CameraRecord] = field(default_factory=dict)
+    ego_known: bool = True
+    """False when the entry's dynamics or driving command are unusable: then it gives no ego status."""
 
     @property
     def command(self) -> int:
@@ -149,7 +152,9 @@ class FrameRecord:
     @property
     def ego_status(self) -> np.ndarray:
         """(NUM_EGO_STATUS,) float32 in the sample contract's layout (cache.sample.EGO_STATUS_FIELDS: command
-        one-hot, vx, vy, ax, ay)."""
+        one-hot, vx, vy, ax, ay); all NaN when the entry's dynamics or command are unusable."""
+        if not self.ego_known:
+            return np.full(contract.NUM_EGO_STATUS, np.nan, np.float32)
         return np.concatenate(
             [
                 self.driving_command.astype(np.float32),
@@ -186,6 +191,9 @@ def _parse_camera(name: str, raw: Any, *, path, token) -> CameraRecord:
         raise FrameError(
             f"data_path must be a non-empty string, got {data_path!r}", path=path, token=token, camera=name
         )
+    outside = image_path_problem(data_path)
+    if outside:
+        raise ImagePathError(outside, path=path, token=token, camera=name)
     k = _as_array(raw["cam_intrinsic"], (3, 3), "K (cam_intrinsic)", path=path, token=token, camera=name)
     if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], [0.0, 0.0, 1.0]):
         raise FrameError(
@@ -204,10 +212,28 @@ def _parse_camera(name: str, raw: Any, *, path, token) -> CameraRecord:
     return CameraRecord(name, data_path, k, rot, trans, dist)
 
 
-_REQUIRED_KEYS = (
-    "token", "timestamp", "log_name", "ego2global_translation", "ego2global_rotation",
-    "ego_dynamic_state", "driving_command", "roadblock_ids", "cams",
-)
+#: Keys without which nothing of an entry is usable: what it is (token, log), when (timestamp) and where (pose).
+_CORE_KEYS = ("token", "timestamp", "log_name", "ego2global_translation", "ego2global_rotation")
+
+
+@dataclass(frozen=True)
+class ParsedFrame:
+    """A log entry whose core (token, timestamp, pose) is usable, with what else of it is not.
+
+    Each ``*_problem`` is the FrameError of one unusable part of the entry, None when that part is fine. The
+    record then carries NaN dynamics and ``ego_known`` False (ego status), no roadblocks (route), or no
+    cameras at all (cameras), so a caller keeps what the entry still gives: its pose for trajectory targets,
+    its ego status, its images."""
+
+    record: FrameRecord
+    ego_problem: FrameError | None = None
+    route_problem: FrameError | None = None
+    camera_problem: FrameError | None = None
+
+    @property
+    def problems(self) -> tuple[FrameError, ...]:
+        """The problems in the order ``parse_frame`` checks them."""
+        return tuple(p for p in (self.ego_problem, self.route_problem, self.camera_problem) if p is not None)
 
 
 def parse_frame(
@@ -219,42 +245,88 @@ def parse_frame(
 ) -> FrameRecord:
     """Validate one raw frame dict and convert it to a :class:`FrameRecord` with ``cameras`` (in order).
 
-    ``index`` (the frame's position in its log) only makes error messages more precise.
+    Raises the entry's first problem as a FrameError. ``index`` (the frame's position in its log) only makes
+    error messages more precise.
     """
+    parsed = parse_frame_parts(raw, log_path=log_path, cameras=cameras, index=index)
+    if parsed.problems:
+        raise parsed.problems[0]
+    return parsed.record
+
+
+def parse_frame_parts(
+    raw: dict[str, Any],
+    *,
+    log_path: str | Path,
+    cameras: Sequence[str] = contract.CAMERAS,
+    index: int | None = None,
+) -> ParsedFrame:
+    """Like :func:`parse_frame`, but a bad ego status, route or camera is returned as a problem of the
+    :class:`ParsedFrame` instead of raised: only a bad token, timestamp or pose raises (FrameError)."""
     path = log_path
     token = _frame_token(raw, path, index)
     timestamp = raw["timestamp"]
     if isinstance(timestamp, bool) or not isinstance(timestamp, (int, np.integer)):
         raise FrameError(f"timestamp must be an integer (microseconds), got {timestamp!r}", path=path, token=token)
     pose = _frame_pose(raw, path, token)
-    dyn = _as_array(raw["ego_dynamic_state"], (4,), "ego_dynamic_state [vx, vy, ax, ay]", path=path, token=token)
-    command = _driving_command(raw, path, token)
-    roadblocks = raw["roadblock_ids"]
+    dyn, command, ego_problem = _ego_fields(raw, path, token)
+    roadblocks: tuple[str, ...] = ()
+    route_problem = camera_problem = None
+    try:
+        roadblocks = _roadblocks(raw, path, token)
+    except FrameError as exc:
+        route_problem = exc
+    cams: dict[str, CameraRecord] = {}
+    try:
+        cams = _frame_cameras(raw.get("cams"), cameras, path, token)
+    except FrameError as exc:
+        camera_problem = exc
+    record = FrameRecord(
+        token=token, log_name=str(raw["log_name"]), timestamp=int(timestamp), pose=pose,
+        velocity=dyn[:2].copy(), acceleration=dyn[2:].copy(), driving_command=command.astype(np.int64),
+        roadblock_ids=roadblocks, cameras=cams, ego_known=ego_problem is None,
+    )
+    return ParsedFrame(record, ego_problem, route_problem, camera_problem)
+
+
+def _ego_fields(raw: dict[str, Any], path, token: str) -> tuple[np.ndarray, np.ndarray, FrameError | None]:
+    """(dynamics (4,), command one-hot, problem): NaN dynamics and the "unknown" command where unusable."""
+    dyn, command = np.full(4, np.nan), _UNKNOWN_COMMAND
+    try:
+        dyn = _as_array(_required(raw, "ego_dynamic_state", path, token), (4,),
+                        "ego_dynamic_state [vx, vy, ax, ay]", path=path, token=token)
+        command = _driving_command(raw, path, token)
+    except FrameError as exc:
+        return dyn, command, exc
+    return dyn, command, None
+
+
+#: The command of an entry whose own command is unusable: "unknown", the last of cache.sample.COMMAND_NAMES.
+_UNKNOWN_COMMAND = np.eye(contract.NUM_COMMANDS, dtype=np.int64)[contract.NUM_COMMANDS - 1]
+
+
+def _required(raw: dict[str, Any], key: str, path, token: str) -> Any:
+    if key not in raw:
+        raise FrameError(f"missing key {key!r}", path=path, token=token)
+    return raw[key]
+
+
+def _roadblocks(raw: dict[str, Any], path, token: str) -> tuple[str, ...]:
+    roadblocks = _required(raw, "roadblock_ids", path, token)
     if roadblocks is None or isinstance(roadblocks, str) or not hasattr(roadblocks, "__len__"):
         raise FrameError(f"roadblock_ids must be a list of ids, got {roadblocks!r}", path=path, token=token)
-    cams = _frame_cameras(raw["cams"], cameras, path, token)
-    return FrameRecord(
-        token=token,
-        log_name=str(raw["log_name"]),
-        timestamp=int(timestamp),
-        pose=pose,
-        velocity=dyn[:2].copy(),
-        acceleration=dyn[2:].copy(),
-        driving_command=command.astype(np.int64),
-        roadblock_ids=tuple(str(r) for r in roadblocks),
-        cameras=cams,
-    )
+    return tuple(str(r) for r in roadblocks)
 
 
 def _frame_token(raw: Any, path, index: int | None) -> str:
-    """The frame's token, once the entry is a dict with a token and every required key."""
+    """The frame's token, once the entry is a dict with a token and every core key."""
     token = raw.get("token") if isinstance(raw, dict) else None
     if not isinstance(raw, dict):
         raise FrameError(f"frame {index} is a {type(raw).__name__}, expected a dict", path=path)
     if not isinstance(token, str) or not token:
         where = f"frame {index}: " if index is not None else ""
         raise FrameError(f"{where}missing or invalid 'token': {token!r}", path=path)
-    for key in _REQUIRED_KEYS:
+    for key in _CORE_KEYS:
         if key not in raw:
             raise FrameError(f"missing key {key!r}", path=path, token=token)
     return token
@@ -276,15 +348,15 @@ def _frame_pose(raw: dict[str, Any], path, token: str) -> np.ndarray:
 def _driving_command(raw: dict[str, Any], path, token: str) -> np.ndarray:
     """The driving command, a one-hot in the sample contract's command order."""
     n = contract.NUM_COMMANDS
+    value = _required(raw, "driving_command", path, token)
     try:
-        command = np.asarray(raw["driving_command"])
+        command = np.asarray(value)
         valid_command = command.shape == (n,) and np.all((command == 0) | (command == 1)) and int(command.sum()) == 1
     except (TypeError, ValueError):
         valid_command = False
     if not valid_command:
         raise FrameError(
-            f"driving_command must be a one-hot of {n} ({', '.join(contract.COMMAND_NAMES)}), "
-            f"got {raw['driving_command']!r}",
+            f"driving_command must be a one-hot of {n} ({', '.join(contract.COMMAND_NAMES)}), got {value!r}",
             path=path, token=token,
         )
     return command
@@ -292,12 +364,15 @@ def _driving_command(raw: dict[str, Any], path, token: str) -> np.ndarray:
 
 def _frame_cameras(cams_raw: Any, cameras: Sequence[str], path, token: str) -> dict[str, CameraRecord]:
     """The configured cameras of the frame, in order; every one must be there."""
+    if cams_raw is None:
+        raise MissingCameraError("missing key 'cams'", path=path, token=token)
     if not isinstance(cams_raw, dict):
-        raise FrameError(f"'cams' must be a dict of cameras, got {type(cams_raw).__name__}", path=path, token=token)
+        raise MissingCameraError(f"'cams' must be a dict of cameras, got {type(cams_raw).__name__}",
+                                 path=path, token=token)
     cams: dict[str, CameraRecord] = {}
     for name in cameras:
         if name not in cams_raw:
-            raise FrameError(
+            raise MissingCameraError(
                 f"frame has no camera {name} (it has: {sorted(cams_raw)})", path=path, token=token, camera=name
             )
         cams[name] = _parse_camera(name, cams_raw[name], path=path, token=token)
@@ -317,6 +392,19 @@ _JPEG_SOI = b"\xff\xd8"
 _JPEG_EOI = b"\xff\xd9"
 
 
+def image_path_problem(data_path: str) -> str | None:
+    """Why ``data_path`` may not be read as an image of the sensor root, or None when it may.
+
+    Camera paths in a log are relative to the sensor root: an absolute one, or one whose ``..`` climb out of
+    it, would read any file of the machine. Checked on the path as written (no symlink is followed), so a
+    sensor folder that is itself a symlink onto another disk keeps working."""
+    if os.path.isabs(data_path) or Path(data_path).drive:
+        return f"image path {data_path!r} is absolute; camera paths must be relative to the sensor root"
+    if os.path.normpath(data_path).split(os.sep)[0] == os.pardir:
+        return f"image path {data_path!r} climbs out of the sensor root with '..'"
+    return None
+
+
 def load_image(
     sensor_root: str | Path,
     data_path: str,
@@ -326,25 +414,44 @@ def load_image(
 ) -> np.ndarray:
     """Decode ``sensor_root / data_path`` to a (H, W, 3) uint8 RGB array (as NAVSIM's PIL load).
 
-    Raises ImageError (naming the path and token) when the file is missing, truncated (a JPEG without
-    its end marker: decoders would silently fill the rest with grey), undecodable, or not of
-    ``expected_hw`` (height, width) when that is given.
+    Raises ImageError (naming the path and token) when the path leaves the sensor root (the file is not
+    opened), the file is missing, truncated (a JPEG without its end marker: decoders would silently fill the
+    rest with grey), corrupt (libjpeg's "Corrupt JPEG data" warnings: a decoder would return wrong pixels),
+    undecodable, or not of ``expected_hw`` (height, width) when that is given.
     """
     path = Path(sensor_root) / data_path
+    outside = image_path_problem(data_path)
+    if outside:
+        raise ImageError(outside, path=path, token=token)
     try:
         data = path.read_bytes()
     except FileNotFoundError as exc:
         raise ImageError("image not found", path=path, token=token) from exc
     except OSError as exc:
         raise ImageError(f"cannot read image: {exc.strerror or exc}", path=path, token=token) from exc
-    if data[:2] == _JPEG_SOI and _JPEG_EOI not in data[-64:]:
-        raise ImageError(f"JPEG is truncated (no end-of-image marker; {len(data)} bytes)", path=path, token=token)
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
-    if bgr is None:
-        raise ImageError(f"cannot decode image ({len(data)} bytes)", path=path, token=token)
-    if expected_hw is not None and bgr.shape[:2] != tuple(expected_hw):
+    if data[:2] == _JPEG_SOI:
+        rgb = _decode_jpeg(data, path, token)
+    else:
+        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
+        if bgr is None:
+            raise ImageError(f"cannot decode image ({len(data)} bytes)", path=path, token=token)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if expected_hw is not None and rgb.shape[:2] != tuple(expected_hw):
         raise ImageError(  # sizes read WxH here, as image tools and --source-size write them
-            f"expected a {expected_hw[1]}x{expected_hw[0]} image, got {bgr.shape[1]}x{bgr.shape[0]}",
+            f"expected a {expected_hw[1]}x{expected_hw[0]} image, got {rgb.shape[1]}x{rgb.shape[0]}",
             path=path, token=token,
         )
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return rgb
+
+
+def _decode_jpeg(data: bytes, path: Path, token: str | None) -> np.ndarray:
+    """A JPEG decoded to RGB by libjpeg-turbo with its warnings as errors (simplejpeg's ``strict``): damaged
+    entropy-coded data makes libjpeg warn ("Corrupt JPEG data: ...") and return wrong pixels, which a
+    decoder that only prints the warning (OpenCV) hands on as a good image. Same pixels as OpenCV's decode
+    (both libjpeg-turbo, accurate integer DCT, fancy upsampling)."""
+    if _JPEG_EOI not in data[-64:]:
+        raise ImageError(f"JPEG is truncated (no end-of-image marker; {len(data)} bytes)", path=path, token=token)
+    try:
+        return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
+    except ValueError as exc:
+        raise ImageError(f"corrupt JPEG data ({exc}; {len(data)} bytes)", path=path, token=token) from None

@@ -87,7 +87,8 @@ def needed_images(*, split: str | None = None, split_file: str | Path | None = N
     resolved_split, scene_filter = _resolve(cfg, root)
     check_logs_exist(logs_dir(root, resolved_split), scene_filter.log_names)
     scenes = scan_scenes(cfg, root, resolved_split, scene_filter)
-    frames, samples = plan_samples(cfg, scenes)
+    sample_plan = plan_samples(cfg, scenes)
+    frames, samples = sample_plan.frames, sample_plan.samples
     offsets_of: dict[str, set[int]] = {}
     unusable: set[tuple[str, int]] = set()
     for _spec, keys in samples:

@@ -32,13 +32,14 @@ from wamcore import scene_filter as _sf
 from wamcore.scene_filter import DEVKIT_ROOT_ENV, SPLIT_CONFIG_DIR, SceneFilter, SceneFilterError
 from wamcore.progress import Progress
 
-from .errors import DataRootError, FrameError, SampleError, SplitError
+from .errors import DataRootError, DuplicateTokenError, FrameError, SampleError, SplitError
 from .geometry import absolute_to_relative_se2
 from .navsim_logs import ALL_CAMERAS, FrameRecord, load_log, logs_dir
 
 __all__ = ["DEVKIT_ROOT_ENV", "SPLIT_CONFIG_DIR", "SceneFilter", "load_scene_filter", "resolve_devkit_root",
            "available_splits", "resolve_split", "find_data_split", "resolve_split_file", "Scene", "filter_scenes",
-           "resolve_scenes", "SampleConfig", "SampleSpec", "build_sample"]
+           "resolve_scenes", "SampleConfig", "SampleSpec", "build_sample", "check_unique_tokens",
+           "TIMESTAMP_STEP_TOLERANCE_S", "sample_timestamp_problem"]
 
 #: What `wam-cache build` can do instead when no devkit checkout is found.
 _DEVKIT_HINT = "or pass --devkit-root, or give a scene filter YAML with --split-file"
@@ -139,15 +140,20 @@ def filter_scenes(
     """NAVSIM's ``filter_scenes`` over ``logs_dir`` (= navsim_logs/<data_split>), as Scene index windows.
 
     ``data_split`` is recorded in every Scene. Raises DataRootError for a missing folder, LogReadError for
-    a bad pickle and FrameError for a frame without ``token`` / ``roadblock_ids``.
+    a bad pickle, FrameError for a frame without ``token`` / ``roadblock_ids`` and DuplicateTokenError (naming
+    both entries) when two frames of the logs read share a token: NAVSIM keys scenes by token, so one of the
+    two would silently replace the other.
     """
     log_files = _wanted_log_files(Path(logs_dir), scene_filter)
     tokens = set(scene_filter.tokens) if scene_filter.tokens is not None else None
-    scenes: dict[str, Scene] = {}  # by token: a later window with the same token replaces the earlier one
+    scenes: dict[str, Scene] = {}  # by token (unique: checked below)
+    seen: dict[str, tuple[Path, int]] = {}  # every token of the logs read -> (log, index) of its entry
     bar = Progress(len(log_files), "scan logs", unit="logs") if progress else None
     try:
         for log_path in log_files:
-            full = _add_log_scenes(scenes, log_path, load_log(log_path), scene_filter, tokens, data_split)
+            frames = load_log(log_path)
+            check_unique_tokens(seen, log_path, frames)
+            full = _add_log_scenes(scenes, log_path, frames, scene_filter, tokens, data_split)
             if bar is not None:
                 bar.update(1)
             if full:
@@ -156,6 +162,19 @@ def filter_scenes(
         if bar is not None:
             bar.close()
     return list(scenes.values())
+
+
+def check_unique_tokens(seen: dict[str, tuple[Path, int]], log_path: Path, frames: list[dict]) -> None:
+    """Add the tokens of one log's entries to ``seen``; DuplicateTokenError naming both entries when a token
+    is there already (in this log or an earlier one). Entries without a string token are left to the frame
+    checks."""
+    for i, frame in enumerate(frames):
+        token = frame.get("token")
+        if not isinstance(token, str):
+            continue
+        first = seen.setdefault(token, (log_path, i))
+        if first != (log_path, i):
+            raise DuplicateTokenError(token, path=first[0], index=first[1], other_path=log_path, other_index=i)
 
 
 def _wanted_log_files(logs_dir: Path, scene_filter: SceneFilter) -> list[Path]:
@@ -301,6 +320,30 @@ class SampleSpec:
     frame_log_indices: tuple[int, ...]  # per offset; -1 where the offset falls outside the log
     trajectory: np.ndarray  # (num_trajectory_poses, 3) float64 (x, y, heading) relative to the current pose
     command: int  # index of the current frame's driving command in cache.sample.COMMAND_NAMES
+
+
+TIMESTAMP_STEP_TOLERANCE_S = 0.05
+"""How far one log step may be from the log's 0.5 s: NAVSIM logs are nuPlan's 20 Hz frames taken every 10th,
+so a step is 0.5 s give or take one 20 Hz tick (0.05 s); anything further is a gap, a jump or a swap."""
+
+
+def sample_timestamp_problem(frames: Sequence[FrameRecord], spec: SampleSpec, cfg: SampleConfig = SampleConfig()
+                             ) -> str | None:
+    """Why the sample's frames are not at the times its offsets and targets say, or None when they are: every
+    step between consecutive log frames from its first frame to its last target frame must be
+    ``contract.FRAME_INTERVAL_S`` within ``TIMESTAMP_STEP_TOLERANCE_S``."""
+    traj_last = spec.current_log_index + cfg.future_frames_needed
+    lo = min(i for i in spec.frame_log_indices if i >= 0)
+    hi = max(traj_last, max(spec.frame_log_indices))
+    ts = np.array([frames[i].timestamp for i in range(lo, hi + 1)], np.int64)  # µs
+    steps_s = np.diff(ts) / 1e6
+    bad = np.flatnonzero(np.abs(steps_s - contract.FRAME_INTERVAL_S) > TIMESTAMP_STEP_TOLERANCE_S)
+    if not bad.size:
+        return None
+    i = lo + int(bad[0])
+    return (f"log frames {i} -> {i + 1} (tokens {frames[i].token} -> {frames[i + 1].token}) are "
+            f"{steps_s[bad[0]]:.3f} s apart, expected {contract.FRAME_INTERVAL_S} s +- {TIMESTAMP_STEP_TOLERANCE_S} s"
+            + (f" ({bad.size} such steps in the window)" if bad.size > 1 else ""))
 
 
 def build_sample(frames: Sequence[FrameRecord], current_index: int, cfg: SampleConfig = SampleConfig()) -> SampleSpec:

@@ -251,7 +251,7 @@ def test_split_errors(demo_env, monkeypatch, tmp_path):
     with pytest.raises(SplitError, match="exactly one"):
         resolve_scenes(ds.root)
     no_logs = tmp_path / "f.yaml"
-    no_logs.write_text("num_history_frames: 4\n")
+    no_logs.write_text("num_history_frames: 4\nlog_names: null\n")
     with pytest.raises(SplitError, match="--data-split"):
         resolve_split_file(no_logs, ds.root)
     missing = tmp_path / "g.yaml"

@@ -2,7 +2,8 @@
 scenes to cache) and the trainer (which logs to hold out for validation) use.
 
 * :func:`load_scene_filter` reads a scene-filter YAML (``_target_: navsim.common.dataclasses.SceneFilter``)
-  into a :class:`SceneFilter`; Hydra keys are ignored, unknown keys are errors.
+  into a :class:`SceneFilter`; Hydra keys are ignored, unknown keys are errors, and a filter must have a
+  ``log_names`` or a ``tokens`` key (``null`` there selects all, as NAVSIM's all_scenes.yaml writes it).
 * :func:`resolve_split` finds NAVSIM split ``NAME`` in a devkit checkout
   (``navsim/planning/script/config/common/train_test_split/NAME.yaml``: its ``data_split`` and the
   ``defaults: - scene_filter: X`` entry, then ``.../train_test_split/scene_filter/X.yaml``).
@@ -127,7 +128,8 @@ def _read_yaml_mapping(path: Path) -> dict[str, Any]:
 
 
 def load_scene_filter(yaml_path: str | Path) -> SceneFilter:
-    """A SceneFilter from NAVSIM's scene-filter YAML; Hydra keys are ignored, unknown keys are errors."""
+    """A SceneFilter from NAVSIM's scene-filter YAML; Hydra keys are ignored, unknown keys are errors, and
+    a filter with neither a ``log_names`` nor a ``tokens`` key (an empty file included) is an error."""
     path = Path(yaml_path)
     data = _read_yaml_mapping(path)
     target = data.get("_target_")
@@ -141,9 +143,19 @@ def load_scene_filter(yaml_path: str | Path) -> SceneFilter:
     if unknown:
         raise SceneFilterError(f"unknown scene filter key(s) {unknown}; allowed: {sorted(known)}", path=path)
     try:
-        return SceneFilter(**values)
+        scene_filter = SceneFilter(**values)
     except SceneFilterError as exc:
         raise SceneFilterError(exc.detail, path=path) from exc
+    if "log_names" not in values and "tokens" not in values:
+        # An empty file (or a stray YAML) would otherwise select every log of the data split with default
+        # values, held-out logs included. NAVSIM's own all-logs filter (all_scenes.yaml) writes the keys.
+        raise SceneFilterError(
+            "a scene filter must name logs or tokens: it has neither a log_names nor a tokens key"
+            + (" (the file is empty)" if not values else "")
+            + "; write `log_names: null` to select every log of the data split on purpose",
+            path=path,
+        )
+    return scene_filter
 
 
 def resolve_devkit_root(devkit_root: str | Path | None = None, *, hint: str = "") -> Path:
