@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
+import json
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Iterator, Literal, TypeVar
 
+import numpy as np
 import zarr
 
 from cache import schema
@@ -22,7 +26,7 @@ def open_root(path: str | Path | CacheLocation, mode: Literal["r", "r+"] = "r") 
     if not loc.isfile("zarr.json"):
         what = "no such directory" if not loc.exists() else "not a Zarr store (no zarr.json)"
         raise CacheNotFoundError(f"no cache here: {what}", path=loc.display())
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _metadata_errors(loc.display("zarr.json")):
         # index/ and _done/ are not Zarr nodes; zarr warns about them when it lists the group.
         warnings.simplefilter("ignore", category=UserWarning)
         if loc.is_local:
@@ -31,6 +35,22 @@ def open_root(path: str | Path | CacheLocation, mode: Literal["r", "r+"] = "r") 
             group = zarr.open_group(store=loc.zarr_store(read_only=mode == "r"), mode=mode)
     check_attrs(group.attrs.asdict(), loc.display())
     return group
+
+
+@contextmanager
+def _metadata_errors(file: str) -> Iterator[None]:
+    """A damaged metadata document (``zarr.json``) as a CacheError naming the file and what is wrong,
+    instead of the bare JSON or zarr error that names neither."""
+    try:
+        yield
+    except json.JSONDecodeError as exc:
+        raise CacheError(f"metadata file is not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno} "
+                         "(the store is damaged: restore or rebuild it)", path=file) from None
+    except CacheError:
+        raise
+    except (ValueError, TypeError, KeyError) as exc:
+        raise CacheError(f"metadata file is not valid Zarr v3 metadata ({type(exc).__name__}: {exc}); the store "
+                         "is damaged: restore or rebuild it", path=file) from None
 
 
 def check_attrs(attrs: dict[str, Any], path: str | Path) -> None:
@@ -68,9 +88,44 @@ def read_layout(group: zarr.Group) -> schema.CacheLayout:
 
 def open_array(group: zarr.Group, name: str, path: str | Path) -> zarr.Array:
     try:
-        arr = group[name]
+        with _metadata_errors(f"{path}/{name}/zarr.json"):
+            arr = group[name]
     except KeyError:
         raise CacheError(f"array {name!r} missing from the store", path=path) from None
     if not isinstance(arr, zarr.Array):
         raise CacheError(f"{name!r} is not an array", path=path)
     return arr
+
+
+def chunk_slices(arr: zarr.Array) -> Iterator[tuple[str, tuple[slice, ...]]]:
+    """(chunk key, selection) of every chunk of ``arr`` (its outer chunks: shards where it is sharded)."""
+    outer = arr.shards or arr.chunks
+    grid = [range(-(-n // c)) for n, c in zip(arr.shape, outer)]
+    for coords in itertools.product(*grid):
+        key = arr.metadata.encode_chunk_key(coords)
+        yield key, tuple(slice(i * c, min((i + 1) * c, n)) for i, c, n in zip(coords, outer, arr.shape))
+
+
+def read_whole(arr: zarr.Array, name: str, path: str | Path) -> np.ndarray:
+    """All of ``arr``; a chunk that cannot be read or decoded (flipped bytes fail the codec) is a CacheError
+    naming the array and the chunk, instead of the codec's bare error."""
+    try:
+        return np.asarray(arr[...])
+    except Exception:  # noqa: BLE001 - a damaged chunk fails in the codec in many ways; found chunk by chunk
+        bad = damaged_chunks(arr)
+        if not bad:
+            raise
+        key, why = bad[0]
+        more = f" (and {len(bad) - 1} more chunks)" if len(bad) > 1 else ""
+        raise CacheError(f"array {name!r}: chunk {name}/{key} cannot be read: {why}{more}", path=path) from None
+
+
+def damaged_chunks(arr: zarr.Array) -> list[tuple[str, str]]:
+    """(chunk key, error) of every chunk of ``arr`` that cannot be read or decoded."""
+    bad = []
+    for key, sel in chunk_slices(arr):
+        try:
+            arr[sel]
+        except Exception as exc:  # noqa: BLE001 - the codec's own error, reported with the chunk
+            bad.append((key, f"{type(exc).__name__}: {exc}"))
+    return bad

@@ -28,7 +28,7 @@ import numpy as np
 
 from cache import schema
 from cache._ranges import FrameRangeReader, LocalFrameReader
-from cache._store import open_array, open_root, read_layout
+from cache._store import open_array, open_root, read_layout, read_whole
 from cache.errors import CacheError, CacheIncompleteError, CacheLayoutError, SampleNotFoundError
 from cache.index import read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
@@ -97,7 +97,7 @@ class CacheReader:
         layout = read_layout(group)
         st: dict[str, Any] = {"group": group, "layout": layout, "attrs": group.attrs.asdict()}
         for name in schema.PLAN_ARRAYS + (schema.FRAME_VALID,):
-            st[name] = open_array(group, name, self.path)[...]
+            st[name] = read_whole(open_array(group, name, self.path), name, self.path)
         st["frame_valid_np"] = np.asarray(st[schema.FRAME_VALID], bool)
         for name, wanted in ((schema.IMAGES, self.load_images), (schema.FEATURES, self.load_features)):
             st[name] = open_array(group, name, self.path) if wanted else None

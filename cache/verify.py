@@ -6,6 +6,7 @@ Checks, each reported with the shard/frame/sample it concerns:
 * every shard has its done marker and the CRC-32C of every stored shard object matches the marker;
 * features are finite on every frame marked valid, and ``frame_valid`` agrees with the markers and the
   frame table;
+* every chunk of every small array (``frame_valid`` and the plan-owned arrays) can be read and decoded;
 * index consistency: the frame table has one row per frame, in (log, timestamp) order, with the tokens the
   markers recorded and the timestamps of the ``timestamp`` array; the sample table matches the
   ``sample_frames`` / ``sample_trajectory`` / ``sample_command`` arrays; every sample frame reference is in
@@ -22,7 +23,7 @@ import numpy as np
 import zarr
 
 from cache import schema
-from cache._store import open_array, open_root, read_attr, read_layout
+from cache._store import damaged_chunks, open_array, open_root, read_attr, read_layout
 from cache.errors import CacheError
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
@@ -35,7 +36,7 @@ _Table = TypeVar("_Table")
 
 @dataclass
 class Problem:
-    check: str  # "store", "shard", "features", "frames", "samples"
+    check: str  # "store", "shard", "features", "arrays", "frames", "samples"
     message: str
 
     def __str__(self) -> str:
@@ -102,7 +103,9 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
         return report  # the checks below index these arrays by the layout
     frames = _read_table(report, "frames", read_frames_table, loc)
     samples = _read_table(report, "samples", read_samples_table, loc)
-    frame_valid = np.asarray(arrays[schema.FRAME_VALID][...], bool)
+    small = _read_small_arrays(report, arrays)
+    fv = small[schema.FRAME_VALID]
+    frame_valid = None if fv is None else np.asarray(fv, bool)
     markers = load_markers(loc, layout.num_shards, plan_sha)
     bar = Progress(layout.num_shards, "verify", unit="shards", enabled=progress)
     for k in range(layout.num_shards):
@@ -110,12 +113,33 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
         bar.update(1)  # a shard without a marker is checked too: the bar must reach the total
     bar.close()
     if frames is not None:
-        _check_frame_table(report, layout, frames, arrays, frame_valid)
-    if samples is not None:
-        sf = np.asarray(arrays[schema.SAMPLE_FRAMES][...], np.int64)
-        _check_sample_table(report, layout, samples, sf, arrays)
+        _check_frame_table(report, layout, frames, small, frame_valid)
+    sf = small[schema.SAMPLE_FRAMES]
+    if samples is not None and sf is not None:
+        sf = np.asarray(sf, np.int64)
+        _check_sample_table(report, layout, samples, sf, small)
         _check_sample_references(report, layout, samples, frames, sf)
     return report
+
+
+_SMALL_ARRAYS = (schema.FRAME_VALID, *schema.PLAN_ARRAYS)
+
+
+def _read_small_arrays(report: VerifyReport, arrays: dict[str, Any]) -> dict[str, np.ndarray | None]:
+    """Every small array read whole; None (after reporting each damaged chunk by array and chunk key) for
+    one whose chunks do not all decode. Their bytes have no checksum: a damaged chunk shows as a failing
+    codec (zstd's frame checks)."""
+    out: dict[str, np.ndarray | None] = {}
+    for name in _SMALL_ARRAYS:
+        try:
+            out[name] = np.asarray(arrays[name][...])
+            continue
+        except Exception:  # noqa: BLE001 - a damaged chunk fails in the codec in many ways; found chunk by chunk
+            out[name] = None
+        bad = damaged_chunks(arrays[name]) or [("?", "the array cannot be read")]
+        for key, why in bad:
+            report.add("arrays", f"array {name}: chunk {name}/{key} cannot be read or decoded ({why})")
+    return out
 
 
 def _open_arrays(report: VerifyReport, group: zarr.Group, layout: schema.CacheLayout, loc: CacheLocation) -> dict[str, Any] | None:
@@ -146,7 +170,7 @@ def _read_table(report: VerifyReport, check: str, read: Callable[[CacheLocation]
 
 
 def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheLayout, k: int, marker: dict | None,
-                 frame_valid: np.ndarray, frames: FrameTable | None, check_features: bool) -> None:
+                 frame_valid: np.ndarray | None, frames: FrameTable | None, check_features: bool) -> None:
     """Shard ``k``: its marker, each object's checksum (and features), frame_valid and the frame tokens."""
     a, b = layout.shard_range(k)
     if marker is None:
@@ -167,7 +191,7 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
         if name == schema.FEATURES and check_features and mvalid.shape == (b - a,):
             _check_features(report, features_spec, k, a, b, data, mvalid)
         del data
-    if mvalid.shape != (b - a,) or (mvalid != frame_valid[a:b]).any():
+    if frame_valid is not None and (mvalid.shape != (b - a,) or (mvalid != frame_valid[a:b]).any()):
         report.add("shard", f"shard {k}: frame_valid array disagrees with the done marker")
     if frames is not None and marker.get("tokens") != frames.token[a:b]:
         report.add("frames", f"shard {k}: frame tokens in the marker differ from index/frames.parquet")
@@ -187,13 +211,15 @@ def _check_features(report: VerifyReport, spec: schema.ArraySpec, k: int, a: int
     report.frames_checked += b - a
 
 
-def _check_frame_table(report: VerifyReport, layout: schema.CacheLayout, frames: FrameTable, arrays: dict[str, Any],
-                       frame_valid: np.ndarray) -> None:
+def _check_frame_table(report: VerifyReport, layout: schema.CacheLayout, frames: FrameTable,
+                       small: dict[str, np.ndarray | None], frame_valid: np.ndarray | None) -> None:
+    """The frame table against the arrays (those of ``small`` that could be read: None where not)."""
     F, P = layout.num_frames, layout.frames_per_shard
     if len(frames) != F:
         report.add("frames", f"index/frames.parquet has {len(frames)} rows, the arrays have {F} frames")
         return
-    ts = np.asarray(arrays[schema.TIMESTAMP][...], np.int64)
+    ts_read = small[schema.TIMESTAMP]
+    ts = frames.timestamp if ts_read is None else np.asarray(ts_read, np.int64)
     if (frames.timestamp != ts).any():
         n = int((frames.timestamp != ts).sum())
         report.add("frames", f"{n} frame timestamps in index/frames.parquet differ from the timestamp array")
@@ -202,15 +228,16 @@ def _check_frame_table(report: VerifyReport, layout: schema.CacheLayout, frames:
         report.add("frames", "frames are not in strictly increasing (log, timestamp) order")
     if (frames.shard != np.arange(F) // P).any():
         report.add("frames", "frame table shard column does not match frames_per_shard")
-    if report.finalized and (frames.valid != frame_valid).any():
+    if report.finalized and frame_valid is not None and (frames.valid != frame_valid).any():
         report.add("frames", "frame table 'valid' column disagrees with the frame_valid array")
     if len(set(frames.token)) != F:
         report.add("frames", "frame tokens are not unique")
 
 
 def _check_sample_table(report: VerifyReport, layout: schema.CacheLayout, samples: SampleTable, sf: np.ndarray,
-                        arrays: dict[str, Any]) -> None:
-    """The sample table against the sample_frames / sample_trajectory / sample_command arrays."""
+                        small: dict[str, np.ndarray | None]) -> None:
+    """The sample table against the sample_frames / sample_trajectory / sample_command arrays (those that
+    could be read)."""
     N = layout.num_samples
     if len(samples) != N:
         report.add("samples", f"index/samples.parquet has {len(samples)} rows, the arrays have {N} samples")
@@ -219,10 +246,10 @@ def _check_sample_table(report: VerifyReport, layout: schema.CacheLayout, sample
     if (samples.frame_indices != sf).any():
         rows = np.flatnonzero((samples.frame_indices != sf).any(axis=1))
         report.add("samples", f"sample_frames array differs from index/samples.parquet in samples {rows.tolist()[:10]}")
-    traj = np.asarray(arrays[schema.SAMPLE_TRAJECTORY][...], np.float32)
-    if not np.array_equal(traj, samples.trajectory, equal_nan=True):
+    traj, command = small[schema.SAMPLE_TRAJECTORY], small[schema.SAMPLE_COMMAND]
+    if traj is not None and not np.array_equal(np.asarray(traj, np.float32), samples.trajectory, equal_nan=True):
         report.add("samples", "sample_trajectory array differs from index/samples.parquet")
-    if (np.asarray(arrays[schema.SAMPLE_COMMAND][...]) != samples.command).any():
+    if command is not None and (command != samples.command).any():
         report.add("samples", "sample_command array differs from index/samples.parquet")
 
 

@@ -158,3 +158,41 @@ def test_bad_invocations_fail_at_once_with_a_clear_message(demo_dataset, tmp_pat
     for name in ("x.zarr", "y.zarr", "w.zarr"):
         assert not (tmp_path / name).exists()
     assert "plan:" not in r.stderr
+
+
+def test_corrupt_root_metadata_is_an_error_naming_the_file(store, tmp_path):
+    import shutil
+
+    bad = tmp_path / "meta.zarr"
+    shutil.copytree(store, bad)
+    meta = bad / "zarr.json"
+    text = meta.read_text()
+    meta.write_text(text[:200] + "}" + text[230:])  # a hand edit / a torn write gone wrong
+    for command in (("verify", bad), ("inspect", bad)):
+        r = run(*command)
+        assert r.exit_code == 2, r.output
+        line = r.stderr.strip().splitlines()[-1]
+        assert str(meta) in line and "not valid JSON" in line and "line 9" in line, line
+    with pytest.raises(ValueError, match=rf"{meta}: metadata file is not valid JSON"):
+        CacheReader(bad).get_batch([0])
+
+
+@pytest.mark.parametrize("array", [schema.SAMPLE_TRAJECTORY, schema.EGO_STATUS, schema.FRAME_VALID])
+def test_verify_reports_a_damaged_chunk_of_a_small_array_naming_array_and_chunk(store, tmp_path, array):
+    import shutil
+
+    bad = tmp_path / "chunk.zarr"
+    shutil.copytree(store, bad)
+    chunk = next(p for p in sorted((bad / array / "c").rglob("*")) if p.is_file())
+    data = bytearray(chunk.read_bytes())
+    data[:8] = bytes(b ^ 0xFF for b in data[:8])  # flipped bytes: the codec cannot decode the chunk
+    chunk.write_bytes(bytes(data))
+    key = chunk.relative_to(bad).as_posix()
+    r = run("verify", bad, "--json")
+    assert r.exit_code == 1, r.output  # reported, not raised
+    problems = json.loads(r.stdout)["problems"]
+    assert any(p["check"] == "arrays" and f"array {array}: chunk {key} cannot be read" in p["message"]
+               for p in problems), problems
+    assert f"chunk {key}" in run("verify", bad).stdout
+    with pytest.raises(ValueError, match=rf"array '{array}': chunk {key} cannot be read"):
+        CacheReader(bad).get_batch([0])
