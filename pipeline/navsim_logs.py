@@ -290,15 +290,19 @@ def parse_frame_parts(
 
 
 def _ego_fields(raw: dict[str, Any], path, token: str) -> tuple[np.ndarray, np.ndarray, FrameError | None]:
-    """(dynamics (4,), command one-hot, problem): NaN dynamics and the "unknown" command where unusable."""
-    dyn, command = np.full(4, np.nan), _UNKNOWN_COMMAND
+    """(dynamics (4,), command one-hot, problem): NaN dynamics, the "unknown" command where unusable; each
+    is kept when only the other is bad (the sample's command does not depend on the dynamics)."""
+    dyn, command, problem = np.full(4, np.nan), _UNKNOWN_COMMAND, None
     try:
         dyn = _as_array(_required(raw, "ego_dynamic_state", path, token), (4,),
                         "ego_dynamic_state [vx, vy, ax, ay]", path=path, token=token)
+    except FrameError as exc:
+        problem = exc
+    try:
         command = _driving_command(raw, path, token)
     except FrameError as exc:
-        return dyn, command, exc
-    return dyn, command, None
+        problem = problem or exc
+    return dyn, command, problem
 
 
 #: The command of an entry whose own command is unusable: "unknown", the last of cache.sample.COMMAND_NAMES.
