@@ -3,13 +3,13 @@
 The events world is built so that the next 4 s of the ego's motion depend on what only the cameras show
 (the ego status and the driving command do not give it away):
 
-* **Stop gates**: a portal over the road with a large signal panel and, while closed, a red-and-white
-  barrier arm across the ego lane and a stop line on the road. A gate is red (closed) or green (open). At a
+* **Stop gates**: a portal over the road with a signal panel across it and, while closed (red), a
+  red-and-white door across the road at the stop line. A gate is red (closed) or green (open). At a
   red gate the ego cruises on until a smooth braking curve brings its rear axle to rest ``STOP_BACK_M`` before
-  the stop line; after a short wait the gate opens (panel green, arm gone) and the ego accelerates back to its
+  the stop line; after a short wait the gate opens (panel green, door gone) and the ego accelerates back to its
   cruise speed. A green gate is driven through at cruise speed. Braking starts 2-4 s after a red gate is
   10-60 m ahead and clearly visible, so at that moment the ego status is still pure cruise.
-* **Obstacles**: a bright orange trailer standing in the ego lane. The ego changes to the left lane in good
+* **Obstacles**: a bright orange trailer standing in the ego lane behind a taper of orange boards. The ego changes to the left lane in good
   time, passes it and changes back; the lateral offset is a minimum-jerk step, so its onset is invisible in
   the current lateral acceleration.
 * **Curves** (from the road itself): curvature changes within the planning horizon.
@@ -39,7 +39,7 @@ GREEN_RUNOUT_M = 10.0  # a green gate's zone ends this far past its line (nothin
 LANE_CHANGE_LENGTH_M = 40.0  # centre-line length of one lane change (lateral accel <= 1.3 m/s^2 at 10 m/s)
 LANE_CHANGE_CLEARANCE_M = 10.0  # the ego is fully in the other lane this far before the obstacle's centre
 PASS_CLEARANCE_M = 6.0  # ... and starts back this far after it (rear bumper clear of the trailer)
-OBSTACLE_SIZE_M = (3.5, 2.2, 2.2)  # length, width, height of the trailer
+OBSTACLE_SIZE_M = (4.0, 2.4, 3.0)  # length, width, height of the trailer
 # Event spacing along the centre line: the first zone starts soon after the log's start, and zones follow
 # one another with a short gap, so most samples' 4-s future is shaped by an event.
 FIRST_EVENT_RANGE_M = (10.0, 40.0)

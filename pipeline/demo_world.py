@@ -446,42 +446,51 @@ def _parked_vehicles(rng: np.random.Generator, length: float) -> list[_Vehicle]:
 _GATE_POST_OFFSET_M = ROAD_HALF_WIDTH_M + 2.0  # portal posts well clear of the road edge
 _SIGNAL_RED = (230, 30, 25)
 _SIGNAL_GREEN = (30, 205, 70)
-_ARM_COLOURS = ((225, 35, 30), (245, 245, 240))  # the barrier arm's red and white stripes
-_ARM_STRIPES = 4
+_SIGNAL_HEIGHT_M = 5.6  # centre of the signal panel above the road (under the crossbar)
+_DOOR_BANDS_M = ((0.2, 1.8), (1.8, 2.6), (2.6, 4.4))  # a closed gate's door: red, white, red bands (height)
+_DOOR_COLOURS = ((225, 35, 30), (245, 245, 240))
 _OBSTACLE_COLOUR = (250, 125, 15)  # construction orange
-_SIGNAL_HEIGHT_M = 4.6  # centre of the signal panel above the road
+_TAPER_BOARDS = 6
+_TAPER_LENGTH_M = 24.0
 
 
 def _event_boxes(world: _World, t: float) -> list[tuple[_Box, str | None, int]]:
     """The gates' and obstacles' boxes at time ``t``, each with its NAVSIM annotation class (None: not an
-    annotated object) and a number that stays the box's own over time (its track). A gate: two posts and a crossbar, a signal panel over the ego lane (red or green) and,
-    while red, a striped barrier arm across the ego lane at the stop line."""
+    annotated object) and a number that stays the box's own over time (its track).
+
+    A gate: two posts and a crossbar, a signal panel across the road (red or green) and, while red, a closed
+    red-white-red door across the road at the stop line. An obstacle: an orange trailer in the ego lane behind
+    a taper of orange boards that closes the lane. The cues are large on purpose: a few patches of the crop
+    from 40 m, most of the front view up close."""
     road = world.road
     out: list[tuple[_Box, str | None, int]] = []
+    grey = (90, 90, 95)
     for gate in world.events.gates:
         _, th = road.at(gate.s_line)
         th = float(th)
         for side in (-1.0, 1.0):
             xy, _ = road.at(gate.s_line, side * _GATE_POST_OFFSET_M)
-            out.append((_Box(np.array([xy[0], xy[1], 3.1]), th, np.array([0.35, 0.35, 6.2]), (90, 90, 95)), None, -1))
+            out.append((_Box(np.array([xy[0], xy[1], 3.3]), th, np.array([0.35, 0.35, 6.6]), grey), None, -1))
         xy, _ = road.at(gate.s_line)
-        out.append((_Box(np.array([xy[0], xy[1], 6.0]), th, np.array([0.4, 2 * _GATE_POST_OFFSET_M, 0.4]),
-                         (90, 90, 95)), None, -1))
-        xy, _ = road.at(gate.s_line, EGO_LANE_OFFSET_M)
+        span = 2 * _GATE_POST_OFFSET_M
+        out.append((_Box(np.array([xy[0], xy[1], 6.5]), th, np.array([0.4, span, 0.3]), grey), None, -1))
         red = gate.is_red(t)
-        out.append((_Box(np.array([xy[0], xy[1], _SIGNAL_HEIGHT_M]), th, np.array([0.3, 2.8, 2.2]),
+        out.append((_Box(np.array([xy[0], xy[1], _SIGNAL_HEIGHT_M]), th, np.array([0.3, span - 0.6, 1.2]),
                          _SIGNAL_RED if red else _SIGNAL_GREEN), None, -1))
         if red:
-            width = LANE_WIDTH_M - 0.2
-            for k in range(_ARM_STRIPES):
-                off = -0.1 - (k + 0.5) * width / _ARM_STRIPES
-                xy, _ = road.at(gate.s_line, off)
-                out.append((_Box(np.array([xy[0], xy[1], 1.0]), th, np.array([0.25, width / _ARM_STRIPES, 0.35]),
-                                 _ARM_COLOURS[k % 2]), "barrier", gate.gate_id * 16 + k))
+            for k, (z0, z1) in enumerate(_DOOR_BANDS_M):
+                out.append((_Box(np.array([xy[0], xy[1], (z0 + z1) / 2]), th, np.array([0.3, 2 * ROAD_HALF_WIDTH_M, z1 - z0]),
+                                 _DOOR_COLOURS[k % 2]), "barrier", gate.gate_id * 16 + k))
     for ob in world.events.obstacles:
         xy, th = road.at(ob.s, EGO_LANE_OFFSET_M)
         out.append((_Box(np.array([xy[0], xy[1], ob.size[2] / 2]), float(th), np.array(ob.size), _OBSTACLE_COLOUR),
                     "generic_object", ob.obstacle_id * 16))
+        for k in range(_TAPER_BOARDS):  # from the road edge to the centre line, ending 4 m before the trailer
+            u = k / (_TAPER_BOARDS - 1)
+            s_board = ob.s - _TAPER_LENGTH_M - 4.0 + u * _TAPER_LENGTH_M
+            bxy, bth = road.at(s_board, -(ROAD_HALF_WIDTH_M - 0.4) * (1 - u) - 0.5 * u)
+            out.append((_Box(np.array([bxy[0], bxy[1], 0.85]), float(bth), np.array([0.15, 1.3, 1.1]),
+                             _OBSTACLE_COLOUR), "barrier", ob.obstacle_id * 16 + 1 + k))
     return out
 
 
@@ -885,7 +894,7 @@ def _write_frame_images(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFra
 
 def _annotations(ctx: _LogContext, rng: np.random.Generator, ego: _EgoFrame) -> dict:
     """Annotations in the ego frame (OpenScene anns), within 80 m: vehicles, and the events world's obstacles
-    (generic_object) and closed barrier arms (barrier)."""
+    (generic_object), closed gate doors and taper boards (barrier)."""
     world, road = ctx.world, ctx.world.road
     t, sigma, xy, rot = ego.t, ego.sigma, ego.xy, ego.rot
     boxes, velocities, track_tokens, names = [], [], [], []
