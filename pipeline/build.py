@@ -48,6 +48,7 @@ from .build_config import BuildConfig
 from .build_plan import BuildPlan, num_patches_for, plan_build, resolve_inputs, shards_for_process, strict_error
 from .frame_pipeline import StageTimes, build_teacher_for, process_shards
 from .ray_executor import RayShardExecutor
+from .teachers.base import parse_teacher_options
 
 
 @dataclass
@@ -158,6 +159,9 @@ def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> Buil
 
 def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
     t_start = time.perf_counter()
+    # Every --teacher-option of the teacher's own type (and range), so a bad one fails before anything is read
+    # and the plan records typed values.
+    cfg = replace(cfg, teacher_options=parse_teacher_options(cfg.teacher, cfg.teacher_options))
     if cfg.executor == "local":  # first: a device this machine cannot give fails before anything is read
         cfg = replace(cfg, device=str(resolve_device(cfg.device)))
     out = as_location(cfg.out, cfg.storage_options)

@@ -23,20 +23,26 @@ def main() -> None:
 
 
 # ---- build / finalize / inspect / verify (the cache) ---------------------------------------------------------
-def _parse_teacher_options(values: tuple[str, ...], hint: str = "--teacher-option") -> dict:
-    import yaml
-
+def _key_values(values: tuple[str, ...], hint: str) -> dict[str, str]:
     options = {}
     for item in values:
         key, sep, raw = item.partition("=")
         if not sep or not key:
             raise click.BadParameter(f"expected key=value, got {item!r}", param_hint=hint)
-        options[key] = yaml.safe_load(raw)  # 64 -> int, 0.5 -> float, true -> bool, {a: b} -> dict, else str
+        options[key] = raw
     return options
 
 
+def _teacher_options(values: tuple[str, ...]) -> dict[str, str]:
+    # Kept as strings: the build parses each against the teacher's constructor (its types and ranges).
+    return _key_values(values, "--teacher-option")
+
+
 def _storage_options(values: tuple[str, ...]) -> dict:
-    return _parse_teacher_options(values, "--storage-option")
+    import yaml
+
+    # 64 -> int, 0.5 -> float, true -> bool, {a: b} -> dict, else str (fsspec's options are free-form)
+    return {k: yaml.safe_load(v) for k, v in _key_values(values, "--storage-option").items()}
 
 
 _storage_option = click.option(
@@ -128,7 +134,7 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
     cfg = BuildConfig(
         out=out, split=split, split_file=split_file, data_split=data_split, data_root=data_root,
         devkit_root=devkit_root, teacher=teacher, teacher_weights=teacher_weights,
-        teacher_options=_parse_teacher_options(teacher_options), device=device, batch_size=batch_size,
+        teacher_options=_teacher_options(teacher_options), device=device, batch_size=batch_size,
         workers=workers, num_shards=num_shards, shard_index=shard_index, strict=strict,
         frames_per_shard=frames_per_shard, feature_dtype=feature_dtype, image_codec=image_codec, preprocess=pp,
         storage_options=_storage_options(storage_options), executor=executor,

@@ -26,7 +26,6 @@ from wamcore.progress import Progress
 from .build_config import BuildConfig
 from .build_plan import PlannedFrame, ShardInputs, strict_error
 from .decode import DecodeTask, Decoder, frame_status
-from .errors import PipelineError
 from .geometry import relative_cam2world
 from .teachers.base import build_teacher
 
@@ -265,9 +264,5 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
 def build_teacher_for(cfg: BuildConfig):
     """The build's teacher on ``cfg.device`` resolved here (a Ray task resolves its own: its GPU, its torch)."""
     device = str(resolve_device(cfg.device))
-    try:
-        return build_teacher(cfg.teacher, weights=cfg.teacher_weights, device=device, **cfg.teacher_options)
-    except TypeError as exc:
-        if "unexpected keyword argument" not in str(exc):
-            raise
-        raise PipelineError(f"teacher {cfg.teacher!r} does not take --teacher-option {str(exc).split('argument ')[-1]}") from None
+    # build_teacher checks the options against the teacher's constructor (unknown keys, types, ranges)
+    return build_teacher(cfg.teacher, weights=cfg.teacher_weights, device=device, **cfg.teacher_options)

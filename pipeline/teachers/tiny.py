@@ -14,10 +14,11 @@ process (and bit-identical CPU outputs for the same torch build and thread count
 from __future__ import annotations
 
 import math
+from typing import Annotated, Sequence
 
 import torch
 
-from .base import TeacherError, TeacherInfo, register_teacher
+from .base import Range, TeacherError, TeacherInfo, register_teacher
 from .geometry_teacher import GeometryTeacher
 from .geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
 
@@ -78,25 +79,31 @@ def build(
     device: str = "cpu",
     *,
     seed: int = 0,
-    feature_dim: int = 2048,
+    feature_dim: Annotated[int, Range(min=1)] = 2048,
     # 32 wide, one head: ~35 ms per 3-view 224x448 frame on one CPU core (CPU SDPA is slow for small head dims)
-    embed_dim: int = 32,
-    depth: int = 2,
-    num_heads: int = 1,
-    dino_depth: int = 1,
-    patch_size: int = 14,
-    cond_flags=(1, 0, 1),
-    max_frames_per_call: int | None = None,
+    embed_dim: Annotated[int, Range(min=1)] = 32,
+    depth: Annotated[int, Range(min=1)] = 2,
+    num_heads: Annotated[int, Range(min=1)] = 1,
+    dino_depth: Annotated[int, Range(min=0)] = 1,
+    patch_size: Annotated[int, Range(min=1)] = 14,
+    cond_flags: Sequence[Annotated[int, Range(0, 1)]] = (1, 0, 1),  # [pose, depth, intrinsics] priors on/off
+    max_frames_per_call: Annotated[int, Range(min=1)] | None = None,
 ) -> GeometryTeacher:
     """The ``tiny`` teacher; ``weights`` must be None (its weights are built in from ``seed``)."""
     if weights is not None:
         raise TeacherError(f"teacher 'tiny' has built-in random weights; got weights={str(weights)!r}")
     if feature_dim < 1:
         raise TeacherError(f"teacher 'tiny': feature_dim must be positive, got {feature_dim}")
-    model, projection = build_tiny_model(
-        seed, feature_dim=feature_dim, embed_dim=embed_dim, depth=depth, num_heads=num_heads,
-        dino_depth=dino_depth, patch_size=patch_size,
-    )
+    if len(cond_flags) != 3:
+        raise TeacherError(f"teacher 'tiny': cond_flags must be three 0/1 values [pose, depth, intrinsics], got "
+                           f"{list(cond_flags)}")
+    try:
+        model, projection = build_tiny_model(
+            seed, feature_dim=feature_dim, embed_dim=embed_dim, depth=depth, num_heads=num_heads,
+            dino_depth=dino_depth, patch_size=patch_size,
+        )
+    except ValueError as exc:  # sizes that do not fit together, e.g. embed_dim not divisible by num_heads
+        raise TeacherError(f"teacher 'tiny': {exc}") from None
     cfg = model.config
     info = TeacherInfo(
         name="tiny",

@@ -9,9 +9,11 @@ bf16 autocast on CUDA.
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import torch
 
-from .base import TeacherError, register_teacher
+from .base import Range, TeacherError, register_teacher
 from .checkpoint import checkpoint_teacher_info, load_prefixed_weights, locate_checkpoint, read_config_json
 from .geometry_teacher import GeometryTeacher
 from .geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
@@ -43,7 +45,7 @@ def build(
     device: str = "cpu",
     *,
     compute_sha256: bool = True,
-    max_frames_per_call: int | None = None,
+    max_frames_per_call: Annotated[int, Range(min=1)] | None = None,
 ) -> GeometryTeacher:
     """VGGT from its checkpoint folder (``model.safetensors`` or ``model.pt`` + ``config.json``)."""
     files = locate_checkpoint(NAME, weights)

@@ -15,11 +15,11 @@ priors from the calibration, no depth prior).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Sequence
+from typing import Annotated, Any, Sequence
 
 import torch
 
-from .base import TeacherError, register_teacher
+from .base import Range, TeacherError, register_teacher
 from .checkpoint import checkpoint_teacher_info, load_prefixed_weights, locate_checkpoint, read_config_json
 from .geometry_teacher import GeometryTeacher
 from .geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
@@ -106,9 +106,9 @@ def build(
     weights=None,
     device: str = "cpu",
     *,
-    cond_flags: Sequence[int] = DEFAULT_COND_FLAGS,
+    cond_flags: Sequence[Annotated[int, Range(0, 1)]] = DEFAULT_COND_FLAGS,
     compute_sha256: bool = True,  # once per build; a 5 GB file takes tens of seconds
-    max_frames_per_call: int | None = None,
+    max_frames_per_call: Annotated[int, Range(min=1)] | None = None,
 ) -> GeometryTeacher:
     """WorldMirror from its checkpoint folder (``model.safetensors`` + ``config.json``) or weights file."""
     flags = tuple(int(f) for f in cond_flags)
