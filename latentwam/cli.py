@@ -81,9 +81,9 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
 @click.option("--cache", required=True, type=click.Path(), help="Cache to evaluate on (e.g. the held-out logs).")
 @click.option("--subset", type=click.Choice(["all", "val", "train"]), default="all", show_default=True,
               help="all samples, or the held-out (val) / training logs of the checkpoint's data config.")
-@click.option("--batch-size", default=8, show_default=True, type=int)
+@click.option("--batch-size", default=8, show_default=True, type=click.IntRange(min=1))
 @click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
-@click.option("--workers", default=0, show_default=True, type=int, help="DataLoader workers.")
+@click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader workers.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, "
               "images_grey, images_shuffled, vision_reliance, ego_mlp, num_samples).")
 @click.option("--no-vision-check", is_flag=True, help="Skip the planner's runs with grey crops and with other "
@@ -113,7 +113,7 @@ def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json, no
 @click.option("--email", default="")
 @click.option("--institution", default="")
 @click.option("--country", "country_region", default="", help='Value of the "country / region" field.')
-@click.option("--batch-size", default=8, show_default=True, type=int)
+@click.option("--batch-size", default=8, show_default=True, type=click.IntRange(min=1))
 @click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 def predict_cmd(checkpoint, cache, second_stage_cache, out, team_name, authors, email, institution, country_region,
                 batch_size, device) -> None:
@@ -138,7 +138,8 @@ def predict_cmd(checkpoint, cache, second_stage_cache, out, team_name, authors, 
 @click.option("--cache", required=True, type=click.Path())
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file.")
 @click.option("--sample", "samples", multiple=True, help="Sample index or token (repeatable; default: one per command).")
-@click.option("--layers", default=1, show_default=True, type=int, help="Average over the last N encoder blocks.")
+@click.option("--layers", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Average over the last N encoder blocks.")
 @click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 def visualize_cmd(checkpoint, cache, out, samples, layers, device) -> None:
     """Scene-query attention maps over the camera crops (paper Fig. 4) as a PNG."""

@@ -237,6 +237,9 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
     check_cache_compatible(str(cache), reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
     if not experiment.model.encoder.compression:
         raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.compression is false")
+    depth = len(model.encoder.backbone.blocks)
+    if not 1 <= num_layers <= depth:
+        raise PlotError(f"--layers {num_layers}: the checkpoint's encoder has {depth} blocks; give 1..{depth}")
     batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader.get_batch(idx).items()}
     with torch.no_grad():
         attn = model.attention_maps(model_batch(batch, experiment, device), num_layers=num_layers)

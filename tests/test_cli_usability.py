@@ -109,6 +109,33 @@ def test_visualize_names_the_valid_range_or_the_closest_tokens(cache, trained, t
     assert not png.exists()
 
 
+def test_every_sample_and_layer_a_user_can_name_is_one_line_or_works(cache, trained, tmp_path):
+    path, _ = cache
+    n = len(CacheReader(path, features=False))
+    png = tmp_path / "s.png"
+    render = ["inspect", path, "--out", png, "--render"]
+    line = assert_one_error_line(cli(CACHE_CLI, *render, "-999"), "wam-cache")
+    assert line.endswith(f"sample -999 is out of range: the cache has {n} samples (0..{n - 1})"), line
+    for text in ("1.5", "", "0x1", "1e1"):
+        line = assert_one_error_line(cli(CACHE_CLI, *render, text), "wam-cache")
+        assert f"unknown sample token '{text}'" in line and f"0..{n - 1}" in line, line
+    assert not png.exists()
+    ok = cli(CACHE_CLI, *render, "-1")  # the last sample, counted from the end
+    assert ok.returncode == 0 and f"rendered sample {n - 1} (" in ok.stderr, ok.stderr
+    # visualize --layers: more blocks than the checkpoint's encoder has is one line naming the range
+    depth = load_checkpoint(trained / "checkpoints")["model"]
+    depth = len({k.split(".")[3] for k in depth if k.startswith("encoder.backbone.blocks.")})
+    base = ["visualize", "--checkpoint", trained, "--cache", path, "--out", tmp_path / "a.png", "--layers"]
+    line = assert_one_error_line(cli(TRAIN_CLI, *base, str(depth + 1)), "wam-train")
+    assert line.endswith(f"--layers {depth + 1}: the checkpoint's encoder has {depth} blocks; give 1..{depth}"), line
+    for bad in ("0", "-1"):  # refused by the option itself, as a usage error naming it
+        out = cli(TRAIN_CLI, *base, bad)
+        assert out.returncode == 2 and "Traceback" not in out.stderr and "'--layers'" in out.stderr, out.stderr
+    out = cli(TRAIN_CLI, "eval", "--checkpoint", trained, "--cache", path, "--batch-size", "0")
+    assert out.returncode == 2 and "Traceback" not in out.stderr and "'--batch-size'" in out.stderr, out.stderr
+    assert not (tmp_path / "a.png").exists()
+
+
 def test_key_errors_print_their_message_without_quotes():
     # A library KeyError's str() is the repr of its message; the CLI prints the message itself.
     @click.group(cls=ErrorReportingGroup)
