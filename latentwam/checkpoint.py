@@ -27,15 +27,14 @@ from __future__ import annotations
 import os
 import random
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from wamcore.config import from_dict
-
-from latentwam.config import ExperimentConfig, migrate_recorded
+from latentwam.config import experiment_from_dict, migrate_recorded
 from latentwam.model import build_model
 
 FORMAT_VERSION = 1
@@ -94,18 +93,22 @@ def list_checkpoints(directory: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint file, or the latest one in a checkpoint directory or a run directory (``<out>``)."""
-    path = Path(path)
-    if path.is_file():
-        return path
+def _candidates(path: Path) -> list[Path]:
+    """The checkpoints a directory argument means, newest first: those of ``<path>/checkpoints`` (a run
+    directory) or else of ``path`` itself."""
     for directory in (path / "checkpoints", path):
         found = list_checkpoints(directory)
         if found:
-            return found[-1][1]
+            return [p for _, p in reversed(found)]
     if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint file or directory")
     raise CheckpointError(f"{path}: no step-NNNNNNNN.pt checkpoint in it or in its checkpoints/ folder")
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file, or the latest one in a checkpoint directory or a run directory (``<out>``)."""
+    path = Path(path)
+    return path if path.is_file() else _candidates(path)[0]
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
@@ -135,16 +138,48 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     return path
 
 
+class CheckpointUnreadableError(CheckpointError):
+    """A checkpoint file cannot be unpickled (truncated, overwritten, not a torch file, or holding code);
+    ``reason`` is the loader's own first line."""
+
+    def __init__(self, message: str, reason: str):
+        super().__init__(message)
+        self.reason = reason
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`; errors name the file and the problem."""
-    path = resolve_checkpoint(path)
+    """Read a checkpoint written by :func:`save_checkpoint`; errors name the file and the problem. Given a
+    directory, the latest checkpoint in it; when that one cannot be read (a disk that filled up, a copy cut
+    short), the newest readable earlier one, saying so on stderr in one line naming both files. A file given
+    by name is read or refused, never replaced by another."""
+    path = Path(path)
+    if path.is_file():
+        return _load_file(path, map_location)
+    candidates = _candidates(path)
+    first: CheckpointUnreadableError | None = None
+    for candidate in candidates:
+        try:
+            state = _load_file(candidate, map_location)
+        except CheckpointUnreadableError as exc:
+            first = first or exc
+            continue
+        if first is not None:
+            print(f"wam-train: note: the latest checkpoint {candidates[0]} cannot be read ({first.reason}); "
+                  f"using the previous one, {candidate}", file=sys.stderr)
+        return state
+    assert first is not None
+    raise first
+
+
+def _load_file(path: Path, map_location: str | torch.device) -> dict[str, Any]:
     try:
         # Only tensors, containers and plain values (and, for files written before the numpy RNG state was
         # a tensor, numpy arrays): a crafted pickle that would run code is refused, not run.
         with torch.serialization.safe_globals(_OLD_FORMAT_GLOBALS):
             state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several unrelated types for a corrupt file
-        raise CheckpointError(f"{path}: cannot read checkpoint: {exc}") from exc
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CheckpointUnreadableError(f"{path}: cannot read checkpoint: {exc}", reason) from exc
     if not isinstance(state, dict) or any(k not in state for k in REQUIRED_KEYS):
         raise CheckpointError(f"{path}: not a Latent-WAM checkpoint (expected keys {list(REQUIRED_KEYS)})")
     if state["format_version"] != FORMAT_VERSION:
@@ -191,7 +226,7 @@ def load_trained_model(path: str | Path, *, device: str | torch.device = "cpu"):
     a training checkpoint. The architecture comes from the checkpoint's recorded config, never from the CLI."""
     state = load_checkpoint(path, map_location="cpu")
     try:
-        experiment = from_dict(ExperimentConfig, state["config"])
+        experiment = experiment_from_dict(state["config"])
     except ValueError as exc:
         raise CheckpointError(f"{state['path']}: its recorded config no longer loads: {exc}") from exc
     model = build_model(experiment.model, load_weights=False)  # the checkpoint holds the trained weights

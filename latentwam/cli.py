@@ -52,15 +52,15 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
     from pathlib import Path
 
     from latentwam.checkpoint import load_checkpoint
-    from latentwam.config import ExperimentConfig, load_experiment
-    from wamcore.config import apply_overrides, from_dict
+    from latentwam.config import experiment_from_dict, load_experiment
+    from wamcore.config import apply_overrides
 
     overrides = (*overrides, f"train.device={device}") if device else overrides
     if config_path is None:
         if not (resume and out):
             raise click.UsageError("--config is required (it may be left out only with --resume and --out)")
         recorded = load_checkpoint(Path(out) / "checkpoints")["config"]
-        experiment = from_dict(ExperimentConfig, apply_overrides(recorded, overrides))
+        experiment = experiment_from_dict(apply_overrides(recorded, overrides))
     else:
         experiment = load_experiment(config_path, overrides)
     from latentwam.train import run

@@ -24,21 +24,58 @@ class CacheMismatchError(ValueError):
             f"(or, for model.* fields before training, set them to the cache's values)")
 
 
+TEACHER_IDENTITY = ("name", "weights_sha256", "layer", "config")
+"""The fields of a cache's ``teacher`` record that decide what its features mean: two caches of the same
+feature size from another teacher, other weights, another layer or another teacher config hold features a
+model trained on one cannot read from the other."""
+
+
+def teacher_identity(attrs: dict[str, Any]) -> dict[str, Any] | None:
+    """The identity fields (``TEACHER_IDENTITY``) of a cache's ``teacher`` attribute; None when it has none."""
+    teacher = attrs.get("teacher")
+    if not isinstance(teacher, dict):
+        return None
+    return {k: teacher.get(k) for k in TEACHER_IDENTITY}
+
+
 def input_record(layout: CacheLayout, attrs: dict[str, Any]) -> dict[str, Any]:
-    """What a trained model learned to read, from its training cache: the camera order and the preprocessing
-    record (source size, resize, crop, filter). A checkpoint keeps it, so evaluation, prediction and pictures
-    refuse a cache whose views come in another order or were resized differently (the model config records
-    only the camera count and crop size)."""
-    return {"cameras": list(layout.cameras), "preprocess": attrs.get("preprocess")}
+    """What a trained model learned to read, from its training cache: the camera order, the preprocessing
+    record (source size, resize, crop, filter) and the teacher's identity. A checkpoint keeps it, so resuming,
+    evaluation, prediction and pictures refuse a cache whose views come in another order, were resized
+    differently or whose features come from another teacher (the model config records only the camera count,
+    crop size and feature size)."""
+    return {"cameras": list(layout.cameras), "preprocess": attrs.get("preprocess"),
+            "teacher": teacher_identity(attrs)}
+
+
+def _flat(value: Any, prefix: str) -> dict[str, Any]:
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() for k, v in _flat(item, f"{prefix}.{key}").items()}
+    return {prefix: value}
+
+
+def _teacher_difference(trained: dict[str, Any], here: dict[str, Any]) -> tuple[str, str] | None:
+    """Both teachers described by their name and the identity fields that differ, or None when they agree.
+    A weights sha256 only one of them recorded (``compute_sha256=false``) is not a difference."""
+    a, b = _flat(trained, "teacher"), _flat(here, "teacher")
+    differ = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)
+              and not (k == "teacher.weights_sha256" and None in (a.get(k), b.get(k)))]
+    if not differ:
+        return None
+
+    def describe(t: dict[str, Any]) -> str:
+        return f"{t.get('teacher.name')} (" + ", ".join(f"{k.removeprefix('teacher.')}={t.get(k)!r}" for k in differ) + ")"
+
+    return describe(a), describe(b)
 
 
 def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig,
                            trained_on: dict[str, Any] | None = None, attrs: dict[str, Any] | None = None) -> None:
     """Refuse a cache whose camera count, frame offsets, crop or teacher feature size differ from the model
     config and, given the checkpoint's ``trained_on`` (``input_record`` of its training cache) and this cache's
-    root ``attrs``, whose camera order or preprocessing differ from the training cache's; the error names every
-    differing field with both values. Checkpoints written before the record existed are checked against the
-    model config only."""
+    root ``attrs``, whose camera order, preprocessing or teacher (name, weights sha256, layer, config; with the
+    geometry branch on) differ from the training cache's; the error names every differing field with both
+    values. Checkpoints written before a record existed are checked against what they record."""
     diffs: list[tuple[str, Any, Any]] = []
 
     def check(name: str, want: Any, got: Any) -> None:
@@ -54,8 +91,13 @@ def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig,
         here = input_record(layout, attrs or {})
         check("cameras of the training cache", trained_on.get("cameras"), here["cameras"])
         check("preprocessing of the training cache", trained_on.get("preprocess"), here["preprocess"])
+        # The features are read only with the geometry branch on; checkpoints before the record have none.
+        if model.geometry.mode != "off" and trained_on.get("teacher") and here["teacher"]:
+            differ = _teacher_difference(trained_on["teacher"], here["teacher"])
+            if differ:
+                diffs.append(("teacher of the training cache", *differ))
     if diffs:
         raise CacheMismatchError(str(path), diffs)
 
 
-__all__ = ["CacheMismatchError", "check_cache_compatible", "input_record"]
+__all__ = ["CacheMismatchError", "TEACHER_IDENTITY", "check_cache_compatible", "input_record", "teacher_identity"]

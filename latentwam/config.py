@@ -217,12 +217,44 @@ def _retired_in(data: dict[str, Any]) -> list[str]:
 _MISSING = object()
 
 
+# Sizes and counts that must be at least 1: a zero-block encoder or a zero-head decoder builds, trains and
+# means nothing (or divides by zero while the config is checked). Null stays allowed where the field is optional.
+POSITIVE_COUNTS = (
+    "model.latent_dim", "model.num_cameras",
+    "model.encoder.depth", "model.encoder.embed_dim", "model.encoder.num_heads", "model.encoder.projection_hidden_dim",
+    "model.geometry.projector_hidden_dim",
+    "model.world_model.num_layers", "model.world_model.num_heads", "model.world_model.ffn_dim",
+    "model.trajectory.num_layers", "model.trajectory.num_heads", "model.trajectory.ffn_dim",
+    "model.trajectory.head_hidden_dim", "model.trajectory.num_candidates", "model.trajectory.num_poses",
+    "model.ego.status_dim", "model.ego.num_commands", "model.ego.decoder_hidden_dim",
+    "train.global_batch_size", "train.micro_batch_size", "train.epochs", "train.max_steps",
+)
+
+
+def check_counts(data: dict[str, Any]) -> None:
+    """Raise ConfigError naming the key when one of ``POSITIVE_COUNTS`` is a number below 1 (before the
+    sections are built: their cross-field checks divide by some of them). Other types are left to from_dict."""
+    for dotted in POSITIVE_COUNTS:
+        node: Any = data
+        for part in dotted.split("."):
+            node = node.get(part, _MISSING) if isinstance(node, dict) else _MISSING
+        if isinstance(node, (int, float)) and not isinstance(node, bool) and node < 1:
+            raise ConfigError(f"must be >= 1, got {node!r}", key=dotted)
+
+
+def experiment_from_dict(data: dict[str, Any]) -> ExperimentConfig:
+    """``ExperimentConfig`` from plain data (a YAML's, or a checkpoint's recorded config with overrides): the
+    counts checked, then strict typed loading (unknown keys and wrong types are ConfigErrors naming the key)."""
+    check_counts(data)
+    return from_dict(ExperimentConfig, data)
+
+
 def load_experiment(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
     """The experiment of a YAML file (defaults when None) with ``a.b=c`` overrides; strict (unknown keys and
     wrong types are ConfigErrors naming the key), with a hint for keys of an earlier config form."""
     data = apply_overrides(load_yaml(path) if path is not None else {}, overrides)
     try:
-        return from_dict(ExperimentConfig, data)
+        return experiment_from_dict(data)
     except ConfigError as exc:
         hints = [f"{key}: {RETIRED_KEYS[key]}" for key in _retired_in(data) if key in str(exc)]
         if not hints and (exc.path is not None or path is None):
@@ -231,5 +263,5 @@ def load_experiment(path: str | Path | None, overrides: list[str] | tuple[str, .
         raise ConfigError(message, path=path if exc.path is None else None) from exc
 
 
-__all__ = ["DataConfig", "ExperimentConfig", "RETIRED_KEYS", "TrainConfig", "load_experiment", "migrate_recorded",
-           "to_dict"]
+__all__ = ["DataConfig", "ExperimentConfig", "POSITIVE_COUNTS", "RETIRED_KEYS", "TrainConfig", "check_counts",
+           "experiment_from_dict", "load_experiment", "migrate_recorded", "to_dict"]

@@ -388,7 +388,8 @@ def read_resume_checkpoint(manager: CheckpointManager, out: Path, cache: str, re
         return None
     if latest is None:
         raise TrainingError(f"--resume: no checkpoint in {manager.directory}; run without --resume to start")
-    state = load_checkpoint(latest)
+    state = load_checkpoint(manager.directory)  # the latest, or the previous one when it cannot be read
+    latest = Path(state["path"])
     diffs = [k for k in _config_diff(state["config"], resolved) if k not in RUNTIME_FIELDS]
     if diffs:
         raise TrainingError(
@@ -397,9 +398,6 @@ def read_resume_checkpoint(manager: CheckpointManager, out: Path, cache: str, re
     if state["world_size"] != dist.world_size:
         raise TrainingError(f"--resume: checkpoint {latest} was written by {state['world_size']} ranks, this "
                             f"run has {dist.world_size}; resume with the same number of processes")
-    if str(state.get("cache")) != cache and dist.is_main:
-        print(f"wam-train: note: resuming on cache {cache} (checkpoint trained on {state.get('cache')})",
-              file=sys.stderr)
     return state
 
 
@@ -503,6 +501,9 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, re
     state = read_resume_checkpoint(manager, out, cache, resolved, dist, resume=resume)
     data = load_data(experiment, cache, dist, planned_steps=state["schedule"]["total_steps"] if state else None,
                      trained_on=state.get("trained_on") if state else None)
+    if state is not None and str(state.get("cache")) != cache and dist.is_main:  # a cache it was checked to fit
+        print(f"wam-train: note: resuming on cache {cache} (checkpoint trained on {state.get('cache')})",
+              file=sys.stderr)
     model, optimizer = build_model_and_optimizer(experiment, dist)
     random.seed(cfg.seed + dist.rank)
     np.random.seed((cfg.seed + dist.rank) % 2**32)

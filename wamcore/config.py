@@ -99,13 +99,13 @@ def _coerce_union(value: Any, tp: Any, key: str) -> Any:
     args = typing.get_args(tp)
     if value is None and type(None) in args:
         return None
-    for arg in args:
-        if arg is type(None):
-            continue
+    members = [arg for arg in args if arg is not type(None)]
+    for arg in members:
         try:
             return _coerce(value, arg, key)
         except ConfigError:
-            pass
+            if len(members) == 1:
+                raise  # ``X | None``: X's own message (e.g. "expected an integer, got 10.0 (write 10)")
     raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key=key)
 
 
@@ -125,16 +125,16 @@ def _coerce_sequence(value: Any, tp: Any, key: str) -> tuple[Any, ...] | list[An
 
 
 def _coerce_scalar(value: Any, tp: type, key: str) -> Any:
-    """bool, int, float or str without guessing: no 1 for true, no "3" for 3; an integral float is an int."""
+    """bool, int, float or str without guessing: no 1 for true, no "3" for 3, no 10 for 1e1 (a float given for
+    an integer is refused: 1e1 or 10.0 was written as a number of another kind, and 2.5 would be truncated)."""
     if tp is bool:
         if isinstance(value, bool):
             return value
         raise ConfigError(f"expected true/false, got {value!r}", key=key)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                return int(value)
-            raise ConfigError(f"expected an integer, got {value!r}", key=key)
+            hint = f" (write {int(value)})" if isinstance(value, float) and value.is_integer() else ""
+            raise ConfigError(f"expected an integer, got {value!r}{hint}", key=key)
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
