@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import uuid
 from pathlib import Path
 from typing import Any
@@ -11,6 +12,22 @@ from typing import Any
 import google_crc32c
 
 from cache.errors import CacheError, CacheNotFoundError
+from wamcore.processes import owner_tag
+
+_TEMP_RE = re.compile(r"^\..+\.(?P<pid>[0-9]+)@(?P<host>.+)\.[0-9a-f]{32}\.tmp$")
+
+
+def temp_name(name: str) -> str:
+    """The temp file an atomic write of ``name`` goes through: ``.<name>.<pid>@<host>.<uuid>.tmp``, so a
+    cleanup can tell a live writer's file from one a killed process left (``temp_writer``)."""
+    return f".{name}.{owner_tag()}.{uuid.uuid4().hex}.tmp"
+
+
+def temp_writer(filename: str) -> tuple[int, str] | None:
+    """(pid, host) of the process writing temp file ``filename``; None when the name records none (a file
+    of an earlier version, or not one of ours)."""
+    m = _TEMP_RE.match(filename)
+    return (int(m["pid"]), m["host"]) if m else None
 
 
 def atomic_write_bytes(path: str | Path, data: bytes | memoryview | list[Any]) -> None:
@@ -19,7 +36,7 @@ def atomic_write_bytes(path: str | Path, data: bytes | memoryview | list[Any]) -
     see either the old file or the whole new one, never a torn one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    tmp = path.with_name(temp_name(path.name))
     try:
         with open(tmp, "wb", buffering=0) as f:
             buffers = [data] if isinstance(data, (bytes, bytearray, memoryview)) else data

@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime as _dt
 import shutil
 import socket
+import time
 import warnings
 from collections import Counter
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 import zarr
 
 from cache import schema
+from cache._io import temp_writer
 from cache._store import open_array
 from cache.coverage import coverage_arrays, frame_offset_coverage, future_images_warning, supervision_coverage
 from cache.errors import CacheError, CacheIncompleteError
@@ -28,6 +30,7 @@ from cache.location import CacheLocation, as_location
 from cache.plan import PENDING
 from cache.records import json_bytes, load_failures
 from cache.shard_writer import CacheWriter
+from wamcore.processes import owner_alive
 
 
 def _coverage_fields(frames: FrameTable, samples: SampleTable, frame_valid: np.ndarray, ego_status: np.ndarray,
@@ -105,21 +108,52 @@ def write_progress_report(path: str | Path | CacheLocation) -> dict[str, Any]:
     return report
 
 
-def _remove_stale_temporaries(loc: CacheLocation) -> None:
-    """Leftovers of killed processes (only safe once every shard is done: no writer is active). Local: temp
-    files of atomic writes (".<name>.<uuid>.tmp", zarr's "<key>.<uuid>.partial") and a killed creator's temp
-    store; object storage has no temporaries, only a creation claim a killed creator may have left."""
+STALE_AFTER_S = 3600.0
+"""Age after which a temp file whose writer cannot be asked (another host's, or one of an earlier version) is
+taken for a leftover outside the shard folders: no atomic write of a store's small files takes an hour."""
+
+
+def _stale(p: Path, *, every_shard_done: bool, shard_file: bool, now: float) -> bool:
+    """Whether temp file ``p`` is a leftover: its writer (pid@host in its name) is a process of this host that
+    no longer runs; or, with every shard done, it lies in a shard folder or ``_done/`` (nothing writes there
+    any more) or is older than ``STALE_AFTER_S``."""
+    writer = temp_writer(p.name)
+    alive = owner_alive(*writer) if writer is not None else None
+    if alive is not None:
+        return not alive
+    if not every_shard_done:
+        return False
+    try:
+        return shard_file or now - p.stat().st_mtime > STALE_AFTER_S
+    except FileNotFoundError:
+        return False  # renamed into place or removed meanwhile
+
+
+def remove_stale_temporaries(path: str | Path | CacheLocation, *, every_shard_done: bool = False) -> list[str]:
+    """Remove what killed processes left in a local store: temp files of atomic writes
+    (``.<name>.<pid>@<host>.<uuid>.tmp`` anywhere in the store: shard objects, done markers, the frame table,
+    the build report, the manifest), zarr's ``<key>.<uuid>.partial`` and, with ``every_shard_done``, a killed
+    creator's temp store. A temp file of a live writer is kept: several build processes may share a store.
+    Run on resume (any time) and by finalize (``every_shard_done``). Object storage has no temp files, only a
+    creation claim, removed once every shard is done. Returns the removed paths, relative to the store."""
+    loc = as_location(path)
     if not loc.is_local:
-        loc.delete(schema.CREATE_CLAIM)
-        return
-    path = loc.path
-    for name in schema.SHARD_ARRAYS:
-        for p in (path / name).rglob("*.partial"):
+        if every_shard_done:
+            loc.delete(schema.CREATE_CLAIM)
+        return []
+    root = loc.path
+    shard_dirs = {root / name for name in (*schema.SHARD_ARRAYS, schema.DONE_DIR)}
+    now = time.time()
+    removed = []
+    for p in sorted([*root.rglob(".*.tmp"), *root.rglob("*.partial")]):
+        shard_file = any(d in p.parents for d in shard_dirs)
+        if p.is_file() and _stale(p, every_shard_done=every_shard_done, shard_file=shard_file, now=now):
             p.unlink(missing_ok=True)
-        for p in (path / name).rglob(".*.tmp"):
-            p.unlink(missing_ok=True)
-    for p in path.parent.glob(f".{path.name}.creating-*"):
-        shutil.rmtree(p, ignore_errors=True)
+            removed.append(p.relative_to(root).as_posix())
+    if every_shard_done:
+        for p in root.parent.glob(f".{root.name}.creating-*"):
+            shutil.rmtree(p, ignore_errors=True)
+    return removed
 
 
 def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
@@ -155,7 +189,7 @@ def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
     ego_status = np.asarray(open_array(w.group, schema.EGO_STATUS, loc.display())[...])
     report.update(_coverage_fields(frames, samples, valid, ego_status, w.layout.frame_offsets))
     loc.write_bytes(schema.BUILD_REPORT, json_bytes(report))
-    _remove_stale_temporaries(loc)
+    remove_stale_temporaries(loc, every_shard_done=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", category=UserWarning)  # "consolidated metadata is not in the v3 spec"
         zarr.consolidate_metadata(str(loc.path) if loc.is_local else loc.zarr_store(read_only=False))

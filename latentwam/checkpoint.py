@@ -35,10 +35,13 @@ import numpy as np
 import torch
 
 from latentwam.config import experiment_from_dict, migrate_recorded
+from wamcore.processes import owner_alive, owner_tag, this_host
 from latentwam.model import build_model
 
 FORMAT_VERSION = 1
 _STEP_RE = re.compile(r"^step-(\d{8})\.pt$")
+# The temp file of a save: ".step-NNNNNNNN.pt.tmp<pid>@<host>" (files of earlier versions lack "@<host>").
+_TEMP_RE = re.compile(r"^\.step-\d{8}\.pt\.tmp(\d+)(?:@(.+))?$")
 REQUIRED_KEYS = ("format_version", "step", "model", "config")
 
 
@@ -117,7 +120,7 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     for key in REQUIRED_KEYS:
         assert key in state, f"checkpoint state lacks {key!r}"
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = path.with_name(f".{path.name}.tmp{owner_tag()}")
     try:
         with open(tmp, "wb") as f:
             torch.save(state, f)
@@ -212,6 +215,7 @@ class CheckpointManager:
         return found[-1][1] if found else None
 
     def _prune(self) -> None:
+        remove_stale_checkpoint_temps(self.directory)
         if self.keep <= 0:
             return
         for _, old in list_checkpoints(self.directory)[: -self.keep]:
@@ -219,6 +223,19 @@ class CheckpointManager:
                 old.unlink()
             except OSError:
                 pass  # a checkpoint we fail to delete costs disk space, never the run
+
+
+def remove_stale_checkpoint_temps(directory: str | Path) -> list[Path]:
+    """Remove the temp files of saves whose process no longer runs (killed mid-save: the rename never came),
+    keeping those of live writers and of other hosts (unknown). Returns the removed files."""
+    directory = Path(directory)
+    removed = []
+    for p in directory.iterdir() if directory.is_dir() else ():
+        m = _TEMP_RE.match(p.name)
+        if m and owner_alive(int(m[1]), m[2] or this_host()) is False:
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 def load_trained_model(path: str | Path, *, device: str | torch.device = "cpu"):

@@ -9,6 +9,8 @@ pinning and prefetch, and the shared batch slots of ``latentwam.shared_slots`` w
 
 from __future__ import annotations
 
+import functools
+import os
 from typing import Any, Callable, Sequence, cast
 
 import numpy as np
@@ -19,6 +21,7 @@ from cache.reader import CacheReader
 
 from latentwam.config import DataConfig
 from latentwam.shared_slots import SharedBatchSlots, SlotDataset, SlotLoader, SlotPlan, collate, size_slots
+from wamcore.processes import die_with_parent
 
 
 class CacheDataset(SlotDataset):
@@ -65,6 +68,11 @@ class CacheDataset(SlotDataset):
         return state
 
 
+def _worker_init(_worker_id: int, owner_pid: int) -> None:
+    """DataLoader worker start: die with the training process (a SIGKILLed run leaves no worker behind)."""
+    die_with_parent(owner_pid)
+
+
 def _as_is(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return batch
 
@@ -96,7 +104,8 @@ def build_loader(dataset: Dataset, sampler: Sampler | Sequence[int] | None, *, b
     kwargs: dict[str, Any] = {}
     if workers > 0:
         kwargs = dict(multiprocessing_context=cfg.start_method, prefetch_factor=prefetch,
-                      persistent_workers=cfg.persistent_workers)
+                      persistent_workers=cfg.persistent_workers,
+                      worker_init_fn=functools.partial(_worker_init, owner_pid=os.getpid()))
     loader = DataLoader(
         dataset,
         batch_size=batch_size,

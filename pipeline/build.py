@@ -38,7 +38,7 @@ from typing import Any, Callable
 
 from cache import schema
 from cache.create import check_output_writable, create_store
-from cache.finalize import finalize, is_finalized, write_progress_report
+from cache.finalize import finalize, is_finalized, remove_stale_temporaries, write_progress_report
 from cache.location import CacheLocation, as_location
 from cache.plan import FrameStatus
 from cache.shard_writer import CacheWriter
@@ -180,6 +180,8 @@ def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
         plan = _plan(cfg, info, inputs, log)
         L = plan.cache_plan.layout
         created = create_store(out, plan.cache_plan)
+        if not created:  # a resume: what killed processes left (their temp files) goes first
+            remove_stale_temporaries(out)
         writer = CacheWriter(out)
         owned = shards_for_process(L.num_shards, cfg.num_shards, cfg.shard_index)
         done_before = set(writer.done_shards())

@@ -5,6 +5,7 @@ bounded number in flight. The workers import this module, so it must not import 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import time
 from collections import deque
@@ -17,6 +18,7 @@ import numpy as np
 
 from cache import schema
 from cache.plan import FrameStatus
+from wamcore.processes import die_with_parent
 
 from .errors import ImageError
 from .geometry import PreprocessConfig, preprocess_image
@@ -42,9 +44,10 @@ class DecodedFrame:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(sensor: str, preprocess: PreprocessConfig) -> None:
+def _worker_init(sensor: str, preprocess: PreprocessConfig, owner_pid: int) -> None:
     import cv2
 
+    die_with_parent(owner_pid)  # a killed build leaves no decode worker behind
     cv2.setNumThreads(1)  # one core per worker: the pool provides the parallelism
     # Ctrl-C reaches the whole process group; only the main process handles it (it shuts the pool down and
     # reports what was kept), so a worker does not die mid-task printing its own traceback.
@@ -109,7 +112,7 @@ class Decoder:
         if workers > 0 and tasks:
             ctx = mp.get_context(context)
             self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                                            initargs=(self.sensor, preprocess))
+                                            initargs=(self.sensor, preprocess, os.getpid()))
         self._fill()
 
     def _fill(self) -> None:
