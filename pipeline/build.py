@@ -38,7 +38,7 @@ from typing import Any, Callable
 
 from cache import schema
 from cache.create import check_output_writable, create_store
-from cache.finalize import finalize, is_finalized, write_progress_report
+from cache.finalize import finalize, is_finalized, remove_stale_temporaries, write_progress_report
 from cache.location import CacheLocation, as_location
 from cache.plan import FrameStatus
 from cache.shard_writer import CacheWriter
@@ -50,6 +50,7 @@ from .build_plan import (BuildPlan, excluded_summary, num_patches_for, plan_buil
                          strict_error)
 from .frame_pipeline import StageTimes, build_teacher_for, process_shards
 from .ray_executor import RayShardExecutor
+from .teachers.base import parse_teacher_options
 
 
 @dataclass
@@ -160,6 +161,9 @@ def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> Buil
 
 def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
     t_start = time.perf_counter()
+    # Every --teacher-option of the teacher's own type (and range), so a bad one fails before anything is read
+    # and the plan records typed values.
+    cfg = replace(cfg, teacher_options=parse_teacher_options(cfg.teacher, cfg.teacher_options))
     if cfg.executor == "local":  # first: a device this machine cannot give fails before anything is read
         cfg = replace(cfg, device=str(resolve_device(cfg.device)))
     out = as_location(cfg.out, cfg.storage_options)
@@ -178,6 +182,8 @@ def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
         plan = _plan(cfg, info, inputs, log)
         L = plan.cache_plan.layout
         created = create_store(out, plan.cache_plan)
+        if not created:  # a resume: what killed processes left (their temp files) goes first
+            remove_stale_temporaries(out)
         writer = CacheWriter(out)
         owned = shards_for_process(L.num_shards, cfg.num_shards, cfg.shard_index)
         done_before = set(writer.done_shards())
