@@ -9,8 +9,13 @@ batch's GETs concurrently (fsspec ``cat_ranges``), and keeps the decoded shard i
 for the life of the reader: a finished store never changes.
 
 It handles exactly the codecs this format writes (``sharding_indexed`` with chunks of one frame, index at
-the end as little-endian uint64 (offset, nbytes) pairs + CRC-32C; inner ``bytes`` [+ ``zstd``]); for any
-other array metadata ``FrameRangeReader.supports`` is False and the reader slices through zarr instead.
+the end as little-endian uint64 (offset, nbytes) pairs + CRC-32C; inner ``bytes`` [+ ``zstd``] [+ ``crc32c``]);
+for any other array metadata ``FrameRangeReader.supports`` is False and the reader slices through zarr instead.
+
+With the inner ``crc32c`` codec (schema version 2) every frame's chunk ends with the CRC-32C of its stored
+bytes; both readers check it for each chunk they read (``google_crc32c``: the CPU's CRC instruction) and raise
+CacheDamagedError naming the array, shard and frame. A shard object missing from a finished store, or one
+whose index has no chunk for a frame, is damage too: never the fill value (black images, NaN features).
 """
 
 from __future__ import annotations
@@ -23,10 +28,37 @@ import google_crc32c
 import numpy as np
 
 from cache._io import IOV_MAX
-from cache.errors import CacheError
+from cache.errors import CacheDamagedError, CacheError
 from cache.location import CacheLocation
 
 _EMPTY = np.uint64(2**64 - 1)  # index entry of a chunk that is not stored
+CRC_NBYTES = 4  # the crc32c codec's trailer: little-endian uint32
+
+
+def crc32c_trailer(data: memoryview | bytes) -> bytes:
+    """The 4 bytes zarr's ``crc32c`` codec appends to ``data``."""
+    return (google_crc32c.value(data) & 0xFFFFFFFF).to_bytes(CRC_NBYTES, "little")
+
+
+def check_chunk_crc(body: memoryview | bytes, trailer: memoryview | bytes, *, store: str, array: str,
+                    shard: int, frame: int, key: str) -> None:
+    """Raise CacheDamagedError unless ``trailer`` is the CRC-32C of ``body`` (one frame's stored chunk)."""
+    got = google_crc32c.value(body) & 0xFFFFFFFF
+    want = int.from_bytes(bytes(trailer), "little")
+    if got != want:
+        raise CacheDamagedError("chunk checksum mismatch", path=store, array=array, shard=shard, frame=frame,
+                                file=key, expected=f"crc32c {want:08x}", actual=f"crc32c {got:08x}")
+
+
+def missing_shard(store: str, array: str, shard: int, key: str, frames: list[int]) -> CacheDamagedError:
+    """The error for a shard object that is not in a finished store (zarr would hand out its fill value)."""
+    return CacheDamagedError(f"shard object is missing (frames {frames[0]}-{frames[-1]} read)", path=store,
+                             array=array, shard=shard, frame=frames[0], file=key)
+
+
+def missing_chunk(store: str, array: str, shard: int, key: str, frame: int) -> CacheDamagedError:
+    return CacheDamagedError("the shard index has no chunk for this frame", path=store, array=array, shard=shard,
+                             frame=frame, file=key)
 
 
 def _codec_plan(metadata: dict[str, Any], frames_per_shard: int) -> dict[str, Any] | None:
@@ -50,12 +82,14 @@ def _codec_plan(metadata: dict[str, Any], frames_per_shard: int) -> dict[str, An
         return None
     inner = cfg.get("codecs", [])
     names = [c.get("name") for c in inner]
-    if names not in (["bytes"], ["bytes", "zstd"]):
+    crc = names[-1:] == ["crc32c"]
+    if (names[:-1] if crc else names) not in (["bytes"], ["bytes", "zstd"]):
         return None
     endian = inner[0].get("configuration", {}).get("endian", "little")
     dtype = np.dtype(metadata["data_type"]).newbyteorder("<" if endian == "little" else ">")
     fill = metadata.get("fill_value")
-    return {"chunk_shape": tuple(chunk[1:]), "dtype": dtype, "zstd": names[-1] == "zstd",
+    return {"chunk_shape": tuple(chunk[1:]), "dtype": dtype, "zstd": "zstd" in names, "crc": crc,
+            "zstd_config": next((c.get("configuration", {}) for c in inner if c.get("name") == "zstd"), {}),
             "fill": np.nan if fill in ("NaN", None) and dtype.kind == "f" else (fill or 0)}
 
 
@@ -67,10 +101,10 @@ def shard_index_nbytes(frames_per_shard: int) -> int:
 def parse_shard_index(data: bytes, frames_per_shard: int, shard: int, where: str) -> np.ndarray:
     """The (P, 2) uint64 (offset, nbytes) table of a shard from its index bytes, checksum checked."""
     if len(data) != shard_index_nbytes(frames_per_shard):
-        raise CacheError(f"shard {shard} object is shorter than its index", path=where)
+        raise CacheDamagedError("the shard object is shorter than its index", path=where, shard=shard)
     body, crc = data[:-4], int.from_bytes(data[-4:], "little")
     if google_crc32c.value(body) != crc:
-        raise CacheError(f"shard {shard}: shard index checksum mismatch (corrupted object)", path=where)
+        raise CacheDamagedError("shard index checksum mismatch (corrupted object)", path=where, shard=shard)
     return np.frombuffer(body, "<u8").reshape(frames_per_shard, 2)
 
 
@@ -83,7 +117,8 @@ def encode_shard_index(entries: np.ndarray) -> bytes:
 
 def frame_shard_buffers(metadata: dict[str, Any], frames_per_shard: int, frames: np.ndarray) -> list[memoryview] | None:
     """The stored object of one shard of a frame-sharded array as a list of buffers to write back to back:
-    one per frame (``frames[j]``'s bytes, zstd-compressed when the array's codecs say so) then the index.
+    one per frame (``frames[j]``'s bytes, zstd-compressed when the array's codecs say so, followed by their
+    CRC-32C when they end with ``crc32c``) then the index.
 
     ``frames`` (n, *chunk_shape), n <= P, holds the shard's frames that lie inside the array (a last shard
     may be partial: its missing frames get empty index entries). The bytes are the ones zarr-python writes
@@ -97,16 +132,19 @@ def frame_shard_buffers(metadata: dict[str, Any], frames_per_shard: int, frames:
     if plan["zstd"]:
         from numcodecs import Zstd
 
-        zcfg = metadata["codecs"][0]["configuration"]["codecs"][-1].get("configuration", {})
+        zcfg = plan["zstd_config"]
         codec = Zstd(level=int(zcfg.get("level", 0)), checksum=bool(zcfg.get("checksum", False)))
-        bufs = [memoryview(codec.encode(f)) for f in frames]
+        chunks = [memoryview(codec.encode(f)) for f in frames]
     else:
-        bufs = [memoryview(f).cast("B") for f in frames]
+        chunks = [memoryview(f).cast("B") for f in frames]
     entries = np.full((frames_per_shard, 2), _EMPTY, np.uint64)
     offset = 0
-    for j, b in enumerate(bufs):
-        entries[j] = offset, b.nbytes
-        offset += b.nbytes
+    bufs: list[memoryview] = []
+    for j, b in enumerate(chunks):
+        stored = b.nbytes + (CRC_NBYTES if plan["crc"] else 0)
+        entries[j] = offset, stored
+        offset += stored
+        bufs += [b, memoryview(crc32c_trailer(b))] if plan["crc"] else [b]
     return bufs + [memoryview(encode_shard_index(entries))]
 
 
@@ -159,9 +197,12 @@ class FrameRangeReader:
     def supports(self) -> bool:
         return self.plan is not None
 
-    def _key(self, shard: int) -> str:
+    def _relkey(self, shard: int) -> str:
         tail = "/".join(["0"] * len(_supported(self.plan, self.name)["chunk_shape"]))
-        return self.location.key(f"{self.name}/c/{shard}/{tail}")
+        return f"{self.name}/c/{shard}/{tail}"
+
+    def _key(self, shard: int) -> str:
+        return self.location.key(self._relkey(shard))
 
     def _fetch(self, keys: list[str], starts: list[int], ends: list[int | None]) -> list[bytes | None]:
         if not keys:
@@ -216,20 +257,24 @@ class FrameRangeReader:
             from numcodecs import Zstd
 
             zstd = Zstd()
+        store = self.location.display()
         for (r, k, a, b), span in zip(segments, spans):
             dst = out[r][a - runs[r][0] : b - runs[r][0]]
             blob = None if span is None else blobs[span[0]]
             idx = self.index[k]
-            if span is None or blob is None or idx is None:
-                dst[...] = plan["fill"]
-                continue
-            lo = span[1]
+            if idx is None or (span is not None and blob is None):  # gone from a finished store: damage
+                raise missing_shard(store, self.name, k, self._relkey(k), list(range(a, b)))
             ent = idx[a - k * self.P : b - k * self.P]
+            if span is None or blob is None or (ent[:, 0] == _EMPTY).any():
+                raise missing_chunk(store, self.name, k, self._relkey(k),
+                                    a + int(np.flatnonzero(ent[:, 0] == _EMPTY)[0]))
+            lo = span[1]
             for j, (off, nbytes) in enumerate(ent):
-                if off == _EMPTY:
-                    dst[j] = plan["fill"]
-                    continue
                 raw = memoryview(blob)[int(off) - lo : int(off) - lo + int(nbytes)]
+                if plan["crc"]:
+                    check_chunk_crc(raw[:-CRC_NBYTES], raw[-CRC_NBYTES:], store=store, array=self.name, shard=k,
+                                    frame=a + j, key=self._relkey(k))
+                    raw = raw[:-CRC_NBYTES]
                 if plan["zstd"]:
                     raw = zstd.decode(raw)
                 dst[j] = np.frombuffer(raw, plan["dtype"]).reshape(plan["chunk_shape"])
@@ -262,9 +307,11 @@ class LocalFrameReader:
                 self.plan = None  # other byte order (zarr's path swaps it) or no preadv (Windows): zarr
         if self.plan is not None:
             self.frame_nbytes = int(np.prod(self.plan["chunk_shape"])) * self.plan["dtype"].itemsize
+            self.crc = bool(self.plan["crc"])
             # Plain strings: joining pathlib parts per read cost ~1.4 ms per batch (~30 shard reads).
             tail = "/".join(["0"] * len(self.plan["chunk_shape"]))
             self._path_parts = (os.path.join(str(self.root), name, "c", ""), os.sep + tail)
+            self._key_tail = "/" + tail
         self.index: dict[int, np.ndarray | None] = {}  # shard -> (P, 2) uint64; None: no shard object
         self.reads = 0  # preadv/pread calls issued for data (for tests and benchmarks)
         self.hints = 0  # byte ranges announced to the kernel before reading (for tests and benchmarks)
@@ -285,13 +332,18 @@ class LocalFrameReader:
         head, tail = self._path_parts
         return f"{head}{shard}{tail}"
 
+    def _key(self, shard: int) -> str:
+        """The shard object's key in the store (for messages)."""
+        return f"{self.name}/c/{shard}{self._key_tail}"
+
     def _shard_index(self, shard: int, fd: int, path: str) -> np.ndarray:
         idx = self.index.get(shard)
         if idx is None:
             n = shard_index_nbytes(self.P)
             size = os.fstat(fd).st_size
             if size < n:
-                raise CacheError(f"shard {shard} object is shorter than its index", path=path)
+                raise CacheDamagedError("the shard object is shorter than its index", path=str(self.root),
+                                        array=self.name, shard=shard, file=self._key(shard))
             idx = parse_shard_index(os.pread(fd, n, size - n), self.P, shard, path)
             self.index[shard] = idx
         return idx
@@ -342,17 +394,16 @@ class LocalFrameReader:
         try:
             fd = os.open(path, os.O_RDONLY)
         except FileNotFoundError:
-            for f in wanted:
-                flat[first_slot[f]] = plan["fill"]
-            return []
+            # A finished store has every shard object: a missing one is damage, not frames of fill values.
+            raise missing_shard(str(self.root), self.name, k, self._key(k), wanted) from None
         fds.append(fd)
         idx = self._shard_index(k, fd, path)
         groups: list[list[tuple[int, int, int]]] = []
         for f in wanted:
             off, nbytes = (int(v) for v in idx[f - k * self.P])
             if off == int(_EMPTY):
-                flat[first_slot[f]] = plan["fill"]
-            elif groups and off == groups[-1][-1][1] + groups[-1][-1][2]:
+                raise missing_chunk(str(self.root), self.name, k, self._key(k), f)
+            if groups and off == groups[-1][-1][1] + groups[-1][-1][2]:
                 groups[-1].append((f, off, nbytes))
             else:
                 groups.append([(f, off, nbytes)])
@@ -380,7 +431,8 @@ class LocalFrameReader:
             else:
                 got = os.preadv(fd, part, pos)
                 if got != want:
-                    raise CacheError(f"short read: {got} of {want} bytes at offset {pos}", path=path)
+                    raise CacheDamagedError(f"short read: {got} of {want} bytes at offset {pos} (truncated object)",
+                                            path=path)
             pos += want
         return True
 
@@ -391,12 +443,7 @@ class LocalFrameReader:
         start = group[0][1]
         total = group[-1][1] + group[-1][2] - start
         if not plan["zstd"]:
-            for f, _, nbytes in group:
-                if nbytes != self.frame_nbytes:
-                    raise CacheError(f"frame {f}: stored chunk is {nbytes} bytes, expected {self.frame_nbytes}",
-                                     path=path)
-            bufs = [memoryview(flat[first_slot[f]]).cast("B") for f, _, _ in group]
-            return self._preadv(fd, path, bufs, start, nowait)
+            return self._read_raw_group(fd, path, group, first_slot, flat, nowait=nowait)
         from numcodecs import Zstd
 
         blob = bytearray(total)
@@ -405,6 +452,9 @@ class LocalFrameReader:
         zstd, view = Zstd(), memoryview(blob)
         for f, off, nbytes in group:
             chunk = view[off - start : off - start + nbytes]
+            if self.crc:
+                self._check(chunk[:-CRC_NBYTES], chunk[-CRC_NBYTES:], f)
+                chunk = chunk[:-CRC_NBYTES]
             # Straight into the slot when the frame header vouches for the size (numcodecs fills an
             # oversized ``out`` silently, so a chunk of the wrong size must be caught before decoding).
             size = zstd_content_size(chunk)
@@ -413,7 +463,33 @@ class LocalFrameReader:
                 continue
             raw = zstd.decode(chunk)
             if len(raw) != self.frame_nbytes:
-                raise CacheError(f"frame {f}: chunk decodes to {len(raw)} bytes, expected {self.frame_nbytes}",
-                                 path=path)
+                raise CacheDamagedError("chunk decodes to the wrong size", path=str(self.root), array=self.name,
+                                        shard=f // self.P, frame=f, file=self._key(f // self.P),
+                                        expected=self.frame_nbytes, actual=len(raw))
             flat[first_slot[f]] = np.frombuffer(raw, plan["dtype"]).reshape(plan["chunk_shape"])
+        return True
+
+    def _check(self, body: memoryview, trailer: memoryview, frame: int) -> None:
+        k = frame // self.P
+        check_chunk_crc(body, trailer, store=str(self.root), array=self.name, shard=k, frame=frame, key=self._key(k))
+
+    def _read_raw_group(self, fd: int, path: str, group: list[tuple[int, int, int]], first_slot: dict[int, int],
+                        flat: np.ndarray, *, nowait: bool) -> bool:
+        """An uncompressed group read by one preadv straight into its slots; with chunk checksums each slot's
+        buffer is followed by a 4-byte one for its CRC-32C, checked once the read is complete."""
+        stored = self.frame_nbytes + (CRC_NBYTES if self.crc else 0)
+        for f, _, nbytes in group:
+            if nbytes != stored:
+                raise CacheDamagedError("stored chunk has the wrong size", path=str(self.root), array=self.name,
+                                        shard=f // self.P, frame=f, file=self._key(f // self.P), expected=stored,
+                                        actual=nbytes)
+        slots = [memoryview(flat[first_slot[f]]).cast("B") for f, _, _ in group]
+        if not self.crc:
+            return self._preadv(fd, path, slots, group[0][1], nowait)
+        trailers = memoryview(bytearray(CRC_NBYTES * len(group)))
+        crcs = [trailers[i * CRC_NBYTES : (i + 1) * CRC_NBYTES] for i in range(len(group))]
+        if not self._preadv(fd, path, [b for pair in zip(slots, crcs) for b in pair], group[0][1], nowait):
+            return False
+        for (f, _, _), body, trailer in zip(group, slots, crcs):
+            self._check(body, trailer, f)
         return True

@@ -13,7 +13,7 @@ import numpy as np
 import zarr
 
 from cache import schema
-from cache.errors import CacheError, CacheNotFoundError, CacheVersionError
+from cache.errors import CacheDamagedError, CacheError, CacheNotFoundError, CacheVersionError
 from cache.location import CacheLocation, as_location
 
 T = TypeVar("T")
@@ -33,7 +33,7 @@ def open_root(path: str | Path | CacheLocation, mode: Literal["r", "r+"] = "r") 
             group = zarr.open_group(str(loc.path), mode=mode)
         else:
             group = zarr.open_group(store=loc.zarr_store(read_only=mode == "r"), mode=mode)
-    check_attrs(group.attrs.asdict(), loc.display())
+    check_attrs(group.attrs.asdict(), loc.display(), writable=mode == "r+")
     return group
 
 
@@ -53,7 +53,9 @@ def _metadata_errors(file: str) -> Iterator[None]:
                          "is damaged: restore or rebuild it", path=file) from None
 
 
-def check_attrs(attrs: dict[str, Any], path: str | Path) -> None:
+def check_attrs(attrs: dict[str, Any], path: str | Path, *, writable: bool = False) -> None:
+    """Raise unless ``attrs`` are a cache's root attributes of a schema version this code reads (``writable``:
+    the one it writes; shards of an older layout are never added to, so a store is of one version whole)."""
     missing = [k for k in schema.REQUIRED_ATTRS if k not in attrs]
     if attrs.get(schema.ATTR_FORMAT) != schema.FORMAT_NAME or missing:
         raise CacheError(
@@ -62,13 +64,24 @@ def check_attrs(attrs: dict[str, Any], path: str | Path) -> None:
             expected=schema.FORMAT_NAME,
             actual=attrs.get(schema.ATTR_FORMAT),
         )
-    if attrs[schema.ATTR_SCHEMA_VERSION] != schema.SCHEMA_VERSION:
+    version = attrs[schema.ATTR_SCHEMA_VERSION]
+    if writable and version != schema.SCHEMA_VERSION and version in schema.READABLE_SCHEMA_VERSIONS:
+        raise CacheVersionError(
+            "this store has an older cache schema version, which this code reads but does not write; finish "
+            "it with the code that started it, or rebuild it into a new --out",
+            path=path, expected=schema.SCHEMA_VERSION, actual=version)
+    if version not in schema.READABLE_SCHEMA_VERSIONS or isinstance(version, bool):
         raise CacheVersionError(
             "cache schema version is not supported by this code; rebuild the cache or use matching code",
             path=path,
-            expected=schema.SCHEMA_VERSION,
-            actual=attrs[schema.ATTR_SCHEMA_VERSION],
+            expected=schema.READABLE_SCHEMA_VERSIONS,
+            actual=version,
         )
+
+
+def schema_version(group: zarr.Group) -> int:
+    """The schema version of a store that passed ``check_attrs``."""
+    return int(group.attrs[schema.ATTR_SCHEMA_VERSION])
 
 
 def read_attr(group: zarr.Group, key: str, kind: type[T]) -> T:
@@ -117,7 +130,9 @@ def read_whole(arr: zarr.Array, name: str, path: str | Path) -> np.ndarray:
             raise
         key, why = bad[0]
         more = f" (and {len(bad) - 1} more chunks)" if len(bad) > 1 else ""
-        raise CacheError(f"array {name!r}: chunk {name}/{key} cannot be read: {why}{more}", path=path) from None
+        err = CacheDamagedError(f"array {name!r}: chunk {name}/{key} cannot be read: {why}{more}", path=path)
+        err.array, err.file = name, f"{name}/{key}"
+        raise err from None
 
 
 def damaged_chunks(arr: zarr.Array) -> list[tuple[str, str]]:

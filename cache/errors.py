@@ -64,3 +64,21 @@ class SampleNotFoundError(CacheError, LookupError):
         super().__init__(message, path=path)
         self.sample = sample
         self.closest = closest
+
+
+class CacheDamagedError(CacheError):
+    """Stored bytes of a finished cache are damaged or gone: a chunk whose CRC-32C does not match, a shard
+    object that is missing or has no chunk for a frame. ``path`` is the store; ``array``, ``shard``, ``frame``
+    and ``file`` (the object's key in the store) say where; ``expected``/``actual`` the checksums or sizes.
+    Every argument but the message has a default, so the error survives being re-raised from a DataLoader
+    worker (which rebuilds it from its message alone)."""
+
+    def __init__(self, message: str, *, path: str | Path | None = None, array: str | None = None,
+                 shard: int | None = None, frame: int | None = None, file: str | None = None,
+                 expected: Any = None, actual: Any = None):
+        self.array, self.shard, self.frame, self.file = array, shard, frame, file
+        where = [f"array {array!r}" if array else "", f"shard {shard}" if shard is not None else "",
+                 f"frame {frame}" if frame is not None else "", f"({file})" if file else ""]
+        head = " ".join(w for w in where if w)
+        super().__init__(f"damaged cache: {head + ': ' if head else ''}{message}; restore the store or rebuild it",
+                         path=path, expected=expected, actual=actual)

@@ -13,6 +13,12 @@ the shard index (cache._ranges.LocalFrameReader; page cache first, the rest anno
 is read); zstd ``images`` are read with one read per run and shard and decoded frame by frame. Any other
 codec or dtype goes through zarr's own slicing.
 
+Damaged data is found on every read, at the granularity read: in a store of schema version 2 each frame's
+chunk carries its CRC-32C, checked for every frame read (by cache._ranges, or by zarr's ``crc32c`` codec on
+its own path); a shard object missing from the finished store is an error too, whatever the version. Either
+stops with CacheDamagedError naming the store, array, shard and frame. A version 1 store has no chunk
+checksums: ``chunk_checksums`` is False and its bytes are read unchecked.
+
 A cache on object storage (``s3://bucket/prefix/cache.zarr``; see cache.location for credentials and the
 endpoint) opens from its consolidated metadata, and each run is fetched with one ranged GET per shard it
 touches, all of a batch's GETs at once (cache._ranges), instead of zarr's request per frame.
@@ -28,8 +34,9 @@ import numpy as np
 
 from cache import schema
 from cache._ranges import FrameRangeReader, LocalFrameReader
-from cache._store import open_array, open_root, read_layout, read_whole
-from cache.errors import CacheError, CacheIncompleteError, CacheLayoutError, SampleNotFoundError
+from cache._ranges import missing_shard
+from cache._store import open_array, open_root, read_layout, read_whole, schema_version
+from cache.errors import CacheDamagedError, CacheError, CacheIncompleteError, CacheLayoutError, SampleNotFoundError
 from cache.index import read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
 
@@ -95,7 +102,8 @@ class CacheReader:
             )
         group = open_root(loc, mode="r")
         layout = read_layout(group)
-        st: dict[str, Any] = {"group": group, "layout": layout, "attrs": group.attrs.asdict()}
+        st: dict[str, Any] = {"group": group, "layout": layout, "attrs": group.attrs.asdict(),
+                              "schema_version": schema_version(group), "present": set()}
         for name in schema.PLAN_ARRAYS + (schema.FRAME_VALID,):
             st[name] = read_whole(open_array(group, name, self.path), name, self.path)
         st["frame_valid_np"] = np.asarray(st[schema.FRAME_VALID], bool)
@@ -121,6 +129,16 @@ class CacheReader:
         """Ranged GETs issued for images/features on a remote store (0 for a local one)."""
         st = self._state or {}
         return sum(r.requests for r in (st.get(f"{n}_ranged") for n in (schema.IMAGES, schema.FEATURES)) if r)
+
+    @property
+    def schema_version(self) -> int:
+        return self._open()["schema_version"]
+
+    @property
+    def chunk_checksums(self) -> bool:
+        """Whether every chunk read is checked against its stored CRC-32C (schema version 2 on); False for an
+        older store, whose bytes are read unchecked."""
+        return schema.has_chunk_checksums(self.schema_version)
 
     @property
     def direct_reads(self) -> dict[str, int]:
@@ -224,11 +242,46 @@ class CacheReader:
             self.storage_reads += len(runs)
             return
         pos = fr >= 0
-        blocks = ranged.read(runs) if ranged is not None else (array[a:b] for a, b in runs)  # (b - a, ...) each
+        if ranged is None:
+            self._check_present(array.basename, runs)
+        blocks = ranged.read(runs) if ranged is not None else (self._zarr_run(array, a, b) for a, b in runs)
         for (a, b), block in zip(runs, blocks):
             self.storage_reads += 1
             sel = pos & (fr >= a) & (fr < b)
             out[sel] = block[fr[sel] - a]
+
+    def _check_present(self, name: str, runs: list[tuple[int, int]]) -> None:
+        """Raise CacheDamagedError if a shard object the runs need is missing (zarr would hand out its fill
+        value). Each shard is looked up once per reader: a finished store never changes."""
+        st = self._open()
+        P = st["layout"].frames_per_shard
+        spec = schema.array_specs(st["layout"], st["schema_version"])[name]
+        for a, b in runs:
+            for k in range(a // P, (b - 1) // P + 1):
+                key = schema.shard_chunk_key(spec, k)
+                if key in st["present"]:
+                    continue
+                if not self.location.isfile(key):
+                    lo, hi = max(a, k * P), min(b, (k + 1) * P)
+                    raise missing_shard(str(self.path), name, k, key, list(range(lo, hi)))
+                st["present"].add(key)
+
+    def _zarr_run(self, array, a: int, b: int) -> np.ndarray:
+        """``array[a:b]`` through zarr; a chunk that fails its codec (the ``crc32c`` check among them) is a
+        CacheDamagedError naming the first frame that cannot be read."""
+        try:
+            return np.asarray(array[a:b])
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk fails in the codec in many ways
+            P = self._open()["layout"].frames_per_shard
+            for f in range(a, b):
+                try:
+                    array[f : f + 1]
+                except Exception as frame_exc:  # noqa: BLE001 - reported with the frame
+                    raise CacheDamagedError(f"chunk cannot be read ({type(frame_exc).__name__}: {frame_exc})",
+                                            path=str(self.path), array=array.basename, shard=f // P,
+                                            frame=f) from None
+            raise CacheError(f"array {array.basename!r}: frames {a}-{b - 1} cannot be read "
+                             f"({type(exc).__name__}: {exc})", path=str(self.path)) from exc
 
     def _destination(self, out: dict[str, np.ndarray], name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
         """``out[name][:B]`` checked against the batch's shape and dtype, or a new array when not given."""

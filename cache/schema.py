@@ -25,8 +25,21 @@ import numpy as np
 from cache.sample import NUM_EGO_STATUS, NUM_TRAJECTORY_POSES
 
 FORMAT_NAME = "latent-wam-cache"
-SCHEMA_VERSION = 1
-"""Bump when an array, attribute or file changes meaning; readers refuse other versions."""
+SCHEMA_VERSION = 2
+"""Bump when an array, attribute or file changes meaning. Writers (build, finalize) work on stores of this
+version only; readers also read the older versions of ``READABLE_SCHEMA_VERSIONS`` and refuse any other.
+
+* 1: no per-chunk checksums (only the whole-object CRC-32C of each shard in its done marker).
+* 2: every chunk ends with its CRC-32C (zarr v3's ``crc32c`` codec, the last codec of the chunk: on the inner
+  chunks, one per frame, of the sharded ``images``/``features``, and on every chunk of the other arrays), so a
+  reader checks exactly the bytes it reads."""
+READABLE_SCHEMA_VERSIONS = (1, 2)
+CHUNK_CHECKSUMS_SINCE = 2
+
+
+def has_chunk_checksums(schema_version: int) -> bool:
+    """Whether a store of this schema version stores a CRC-32C with every chunk (older stores: unchecked)."""
+    return schema_version >= CHUNK_CHECKSUMS_SINCE
 
 # ---- arrays ---------------------------------------------------------------------------------------------
 IMAGES = "images"  # (F, M, H, W, 3) uint8: the exact crops the teacher saw
@@ -234,6 +247,7 @@ class ArraySpec:
     fill_value: Any
     dimension_names: tuple[str, ...]
     owner: str  # "shard" or "plan"
+    checksum: bool = True  # each (inner) chunk ends with its CRC-32C (zarr's ``crc32c`` codec, applied last)
 
     @property
     def itemsize(self) -> int:
@@ -244,11 +258,13 @@ class ArraySpec:
         return int(np.prod(self.shape, dtype=np.int64)) * self.itemsize
 
     def codec_description(self) -> str:
+        """The compression (the chunk checksum is not part of it: see ``checksum``)."""
         return "none" if self.compressor == "none" else f"zstd(level={self.zstd_level})"
 
 
-def array_specs(layout: CacheLayout) -> dict[str, ArraySpec]:
-    """The arrays of a cache with this layout, in creation order."""
+def array_specs(layout: CacheLayout, schema_version: int = SCHEMA_VERSION) -> dict[str, ArraySpec]:
+    """The arrays of a cache with this layout, in creation order, as a store of ``schema_version`` has them
+    (the chunk checksums are what differs between versions)."""
     F, N, M = layout.num_frames, layout.num_samples, layout.num_cameras
     H, W = layout.crop_hw
     S, D, T, P = layout.num_patches, layout.feature_dim, layout.num_offsets, layout.frames_per_shard
@@ -258,19 +274,23 @@ def array_specs(layout: CacheLayout) -> dict[str, ArraySpec]:
 
     def plan(name: str, shape: tuple[int, ...], dtype: str, dims: tuple[str, ...], fill: float | int,
              chunk_rows: int) -> ArraySpec:
-        return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims, "plan")
+        return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims, "plan",
+                         checked)
+
+    checked = has_chunk_checksums(schema_version)
 
     image_level = IMAGE_ZSTD_LEVEL if layout.image_codec == "zstd" else None
     specs = [
         # One inner chunk = one frame (all cameras): a frame is one contiguous byte range in its shard.
         ArraySpec(IMAGES, (F, M, H, W, 3), "uint8", (1, M, H, W, 3), (p, M, H, W, 3), layout.image_codec,
-                  image_level, 0, ("frame", "camera", "y", "x", "rgb"), "shard"),
+                  image_level, 0, ("frame", "camera", "y", "x", "rgb"), "shard", checked),
         # Features uncompressed: fp16 features compress only ~1.03-1.19x with zstd and the decode would cost
         # ~1 s of CPU per GB read, more than the disk time it saves.
         ArraySpec(FEATURES, (F, M, S, D), layout.feature_dtype, (1, M, S, D), (p, M, S, D), "none", None,
-                  float("nan"), ("frame", "camera", "patch", "channel"), "shard"),
+                  float("nan"), ("frame", "camera", "patch", "channel"), "shard", checked),
         # Chunk = one shard's frames, so the shard's owner owns the whole chunk.
-        ArraySpec(FRAME_VALID, (F,), "bool", (p,), None, "zstd", PLAN_ZSTD_LEVEL, False, ("frame",), "shard"),
+        ArraySpec(FRAME_VALID, (F,), "bool", (p,), None, "zstd", PLAN_ZSTD_LEVEL, False, ("frame",), "shard",
+                  checked),
         plan(INTRINSICS, (F, M, 3, 3), "float32", ("frame", "camera", "row", "col"), float("nan"), rows),
         plan(CAM2EGO, (F, M, 4, 4), "float32", ("frame", "camera", "row", "col"), float("nan"), rows),
         plan(EGO_STATUS, (F, NUM_EGO_STATUS), "float32", ("frame", "field"), float("nan"), rows),

@@ -10,7 +10,7 @@ from __future__ import annotations
 import google_crc32c
 import numpy as np
 import zarr
-from zarr.codecs import ZstdCodec
+from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import MemoryStore
 
@@ -22,14 +22,18 @@ def create_array(group: zarr.Group, spec: schema.ArraySpec) -> zarr.Array:
     """Array ``spec`` in ``group``: the codecs and chunking every store, encoder and decoder of its shards use."""
     if spec.compressor != "none" and spec.zstd_level is None:
         raise CacheLayoutError(f"array {spec.name!r} is zstd-compressed but has no zstd level")
-    compressors = None if spec.compressor == "none" or spec.zstd_level is None else ZstdCodec(level=spec.zstd_level)
+    compressors: list = [] if spec.compressor == "none" or spec.zstd_level is None else [ZstdCodec(level=spec.zstd_level)]
+    if spec.checksum:
+        # Last: the CRC-32C covers the bytes as stored. For a sharded array these are the inner chunks' codecs,
+        # so every frame has its own checksum and a read of a few frames checks just those.
+        compressors.append(Crc32cCodec())
     return group.create_array(
         spec.name,
         shape=spec.shape,
         dtype=spec.dtype,
         chunks=spec.chunks,
         shards=spec.shards,
-        compressors=compressors,
+        compressors=compressors or None,
         fill_value=spec.fill_value,
         dimension_names=spec.dimension_names,
         config={"write_empty_chunks": True},  # (runtime only; CacheWriter sets it again when it opens)

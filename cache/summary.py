@@ -14,7 +14,7 @@ import zarr
 
 from cache import schema
 from cache.coverage import frame_offset_coverage, read_coverage_arrays, supervision_coverage
-from cache._store import open_array, open_root, read_attr, read_layout
+from cache._store import open_array, open_root, read_attr, read_layout, schema_version
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
 from cache.plan import PENDING
@@ -35,7 +35,8 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
     layout = read_layout(group)
     plan_sha = read_attr(group, schema.ATTR_PLAN_SHA256, str)
     markers = load_markers(loc, layout.num_shards, plan_sha)
-    arrays = _array_summaries(group, layout, loc)
+    version = schema_version(group)
+    arrays = _array_summaries(group, layout, version, loc)
     frames = read_frames_table(loc)
     finalized = loc.isfile(schema.MANIFEST)
     report = json.loads(loc.read_bytes(schema.BUILD_REPORT)) if loc.isfile(schema.BUILD_REPORT) else None
@@ -47,6 +48,8 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
         "format": attrs.get(schema.ATTR_FORMAT),
         "schema_version": attrs.get(schema.ATTR_SCHEMA_VERSION),
         "finalized": finalized,
+        # Schema version 2 on: every chunk is read against its own CRC-32C; older stores' reads are unchecked.
+        "chunk_checksums": "crc32c" if schema.has_chunk_checksums(version) else "unchecked",
         "split": source.get("split") or source.get("split_file"),
         "source": source,
         "num_samples": layout.num_samples,
@@ -68,11 +71,12 @@ def describe(path: str | Path | CacheLocation) -> dict[str, Any]:
     }
 
 
-def _array_summaries(group: zarr.Group, layout: schema.CacheLayout, loc: CacheLocation) -> dict[str, Any]:
+def _array_summaries(group: zarr.Group, layout: schema.CacheLayout, version: int,
+                     loc: CacheLocation) -> dict[str, Any]:
     """Shape, chunking, codec and stored/raw bytes of every array."""
     files = loc.list_files()  # one listing (object storage: paginated LIST) for every array's bytes
     arrays: dict[str, Any] = {}
-    for name, spec in schema.array_specs(layout).items():
+    for name, spec in schema.array_specs(layout, version).items():
         arr = open_array(group, name, loc.display())
         compressors = [type(c).__name__ for c in arr.compressors]
         arrays[name] = {
@@ -82,6 +86,7 @@ def _array_summaries(group: zarr.Group, layout: schema.CacheLayout, loc: CacheLo
             "shards": list(arr.shards) if arr.shards is not None else None,
             "codec": spec.codec_description() if compressors else "none",
             "compressors": compressors,
+            "checksum": "crc32c" if spec.checksum else None,
             "bytes_stored": _stored_bytes(files, name),
             "bytes_raw": spec.nbytes,
         }
@@ -175,6 +180,8 @@ def format_summary(d: dict[str, Any]) -> str:
         + (f"   FAILED shards: {', '.join(str(f['shard']) for f in d['failed_shards'])}" if d["failed_shards"] else ""),
         f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   crop (H, W): {tuple(d['crop_hw'])}",
         f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']})",
+        "  chunk checksums: " + ("crc32c on every chunk (checked on every read)" if d["chunk_checksums"] == "crc32c"
+                                 else "none: UNCHECKED (an older schema version; rebuild to get them)"),
         f"  invalid frames: {d['num_invalid_frames']}   frames without images (expected, NAVSIM ships none for "
         f"future frames): {d['num_frames_without_images']}",
     ]

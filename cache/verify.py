@@ -4,6 +4,8 @@ Checks, each reported with the shard/frame/sample it concerns:
 
 * the store opens, has the expected schema version and is finalized (``manifest.json``);
 * every shard has its done marker and the CRC-32C of every stored shard object matches the marker;
+* (schema version 2 on) every frame's chunk of ``images``/``features`` matches its own CRC-32C, reported by
+  frame; a store of version 1 has no chunk checksums and is reported as unchecked;
 * features are finite on every frame marked valid, and ``frame_valid`` agrees with the markers and the
   frame table;
 * every chunk of every small array (``frame_valid`` and the plan-owned arrays) can be read and decoded;
@@ -23,7 +25,8 @@ import numpy as np
 import zarr
 
 from cache import schema
-from cache._store import damaged_chunks, open_array, open_root, read_attr, read_layout
+from cache._ranges import CRC_NBYTES, parse_shard_index, shard_index_nbytes
+from cache._store import damaged_chunks, open_array, open_root, read_attr, read_layout, schema_version
 from cache.errors import CacheError
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
@@ -52,6 +55,7 @@ class VerifyReport:
     frames_checked: int = 0
     samples_checked: int = 0
     finalized: bool = False
+    chunk_checksums: bool = True  # False: a store of a schema version without them (its chunks are unchecked)
 
     @property
     def ok(self) -> bool:
@@ -65,6 +69,7 @@ class VerifyReport:
             "path": self.path,
             "ok": self.ok,
             "finalized": self.finalized,
+            "chunk_checksums": "crc32c" if self.chunk_checksums else "unchecked",
             "shards_total": self.shards_total,
             "shards_checked": self.shards_checked,
             "frames_checked": self.frames_checked,
@@ -74,7 +79,8 @@ class VerifyReport:
 
     def summary(self, max_problems: int = 50) -> str:
         head = (f"{self.path}: {'OK' if self.ok else 'FAILED'} — {self.shards_checked}/{self.shards_total} shards, "
-                f"{self.frames_checked} frames, {self.samples_checked} samples checked")
+                f"{self.frames_checked} frames, {self.samples_checked} samples checked; chunk checksums: "
+                + ("crc32c" if self.chunk_checksums else "none (an older schema version: chunks unchecked)"))
         lines = [head]
         for p in self.problems[:max_problems]:
             lines.append(f"  {p}")
@@ -95,6 +101,8 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
     layout = read_layout(group)
     plan_sha = read_attr(group, schema.ATTR_PLAN_SHA256, str)
     report.shards_total = layout.num_shards
+    version = schema_version(group)
+    report.chunk_checksums = schema.has_chunk_checksums(version)
     report.finalized = loc.isfile(schema.MANIFEST)
     if not report.finalized:
         report.add("store", f"not finalized: {schema.MANIFEST} is missing")
@@ -109,7 +117,7 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
     markers = load_markers(loc, layout.num_shards, plan_sha)
     bar = Progress(layout.num_shards, "verify", unit="shards", enabled=progress)
     for k in range(layout.num_shards):
-        _check_shard(report, loc, layout, k, markers.get(k), frame_valid, frames, check_features)
+        _check_shard(report, loc, layout, version, k, markers.get(k), frame_valid, frames, check_features)
         bar.update(1)  # a shard without a marker is checked too: the bar must reach the total
     bar.close()
     if frames is not None:
@@ -127,8 +135,8 @@ _SMALL_ARRAYS = (schema.FRAME_VALID, *schema.PLAN_ARRAYS)
 
 def _read_small_arrays(report: VerifyReport, arrays: dict[str, Any]) -> dict[str, np.ndarray | None]:
     """Every small array read whole; None (after reporting each damaged chunk by array and chunk key) for
-    one whose chunks do not all decode. Their bytes have no checksum: a damaged chunk shows as a failing
-    codec (zstd's frame checks)."""
+    one whose chunks do not all decode. Each chunk's CRC-32C is checked by zarr's ``crc32c`` codec (schema
+    version 2 on); in older stores a damaged chunk shows only as a failing codec (zstd's frame checks)."""
     out: dict[str, np.ndarray | None] = {}
     for name in _SMALL_ARRAYS:
         try:
@@ -169,8 +177,9 @@ def _read_table(report: VerifyReport, check: str, read: Callable[[CacheLocation]
         return None
 
 
-def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheLayout, k: int, marker: dict | None,
-                 frame_valid: np.ndarray | None, frames: FrameTable | None, check_features: bool) -> None:
+def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheLayout, version: int, k: int,
+                 marker: dict | None, frame_valid: np.ndarray | None, frames: FrameTable | None,
+                 check_features: bool) -> None:
     """Shard ``k``: its marker, each object's checksum (and features), frame_valid and the frame tokens."""
     a, b = layout.shard_range(k)
     if marker is None:
@@ -178,7 +187,7 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
         return
     report.shards_checked += 1
     mvalid = np.asarray(marker.get("valid", []), bool)
-    features_spec = schema.array_specs(layout)[schema.FEATURES]
+    features_spec = schema.array_specs(layout, version)[schema.FEATURES]
     for name, f in marker.get("files", {}).items():
         try:
             data = loc.read_bytes(f["key"])
@@ -188,6 +197,8 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
         if crc32c_buffers([data]) != f.get("crc32c"):
             report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
                                 "after the shard was marked done)")
+            if report.chunk_checksums and name in (schema.IMAGES, schema.FEATURES):
+                _check_frame_chunks(report, layout, name, k, f["key"], data)
         if name == schema.FEATURES and check_features and mvalid.shape == (b - a,):
             _check_features(report, features_spec, k, a, b, data, mvalid)
         del data
@@ -195,6 +206,32 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
         report.add("shard", f"shard {k}: frame_valid array disagrees with the done marker")
     if frames is not None and marker.get("tokens") != frames.token[a:b]:
         report.add("frames", f"shard {k}: frame tokens in the marker differ from index/frames.parquet")
+
+
+def _check_frame_chunks(report: VerifyReport, layout: schema.CacheLayout, name: str, k: int, key: str,
+                        data: bytes) -> None:
+    """Report each frame of shard ``k`` of ``name`` whose chunk does not match its own CRC-32C (the frames a
+    reader would refuse), from the object's bytes ``data``."""
+    a, b = layout.shard_range(k)
+    n = shard_index_nbytes(layout.frames_per_shard)
+    try:
+        index = parse_shard_index(data[-n:], layout.frames_per_shard, k, key)
+    except CacheError as exc:
+        report.add("shard", f"shard {k}: {name} object {key}: {exc}")
+        return
+    view, bad, absent = memoryview(data), [], []
+    for j in range(b - a):
+        off, nbytes = (int(v) for v in index[j])
+        if off == 2**64 - 1 or nbytes < CRC_NBYTES or off + nbytes > len(data) - n:
+            absent.append(a + j)
+            continue
+        chunk = view[off : off + nbytes]
+        if crc32c_buffers([chunk[:-CRC_NBYTES]]) != f"{int.from_bytes(chunk[-CRC_NBYTES:], 'little'):08x}":
+            bad.append(a + j)
+    if bad:
+        report.add("shard", f"shard {k}: {name} chunk checksum mismatch in frames {bad[:10]} ({key})")
+    if absent:
+        report.add("shard", f"shard {k}: {name} object {key} has no valid chunk for frames {absent[:10]}")
 
 
 def _check_features(report: VerifyReport, spec: schema.ArraySpec, k: int, a: int, b: int, data: bytes, mvalid: np.ndarray) -> None:

@@ -355,10 +355,11 @@ def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path, image_code
     assert L.num_frames % L.frames_per_shard != 0
     g = zarr.open_group(str(path), mode="r")
     meta = json.loads((path / schema.FEATURES / "zarr.json").read_text())
-    assert [c["name"] for c in meta["codecs"][0]["configuration"]["codecs"]] == ["bytes"]  # uncompressed
+    # Uncompressed, each frame's chunk followed by its CRC-32C.
+    assert [c["name"] for c in meta["codecs"][0]["configuration"]["codecs"]] == ["bytes", "crc32c"]
     meta = json.loads((path / schema.IMAGES / "zarr.json").read_text())
     assert [c["name"] for c in meta["codecs"][0]["configuration"]["codecs"]] == (
-        ["bytes"] if image_codec == "none" else ["bytes", "zstd"])
+        ["bytes", "crc32c"] if image_codec == "none" else ["bytes", "zstd", "crc32c"])
     plain_feats, plain_images = g[schema.FEATURES][...], g[schema.IMAGES][...]  # plain zarr slicing
     assert np.isnan(plain_feats[[5, 12]]).all()
 
