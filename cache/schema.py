@@ -262,9 +262,9 @@ class ArraySpec:
         return "none" if self.compressor == "none" else f"zstd(level={self.zstd_level})"
 
 
-def array_specs(layout: CacheLayout, schema_version: int = SCHEMA_VERSION) -> dict[str, ArraySpec]:
-    """The arrays of a cache with this layout, in creation order, as a store of ``schema_version`` has them
-    (the chunk checksums are what differs between versions)."""
+def array_specs(layout: CacheLayout, schema_version: int | None = None) -> dict[str, ArraySpec]:
+    """The arrays of a cache with this layout, in creation order, as a store of ``schema_version`` (default:
+    the current one) has them (the chunk checksums are what differs between versions)."""
     F, N, M = layout.num_frames, layout.num_samples, layout.num_cameras
     H, W = layout.crop_hw
     S, D, T, P = layout.num_patches, layout.feature_dim, layout.num_offsets, layout.frames_per_shard
@@ -277,7 +277,7 @@ def array_specs(layout: CacheLayout, schema_version: int = SCHEMA_VERSION) -> di
         return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims, "plan",
                          checked)
 
-    checked = has_chunk_checksums(schema_version)
+    checked = has_chunk_checksums(SCHEMA_VERSION if schema_version is None else schema_version)
 
     image_level = IMAGE_ZSTD_LEVEL if layout.image_codec == "zstd" else None
     specs = [

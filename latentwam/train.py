@@ -409,6 +409,10 @@ def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_s
     reader = CacheReader(cache, images=False, features=False)
     # A resumed run goes on reading views in the order, and at the preprocessing, it was trained on.
     check_cache_compatible(cache, reader.layout, mcfg, trained_on, reader.attrs)
+    if not reader.chunk_checksums and dist.is_main:
+        print(f"wam-train: note: cache {cache} is unchecked (schema version {reader.schema_version}: no chunk "
+              "checksums, so damaged bytes cannot be detected as they are read); rebuild it to get them",
+              file=sys.stderr)
     samples = read_samples_table(cache)
     train_idx, val_idx = split_by_log(samples.log, dcfg, tokens=samples.token)
     # A sample whose log ends before +4 s has no full target (the reader zeroes it): never imitate those.
