@@ -23,6 +23,12 @@ bytes, and the ratios zarr/raw and zarr/gzip-pickle (of the best and of the medi
 Slots table (``--slots-table``, only this part): samples/s of the zarr store's loader against its shared slots per
 worker (the fewest that work, one more, prefetch_factor + 2) and the DataLoader's own transfer, epochs in turn.
 
+Checksum table (``--checksum-table``, only this part): the cost of the per-chunk CRC-32C (schema version 2) per
+batch. One store built by the real build path, and an unchecked copy of the same data (its image and feature
+shards rewritten without the 4-byte chunk checksums, recorded as schema version 1); each read in one process
+(ms per batch, warm page cache, best of 5, the two stores in turn) and through the trainer's loader (cold and
+warm epochs in turn); reported as ratios checked/unchecked within the run, with the CRC-32C rate alone.
+
 Data-wait fraction: a short training run of configs/demo.yaml on the demo cache, from its metrics.jsonl.
 
 GPU (only with CUDA): per-module inference latency of the paper configuration at batch 1 in bf16 (3 warm-up
@@ -30,7 +36,7 @@ passes, mean of 10, as paper App. C) and training samples/s per GPU with synthet
 
     .venv/bin/python benchmarks/bench_loader.py [--logs 4] [--frames-per-log 40] [--workers 2] [--batch 4]
                                                 [--epochs 2] [--train-steps 30] [--json out.json]
-                                                [--slots-table]
+                                                [--slots-table] [--checksum-table]
 """
 
 from __future__ import annotations
@@ -295,6 +301,97 @@ def data_wait_benchmark(work: Path, steps: int) -> dict:
             "workers": exp.data.num_workers, "global_batch": exp.train.global_batch_size}
 
 
+def unchecked_copy(cache: Path, dst: Path) -> Path:
+    """A copy of ``cache`` whose image and feature shards hold the same chunks without their CRC-32C trailers
+    (index rebuilt, codecs without ``crc32c``, schema version 1): the store a version-1 build of the same data
+    would read like, per batch."""
+    from cache import schema
+    from cache._ranges import CRC_NBYTES, encode_shard_index, parse_shard_index, shard_index_nbytes
+
+    shutil.copytree(cache, dst)
+    layout = CacheReader(dst).layout
+    P, n = layout.frames_per_shard, shard_index_nbytes(layout.frames_per_shard)
+    for name in PER_FRAME:
+        meta_path = dst / name / "zarr.json"
+        meta = json.loads(meta_path.read_text())
+        inner = meta["codecs"][0]["configuration"]
+        inner["codecs"] = [c for c in inner["codecs"] if c["name"] != "crc32c"]
+        meta_path.write_text(json.dumps(meta))
+        for k in range(layout.num_shards):
+            f = dst / schema.shard_chunk_key(schema.array_specs(layout)[name], k)
+            data = f.read_bytes()
+            index = parse_shard_index(data[-n:], P, k, str(f))
+            chunks, entries, off = [], np.full((P, 2), 2**64 - 1, np.uint64), 0
+            for j, (o, nb) in enumerate(index):
+                if int(o) == 2**64 - 1:
+                    continue
+                chunks.append(data[int(o) : int(o) + int(nb) - CRC_NBYTES])
+                entries[j] = off, len(chunks[-1])
+                off += len(chunks[-1])
+            f.write_bytes(b"".join(chunks) + encode_shard_index(entries))
+    root = json.loads((dst / "zarr.json").read_text())
+    root["attributes"][schema.ATTR_SCHEMA_VERSION] = 1
+    for name in PER_FRAME:  # the consolidated copy of the arrays' metadata, which the reader opens from
+        root["consolidated_metadata"]["metadata"][name] = json.loads((dst / name / "zarr.json").read_text())
+    (dst / "zarr.json").write_text(json.dumps(root))
+    return dst
+
+
+def crc_gb_per_s(nbytes: int = 64 << 20, repeats: int = 5) -> float:
+    """CRC-32C rate of google_crc32c over one buffer (best of ``repeats``)."""
+    import google_crc32c
+
+    buf = np.random.default_rng(0).integers(0, 255, nbytes, np.uint8).tobytes()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        google_crc32c.value(buf)
+        best = min(best, time.perf_counter() - t0)
+    return nbytes / best / 1e9
+
+
+def checksum_benchmark(work: Path, args) -> dict:
+    """Per-batch cost of the chunk checksums: checked vs unchecked copy of one store, in turn, as ratios."""
+    checked = build_zarr_cache(work / "checked", args.logs, args.frames_per_log, args.feature_dim)
+    unchecked = unchecked_copy(checked, work / "unchecked.zarr")
+    assert CacheReader(checked).chunk_checksums and not CacheReader(unchecked).chunk_checksums
+    stores = {"checked": checked, "unchecked": unchecked}
+    sets = {k: CacheDataset(str(v)) for k, v in stores.items()}
+    sets["checked"].read_batch(np.arange(args.batch), None)  # opened: the shard indexes are read once per process
+    a, b = (sets[k].read_batch(np.arange(args.batch), None) for k in stores)
+    assert all(np.array_equal(a[k], b[k]) for k in PER_FRAME), "the two stores must hold the same data"
+    ms: dict[str, list[float]] = {k: [] for k in stores}
+    for _ in range(5):  # in turn, so drift of a shared machine falls on both alike
+        for k in stores:
+            ms[k].append(in_process_ms_per_batch(sets[k], batch=args.batch, repeats=1))
+    out: dict = {"crc32c_gb_per_s": crc_gb_per_s(), "num_samples": len(sets["checked"]),
+                 "micro_batch_bytes": slot_bytes(sets["checked"].slot_shapes(), args.batch),
+                 "in_process_ms_per_batch": {k: min(v) for k, v in ms.items()}}
+    out["in_process_ratio_checked_vs_unchecked"] = (out["in_process_ms_per_batch"]["checked"]
+                                                    / out["in_process_ms_per_batch"]["unchecked"])
+    cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
+    loaders = {k: TimedLoader(CacheDataset(str(v)), v, batch=args.batch, cfg=cfg) for k, v in stores.items()}
+    for mode in ("cold", "warm"):
+        r = out[mode] = time_interleaved(loaders, epochs=args.epochs, cold=mode == "cold")
+        r["ratio_checked_vs_unchecked"] = r["checked"]["samples_per_s"] / r["unchecked"]["samples_per_s"]
+        r["median_ratio_checked_vs_unchecked"] = (r["checked"]["median_samples_per_s"]
+                                                  / r["unchecked"]["median_samples_per_s"])
+    return out
+
+
+def print_checksum_table(r: dict) -> None:
+    ms = r["in_process_ms_per_batch"]
+    print(f"crc32c alone: {r['crc32c_gb_per_s']:.1f} GB/s; micro-batch {r['micro_batch_bytes'] / 1e6:.1f} MB")
+    print(f"| read | checked | unchecked | checked / unchecked |\n|---|---|---|---|\n"
+          f"| one process, ms per batch (warm) | {ms['checked']:.2f} | {ms['unchecked']:.2f} "
+          f"| {r['in_process_ratio_checked_vs_unchecked']:.3f} |")
+    for mode in ("cold", "warm"):
+        c, u = r[mode]["checked"], r[mode]["unchecked"]
+        print(f"| loader {mode}, samples/s best (median) | {c['samples_per_s']:.1f} ({c['median_samples_per_s']:.1f}) "
+              f"| {u['samples_per_s']:.1f} ({u['median_samples_per_s']:.1f}) "
+              f"| {r[mode]['ratio_checked_vs_unchecked']:.3f} ({r[mode]['median_ratio_checked_vs_unchecked']:.3f}) |")
+
+
 # ---------------------------------------------------------------------------------------------- GPU
 
 
@@ -431,6 +528,8 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--slots-table", action="store_true",
                     help="only samples/s against shared slots per worker and the DataLoader's own transfer")
+    ap.add_argument("--checksum-table", action="store_true",
+                    help="only the per-batch cost of the chunk checksums: a checked store against an unchecked copy")
     ap.add_argument("--gpu-smoke-on-cpu", action="store_true",
                     help="run the GPU section's code on CPU with the demo config (checks the code; numbers mean nothing)")
     ap.add_argument("--json", type=Path)
@@ -439,25 +538,29 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_loader_"))
     work.mkdir(parents=True, exist_ok=True)
     report: dict = {"machine": machine(), "torch_threads": torch.get_num_threads()}
+    only_part = args.slots_table or args.checksum_table  # the sections below are skipped
     try:
-        if args.slots_table:
+        if args.checksum_table:
+            report["checksum_table"] = checksum_benchmark(work, args)
+            print_checksum_table(report["checksum_table"])
+        elif args.slots_table:
             cache = build_zarr_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
             os.sync()
             report["slots_table"] = slots_table_benchmark(cache, args)
             print_slots_table(report["slots_table"])
         elif not args.skip_loader:
             report.update(loader_section(work, args))
-        if not args.skip_train and not args.slots_table:
+        if not args.skip_train and not only_part:
             report["data_wait"] = data_wait_benchmark(work, args.train_steps)
             print(f"demo training: data-wait fraction {report['data_wait']['data_wait_frac_mean']:.3f} (mean), "
                   f"{report['data_wait']['data_wait_frac_p90']:.3f} (p90)")
         if args.gpu_smoke_on_cpu:
             report["gpu_smoke_cpu"] = gpu_benchmark(2, 2, config=REPO / "configs/demo.yaml", device="cpu")
             print("gpu code path on cpu (smoke test):", json.dumps(report["gpu_smoke_cpu"]))
-        if torch.cuda.is_available() and not args.slots_table:
+        if torch.cuda.is_available() and not only_part:
             report["gpu"] = gpu_benchmark(args.gpu_train_batch, 10)
             print("gpu:", json.dumps(report["gpu"]))
-        elif not args.slots_table:
+        elif not only_part:
             report["gpu"] = "not run: CUDA is not available on this machine"
             print("gpu: not run (no CUDA)")
     finally:

@@ -81,7 +81,7 @@ def check_attrs(attrs: dict[str, Any], path: str | Path, *, writable: bool = Fal
 
 def schema_version(group: zarr.Group) -> int:
     """The schema version of a store that passed ``check_attrs``."""
-    return int(group.attrs[schema.ATTR_SCHEMA_VERSION])
+    return read_attr(group, schema.ATTR_SCHEMA_VERSION, int)
 
 
 def read_attr(group: zarr.Group, key: str, kind: type[T]) -> T:
