@@ -36,6 +36,7 @@ model:
     num_heads: 2
     ffn_dim: 128
     head_hidden_dim: 64
+    pose_scale: [10.0, 10.0, 1.0]   # metres at 4 s are tens: a 300-step run reaches them (1.0: 2x worse L2@4s)
   ema:
     momentum_start: 0.99          # short runs: a faster-moving target than the paper's 0.996
     momentum_end: 1.0

@@ -52,6 +52,7 @@ model:
     dropout: 0.0                  # silent: none
     norm_first: true              # silent: pre-norm
     head_hidden_dim: 256          # silent ("a lightweight MLP"): 2 layers, hidden D_l
+    pose_scale: [1.0, 1.0, 1.0]   # silent: raw metres / radians (a 100-epoch schedule reaches them)
   ema:
     momentum_start: 0.996         # silent on values: BYOL / I-JEPA start
     momentum_end: 1.0             # reached at the last step

@@ -31,9 +31,11 @@ import numpy as np
 STOP_BACK_M = 6.0  # rear axle stops 6 m before the stop line: the front bumper (~3.9 m ahead) ~2 m short of it
 GATE_SHARE = 0.6  # share of events that are stop gates (the rest: obstacles in the ego lane)
 RED_SHARE = 0.6  # share of gates that are red when the ego approaches (so both states are common)
-PEAK_DECEL_RANGE = (1.6, 2.4)  # m/s^2, peak of the cosine braking curve (comfortable braking)
-PEAK_ACCEL_RANGE = (1.2, 1.8)  # m/s^2, peak of the cosine acceleration back to cruise speed
-WAIT_RANGE_S = (1.0, 3.0)  # standstill before a red gate opens
+# Braking, acceleration and waiting are the same at every gate: what the future holds is then given by what
+# the cameras show (the door, its distance) and the ego status, with no hidden random driver behaviour left.
+PEAK_DECEL_RANGE = (2.0, 2.0)  # m/s^2, peak of the cosine braking curve (comfortable braking)
+PEAK_ACCEL_RANGE = (1.5, 1.5)  # m/s^2, peak of the cosine acceleration back to cruise speed
+WAIT_RANGE_S = (2.0, 2.0)  # standstill before a red gate opens
 GREEN_RUNOUT_M = 10.0  # a green gate's zone ends this far past its line (nothing happens there)
 # Obstacles
 LANE_CHANGE_LENGTH_M = 40.0  # centre-line length of one lane change (lateral accel <= 1.3 m/s^2 at 10 m/s)
@@ -44,7 +46,7 @@ OBSTACLE_SIZE_M = (4.0, 2.4, 3.0)  # length, width, height of the trailer
 # one another with a short gap, so most samples' 4-s future is shaped by an event.
 FIRST_EVENT_RANGE_M = (10.0, 40.0)
 EVENT_GAP_RANGE_M = (8.0, 30.0)
-CRUISE_SPEED_RANGE = (7.0, 10.0)  # m/s, one per log
+CRUISE_SPEED_RANGE = (8.0, 9.0)  # m/s, one per log
 
 
 def event_parameters() -> dict:

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The main job on the embedded synthetic NAVSIM-format world, end to end, with nothing downloaded:
-# generate logs + images in NAVSIM's layout, build the train and held-out test caches with the built-in tiny
-# teacher, train the demo config for a few minutes on the CPU, evaluate on the held-out logs beside the
-# constant-velocity baseline, and export a NAVSIM submission pickle and an attention-map picture.
+# generate logs + images in NAVSIM's layout (the events world: stop gates and obstacles that only the cameras
+# show), build the train and held-out test caches with the built-in tiny teacher, train the demo config for a
+# few minutes on the CPU, evaluate on the held-out logs beside constant velocity, an ego-status MLP and the
+# model itself with grey / other samples' crops (how much it relies on its cameras), and export a NAVSIM
+# submission pickle and an attention-map picture.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
@@ -12,7 +14,7 @@ DATA="$OUT/data"
 export OPENSCENE_DATA_ROOT="$DATA" NAVSIM_DEVKIT_ROOT="$DATA/navsim_devkit"
 
 [ -f "$DATA/.demo_complete" ] || {
-  wam-cache demo-data "$DATA" --logs 6 --frames-per-log 40 --seed 0
+  wam-cache demo-data "$DATA" --logs 24 --frames-per-log 40 --seed 0
   touch "$DATA/.demo_complete"
 }
 for split in demo_train demo_test; do
@@ -28,7 +30,7 @@ RUN="$OUT/run"
 resume=(); [ -d "$RUN/checkpoints" ] && resume=(--resume)
 wam-train run --config configs/demo.yaml --cache "$OUT/demo_train.zarr" --out "$RUN" "${resume[@]}"
 wam-train plot "$RUN" --out "$OUT/loss_curves.png"
-wam-train eval --checkpoint "$RUN" --cache "$OUT/demo_test.zarr"
+wam-train eval --checkpoint "$RUN" --cache "$OUT/demo_test.zarr" --fit-ego-baseline "$OUT/demo_train.zarr"
 wam-train predict --checkpoint "$RUN" --cache "$OUT/demo_test.zarr" --out "$OUT/submission.pkl"
 wam-train visualize --checkpoint "$RUN" --cache "$OUT/demo_test.zarr" --out "$OUT/attention.png"
 echo "demo finished: outputs in $OUT/"

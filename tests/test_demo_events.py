@@ -84,7 +84,7 @@ def test_red_gates_stop_the_ego_before_the_line_and_green_ones_do_not(events_wor
                 continue
             speeds = log.velocity[near, 0]
             if not gate["red"]:
-                assert speeds.min() > 6.9  # driven through at cruise speed (>= 7 m/s)
+                assert speeds.min() >= demo_events.CRUISE_SPEED_RANGE[0]  # driven through at cruise speed
                 continue
             at_rest = near & (log.velocity[:, 0] < 1e-6)
             if at_rest.any():

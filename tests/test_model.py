@@ -173,6 +173,23 @@ def test_plan_equals_forward_trajectory(demo_cfg, demo_model):
     torch.testing.assert_close(planned["trajectory_candidates"], full["trajectory_candidates"], rtol=1e-5, atol=1e-5)
 
 
+def test_pose_scale_multiplies_the_head_outputs_and_loads_old_checkpoints(demo_cfg, demo_model):
+    """model.trajectory.pose_scale scales (x, y, heading) of every candidate; it is config, not a weight, so a
+    state dict from before it existed (or from another scale) loads unchanged."""
+    batch = make_batch(demo_cfg.model, 2, seed=5)
+    scaled_cfg = with_model(demo_cfg.model, trajectory={"pose_scale": (2.0, 3.0, 0.5)})
+    unit_cfg = with_model(demo_cfg.model, trajectory={"pose_scale": (1.0, 1.0, 1.0)})
+    scaled, unit = LatentWAM(scaled_cfg).eval(), LatentWAM(unit_cfg).eval()
+    assert not any("pose_scale" in k for k in demo_model.state_dict())
+    scaled.load_state_dict(demo_model.state_dict())
+    unit.load_state_dict(demo_model.state_dict())
+    with torch.no_grad():
+        a, b = scaled.plan(batch)["trajectory_candidates"], unit.plan(batch)["trajectory_candidates"]
+    torch.testing.assert_close(a, b * torch.tensor([2.0, 3.0, 0.5]), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ConfigError, match="model.trajectory.pose_scale"):
+        load_experiment(DEMO, ["model.trajectory.pose_scale=[1, 0, 1]"])
+
+
 def test_attention_maps(demo_cfg, demo_model):
     cfg = demo_cfg.model
     batch = make_batch(cfg, 2, seed=4)
