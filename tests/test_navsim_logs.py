@@ -109,8 +109,9 @@ def test_ego_dynamic_state_is_consistent_with_the_poses(demo_dataset):
 
 
 def test_driving_command_follows_the_route_20m_ahead(demo_dataset):
-    """Independent restatement: the ego drives on its route, so the route point 20 m ahead is where the ego is
-    after 20 m of its own future path; its lateral offset (+-2 m) gives left / forward / right."""
+    """Independent restatement: the ego drives on its route's lane, so the route point 20 m ahead is where the ego
+    is after 20 m of its own future path; its lateral offset (+-2 m) gives left / forward / right. Frames with a
+    lane change (around an obstacle) within that path are left out: a lane change is not a route change."""
     checked = 0
     for truth in demo_dataset.logs.values():
         frames = read_log(_log_path(demo_dataset, truth.name))
@@ -119,6 +120,10 @@ def test_driving_command_follows_the_route_20m_ahead(demo_dataset):
         for i, f in enumerate(frames):
             if arc[-1] - arc[i] < 21.0:
                 break
+            ahead = np.flatnonzero(arc <= arc[i] + 25.0)  # the frames on the next 20 m (and a little more)
+            window = truth.lane_offset[i:ahead[-1] + 2]
+            if np.abs(window - truth.lane_offset[i]).max() > 0.01:
+                continue
             target = arc[i] + 20.0
             p = np.array([np.interp(target, arc, xy[:, 0]), np.interp(target, arc, xy[:, 1])])
             lateral = absolute_to_relative_se2(np.array([[p[0], p[1], 0.0]]), f.pose)[0, 1]
