@@ -21,6 +21,7 @@ import click
 import pytest
 from click.testing import CliRunner
 
+from _fifo_world import blocking_copy
 from _trainer_cache import FAST, ensure_trainer_cache
 from cache import schema
 from cache.reader import CacheReader
@@ -220,28 +221,10 @@ def _interrupt(proc: subprocess.Popen) -> tuple[int, str]:
     return proc.returncode, lines[0]
 
 
-def _blocking_copy(ds, dst: Path, from_log_index: int) -> list[Path]:
-    """A copy of the synthetic world (files symlinked) in which every image of a frame at ``from_log_index``
-    or later in its log is a FIFO: reading one waits for a writer, so a build stops there, for certain,
-    after writing the shards before it. Returns the FIFOs."""
-    import shutil
-
-    shutil.copytree(ds.root, dst, copy_function=os.symlink)
-    fifos = []
-    for log in ds.logs.values():
-        for paths in log.data_paths.values():
-            for data_path in paths[from_log_index:]:
-                p = dst / "sensor_blobs" / ds.data_split / data_path
-                p.unlink()
-                os.mkfifo(p)
-                fifos.append(p)
-    return fifos
-
-
 def test_ctrl_c_during_build_keeps_the_done_shards_and_the_rerun_resumes(demo_dataset, tmp_path):
     ds = demo_dataset
     data = tmp_path / "data"
-    fifos = _blocking_copy(ds, data, from_log_index=12)
+    fifos = blocking_copy(ds, data, from_log_index=12)
     out = tmp_path / "c.zarr"
     w, h = ds.image_size
     args = ["build", "--split", ds.train_split, "--data-root", data, "--devkit-root", ds.devkit_root, "--out", out,

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from _fifo_world import blocking_copy
 from _trainer_cache import ensure_trainer_cache
 from cache import schema
 from latentwam.checkpoint import list_checkpoints
@@ -103,25 +104,11 @@ def _kill_and_check_nothing_survives(proc: subprocess.Popen, ready, what: str, m
     assert not left, f"{len(left)} of the {len(kids)} processes of {what} outlived it by 10 s: {left}"
 
 
-def _blocking_copy(ds, dst: Path, from_log_index: int) -> None:
-    """The synthetic world with the images of frames at ``from_log_index`` and later as FIFOs: a decode
-    worker opening one waits, so the build holds its workers busy for as long as the test needs."""
-    import shutil
-
-    shutil.copytree(ds.root, dst, copy_function=os.symlink)
-    for log in ds.logs.values():
-        for paths in log.data_paths.values():
-            for data_path in paths[from_log_index:]:
-                p = dst / "sensor_blobs" / ds.data_split / data_path
-                p.unlink()
-                os.mkfifo(p)
-
-
 @linux_only
 def test_sigkill_of_a_build_leaves_no_decode_worker_or_forkserver(demo_dataset, tmp_path):
     ds = demo_dataset
     data = tmp_path / "data"
-    _blocking_copy(ds, data, from_log_index=6)
+    blocking_copy(ds, data, from_log_index=6)
     out = tmp_path / "c.zarr"
     w, h = ds.image_size
     proc = subprocess.Popen(
