@@ -89,17 +89,21 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
 @click.option("--no-vision-check", is_flag=True, help="Skip the planner's runs with grey crops and with other "
               "samples' crops (images_grey, images_shuffled, vision_reliance).")
 @click.option("--fit-ego-baseline", "ego_cache", type=click.Path(), default=None, metavar="TRAIN_CACHE",
-              help="Fit the ego-status MLP baseline on this (training) cache and report it (ego_mlp).")
-def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json, no_vision_check, ego_cache) -> None:
+              help="Fit the ego-status MLP baseline on this (training) cache and report it (ego_mlp) "
+                   "[default: the checkpoint's training cache, where it is on this machine].")
+@click.option("--no-ego-baseline", is_flag=True, help="Skip the ego-status MLP baseline.")
+def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json, no_vision_check, ego_cache,
+             no_ego_baseline) -> None:
     """Open-loop L2 at 1-4 s, ADE/FDE, heading error, per command and ego-status decoder accuracy, beside the
-    constant-velocity baseline on the same samples; how much worse the planner gets without its cameras; with
-    --fit-ego-baseline, an ego-status-only MLP beside them."""
+    constant-velocity baseline and an ego-status-only MLP on the same samples; how much worse the planner gets
+    without its cameras."""
     import json
 
     from latentwam.evaluate import evaluate, format_report
 
     r = evaluate(checkpoint, cache, subset=subset, batch_size=batch_size, device=device, num_workers=workers,
-                 vision_check=not no_vision_check, ego_baseline_cache=ego_cache)
+                 vision_check=not no_vision_check, ego_baseline_cache=ego_cache,
+                 fit_ego_baseline=not no_ego_baseline)
     click.echo(json.dumps(r, indent=1) if as_json else format_report(r))
 
 

@@ -25,6 +25,7 @@ cameras help. The replacement happens in the batch, never in the store: no extra
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -273,7 +274,8 @@ def vision_reliance(model_l2_4s: float, shuffled_l2_4s: float) -> float | None:
 
 def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: int = 8,
              device: str | torch.device = "cpu", num_workers: int = 0, ego_status: bool = True,
-             vision_check: bool = True, ego_baseline_cache: str | None = None) -> dict[str, Any]:
+             vision_check: bool = True, ego_baseline_cache: str | None = None,
+             fit_ego_baseline: bool = True) -> dict[str, Any]:
     """Open-loop metrics of the checkpoint's planner and of the constant-velocity baseline on the same
     samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics). ``device``: auto, cpu,
     cuda or cuda:N (wamcore.device).
@@ -282,7 +284,9 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     passes per batch on the batch already read (zero extra cache reads; the samples are read in the seeded
     order of ``shuffled_crop_sources``: the same bytes as in cache order, in more and shorter runs per batch;
     ``vision_check`` in the result records the seed and batch size that define who sees whose crops). ``ego_baseline_cache`` fits ``ego_mlp`` on that cache's samples
-    (ego status, command and targets only) and adds its metrics on the same samples."""
+    (ego status, command and targets only) and adds its metrics on the same samples; without it (and with
+    ``fit_ego_baseline``) the checkpoint's own training cache is used where it is on this machine, so every
+    evaluation shows the model beside constant velocity and the ego-status MLP."""
     device = resolve_device(str(device))  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
     if experiment.model.geometry.mode == "concat":
@@ -291,6 +295,8 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     reader = CacheReader(cache, images=False, features=False)
     check_cache_compatible(cache, reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
     indices, subset_desc = _subset_indices(cache, subset, experiment)
+    if ego_baseline_cache is None and fit_ego_baseline:
+        ego_baseline_cache = _training_cache_if_here(info)
     ego_fit = ego_baseline.fit(*ego_baseline.training_arrays(ego_baseline_cache)) if ego_baseline_cache else None
     source = None
     if vision_check:
@@ -318,6 +324,12 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
         result["vision_check"] = {"seed": VISION_CHECK_SEED, "batch_size": batch_size}
     _add_variants(result, c, gt, cmd, status, ego_fit, ego_baseline_cache, vision_check)
     return result
+
+
+def _training_cache_if_here(info: dict[str, Any]) -> str | None:
+    """The cache the checkpoint was trained on (as its run recorded it), if that folder exists here."""
+    recorded = info.get("cache")
+    return str(recorded) if recorded and Path(str(recorded)).is_dir() else None
 
 
 def _add_variants(result: dict[str, Any], c: _Collected, gt, cmd, status, ego_fit, ego_cache, vision_check) -> None:

@@ -143,14 +143,16 @@ def test_eval_json_reports_the_vision_check_with_the_models_keys(cache, trained)
         assert set(r[side]["per_command"]) == set(r["model"]["per_command"])
     assert {"l2_1s", "l2_4s", "ade", "fde", "num_samples"} <= set(r["constant_velocity"])
     assert r["vision_reliance"] == pytest.approx(1 - r["model"]["l2_4s"] / r["images_shuffled"]["l2_4s"])
-    assert r["ego_mlp"] is None
+    # Without --fit-ego-baseline the MLP is fitted on the checkpoint's own training cache (it is here).
+    assert set(r["ego_mlp"]) == set(r["model"]) and r["ego_mlp_fit"]["cache"] == str(path)
     assert r["vision_check"] == {"seed": 0, "batch_size": 3}
     text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val",
-                                    "--device", "cpu", "--batch-size", "3"])  # the JSON run's derangement
+                                    "--device", "cpu", "--batch-size", "3", "--no-ego-baseline"])  # same derangement
     assert text.exit_code == 0, text.output
     assert "without its cameras (crops of other samples) the planner's L2@4s is" in text.stdout
     assert f"(vision_reliance {r['vision_reliance']:.2f})" in text.stdout
     assert "--fit-ego-baseline TRAIN_CACHE" in text.stdout
+    assert _eval_json(trained, path, "--subset", "val", "--no-ego-baseline", "--no-vision-check")["ego_mlp"] is None
 
 
 def test_the_vision_check_changes_the_planners_input_not_the_model_row(cache, trained):
