@@ -12,6 +12,7 @@ from typing import Any
 import google_crc32c
 
 from cache.errors import CacheError, CacheNotFoundError
+from wamcore.faults import fault_point
 from wamcore.processes import owner_tag
 
 _TEMP_RE = re.compile(r"^\..+\.(?P<pid>[0-9]+)@(?P<host>.+)\.[0-9a-f]{32}\.tmp$")
@@ -39,10 +40,13 @@ def atomic_write_bytes(path: str | Path, data: bytes | memoryview | list[Any]) -
     tmp = path.with_name(temp_name(path.name))
     try:
         with open(tmp, "wb", buffering=0) as f:
+            fault_point(f"before_write:{path}")  # an empty temp file
             buffers = [data] if isinstance(data, (bytes, bytearray, memoryview)) else data
             _write_all(f.fileno(), [memoryview(b).cast("B") for b in buffers])
             os.fsync(f.fileno())
+        fault_point(f"before_rename:{path}")  # a whole temp file, the target not yet there
         os.replace(tmp, path)
+        fault_point(f"after_rename:{path}")
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

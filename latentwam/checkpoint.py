@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from latentwam.config import experiment_from_dict, migrate_recorded
+from wamcore.faults import fault_point
 from wamcore.processes import owner_alive, owner_tag, this_host
 from latentwam.model import build_model
 
@@ -123,10 +124,13 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     tmp = path.with_name(f".{path.name}.tmp{owner_tag()}")
     try:
         with open(tmp, "wb") as f:
+            fault_point(f"before_write:{path}")
             torch.save(state, f)
             f.flush()
             os.fsync(f.fileno())
+        fault_point(f"before_rename:{path}")
         os.replace(tmp, path)
+        fault_point(f"after_rename:{path}")
     finally:
         if tmp.exists():
             tmp.unlink()

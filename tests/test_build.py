@@ -21,6 +21,7 @@ import pytest
 import zarr
 
 from cache import schema
+from wamcore import faults
 from cache.index import read_frames_table, read_samples_table
 from cache.reader import CacheReader
 from cache.shard_writer import CacheWriter
@@ -156,6 +157,41 @@ def test_sigkill_then_resume_is_bit_identical(demo_dataset, clean_build, tmp_pat
     assert verify_cache(out).ok
     a, b = CacheReader(out), CacheReader(clean_build)
     np.testing.assert_array_equal(a.get_batch(range(len(a)))["features"], b.get_batch(range(len(b)))["features"])
+
+
+# Named crash points (wamcore.faults): before the temp file is written, before and after each rename, of a
+# shard object, a shard's done marker, and the index and manifest that finalize writes last.
+KILL_POINTS = [
+    "before_write:*/features/c/*@3",
+    "before_rename:*/images/c/*@4",
+    "after_rename:*/features/c/*@5",
+    "before_rename:*/_done/shard_*.json@2",
+    "after_rename:*/_done/shard_*.json@6",
+    "before_rename:*/index/samples.parquet",  # mid-finalize
+    "before_rename:*/manifest.json",  # finalize's last write
+    "after_rename:*/manifest.json",
+]
+
+
+def _store_files(store: Path) -> set[str]:
+    return {p.relative_to(store).as_posix() for p in store.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("point", KILL_POINTS)
+def test_kill_at_a_named_point_then_resume_is_bit_identical(demo_dataset, clean_build, tmp_path, point):
+    """SIGKILL at each named write/rename point, then resume: the store is the clean build's, byte for byte,
+    with no temp file left; a kill after the manifest's rename leaves a finished store the resume keeps."""
+    out = tmp_path / "killed.zarr"
+    killed = subprocess.run(cli_args(demo_dataset, out), env={**ENV, faults.ENV_VAR: point}, capture_output=True,
+                            text=True, timeout=300)
+    assert killed.returncode == -signal.SIGKILL, (point, killed.returncode, killed.stderr[-2000:])
+    r = subprocess.run(cli_args(demo_dataset, out), env=ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert shard_files(out) == shard_files(clean_build)
+    assert _store_files(out) == _store_files(clean_build)  # nothing missing, no temp file left over
+    for name in ("index/frames.parquet", "index/samples.parquet", "zarr.json"):
+        assert (out / name).read_bytes() == (clean_build / name).read_bytes(), name
+    assert verify_cache(out).ok
 
 
 def test_rerun_over_a_finished_cache_says_nothing_to_do(demo_dataset, clean_build, tmp_path):

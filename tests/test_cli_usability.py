@@ -21,9 +21,9 @@ import click
 import pytest
 from click.testing import CliRunner
 
-from _fifo_world import blocking_copy
 from _trainer_cache import FAST, ensure_trainer_cache
 from cache import schema
+from wamcore import faults
 from cache.reader import CacheReader
 from cache.shard_writer import CacheWriter
 from latentwam.checkpoint import list_checkpoints, load_checkpoint
@@ -188,10 +188,11 @@ def test_version_is_what_caches_and_checkpoints_record(cache, trained):
 # ---- Ctrl-C -------------------------------------------------------------------------------------------------
 
 
-def _start(program: str, *args) -> subprocess.Popen:
+def _start(program: str, *args, env: dict[str, str] | None = None) -> subprocess.Popen:
     # Its own process group, so the SIGINT below reaches it and its workers as a terminal's Ctrl-C does.
     return subprocess.Popen([sys.executable, "-c", program, *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=REPO, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, cwd=REPO, start_new_session=True,
+                            env={**os.environ, **(env or {})})
 
 
 def _wait_for(proc: subprocess.Popen, found, what: str, deadline_s: float = 180.0):
@@ -208,8 +209,15 @@ def _wait_for(proc: subprocess.Popen, found, what: str, deadline_s: float = 180.
     pytest.fail(f"no {what} within {deadline_s} s")
 
 
+def _stopped(pid: int) -> bool:
+    """The process is stopped (state T in /proc/<pid>/stat, after the command name in parentheses)."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return stat[stat.rindex(")") + 2] == "T"
+
+
 def _interrupt(proc: subprocess.Popen) -> tuple[int, str]:
     os.killpg(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGCONT)  # a process stopped at a fault point (wamcore.faults) goes on to handle it
     try:
         _, err = proc.communicate(timeout=120)
     except subprocess.TimeoutExpired:
@@ -223,26 +231,21 @@ def _interrupt(proc: subprocess.Popen) -> tuple[int, str]:
 
 def test_ctrl_c_during_build_keeps_the_done_shards_and_the_rerun_resumes(demo_dataset, tmp_path):
     ds = demo_dataset
-    data = tmp_path / "data"
-    fifos = blocking_copy(ds, data, from_log_index=12)
     out = tmp_path / "c.zarr"
     w, h = ds.image_size
-    args = ["build", "--split", ds.train_split, "--data-root", data, "--devkit-root", ds.devkit_root, "--out", out,
+    args = ["build", "--split", ds.train_split, "--data-root", ds.root, "--devkit-root", ds.devkit_root, "--out", out,
             "--teacher", "tiny", "--teacher-option", "feature_dim=32", "--frames-per-shard", "4", "--workers", "0",
             "--source-size", f"{w}x{h}"]
-    proc = _start(CACHE_CLI, *args)
-    _wait_for(proc, lambda: list((out / schema.DONE_DIR).glob("*.json")) if (out / schema.DONE_DIR).is_dir() else [],
-              "a done shard")
+    # The build stops itself right after its second shard's done marker (wamcore.faults): Ctrl-C lands there.
+    proc = _start(CACHE_CLI, *args, env={faults.ENV_VAR: "after_rename:*/_done/shard_*.json@2=stop"})
+    _wait_for(proc, lambda: _stopped(proc.pid), "the build stopped after two shards")
     code, line = _interrupt(proc)
     assert code == 130
     done = len(list((out / schema.DONE_DIR).glob("*.json")))
     total = CacheWriter(out).num_shards
     assert line == (f"wam-cache: interrupted: {done}/{total} shards of {out} are done and kept; "
                     "run the same command again to resume"), line
-    assert 0 < done < total
-    for p in fifos:  # the images are readable again
-        p.unlink()
-        os.symlink(ds.sensor_root / p.relative_to(data / "sensor_blobs" / ds.data_split), p)
+    assert done == 2 < total
     again = cli(CACHE_CLI, *args)
     assert again.returncode == 0, again.stderr
     assert f"{done} already done, {total - done} to write" in again.stderr and "finalized" in again.stderr

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import pytest
 
-from _fifo_world import blocking_copy
 from _trainer_cache import ensure_trainer_cache
 from cache import schema
+from wamcore import faults
 from latentwam.checkpoint import list_checkpoints
 
 REPO = Path(__file__).resolve().parents[1]
@@ -107,15 +107,16 @@ def _kill_and_check_nothing_survives(proc: subprocess.Popen, ready, what: str, m
 @linux_only
 def test_sigkill_of_a_build_leaves_no_decode_worker_or_forkserver(demo_dataset, tmp_path):
     ds = demo_dataset
-    data = tmp_path / "data"
-    blocking_copy(ds, data, from_log_index=6)
     out = tmp_path / "c.zarr"
     w, h = ds.image_size
+    # The build stops itself after its first done marker (wamcore.faults), its decode workers alive: the
+    # SIGKILL below lands mid-build, however fast the machine.
     proc = subprocess.Popen(
-        [sys.executable, "-c", CACHE_CLI, "build", "--split", ds.train_split, "--data-root", str(data),
+        [sys.executable, "-c", CACHE_CLI, "build", "--split", ds.train_split, "--data-root", str(ds.root),
          "--devkit-root", str(ds.devkit_root), "--out", str(out), "--teacher", "tiny", "--teacher-option",
          "feature_dim=16", "--frames-per-shard", "4", "--workers", "2", "--source-size", f"{w}x{h}"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        env={**os.environ, faults.ENV_VAR: "after_rename:*/_done/shard_*.json@1=stop"})
     done_dir = out / schema.DONE_DIR
     # forkserver + 2 decode workers (+ multiprocessing's resource tracker)
     _kill_and_check_nothing_survives(proc, lambda: done_dir.is_dir() and any(done_dir.glob("*.json")),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -25,6 +26,7 @@ from latentwam.config import TrainConfig, load_experiment
 from latentwam.evaluate import constant_velocity_trajectory, trajectory_metrics
 from latentwam.submission import pickle_globals
 from latentwam.train import lr_at, run
+from wamcore import faults
 from wamcore.config import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -137,6 +139,39 @@ def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_
             assert torch.equal(a["model"][k], b["model"][k]), (name, k)
         assert losses(tmp_path / "main") == losses(tmp_path / name) and len(losses(tmp_path / name)) == 4
         assert ref.val == res.val
+
+
+def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(cache, tmp_path):
+    """SIGKILL (wamcore.faults) between writing the step-2 checkpoint's temp file and its rename, i.e. the
+    newest checkpoint is lost at the worst moment: the resume starts from the checkpoint before it (step 1),
+    ends with the uninterrupted run's weights, bit for bit, and leaves no temp file."""
+    path, _, test_logs = cache
+    train_bin = str(Path(sys.executable).with_name("wam-train"))
+    sets = [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3", "train.checkpoint_every=1",
+            "train.keep_checkpoints=3"]
+
+    def args(out, *extra):
+        return [train_bin, "run", "--config", str(REPO / "configs/demo.yaml"), "--cache", str(path), "--out",
+                str(out), *[a for s in sets for a in ("--set", s)], *extra]
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same thread count in every run: the same bits
+    whole = subprocess.run(args(tmp_path / "whole"), env=env, capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr[-3000:]
+    point = "before_rename:*/step-00000002.pt"
+    killed = subprocess.run(args(tmp_path / "part"), env={**env, faults.ENV_VAR: point}, capture_output=True,
+                            text=True, timeout=600)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    ckpts = tmp_path / "part" / "checkpoints"
+    assert [s for s, _ in list_checkpoints(ckpts)] == [1] and any(p.name.startswith(".step-") for p in ckpts.iterdir())
+    resumed = subprocess.run(args(tmp_path / "part", "--resume"), env=env, capture_output=True, text=True,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert [s for s, _ in list_checkpoints(ckpts)] == [1, 2, 3]
+    assert not [p.name for p in ckpts.iterdir() if p.name.startswith(".")]  # the killed write's temp is gone
+    a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "step-00000003.pt")
+    b = load_checkpoint(ckpts / "step-00000003.pt")
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
 
 
 def test_resume_refuses_a_changed_config_naming_the_field(cache, tmp_path):
