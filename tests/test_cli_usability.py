@@ -188,11 +188,18 @@ def test_version_is_what_caches_and_checkpoints_record(cache, trained):
 # ---- Ctrl-C -------------------------------------------------------------------------------------------------
 
 
+def _as_a_terminal_job() -> None:
+    """In the child before exec: SIGINT at its default, as in a terminal's foreground job. A suite started in
+    the background of a non-interactive shell (`cmd &`, as some CI runners do) passes SIGINT on ignored, and
+    Python then installs no KeyboardInterrupt handler: Ctrl-C could not be tested at all."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(program: str, *args, env: dict[str, str] | None = None) -> subprocess.Popen:
     # Its own process group, so the SIGINT below reaches it and its workers as a terminal's Ctrl-C does.
     return subprocess.Popen([sys.executable, "-c", program, *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=REPO, start_new_session=True,
-                            env={**os.environ, **(env or {})})
+                            env={**os.environ, **(env or {})}, preexec_fn=_as_a_terminal_job)
 
 
 def _wait_for(proc: subprocess.Popen, found, what: str, deadline_s: float = 180.0):
