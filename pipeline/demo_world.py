@@ -299,6 +299,7 @@ class _World:
     road: _Road
     speed: _Speed | StopGo
     path: EgoPath  # the ego's path over the road (lane changes included)
+    route_lanes: tuple[EgoPath, EgoPath]  # the route's right and left lane centre lines (the command's reference)
     events: Events  # stop gates and obstacles (none in the cruise world)
     pitch: tuple[float, float, float]  # mean, amplitude, period
     roll: tuple[float, float, float]
@@ -336,12 +337,15 @@ def _make_world(rng: np.random.Generator, num_frames: int, first_sign: float, ki
         offset = demo_events.obstacle_lane_offset(EGO_LANE_OFFSET_M, LANE_WIDTH_M, events.obstacles)
         path = EgoPath.build(road.s, road.theta, road.kappa, offset)
         speed = demo_events.schedule_stops(events.gates, path, _START_S, cruise_speed)
+    right, left = (EgoPath.build(road.s, road.theta, road.kappa, LaneOffset(lane))
+                   for lane in (EGO_LANE_OFFSET_M, -EGO_LANE_OFFSET_M))
     tone = rng.uniform(-12, 12)
     sun = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0])
     return _World(
         road=road,
         speed=speed,
         path=path,
+        route_lanes=(right, left),
         events=events,
         pitch=(rng.uniform(-0.01, 0.01), rng.uniform(0.003, 0.012), rng.uniform(3.0, 7.0)),
         roll=(rng.uniform(-0.005, 0.005), rng.uniform(0.002, 0.008), rng.uniform(4.0, 9.0)),
@@ -856,12 +860,10 @@ def _route_lateral_20m(world: _World, s_e: float, offset: float) -> float:
     current centre-line pose. The route is the road; its lane is the one the ego is in (a lane change around an
     obstacle does not change the route, so it does not show in the command)."""
     road = world.road
-    lane = EGO_LANE_OFFSET_M if offset < 0 else -EGO_LANE_OFFSET_M
-    stretch = 1.0 - road.kappa * lane  # arc length along the lane centre line per centre-line metre
-    along = np.concatenate([[0.0], np.cumsum(0.5 * (stretch[1:] + stretch[:-1]) * _DS)])
-    s20 = float(np.interp(np.interp(s_e, road.s, along) + COMMAND_LOOKAHEAD_M, along, road.s))
-    here, theta = road.at(s_e, lane)
-    ahead, _ = road.at(s20, lane)
+    lane = world.route_lanes[0 if offset < 0 else 1]
+    s20 = float(lane.s_of(lane.lam_of(s_e) + COMMAND_LOOKAHEAD_M))
+    here, theta = road.at(s_e, lane.offset.base)
+    ahead, _ = road.at(s20, lane.offset.base)
     d = ahead - here
     return float(-math.sin(theta) * d[0] + math.cos(theta) * d[1])
 
