@@ -337,17 +337,27 @@ def unchecked_copy(cache: Path, dst: Path) -> Path:
     return dst
 
 
-def crc_gb_per_s(nbytes: int = 64 << 20, repeats: int = 5) -> float:
-    """CRC-32C rate of google_crc32c over one buffer (best of ``repeats``)."""
+def crc_gb_per_s(nbytes: int = 256 << 20, repeats: int = 5) -> dict[str, float]:
+    """CRC-32C rate on one core over a buffer larger than the CPU's caches (best of ``repeats``; a buffer that
+    fits the cache would measure the cache): the cache's (cache.checksum) and google_crc32c's (zarr's codec),
+    with a memcpy of the same bytes for scale."""
     import google_crc32c
 
-    buf = np.random.default_rng(0).integers(0, 255, nbytes, np.uint8).tobytes()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        google_crc32c.value(buf)
-        best = min(best, time.perf_counter() - t0)
-    return nbytes / best / 1e9
+    from cache.checksum import crc32c
+
+    buf = np.random.default_rng(0).integers(0, 255, nbytes, np.uint8)
+    dst = np.empty_like(buf)
+    fns = {"cache.checksum": lambda: crc32c(buf.data), "google_crc32c": lambda: google_crc32c.value(buf.data),
+           "memcpy": lambda: np.copyto(dst, buf)}
+    out = {}
+    for name, fn in fns.items():
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t0)
+        out[name] = nbytes / best / 1e9
+    return out
 
 
 def checksum_benchmark(work: Path, args) -> dict:
@@ -381,7 +391,8 @@ def checksum_benchmark(work: Path, args) -> dict:
 
 def print_checksum_table(r: dict) -> None:
     ms = r["in_process_ms_per_batch"]
-    print(f"crc32c alone: {r['crc32c_gb_per_s']:.1f} GB/s; micro-batch {r['micro_batch_bytes'] / 1e6:.1f} MB")
+    rates = ", ".join(f"{k} {v:.1f} GB/s" for k, v in r["crc32c_gb_per_s"].items())
+    print(f"one core: {rates}; micro-batch {r['micro_batch_bytes'] / 1e6:.1f} MB")
     print(f"| read | checked | unchecked | checked / unchecked |\n|---|---|---|---|\n"
           f"| one process, ms per batch (warm) | {ms['checked']:.2f} | {ms['unchecked']:.2f} "
           f"| {r['in_process_ratio_checked_vs_unchecked']:.3f} |")

@@ -9,8 +9,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import google_crc32c
-
+from cache.checksum import crc32c, crc32c_hex
 from cache.errors import CacheError, CacheNotFoundError
 from wamcore.faults import fault_point
 from wamcore.processes import owner_tag
@@ -88,10 +87,10 @@ def read_json(path: str | Path) -> Any:
 
 def crc32c_file(path: str | Path, block: int = 1 << 24) -> str:
     """CRC-32C of a file as 8 hex digits. The shard checksum: it detects corruption (as zarr's own shard
-    index checksum does), runs at several GB/s (hardware instruction) and google-crc32c is a zarr
-    dependency; sha256 would cost ~5x more of the write stage."""
+    index checksum does) and runs at ~10 GB/s (hardware instruction, cache.checksum); sha256 would cost
+    ~5x more of the write stage."""
     crc = 0
     with open(path, "rb") as f:
         while chunk := f.read(block):
-            crc = google_crc32c.extend(crc, chunk)
-    return f"{crc:08x}"
+            crc = crc32c(chunk, crc)
+    return crc32c_hex(crc)

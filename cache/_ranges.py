@@ -13,7 +13,7 @@ the end as little-endian uint64 (offset, nbytes) pairs + CRC-32C; inner ``bytes`
 for any other array metadata ``FrameRangeReader.supports`` is False and the reader slices through zarr instead.
 
 With the inner ``crc32c`` codec (schema version 2) every frame's chunk ends with the CRC-32C of its stored
-bytes; both readers check it for each chunk they read (``google_crc32c``: the CPU's CRC instruction) and raise
+bytes; both readers check it for each chunk they read (``cache.checksum``: the CPU's CRC instruction) and raise
 CacheDamagedError naming the array, shard and frame. A shard object missing from a finished store, or one
 whose index has no chunk for a frame, is damage too: never the fill value (black images, NaN features).
 """
@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import errno
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
-import google_crc32c
 import numpy as np
 
 from cache._io import IOV_MAX
+from cache.checksum import crc32c
 from cache.errors import CacheDamagedError, CacheError
 from cache.location import CacheLocation
 
@@ -37,13 +38,13 @@ CRC_NBYTES = 4  # the crc32c codec's trailer: little-endian uint32
 
 def crc32c_trailer(data: memoryview | bytes) -> bytes:
     """The 4 bytes zarr's ``crc32c`` codec appends to ``data``."""
-    return (google_crc32c.value(data) & 0xFFFFFFFF).to_bytes(CRC_NBYTES, "little")
+    return crc32c(data).to_bytes(CRC_NBYTES, "little")
 
 
 def check_chunk_crc(body: memoryview | bytes, trailer: memoryview | bytes, *, store: str, array: str,
                     shard: int, frame: int, key: str) -> None:
     """Raise CacheDamagedError unless ``trailer`` is the CRC-32C of ``body`` (one frame's stored chunk)."""
-    got = google_crc32c.value(body) & 0xFFFFFFFF
+    got = crc32c(body)
     want = int.from_bytes(bytes(trailer), "little")
     if got != want:
         raise CacheDamagedError("chunk checksum mismatch", path=store, array=array, shard=shard, frame=frame,
@@ -103,7 +104,7 @@ def parse_shard_index(data: bytes, frames_per_shard: int, shard: int, where: str
     if len(data) != shard_index_nbytes(frames_per_shard):
         raise CacheDamagedError("the shard object is shorter than its index", path=where, shard=shard)
     body, crc = data[:-4], int.from_bytes(data[-4:], "little")
-    if google_crc32c.value(body) != crc:
+    if crc32c(body) != crc:
         raise CacheDamagedError("shard index checksum mismatch (corrupted object)", path=where, shard=shard)
     return np.frombuffer(body, "<u8").reshape(frames_per_shard, 2)
 
@@ -112,7 +113,7 @@ def encode_shard_index(entries: np.ndarray) -> bytes:
     """The index bytes of a shard object from its (P, 2) (offset, nbytes) table: little-endian uint64 pairs
     followed by their CRC-32C (the ``bytes`` + ``crc32c`` index codecs)."""
     body = np.ascontiguousarray(entries, "<u8").tobytes()
-    return body + (google_crc32c.value(body) & 0xFFFFFFFF).to_bytes(4, "little")
+    return body + crc32c(body).to_bytes(4, "little")
 
 
 def frame_shard_buffers(metadata: dict[str, Any], frames_per_shard: int, frames: np.ndarray) -> list[memoryview] | None:
@@ -318,6 +319,8 @@ class LocalFrameReader:
         # Page-cache-only first reads (Linux >= 4.14 buffered reads; off where the platform lacks them).
         self.nowait = hasattr(os, "RWF_NOWAIT") and hasattr(os, "posix_fadvise")
         self.runs = 0  # runs of frames filled (counted by the caller, CacheReader)
+        self._checks: list[Future] = []  # this batch's checksum checks, run by the checksum thread
+        self._check_pool: tuple[int, ThreadPoolExecutor] | None = None  # (pid, pool): made in the reading process
 
     @property
     def supports(self) -> bool:
@@ -362,6 +365,7 @@ class LocalFrameReader:
         frames, first = np.unique(slots[used], return_index=True)
         first_slot = dict(zip(frames.tolist(), used[first].tolist()))  # frame -> the slot it is read into
         fds: list[int] = []
+        self._checks = []
         try:
             todo = []  # (fd, path, group)
             for k, a, b in shard_segments(runs, self.P):
@@ -376,6 +380,9 @@ class LocalFrameReader:
         finally:
             for fd in fds:
                 os.close(fd)
+            checks, self._checks = self._checks, []
+            for c in checks:  # every check has finished before the batch is handed on (or the first failure)
+                c.result()
         # Slots of frames used twice in the batch get a copy of the slot the frame was read into.
         src = used[first][np.searchsorted(frames, slots[used])]
         for d, s in zip(used[src != used].tolist(), src[src != used].tolist()):
@@ -476,7 +483,8 @@ class LocalFrameReader:
     def _read_raw_group(self, fd: int, path: str, group: list[tuple[int, int, int]], first_slot: dict[int, int],
                         flat: np.ndarray, *, nowait: bool) -> bool:
         """An uncompressed group read by one preadv straight into its slots; with chunk checksums each slot's
-        buffer is followed by a 4-byte one for its CRC-32C, checked once the read is complete."""
+        buffer is followed by a 4-byte one for its CRC-32C, checked by the checksum thread while the next group
+        is read (``read_into`` waits for every check before it returns)."""
         stored = self.frame_nbytes + (CRC_NBYTES if self.crc else 0)
         for f, _, nbytes in group:
             if nbytes != stored:
@@ -490,6 +498,17 @@ class LocalFrameReader:
         crcs = [trailers[i * CRC_NBYTES : (i + 1) * CRC_NBYTES] for i in range(len(group))]
         if not self._preadv(fd, path, [b for pair in zip(slots, crcs) for b in pair], group[0][1], nowait):
             return False
-        for (f, _, _), body, trailer in zip(group, slots, crcs):
-            self._check(body, trailer, f)
+        checks = [(f, body, trailer) for (f, _, _), body, trailer in zip(group, slots, crcs)]
+        self._checks.append(self._checker().submit(self._check_all, checks))
         return True
+
+    def _check_all(self, checks: list[tuple[int, memoryview, memoryview]]) -> None:
+        for f, body, trailer in checks:
+            self._check(body, trailer, f)
+
+    def _checker(self) -> ThreadPoolExecutor:
+        """This process's checksum thread: a group's CRC-32C is computed while the next group is read (both
+        release the GIL), so on a read that waits for storage the check costs next to no time."""
+        if self._check_pool is None or self._check_pool[0] != os.getpid():
+            self._check_pool = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="wam-crc32c"))
+        return self._check_pool[1]

@@ -28,6 +28,19 @@ class CacheError(ValueError):
             parts.append(f"(expected {expected!r}, got {actual!r})")
         super().__init__(" ".join(parts))
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Exactly this error after a pickle round trip (a DataLoader worker sends it to the trainer): the
+        # default would call __init__ again with the finished message, prefixing the path a second time.
+        return (_rebuild, (type(self), str(self), dict(self.__dict__)))
+
+
+def _rebuild(cls: type[CacheError], message: str, attrs: dict[str, Any]) -> CacheError:
+    base = OSError if issubclass(cls, OSError) else Exception  # OSError's subclasses need OSError's __new__
+    err = base.__new__(cls, message)
+    base.__init__(err, message)
+    err.__dict__.update(attrs)
+    return err
+
 
 class CacheNotFoundError(CacheError, FileNotFoundError):
     """No cache (or no file the cache needs) exists at ``path``."""

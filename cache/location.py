@@ -30,9 +30,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
-import google_crc32c
 
 from cache._io import atomic_write_bytes, crc32c_file
+from cache.checksum import crc32c, crc32c_hex
 from cache.errors import CacheError, CacheNotFoundError, CacheWriteError
 
 _CRC_BLOCK = 1 << 24  # 16 MiB per streamed read when checksumming a remote object
@@ -274,8 +274,8 @@ class CacheLocation:
         crc = 0
         with self._remote(key, "read"), self.fs.open(self.key(key), "rb", block_size=_CRC_BLOCK) as f:
             while chunk := f.read(_CRC_BLOCK):
-                crc = google_crc32c.extend(crc, chunk)
-        return f"{crc:08x}"
+                crc = crc32c(chunk, crc)
+        return crc32c_hex(crc)
 
     def list_files(self, prefix: str = "") -> dict[str, int]:
         """Every file under ``prefix`` (recursive): relative key -> size in bytes."""

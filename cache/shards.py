@@ -7,7 +7,6 @@ bytes it checksummed).
 
 from __future__ import annotations
 
-import google_crc32c
 import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
@@ -15,6 +14,7 @@ from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import MemoryStore
 
 from cache import schema
+from cache.checksum import crc32c, crc32c_hex
 from cache.errors import CacheLayoutError
 
 
@@ -98,5 +98,5 @@ def crc32c_buffers(buffers: list) -> str:
     """CRC-32C of the concatenation of ``buffers`` (the object as stored) as 8 hex digits."""
     crc = 0
     for b in buffers:
-        crc = google_crc32c.extend(crc, memoryview(b))
-    return f"{crc & 0xFFFFFFFF:08x}"
+        crc = crc32c(memoryview(b).cast("B"), crc)
+    return crc32c_hex(crc)

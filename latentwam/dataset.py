@@ -20,7 +20,8 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from cache.reader import CacheReader
 
 from latentwam.config import DataConfig
-from latentwam.shared_slots import SharedBatchSlots, SlotDataset, SlotLoader, SlotPlan, collate, size_slots
+from latentwam.shared_slots import (CheckedLoader, SharedBatchSlots, SlotDataset, SlotLoader, SlotPlan, collate,
+                                    size_slots)
 from wamcore.processes import die_with_parent
 
 
@@ -79,10 +80,11 @@ def _as_is(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def build_loader(dataset: Dataset, sampler: Sampler | Sequence[int] | None, *, batch_size: int, cfg: DataConfig,
                  device: torch.device, seed: int = 0, drop_last: bool = True,
-                 plan: SlotPlan | None = None) -> DataLoader | SlotLoader:
+                 plan: SlotPlan | None = None) -> DataLoader | CheckedLoader:
     """The DataLoader with the configured workers, start method, pinning and prefetch; for a SlotDataset
     (CacheDataset) with workers and ``cfg.shared_batches``, wrapped in a SlotLoader with the slots of
-    ``size_slots`` (or of ``plan`` when given), or the plain DataLoader when none fit.
+    ``size_slots`` (or of ``plan`` when given), else (with workers) in a CheckedLoader, so that a worker's
+    read error reaches the caller as itself.
 
     The loader gets its own generator so that creating an iterator never draws from the global torch RNG
     (the base seed of the workers would otherwise consume it and break bit-exact resume).
@@ -122,7 +124,9 @@ def build_loader(dataset: Dataset, sampler: Sampler | Sequence[int] | None, *, b
         generator=torch.Generator().manual_seed(seed),
         **kwargs,
     )
-    return loader if slots is None else SlotLoader(loader, slots, pin=pin)
+    if slots is not None:
+        return SlotLoader(loader, slots, pin=pin)
+    return CheckedLoader(loader) if workers > 0 and isinstance(dataset, SlotDataset) else loader
 
 
 def batch_bytes(batch: dict[str, torch.Tensor]) -> int:

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from cache.errors import CacheError
 from wamcore.config import ConfigError
 
 from latentwam.config import DataConfig
@@ -144,6 +145,7 @@ def local_world_size() -> int:
 _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float16): torch.float16,
                  np.dtype(np.float32): torch.float32, np.dtype(np.bool_): torch.bool}
 SLOT_KEY = "_slot"  # (worker, slot, generation) of a batch whose bulk arrays are in SharedBatchSlots
+WORKER_ERROR_KEY = "_worker_error"  # the batch of a worker whose read failed: the error, raised by CheckedLoader
 
 
 class SharedBatchRetainedError(RuntimeError):
@@ -167,16 +169,26 @@ class SlotDataset(Dataset):
     def read_batch(self, items: np.ndarray, out: dict[str, np.ndarray] | None) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
-    def __getitems__(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, Any]:
         # One batch read per micro-batch; the DataLoader hands the result to `collate` as is.
         items = np.asarray(indices, np.int64)
         info = torch.utils.data.get_worker_info()
-        if self.slots is None or info is None:
+        if info is None:
+            return self.read_batch(items, None)
+        try:
+            return self._read_in_worker(items, info.id)
+        except (CacheError, OSError) as exc:
+            # Sent as the batch, raised as itself in the reading process (CheckedLoader): the DataLoader
+            # would re-raise it as a new error whose message is the worker's whole traceback.
+            return {WORKER_ERROR_KEY: exc}
+
+    def _read_in_worker(self, items: np.ndarray, worker: int) -> dict[str, np.ndarray]:
+        if self.slots is None:
             return self.read_batch(items, None)
         # The DataLoader keeps at most prefetch_factor batches per worker in flight and returns them in
         # order, so with slots_needed(prefetch_factor) slots a batch's slot is rewritten only once the batch
         # after the next has been requested (build_loader sizes them).
-        w, n = info.id, self._calls
+        w, n = worker, self._calls
         self._calls = n + 1
         s = n % self.slots.slots_per_worker
         self.slots.generation[w, s] = -1
@@ -194,13 +206,42 @@ class SlotDataset(Dataset):
         return state
 
 
-def collate(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """numpy batch (from ``__getitems__``) -> tensors, zero-copy."""
+def collate(batch: dict[str, Any]) -> dict[str, Any]:
+    """numpy batch (from ``__getitems__``) -> tensors, zero-copy; a worker's error passes through as is."""
+    if WORKER_ERROR_KEY in batch:
+        return batch
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
 
 
+class CheckedLoader:
+    """A DataLoader with workers whose read errors (a damaged or missing shard: ``CacheError``; ``OSError``)
+    are raised in the reading process as the very error the worker hit, with its path, array and frame,
+    instead of the DataLoader's re-raise of the worker's traceback text. Iterates like the DataLoader it
+    wraps and forwards its attributes."""
 
-class SlotLoader:
+    def __init__(self, loader: DataLoader):
+        self.loader = loader
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __getattr__(self, name: str) -> Any:  # dataset, sampler, batch_size, num_workers, ...
+        if "loader" not in self.__dict__:
+            raise AttributeError(name)
+        return getattr(self.__dict__["loader"], name)
+
+    def _batches(self) -> Iterator[dict[str, Any]]:
+        for batch in self.loader:
+            if WORKER_ERROR_KEY in batch:
+                raise batch[WORKER_ERROR_KEY]
+            yield batch
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return self._batches()
+
+
+
+class SlotLoader(CheckedLoader):
     """The DataLoader of a dataset with shared slots: batches arrive with their slot number, and the bulk
     arrays are put back in as views of the slot (zero-copy; on CUDA with pinning, a pinned copy, so the
     slot is free at once). Iterates like the DataLoader it wraps.
@@ -211,19 +252,12 @@ class SlotLoader:
     unnoticed."""
 
     def __init__(self, loader: DataLoader, slots: SharedBatchSlots, *, pin: bool):
-        self.loader, self.slots, self.pin = loader, slots, pin
-
-    def __len__(self) -> int:
-        return len(self.loader)
-
-    def __getattr__(self, name: str) -> Any:  # dataset, sampler, batch_size, num_workers, ...
-        if "loader" not in self.__dict__:
-            raise AttributeError(name)
-        return getattr(self.__dict__["loader"], name)
+        super().__init__(loader)
+        self.slots, self.pin = slots, pin
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         handed: deque = deque()  # (batch number, weakrefs of its slot views), the last two batches
-        for n, batch in enumerate(self.loader):
+        for n, batch in enumerate(self._batches()):
             w, s, gen = (int(x) for x in batch.pop(SLOT_KEY))
             assert int(self.slots.generation[w, s]) == gen, (w, s, gen)  # our own invariant (in-order, bounded)
             batch = collate(batch)  # the small arrays came as numpy (pickled by value), see build_loader

@@ -15,7 +15,7 @@
 # and the exit status is non-zero when any failed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-WHEELS=(zarr==3.1.6 numcodecs==0.16.6 donfig==0.8.1.post1 google-crc32c==1.9.1)
+WHEELS=(zarr==3.1.6 numcodecs==0.16.6 donfig==0.8.1.post1 google-crc32c==1.9.1 crc32c==2.9.post0)
 
 if [[ "${1:-}" == "--prepare" ]]; then
   rm -rf .whl && mkdir -p .whl

@@ -165,26 +165,32 @@ def trainer_cache(demo_dataset, tmp_path_factory):
     return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
 
 
-def _run(cache, out, test_logs):
+def _run(cache, out, test_logs, *sets):
     return CliRunner().invoke(train_cli, ["run", "--config", DEMO, "--cache", str(cache), "--out", str(out),
                                           "--quiet", *_sets(*FAST, f"data.val_logs={json.dumps(test_logs)}",
-                                                            "train.max_steps=2")], prog_name="wam-train")
+                                                            "train.max_steps=2", *sets)], prog_name="wam-train")
 
 
-@pytest.mark.parametrize("name", [schema.FEATURES, schema.IMAGES])
-def test_training_on_a_cache_with_a_deleted_shard_stops_naming_it(trainer_cache, tmp_path, name):
+# In the trainer's process, in a DataLoader worker with shared batch slots, and in one without them (the
+# DataLoader's own transfer): the same one line, naming the shard (a worker's error is sent as the batch).
+@pytest.mark.parametrize("name, sets", [
+    (schema.FEATURES, ()), (schema.IMAGES, ()),
+    (schema.FEATURES, ("data.num_workers=1", "data.shared_batches=true")),
+    (schema.IMAGES, ("data.num_workers=1", "data.shared_batches=false")),
+], ids=["features-main", "images-main", "features-worker-slots", "images-worker-plain"])
+def test_training_on_a_cache_with_a_deleted_shard_stops_naming_it(trainer_cache, tmp_path, name, sets):
     src, _, test_logs = trainer_cache
     bad = tmp_path / "bad.zarr"
     shutil.copytree(src, bad)
     layout = CacheReader(bad).layout
     for k in range(layout.num_shards):  # every shard: whichever the first batches read
         (bad / schema.shard_chunk_key(schema.array_specs(layout)[name], k)).unlink()
-    r = _run(bad, tmp_path / "run", test_logs)
+    r = _run(bad, tmp_path / "run", test_logs, *sets)
     assert r.exit_code == 2 and "Traceback" not in r.stderr, (r.exit_code, r.stderr, r.exception)
     line = r.stderr.strip().splitlines()[-1]  # after the start prints: one error line
     assert line.startswith("wam-train: error: "), r.stderr
     assert f"{bad}: damaged cache: array '{name}' shard" in line and "shard object is missing" in line, line
-    assert "non-finite" not in line
+    assert "non-finite" not in line and line.count("damaged cache") == 1, line
 
 
 def test_training_on_an_unchecked_cache_says_so(trainer_cache, tmp_path):
