@@ -57,6 +57,20 @@ CROP_HW: tuple[int, int] = (224, 448)
 """(height, width) of the centre crop the encoder sees (paper App. B.1; 16 x 32 patches of 14 px)."""
 
 
+def ego_status_row(driving_command: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
+    """(NUM_EGO_STATUS,) float32 ego-status row ``[command one-hot (4), vx, vy, ax, ay]`` from NAVSIM's
+    ``EgoStatus`` fields (``driving_command`` one-hot, ``ego_velocity``, ``ego_acceleration``), as the cache
+    stores it and the model reads it."""
+    row = np.concatenate([np.asarray(driving_command, np.float32).reshape(NUM_COMMANDS),
+                          np.asarray(velocity, np.float32).reshape(2), np.asarray(acceleration, np.float32).reshape(2)])
+    return row.astype(np.float32, copy=False)
+
+
+def command_index(driving_command: np.ndarray) -> int:
+    """Index in ``COMMAND_NAMES`` of a driving-command one-hot (the sample's ``command``)."""
+    return int(np.argmax(np.asarray(driving_command)))
+
+
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     """Wrap angles to [-pi, pi] the way NAVSIM does (``atan2(sin a, cos a)``), in float64."""
     a = np.asarray(angle, dtype=np.float64)

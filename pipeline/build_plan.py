@@ -309,6 +309,23 @@ def preprocess_record(pp: PreprocessConfig) -> dict[str, Any]:
             "teacher_pose_input": "camera-to-world relative to view 0 (OpenCV axes)"}
 
 
+def preprocess_from_record(record: Any, *, source: str) -> PreprocessConfig:
+    """The PreprocessConfig a ``preprocess_record`` describes (a cache's, or the one a checkpoint kept of its
+    training cache), so that images met later (an agent's raw camera images) are cut exactly as the training
+    crops were. ``source`` names where the record came from, for the error."""
+    keys = ("source_size_wh", "resize_size_wh", "crop_size_wh", "interpolation")
+    if not isinstance(record, dict) or any(k not in record for k in keys):
+        raise PipelineError(f"no usable preprocessing record (expected the keys {list(keys)}, got {record!r})",
+                            path=source)
+    try:
+        hw = {k: (int(record[k][1]), int(record[k][0])) for k in keys[:3]}  # on disk (width, height)
+        return PreprocessConfig(source_hw=hw["source_size_wh"], resize_hw=hw["resize_size_wh"],
+                                crop_hw=hw["crop_size_wh"], interpolation=record["interpolation"])
+    except (TypeError, ValueError, IndexError) as exc:
+        raise PipelineError(f"preprocessing record {record!r} does not describe a resize and crop ({exc})",
+                            path=source) from None
+
+
 def resolve_inputs(cfg: BuildConfig):
     """(data_root, data_split, scene_filter) without reading any log: a missing data root, an unknown split
     and logs named by the split but absent fail here, at once."""

@@ -143,7 +143,7 @@ class FrameRecord:
     @property
     def command(self) -> int:
         """Index of the driving command in cache.sample.COMMAND_NAMES."""
-        return int(np.argmax(self.driving_command))
+        return contract.command_index(self.driving_command)
 
     @property
     def has_route(self) -> bool:
@@ -155,13 +155,7 @@ class FrameRecord:
         one-hot, vx, vy, ax, ay); all NaN when the entry's dynamics or command are unusable."""
         if not self.ego_known:
             return np.full(contract.NUM_EGO_STATUS, np.nan, np.float32)
-        return np.concatenate(
-            [
-                self.driving_command.astype(np.float32),
-                self.velocity.astype(np.float32),
-                self.acceleration.astype(np.float32),
-            ]
-        )
+        return contract.ego_status_row(self.driving_command, self.velocity, self.acceleration)
 
 
 def _as_array(value: Any, shape: tuple[int, ...], what: str, *, path, token, camera=None) -> np.ndarray:

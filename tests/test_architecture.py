@@ -9,11 +9,12 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("cache", "wamcore", "pipeline", "latentwam")
+PACKAGES = ("cache", "wamcore", "pipeline", "latentwam", "navsim_agent")
 LAZY_IMPORTS_ALLOWED = {"pipeline.cli", "latentwam.cli"}
-# What each package may import of the others (itself always).
+# What each package may import of the others (itself always). The NAVSIM agent is the adapter above both
+# sides (the build's preprocessing and log reader, the trained model); nothing imports it.
 ALLOWED = {"wamcore": set(), "cache": {"wamcore"}, "pipeline": {"cache", "wamcore"},
-           "latentwam": {"cache", "wamcore"}}
+           "latentwam": {"cache", "wamcore"}, "navsim_agent": {"cache", "wamcore", "pipeline", "latentwam"}}
 
 
 def _modules() -> dict[str, ast.Module]:

@@ -163,9 +163,33 @@ class LatentWAM(nn.Module):
         """
         self._check_batch(batch, need_features=self.geometry_kv is not None)
         cur = self.config.current_index
-        enc = self.encoder(batch["images"][:, cur], attention_layers=attention_layers, return_patches=False)
-        world = self._world_status(enc, batch["ego_status"][:, cur : cur + 1], self.ego_encoder)  # (B, 1, L, D)
-        candidates, plan = self.trajectory_decoder(self._planner_memory(world[:, 0], batch), batch["command"])
+        return self._plan_frame(batch["images"][:, cur], batch["ego_status"][:, cur], batch["command"], batch,
+                                attention_layers=attention_layers)
+
+    def plan_current(self, images: torch.Tensor, ego_status: torch.Tensor, command: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``plan`` from the current frame alone, for an agent that has no other frames: ``images`` uint8
+        (B, M, H, W, 3) in the model's camera order, ``ego_status`` (B, 8) in the sample contract's layout,
+        ``command`` long (B,). Not for 'concat' geometry (it needs the teacher's features of the frame)."""
+        cfg = self.config
+        if self.geometry_kv is not None:
+            raise ModelInputError("features", "not needed: model.geometry.mode 'off' or 'distill'",
+                                  "model.geometry.mode 'concat' plans from teacher features too")
+        want = (cfg.num_cameras, *cfg.encoder.crop_hw, 3)
+        if images.ndim != 5 or tuple(images.shape[1:]) != want:
+            raise ModelInputError("images", f"(B, {', '.join(map(str, want))})", str(tuple(images.shape)))
+        b = images.shape[0]
+        if tuple(ego_status.shape) != (b, cfg.ego.status_dim):
+            raise ModelInputError("ego_status", str((b, cfg.ego.status_dim)), str(tuple(ego_status.shape)))
+        if tuple(command.shape) != (b,):
+            raise ModelInputError("command", str((b,)), str(tuple(command.shape)))
+        return self._plan_frame(images, ego_status, command, {})
+
+    def _plan_frame(self, images: torch.Tensor, ego_status: torch.Tensor, command: torch.Tensor, batch: dict, *,
+                    attention_layers: int = 0) -> dict[str, torch.Tensor]:
+        """SCWE on one frame's views (B, M, H, W, 3) + ego encoder on its status (B, 8) + trajectory decoder."""
+        enc = self.encoder(images, attention_layers=attention_layers, return_patches=False)
+        world = self._world_status(enc, ego_status[:, None], self.ego_encoder)  # (B, 1, L, D)
+        candidates, plan = self.trajectory_decoder(self._planner_memory(world[:, 0], batch), command)
         out = {"trajectory": plan, "trajectory_candidates": candidates}
         if attention_layers:
             out["attention"] = enc["attention"]
