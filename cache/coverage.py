@@ -12,7 +12,8 @@ whole samples instead of batches:
 * L_ego: a frame i >= 1 has a finite ego status (images not needed).
 
 A frame is *valid* when it exists (the sample reaches it in its log) and ``frame_valid`` is set: all cameras
-decoded and finite teacher features.
+decoded and finite teacher features. A cache built without a teacher (``--teacher none``) has valid frames
+(all cameras decoded) but no features: no sample gets L_align and the ``features`` coverage is 0.
 """
 
 from __future__ import annotations
@@ -48,6 +49,12 @@ class CoverageArrays:
     frame_has_images: np.ndarray  # (F,) bool: all cameras decoded
     ego_finite: np.ndarray  # (F,) bool: finite ego status
     trajectory_finite: np.ndarray  # (N,) bool: all 8 target poses finite
+    has_features: bool = True  # False: a cache built without a teacher (no frame has features)
+
+    @property
+    def frame_has_features(self) -> np.ndarray:
+        """(F,) bool: the frame is valid and has teacher features."""
+        return self.frame_valid & self.has_features
 
     @property
     def current_index(self) -> int:
@@ -74,13 +81,15 @@ def read_coverage_arrays(path: str | Path | CacheLocation) -> CoverageArrays:
 
     frames = read_frames_table(loc)
     return coverage_arrays(layout.frame_offsets, arr(schema.SAMPLE_FRAMES), arr(schema.FRAME_VALID),
-                           frames.reason, arr(schema.EGO_STATUS), arr(schema.SAMPLE_TRAJECTORY))
+                           frames.reason, arr(schema.EGO_STATUS), arr(schema.SAMPLE_TRAJECTORY),
+                           has_features=layout.features)
 
 
 def coverage_arrays(frame_offsets: tuple[int, ...], sample_frames: np.ndarray, frame_valid: np.ndarray,
-                    frame_reasons: list[str], ego_status: np.ndarray, sample_trajectory: np.ndarray
-                    ) -> CoverageArrays:
-    """CoverageArrays from the arrays as stored (``ego_status`` (F, 8), ``sample_trajectory`` (N, 8, 3))."""
+                    frame_reasons: list[str], ego_status: np.ndarray, sample_trajectory: np.ndarray,
+                    *, has_features: bool = True) -> CoverageArrays:
+    """CoverageArrays from the arrays as stored (``ego_status`` (F, 8), ``sample_trajectory`` (N, 8, 3));
+    ``has_features`` False for a cache built without a teacher."""
     traj = np.asarray(sample_trajectory, np.float32)
     return CoverageArrays(
         frame_offsets=tuple(int(o) for o in frame_offsets),
@@ -89,6 +98,7 @@ def coverage_arrays(frame_offsets: tuple[int, ...], sample_frames: np.ndarray, f
         frame_has_images=np.isin(np.asarray(frame_reasons, dtype=object), IMAGE_REASONS).astype(bool),
         ego_finite=np.asarray(np.isfinite(np.asarray(ego_status, np.float32)).all(axis=-1)),
         trajectory_finite=np.asarray(np.isfinite(traj.reshape(len(traj), -1)).all(axis=1)),
+        has_features=has_features,
     )
 
 
@@ -103,7 +113,7 @@ def frame_offset_coverage(arrays: CoverageArrays, samples: np.ndarray | None = N
     fr = arrays.sample_frames if samples is None else arrays.sample_frames[samples]
     exists = fr >= 0
     images = arrays.per_sample(arrays.frame_has_images, samples)
-    features = arrays.per_sample(arrays.frame_valid, samples)
+    features = arrays.per_sample(arrays.frame_has_features, samples)
     return {str(off): {"exists": _fraction(exists[:, t]), "images": _fraction(images[:, t]),
                        "features": _fraction(features[:, t])}
             for t, off in enumerate(arrays.frame_offsets)}
@@ -118,7 +128,8 @@ def supervision_units(arrays: CoverageArrays, samples: np.ndarray | None = None,
     traj = arrays.trajectory_finite if samples is None else arrays.trajectory_finite[samples]
     if traj_missing_camera == "drop":
         traj = traj & valid[:, cur]
-    align = valid if world_model else valid[:, cur:cur + 1]
+    aligned = arrays.per_sample(arrays.frame_has_features, samples)  # valid frames that have features
+    align = aligned if world_model else aligned[:, cur:cur + 1]
     seen = np.logical_or.accumulate(valid[:, :-1], axis=1)  # some valid frame j <= i - 1
     wm = valid[:, 1:] & seen
     ego = arrays.per_sample(arrays.ego_finite, samples)[:, 1:]

@@ -67,6 +67,11 @@ class CacheLayoutError(CacheError):
     """Data handed to the writer does not match the store's layout (shape, dtype, shard range)."""
 
 
+class CacheNoFeaturesError(CacheError):
+    """Teacher features were asked of a cache built without a teacher (``wam-cache build --teacher none``),
+    which has none: such a cache serves evaluation and prediction, not training with geometry distillation."""
+
+
 class SampleNotFoundError(CacheError, LookupError):
     """A sample asked for by index or token is not in the cache: an index out of range or an unknown token.
     ``sample`` is what was asked for; ``closest`` the most similar tokens of the cache (for a token). A

@@ -34,10 +34,10 @@ from wamcore.processes import owner_alive
 
 
 def _coverage_fields(frames: FrameTable, samples: SampleTable, frame_valid: np.ndarray, ego_status: np.ndarray,
-                     frame_offsets: tuple[int, ...]) -> dict[str, Any]:
+                     layout: schema.CacheLayout) -> dict[str, Any]:
     """The report's coverage: per offset, per loss term (cache.coverage), and the warnings they call for."""
-    arrays = coverage_arrays(frame_offsets, samples.frame_indices, frame_valid, frames.reason, ego_status,
-                             samples.trajectory)
+    arrays = coverage_arrays(layout.frame_offsets, samples.frame_indices, frame_valid, frames.reason, ego_status,
+                             samples.trajectory, has_features=layout.features)
     offsets = frame_offset_coverage(arrays)
     warning = future_images_warning(offsets)
     return {"frame_offset_coverage": offsets, "supervision_coverage": supervision_coverage(arrays),
@@ -203,7 +203,7 @@ def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
     write_frames_table(loc, frames)
     report = _build_report(frames, samples, valid)
     ego_status = np.asarray(open_array(w.group, schema.EGO_STATUS, loc.display())[...])
-    report.update(_coverage_fields(frames, samples, valid, ego_status, w.layout.frame_offsets))
+    report.update(_coverage_fields(frames, samples, valid, ego_status, w.layout))
     report.update(_input_fields(frames, ego_status, w.group.attrs.get(schema.ATTR_EXCLUDED_SAMPLES)))
     loc.write_bytes(schema.BUILD_REPORT, json_bytes(report))
     remove_stale_temporaries(loc, every_shard_done=True)

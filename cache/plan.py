@@ -28,7 +28,8 @@ PENDING = "pending"  # frame-table reason before finalize
 
 @dataclass(frozen=True)
 class FrameStatus:
-    """Outcome of one frame: ``valid`` means its teacher features are stored."""
+    """Outcome of one frame: ``valid`` means it is usable for planning: every camera decoded and, in a store
+    with features, its teacher features stored and finite (a store without features has none to fail)."""
 
     valid: bool
     reason: str = schema.REASON_OK
@@ -163,6 +164,9 @@ def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
     named: list[str] = []
     for k in differ:
         stored, asked = attrs.get(k), mine.get(k)
+        if k == schema.ATTR_LAYOUT and isinstance(stored, dict) and isinstance(asked, dict):
+            # A store with features leaves the key out of its layout: name it with both values all the same.
+            stored, asked = schema.explicit_layout_record(stored), schema.explicit_layout_record(asked)
         if isinstance(stored, dict) and isinstance(asked, dict):
             keys = sorted(x for x in set(stored) | set(asked) if stored.get(x) != asked.get(x))
             named += [f"{k}.{x} (stored {stored.get(x)!r}, this build {asked.get(x)!r})" for x in keys] or [k]

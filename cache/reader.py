@@ -36,7 +36,8 @@ from cache import schema
 from cache._ranges import FrameRangeReader, LocalFrameReader
 from cache._ranges import missing_shard
 from cache._store import open_array, open_root, read_layout, read_whole, schema_version
-from cache.errors import CacheDamagedError, CacheError, CacheIncompleteError, CacheLayoutError, SampleNotFoundError
+from cache.errors import (CacheDamagedError, CacheError, CacheIncompleteError, CacheLayoutError, CacheNoFeaturesError,
+                          SampleNotFoundError)
 from cache.index import read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
 
@@ -66,7 +67,8 @@ class CacheReader:
     ``images`` (T, M, H, W, 3) uint8, ``features`` (T, M, S, D), ``intrinsics``, ``cam2ego``, ``ego_status``,
     ``frame_mask`` (T,), ``ego_valid`` (T,), ``trajectory`` (8, 3), ``trajectory_valid`` (), ``command``, ``current_index``,
     ``sample_index``; batches add a leading (B,) axis. ``images=False`` / ``features=False`` leave those keys
-    out and never touch their arrays. ``max_gap`` merges runs separated by at most that many frames.
+    out and never touch their arrays. A cache built without a teacher (``has_features`` False) is read with
+    ``features=False``; a batch read with features from it raises CacheNoFeaturesError. ``max_gap`` merges runs separated by at most that many frames.
     ``path`` is a directory or an fsspec URL; ``storage_options`` go to fsspec for a URL (endpoint,
     credentials; by default fsspec's and the AWS SDK's environment configuration apply). ``ranged_reads=False``
     reads a remote store through zarr's own slicing instead of coalesced ranged GETs (cache._ranges).
@@ -107,7 +109,9 @@ class CacheReader:
         for name in schema.PLAN_ARRAYS + (schema.FRAME_VALID,):
             st[name] = read_whole(open_array(group, name, self.path), name, self.path)
         st["frame_valid_np"] = np.asarray(st[schema.FRAME_VALID], bool)
-        for name, wanted in ((schema.IMAGES, self.load_images), (schema.FEATURES, self.load_features)):
+        # A store without features has no array to open: asking it for features fails in get_batch.
+        with_features = self.load_features and layout.features
+        for name, wanted in ((schema.IMAGES, self.load_images), (schema.FEATURES, with_features)):
             st[name] = open_array(group, name, self.path) if wanted else None
             ranged = None
             if wanted and not loc.is_local and self.ranged_reads:
@@ -133,6 +137,11 @@ class CacheReader:
     @property
     def schema_version(self) -> int:
         return self._open()["schema_version"]
+
+    @property
+    def has_features(self) -> bool:
+        """Whether the cache holds teacher features (False: built with ``--teacher none``)."""
+        return self.layout.features
 
     @property
     def chunk_checksums(self) -> bool:
@@ -301,6 +310,10 @@ class CacheReader:
         and that view returned, e.g. a DataLoader worker's shared-memory slot."""
         st = self._open()
         L: schema.CacheLayout = st["layout"]
+        if self.load_features and not L.features:
+            raise CacheNoFeaturesError(
+                "this cache holds no teacher features (built with --teacher none): read it with features=False "
+                "(evaluation and prediction need none), or build the cache with a teacher", path=self.path)
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         N = L.num_samples
         if idx.size and (idx.min() < -N or idx.max() >= N):

@@ -10,6 +10,10 @@ Two kinds of arrays:
   ``frames_per_shard`` frames, so shard ``k`` covers frames ``[k * P, min((k + 1) * P, F))``.
 * **plan-owned** (calibration, ego status, poses, timestamps, sample references and targets): known from the
   logs before any image is decoded and written once, when the store is created, from the plan.
+
+A store built without a teacher (``wam-cache build --teacher none``, ``CacheLayout.features`` False) has no
+``features`` array at all: everything else is the same, and it serves evaluation and prediction, which never
+read teacher features (they are only the target of the training loss L_align).
 """
 
 from __future__ import annotations
@@ -43,8 +47,10 @@ def has_chunk_checksums(schema_version: int) -> bool:
 
 # ---- arrays ---------------------------------------------------------------------------------------------
 IMAGES = "images"  # (F, M, H, W, 3) uint8: the exact crops the teacher saw
-FEATURES = "features"  # (F, M, S, D) float16/float32: teacher patch features, NaN where not computed
-FRAME_VALID = "frame_valid"  # (F,) bool: teacher features present
+FEATURES = "features"  # (F, M, S, D) float16/float32: teacher patch features, NaN where not computed;
+# absent from a store without features (CacheLayout.features False)
+FRAME_VALID = "frame_valid"  # (F,) bool: usable for planning: every camera decoded and, in a store with
+# features, finite teacher features
 INTRINSICS = "intrinsics"  # (F, M, 3, 3) float32: K' in pixels of the crop
 CAM2EGO = "cam2ego"  # (F, M, 4, 4) float32: camera -> ego (NAVSIM sensor2lidar), OpenCV camera axes
 EGO_STATUS = "ego_status"  # (F, 8) float32: command one-hot(4), vx, vy, ax, ay (own ego frame)
@@ -59,6 +65,7 @@ FRAME_PLAN_ARRAYS = (INTRINSICS, CAM2EGO, EGO_STATUS, GLOBAL_POSE, TIMESTAMP)
 SAMPLE_PLAN_ARRAYS = (SAMPLE_FRAMES, SAMPLE_TRAJECTORY, SAMPLE_COMMAND)
 PLAN_ARRAYS = FRAME_PLAN_ARRAYS + SAMPLE_PLAN_ARRAYS
 ALL_ARRAYS = SHARD_ARRAYS + PLAN_ARRAYS
+"""Every array a store with features has; ``array_specs(layout)`` names those of a given layout."""
 
 # ---- files inside the store (not Zarr nodes) --------------------------------------------------------------
 MANIFEST = "manifest.json"  # written last by finalize: the completion marker
@@ -150,6 +157,22 @@ mantissa) exactly within fp16's range, at half the bytes of float32."""
 DEFAULT_FRAMES_PER_SHARD = 32
 
 
+LAYOUT_FEATURES = "features"
+"""Layout record key: False in a store built without a teacher; absent (True) in every store with features."""
+
+
+def _layout_features(d: dict[str, Any]) -> bool:
+    value = d.get(LAYOUT_FEATURES, True)
+    if not isinstance(value, bool):
+        raise ValueError(f"layout key {LAYOUT_FEATURES!r} must be true or false, got {value!r}")
+    return value
+
+
+def explicit_layout_record(d: dict[str, Any]) -> dict[str, Any]:
+    """A layout record with ``features`` spelled out (True where the key is absent), for comparing two."""
+    return {**d, LAYOUT_FEATURES: d.get(LAYOUT_FEATURES, True)}
+
+
 @dataclass(frozen=True)
 class CacheLayout:
     """Shapes of one cache. Everything the arrays' metadata depends on, and nothing else."""
@@ -165,6 +188,9 @@ class CacheLayout:
     frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD
     feature_dtype: str = "float16"
     image_codec: str = "none"
+    features: bool = True
+    """False: built without a teacher (``--teacher none``): no ``features`` array, ``num_patches`` and
+    ``feature_dim`` 0. Such a cache serves evaluation and prediction, not training with geometry distillation."""
 
     def __post_init__(self) -> None:
         if self.frames_per_shard < 1:
@@ -179,6 +205,9 @@ class CacheLayout:
             raise ValueError("num_frames and num_samples must be >= 0")
         if not self.cameras:
             raise ValueError("cameras must not be empty")
+        if not self.features and (self.num_patches or self.feature_dim):
+            raise ValueError(f"a layout without features has num_patches and feature_dim 0, got "
+                             f"{self.num_patches} and {self.feature_dim}")
 
     @property
     def num_cameras(self) -> int:
@@ -203,7 +232,7 @@ class CacheLayout:
         return start, min(start + self.frames_per_shard, self.num_frames)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "num_frames": self.num_frames,
             "num_samples": self.num_samples,
             "cameras": list(self.cameras),
@@ -215,6 +244,11 @@ class CacheLayout:
             "feature_dtype": self.feature_dtype,
             "image_codec": self.image_codec,
         }
+        if not self.features:
+            # Only then: the record of a store with features stays as it was before the key existed, so the
+            # plan fingerprint of a build started by earlier code still matches when it is resumed.
+            d[LAYOUT_FEATURES] = False
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "CacheLayout":
@@ -230,6 +264,7 @@ class CacheLayout:
             feature_dtype=str(d["feature_dtype"]),
             # Caches written before the codec was a layout field stored their crops with zstd.
             image_codec=str(d.get("image_codec", "zstd")),
+            features=_layout_features(d),
         )
 
 
@@ -264,7 +299,8 @@ class ArraySpec:
 
 def array_specs(layout: CacheLayout, schema_version: int | None = None) -> dict[str, ArraySpec]:
     """The arrays of a cache with this layout, in creation order, as a store of ``schema_version`` (default:
-    the current one) has them (the chunk checksums are what differs between versions)."""
+    the current one) has them (the chunk checksums are what differs between versions); without ``features``
+    for a layout without features."""
     F, N, M = layout.num_frames, layout.num_samples, layout.num_cameras
     H, W = layout.crop_hw
     S, D, T, P = layout.num_patches, layout.feature_dim, layout.num_offsets, layout.frames_per_shard
@@ -301,7 +337,12 @@ def array_specs(layout: CacheLayout, schema_version: int | None = None) -> dict[
              float("nan"), srows),
         plan(SAMPLE_COMMAND, (N,), "int8", ("sample",), -1, srows),
     ]
-    return {s.name: s for s in specs}
+    return {s.name: s for s in specs if layout.features or s.name != FEATURES}
+
+
+def shard_arrays(layout: CacheLayout) -> tuple[str, ...]:
+    """The shard-owned arrays of a store with this layout (``SHARD_ARRAYS`` less ``features`` without them)."""
+    return tuple(n for n in SHARD_ARRAYS if layout.features or n != FEATURES)
 
 
 def shard_chunk_key(spec: ArraySpec, shard: int) -> str:

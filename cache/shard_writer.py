@@ -38,7 +38,7 @@ class CacheWriter:
         self.plan_sha256 = read_attr(self.group, schema.ATTR_PLAN_SHA256, str)
         # Present (the layout check); shard objects are encoded in memory (frame_shard_buffers, or zarr).
         self._metadata = {name: open_array(self.group, name, self.path).metadata.to_dict()
-                          for name in schema.SHARD_ARRAYS}
+                          for name in schema.shard_arrays(self.layout)}
         self._tokens: list[str] | None = None
 
     @property
@@ -70,7 +70,7 @@ class CacheWriter:
 
     def shard_keys(self, shard: int) -> dict[str, str]:
         """Store keys of shard ``shard``'s objects, by array."""
-        return {name: schema.shard_chunk_key(self.specs[name], shard) for name in schema.SHARD_ARRAYS}
+        return {name: schema.shard_chunk_key(self.specs[name], shard) for name in schema.shard_arrays(self.layout)}
 
     def shard_files(self, shard: int) -> dict[str, Path]:
         """Paths of shard ``shard``'s objects in a local store, by array."""
@@ -104,23 +104,25 @@ class CacheWriter:
         self,
         shard: int,
         images: np.ndarray,  # (n, M, H, W, 3) uint8
-        features: np.ndarray,  # (n, M, S, D)
+        features: np.ndarray | None,  # (n, M, S, D); None for a store without features
         statuses: list[FrameStatus],
         writer_info: dict[str, Any] | None = None,
         check_finite: bool = True,
     ) -> dict[str, Any]:
         """Write shard ``shard`` whole (one assignment per array), then its done marker. Features of invalid
         frames are stored as NaN; valid frames must have finite features (``check_finite=False`` skips the
-        test for callers that just made it on these very arrays)."""
+        test for callers that just made it on these very arrays). A store without features
+        (``layout.features`` False) takes ``features=None``."""
         start, stop = self.layout.shard_range(shard)
         self._check_inputs(shard, stop - start, images, features, statuses)
         valid = np.array([s.valid for s in statuses], bool)
-        feats = self._stored_features(shard, start, features, valid, check_finite)
+        data = {schema.IMAGES: images, schema.FRAME_VALID: valid}
+        if features is not None:
+            data[schema.FEATURES] = self._stored_features(shard, start, features, valid, check_finite)
         loc = self.location
         # A marker left from an earlier write would vouch for data we are about to replace.
         loc.delete(schema.done_marker_name(shard))
-        objects = self._encode(shard, start, stop,
-                               {schema.IMAGES: images, schema.FEATURES: feats, schema.FRAME_VALID: valid})
+        objects = self._encode(shard, start, stop, data)
         files = {}
         for name, key in self.shard_keys(shard).items():
             bufs = objects[name]
@@ -143,7 +145,7 @@ class CacheWriter:
         loc.delete(schema.failed_record_name(shard))
         return marker
 
-    def _check_inputs(self, shard: int, n: int, images: np.ndarray, features: np.ndarray,
+    def _check_inputs(self, shard: int, n: int, images: np.ndarray, features: np.ndarray | None,
                       statuses: list[FrameStatus]) -> None:
         """Raise CacheLayoutError unless images, features and statuses are those of shard ``shard`` (``n``
         frames) in this store's layout."""
@@ -154,7 +156,11 @@ class CacheWriter:
         if images.shape != want_img or images.dtype != np.uint8:
             raise CacheLayoutError(f"shard {shard}: images do not match the layout", path=self.path,
                                    expected=(want_img, "uint8"), actual=(images.shape, str(images.dtype)))
-        if features.shape != want_feat:
+        if (features is None) == L.features:
+            what = ("features given to a store without features (built with --teacher none)" if features is not None
+                    else "no features given to a store with features")
+            raise CacheLayoutError(f"shard {shard}: {what}", path=self.path)
+        if features is not None and features.shape != want_feat:
             raise CacheLayoutError(f"shard {shard}: features do not match the layout", path=self.path,
                                    expected=want_feat, actual=features.shape)
         if len(statuses) != n:

@@ -158,6 +158,7 @@ def _layout_fields(layout: schema.CacheLayout) -> dict[str, Any]:
         "num_patches": layout.num_patches,
         "feature_dim": layout.feature_dim,
         "feature_dtype": layout.feature_dtype,
+        "features": layout.features,  # False: built with --teacher none (no features array)
     }
 
 
@@ -170,6 +171,13 @@ def _human_bytes(nbytes: int) -> str:
     raise AssertionError
 
 
+def _features_line(d: dict[str, Any]) -> str:
+    if d.get("features", True):
+        return f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']})"
+    return ("  features: none (built with --teacher none): crops, calibration, ego status and targets only, for "
+            "evaluation and prediction; training with geometry distillation (L_align) needs a cache with a teacher")
+
+
 def format_summary(d: dict[str, Any]) -> str:
     t = d["teacher"]
     lines = [
@@ -179,7 +187,7 @@ def format_summary(d: dict[str, Any]) -> str:
         f"  shards done: {d['shards_done']}/{d['shards_total']}  ({d['frames_per_shard']} frames per shard)"
         + (f"   FAILED shards: {', '.join(str(f['shard']) for f in d['failed_shards'])}" if d["failed_shards"] else ""),
         f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   crop (H, W): {tuple(d['crop_hw'])}",
-        f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']})",
+        _features_line(d),
         "  chunk checksums: " + ("crc32c on every chunk (checked on every read)" if d["chunk_checksums"] == "crc32c"
                                  else "none: UNCHECKED (an older schema version; rebuild to get them)"),
         f"  invalid frames: {d['num_invalid_frames']}   frames without images (expected, NAVSIM ships none for "

@@ -7,7 +7,7 @@ Checks, each reported with the shard/frame/sample it concerns:
 * (schema version 2 on) every frame's chunk of ``images``/``features`` matches its own CRC-32C, reported by
   frame; a store of version 1 has no chunk checksums and is reported as unchecked;
 * features are finite on every frame marked valid, and ``frame_valid`` agrees with the markers and the
-  frame table;
+  frame table (a store built without a teacher has no features: it is checked for everything else);
 * every chunk of every small array (``frame_valid`` and the plan-owned arrays) can be read and decoded;
 * index consistency: the frame table has one row per frame, in (log, timestamp) order, with the tokens the
   markers recorded and the timestamps of the ``timestamp`` array; the sample table matches the
@@ -56,6 +56,7 @@ class VerifyReport:
     samples_checked: int = 0
     finalized: bool = False
     chunk_checksums: bool = True  # False: a store of a schema version without them (its chunks are unchecked)
+    features: bool = True  # False: a store built without a teacher (no features array to check)
 
     @property
     def ok(self) -> bool:
@@ -70,6 +71,7 @@ class VerifyReport:
             "ok": self.ok,
             "finalized": self.finalized,
             "chunk_checksums": "crc32c" if self.chunk_checksums else "unchecked",
+            "features": "present" if self.features else "none",
             "shards_total": self.shards_total,
             "shards_checked": self.shards_checked,
             "frames_checked": self.frames_checked,
@@ -80,7 +82,8 @@ class VerifyReport:
     def summary(self, max_problems: int = 50) -> str:
         head = (f"{self.path}: {'OK' if self.ok else 'FAILED'} — {self.shards_checked}/{self.shards_total} shards, "
                 f"{self.frames_checked} frames, {self.samples_checked} samples checked; chunk checksums: "
-                + ("crc32c" if self.chunk_checksums else "none (an older schema version: chunks unchecked)"))
+                + ("crc32c" if self.chunk_checksums else "none (an older schema version: chunks unchecked)")
+                + ("" if self.features else "; features: none (built with --teacher none), not checked"))
         lines = [head]
         for p in self.problems[:max_problems]:
             lines.append(f"  {p}")
@@ -101,6 +104,7 @@ def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = Tru
     layout = read_layout(group)
     plan_sha = read_attr(group, schema.ATTR_PLAN_SHA256, str)
     report.shards_total = layout.num_shards
+    report.features = layout.features
     version = schema_version(group)
     report.chunk_checksums = schema.has_chunk_checksums(version)
     report.finalized = loc.isfile(schema.MANIFEST)
@@ -153,16 +157,16 @@ def _read_small_arrays(report: VerifyReport, arrays: dict[str, Any]) -> dict[str
 def _open_arrays(report: VerifyReport, group: zarr.Group, layout: schema.CacheLayout, loc: CacheLocation) -> dict[str, Any] | None:
     """Every array of the schema, or None (after reporting why) when one is missing or not the layout's shape."""
     arrays = {}
-    for name in schema.ALL_ARRAYS:
+    specs = schema.array_specs(layout)  # a store without features has every array but ``features``
+    for name in specs:
         try:
             arrays[name] = open_array(group, name, loc.display())
         except CacheError as exc:
             report.add("store", str(exc))
-    specs = schema.array_specs(layout)
     for name, arr in arrays.items():
         if tuple(arr.shape) != specs[name].shape:
             report.add("store", f"array {name} has shape {tuple(arr.shape)}, layout says {specs[name].shape}")
-    if len(arrays) != len(schema.ALL_ARRAYS) or any(tuple(a.shape) != specs[n].shape for n, a in arrays.items()):
+    if len(arrays) != len(specs) or any(tuple(a.shape) != specs[n].shape for n, a in arrays.items()):
         return None
     return arrays
 
@@ -187,7 +191,7 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
         return
     report.shards_checked += 1
     mvalid = np.asarray(marker.get("valid", []), bool)
-    features_spec = schema.array_specs(layout, version)[schema.FEATURES]
+    features_spec = schema.array_specs(layout, version).get(schema.FEATURES)
     for name, f in marker.get("files", {}).items():
         try:
             data = loc.read_bytes(f["key"])
@@ -199,9 +203,11 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
                                 "after the shard was marked done)")
             if report.chunk_checksums and name in (schema.IMAGES, schema.FEATURES):
                 _check_frame_chunks(report, layout, name, k, f["key"], data)
-        if name == schema.FEATURES and check_features and mvalid.shape == (b - a,):
+        if name == schema.FEATURES and features_spec and check_features and mvalid.shape == (b - a,):
             _check_features(report, features_spec, k, a, b, data, mvalid)
         del data
+    if not layout.features:
+        report.frames_checked += b - a  # every object of the shard checked: there are no features to decode
     if frame_valid is not None and (mvalid.shape != (b - a,) or (mvalid != frame_valid[a:b]).any()):
         report.add("shard", f"shard {k}: frame_valid array disagrees with the done marker")
     if frames is not None and marker.get("tokens") != frames.token[a:b]:

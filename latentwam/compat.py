@@ -24,6 +24,16 @@ class CacheMismatchError(ValueError):
             f"(or, for model.* fields before training, set them to the cache's values)")
 
 
+class NoTeacherFeaturesError(ValueError):
+    """A cache built without a teacher (``wam-cache build --teacher none``) was given to a run that reads
+    teacher features (geometry distillation, or the 'concat' ablation); the message names the cache, the reason
+    and the fix."""
+
+    def __init__(self, path: str, message: str):
+        self.path = path
+        super().__init__(f"{path}: {message}")
+
+
 TEACHER_IDENTITY = ("name", "weights_sha256", "layer", "config")
 """The fields of a cache's ``teacher`` record that decide what its features mean: two caches of the same
 feature size from another teacher, other weights, another layer or another teacher config hold features a
@@ -84,7 +94,10 @@ def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig,
 
     check("model.num_cameras", model.num_cameras, len(layout.cameras))
     check("model.world_model.frame_offsets", list(model.world_model.frame_offsets), list(layout.frame_offsets))
-    if model.geometry.mode != "off":
+    # A cache without features (--teacher none) has no feature size or teacher to compare: evaluation,
+    # prediction and pictures never read features, and training that would is refused by check_teacher_features.
+    features = model.geometry.mode != "off" and layout.features
+    if features:
         check("model.geometry.teacher_feature_dim", model.geometry.teacher_feature_dim, layout.feature_dim)
     check("model.encoder.crop_hw", list(model.encoder.crop_hw), list(layout.crop_hw))
     if trained_on is not None:
@@ -92,7 +105,7 @@ def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig,
         check("cameras of the training cache", trained_on.get("cameras"), here["cameras"])
         check("preprocessing of the training cache", trained_on.get("preprocess"), here["preprocess"])
         # The features are read only with the geometry branch on; checkpoints before the record have none.
-        if model.geometry.mode != "off" and trained_on.get("teacher") and here["teacher"]:
+        if features and trained_on.get("teacher") and here["teacher"]:
             differ = _teacher_difference(trained_on["teacher"], here["teacher"])
             if differ:
                 diffs.append(("teacher of the training cache", *differ))
@@ -100,4 +113,25 @@ def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig,
         raise CacheMismatchError(str(path), diffs)
 
 
-__all__ = ["CacheMismatchError", "TEACHER_IDENTITY", "check_cache_compatible", "input_record", "teacher_identity"]
+def check_teacher_features(path: str, layout: CacheLayout, model: ModelConfig, align_weight: float) -> None:
+    """Refuse to train on a cache without teacher features (built with ``--teacher none``) when the model
+    reads them: geometry distillation (``model.geometry.mode`` distill, whose L_align has weight
+    ``align_weight``: the branch reads the features at any weight) or the 'concat' ablation (features as
+    input). With ``model.geometry.mode=off`` such a cache trains."""
+    if layout.features or model.geometry.mode == "off":
+        return
+    if model.geometry.mode == "distill" and align_weight > 0:
+        why = (f"geometry distillation (model.geometry.mode=distill, L_align with loss.align_weight={align_weight}) "
+               "needs teacher features")
+    elif model.geometry.mode == "distill":
+        why = (f"model.geometry.mode=distill reads teacher features (for L_align, even at loss.align_weight="
+               f"{align_weight})")
+    else:
+        why = f"model.geometry.mode={model.geometry.mode} feeds teacher features to the model"
+    raise NoTeacherFeaturesError(str(path), f"the cache was built with --teacher none (no teacher features) and {why}; "
+                                 "set model.geometry.mode=off to train without them, or build the cache with a "
+                                 "teacher")
+
+
+__all__ = ["CacheMismatchError", "NoTeacherFeaturesError", "TEACHER_IDENTITY", "check_cache_compatible",
+           "check_teacher_features", "input_record", "teacher_identity"]

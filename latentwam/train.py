@@ -45,7 +45,7 @@ from wamcore.version import code_version
 
 from latentwam.checkpoint import (FORMAT_VERSION, CheckpointManager, capture_rng_state, list_checkpoints,
                                   load_checkpoint, restore_rng_state)
-from latentwam.compat import check_cache_compatible, input_record
+from latentwam.compat import check_cache_compatible, check_teacher_features, input_record
 from latentwam.config import ExperimentConfig, TrainConfig, to_dict
 from latentwam.dataset import CacheDataset, build_loader
 from latentwam.evaluate import HORIZONS_S
@@ -409,6 +409,7 @@ def load_data(experiment: ExperimentConfig, cache: str, dist: Dist, *, planned_s
     reader = CacheReader(cache, images=False, features=False)
     # A resumed run goes on reading views in the order, and at the preprocessing, it was trained on.
     check_cache_compatible(cache, reader.layout, mcfg, trained_on, reader.attrs)
+    check_teacher_features(cache, reader.layout, mcfg, experiment.loss.align_weight)  # --teacher none caches
     if not reader.chunk_checksums and dist.is_main:
         print(f"wam-train: note: cache {cache} is unchecked (schema version {reader.schema_version}: no chunk "
               "checksums, so damaged bytes cannot be detected as they are read); rebuild it to get them",

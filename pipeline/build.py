@@ -3,7 +3,8 @@
 The job, in order:
 
 1. **Fail fast.** The output must be writable, the split must resolve, every log it names must exist and
-   the teacher must build, before any log is read in bulk.
+   the teacher must build, before any log is read in bulk. ``--teacher none`` builds no teacher: the cache
+   gets no ``features`` array and its frames are valid when every camera decoded.
 2. **Plan** (pipeline.build_plan). Read every log of the split once, build each sample (frames at
    ``frame_offsets`` and the 8-pose target, pipeline.splits.build_sample), and dedupe frames: each unique
    (log, frame) is stored once, in (log, timestamp) order, and samples reference frames by index. Frames
@@ -50,7 +51,8 @@ from .build_plan import (BuildPlan, excluded_summary, num_patches_for, plan_buil
                          strict_error)
 from .frame_pipeline import StageTimes, build_teacher_for, process_shards
 from .ray_executor import RayShardExecutor
-from .teachers.base import parse_teacher_options
+from .teachers import NO_TEACHER
+from .teachers.base import TeacherInfo, parse_teacher_options
 
 
 @dataclass
@@ -161,24 +163,22 @@ def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> Buil
 
 def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
     t_start = time.perf_counter()
-    # Every --teacher-option of the teacher's own type (and range), so a bad one fails before anything is read
-    # and the plan records typed values.
-    cfg = replace(cfg, teacher_options=parse_teacher_options(cfg.teacher, cfg.teacher_options))
+    if cfg.has_teacher:
+        # Every --teacher-option of the teacher's own type (and range), so a bad one fails before anything is
+        # read and the plan records typed values.
+        cfg = replace(cfg, teacher_options=parse_teacher_options(cfg.teacher, cfg.teacher_options))
+    else:
+        cfg = replace(cfg, device="cpu")  # nothing runs on a device: no Ray task asks for a GPU either
     if cfg.executor == "local":  # first: a device this machine cannot give fails before anything is read
         cfg = replace(cfg, device=str(resolve_device(cfg.device)))
     out = as_location(cfg.out, cfg.storage_options)
     check_output_writable(out)  # before anything slow
     inputs = resolve_inputs(cfg)  # unknown split / missing logs / missing data root fail here
     executor = None
-    teacher = None
     try:
         if cfg.executor == "ray":
             executor = RayShardExecutor(cfg, log=log)  # connects; refuses resources the cluster cannot give
-            info = executor.teacher_info()  # the teacher is built where it runs (a task with its GPU)
-        else:
-            teacher = build_teacher_for(cfg)
-            info = teacher.info.to_dict()
-        log(f"teacher {info['name']} ({info['source']}), license: {info['license_name']} — {info['license_notice']}")
+        teacher, info = _teacher_and_info(cfg, executor, log)
         plan = _plan(cfg, info, inputs, log)
         L = plan.cache_plan.layout
         created = create_store(out, plan.cache_plan)
@@ -207,6 +207,32 @@ def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
     )
     log(result.summary())
     return result
+
+
+def _teacher_and_info(cfg: BuildConfig, executor: RayShardExecutor | None,
+                      log: Callable[[str], None]) -> tuple[Any, dict[str, Any]]:
+    """(the teacher of a local build, else None; its provenance record), logged. ``--teacher none`` loads
+    nothing: its record says so."""
+    if not cfg.has_teacher:
+        log(f"teacher: {NO_TEACHER} (no teacher is loaded or run): the cache gets crops, calibration, ego status, "
+            "targets and the index but no features; it serves evaluation and prediction, not training with "
+            "geometry distillation")
+        return None, _no_teacher_info()
+    if executor is not None:
+        teacher, info = None, executor.teacher_info()  # the teacher is built where it runs (a task with its GPU)
+    else:
+        teacher = build_teacher_for(cfg)
+        info = teacher.info.to_dict()
+    log(f"teacher {info['name']} ({info['source']}), license: {info['license_name']} — {info['license_notice']}")
+    return teacher, info
+
+
+def _no_teacher_info() -> dict[str, Any]:
+    """The ``teacher`` record of a cache built without a teacher (the keys every cache's record has)."""
+    return TeacherInfo(
+        name=NO_TEACHER, source="none (built with --teacher none: no features)", feature_dim=0, patch_size=0,
+        patch_start_idx=0, layer="none", license_name="none", license_notice="no teacher model is used",
+    ).to_dict()
 
 
 def _report_warnings(out: CacheLocation) -> list[str]:

@@ -13,6 +13,7 @@ from wamcore.device import parse_device_spec
 
 from .geometry import PreprocessConfig
 from .splits import SampleConfig
+from .teachers import NO_TEACHER
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,8 @@ class BuildConfig:
     devkit_root: str | None = None
     """NAVSIM devkit checkout for --split; None -> $NAVSIM_DEVKIT_ROOT."""
     teacher: str = "tiny"
-    """Registered teacher (plan)."""
+    """Registered teacher, or ``none`` (``NO_TEACHER``): no teacher is loaded or run and the cache holds no
+    features, for evaluation and prediction only (plan)."""
     teacher_weights: str | None = None
     """Local checkpoint of the teacher (its sha256 is recorded) (plan)."""
     teacher_options: dict[str, Any] = field(default_factory=dict)
@@ -126,6 +128,15 @@ zarr's event-loop thread and torch's thread pools in an undefined state and can 
             raise ValueError(f"mp_context must be forkserver or spawn, got {self.mp_context!r}")
         if self.executor not in ("local", "ray"):
             raise ValueError(f"executor must be local or ray, got {self.executor!r}")
+        if not self.has_teacher and (self.teacher_weights is not None or self.teacher_options):
+            given = "--teacher-weights" if self.teacher_weights is not None else "--teacher-option"
+            raise ValueError(f"--teacher {NO_TEACHER} loads no teacher, so {given} has nothing to apply to; "
+                             f"drop it or name a teacher")
+
+    @property
+    def has_teacher(self) -> bool:
+        """False for ``--teacher none``: no teacher, no features in the cache."""
+        return self.teacher != NO_TEACHER
 
     def plan_config(self) -> dict[str, Any]:
         """The fields that determine the stored bytes (recorded as the ``build_config`` attribute)."""

@@ -32,6 +32,7 @@ from .navsim_logs import (FrameRecord, ImagePathError, MissingCameraError, load_
                           resolve_data_root, sensor_root)
 from .splits import (Scene, SampleSpec, build_sample, filter_scenes, resolve_split, resolve_split_file,
                      sample_timestamp_problem)
+from .teachers import NO_TEACHER
 
 
 @dataclass
@@ -171,7 +172,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
         num_frames=len(ordered), num_samples=len(samples), cameras=tuple(scfg.cameras),
         crop_hw=cfg.preprocess.crop_hw, num_patches=num_patches, feature_dim=int(teacher_info["feature_dim"]),
         frame_offsets=tuple(scfg.frame_offsets), frames_per_shard=cfg.frames_per_shard,
-        feature_dtype=cfg.feature_dtype, image_codec=cfg.image_codec,
+        feature_dtype=cfg.feature_dtype, image_codec=cfg.image_codec, features=cfg.has_teacher,
     )
     intrinsics, cam2ego, ego_status, pose = _frame_arrays(ordered, scfg.cameras, cfg.preprocess)
     cache_plan = CachePlan(
@@ -343,7 +344,10 @@ def excluded_summary(excluded: list[dict[str, str]]) -> str:
 
 
 def num_patches_for(teacher_info: dict[str, Any], crop_hw: tuple[int, int]) -> int:
-    """Patch tokens per crop of (height, width) ``crop_hw`` for the teacher's patch size."""
+    """Patch tokens per crop of (height, width) ``crop_hw`` for the teacher's patch size (0 without a teacher:
+    no features, no patches)."""
+    if teacher_info["name"] == NO_TEACHER:
+        return 0
     p = int(teacher_info["patch_size"])
     h, w = crop_hw
     if w % p or h % p:

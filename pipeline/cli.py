@@ -79,7 +79,9 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @_split_options
 @click.option("--out", type=click.Path(),
               help="Output store (default $NAVSIM_EXP_ROOT/caches/<split>_<teacher>.zarr; ./caches/ when unset).")
-@click.option("--teacher", default="worldmirror", show_default=True, help="Registered teacher: worldmirror, vggt, tiny.")
+@click.option("--teacher", default="worldmirror", show_default=True,
+              help="Registered teacher: worldmirror, vggt, tiny; or none: no teacher is loaded and the cache holds "
+                   "no features (for eval/predict, not for training with geometry distillation).")
 @click.option("--teacher-weights", type=click.Path(), help="Local checkpoint (file or folder) of the teacher.")
 @click.option("--teacher-option", "teacher_options", multiple=True, metavar="KEY=VALUE",
               help="Teacher constructor option, repeatable (e.g. feature_dim=64 for tiny).")

@@ -2,7 +2,8 @@
 frames decoded in a worker pool (pipeline.decode) flow through a bounded window into teacher inference,
 batched over consecutive valid frames within the shard (so the batches, and hence the features, are the same
 however the work is split or resumed), and a writer thread writes each shard whole while the teacher works
-on the next one."""
+on the next one. Without a teacher (``--teacher none``) the frames are only decoded and written: a frame is
+valid when every camera decoded, and the shards get no features."""
 
 from __future__ import annotations
 
@@ -164,10 +165,12 @@ class _ShardFiller:
             if self.cfg.strict and st.reason in schema.ERROR_REASONS:
                 raise strict_error(f, st)
             sts.append(st)
-            if st.valid:
+            if st.valid and self.teacher is not None:
                 pending.append(i - a)
                 if len(pending) == self.cfg.batch_size:
                     self._run_batch(a, pending, images, feats, sts)  # while the pool keeps decoding the next frames
+            elif st.valid:
+                self.bar.update(1)  # no teacher: the decoded frame is done
             else:
                 feats[i - a] = np.nan  # invalid frames store NaN features
                 self.bar.update(1)
@@ -235,6 +238,9 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
     """Decode, run the teacher on and write ``shards`` (all their frames must be in ``inputs``); the unit of
     work of every executor. Returns (frames written, stage times, frame statuses by reason)."""
     L = writer.layout
+    if (teacher is None) == L.features:
+        raise ValueError(f"{writer.path}: the store was created " + ("with" if L.features else "without")
+                         + " features, this build has " + ("no teacher" if teacher is None else "a teacher"))
     times = StageTimes(workers=max(1, cfg.workers))
     statuses_count: Counter = Counter()
     window = cfg.prefetch_frames or max(4 * cfg.batch_size, 4 * cfg.workers)
@@ -254,7 +260,7 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
                 images, feats = buffers[0][: b - a], buffers[1][: b - a]  # (n, M, H, W, 3), (n, M, S, D)
                 sts = filler.fill(a, b, images, feats)
                 statuses_count.update(st.reason for st in sts)
-                wthread.put((k, images, feats, sts, buffers))
+                wthread.put((k, images, feats if L.features else None, sts, buffers))
                 frames_done += b - a
                 bar.postfix = f"shard {n_done + 1}/{len(shards)}"
     finally:
@@ -264,7 +270,10 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
 
 
 def build_teacher_for(cfg: BuildConfig):
-    """The build's teacher on ``cfg.device`` resolved here (a Ray task resolves its own: its GPU, its torch)."""
+    """The build's teacher on ``cfg.device`` resolved here (a Ray task resolves its own: its GPU, its torch);
+    None for ``--teacher none``."""
+    if not cfg.has_teacher:
+        return None
     device = str(resolve_device(cfg.device))
     # build_teacher checks the options against the teacher's constructor (unknown keys, types, ranges)
     return build_teacher(cfg.teacher, weights=cfg.teacher_weights, device=device, **cfg.teacher_options)
