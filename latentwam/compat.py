@@ -85,7 +85,9 @@ def check_cache_compatible(path: str, layout: CacheLayout, model: ModelConfig,
     config and, given the checkpoint's ``trained_on`` (``input_record`` of its training cache) and this cache's
     root ``attrs``, whose camera order, preprocessing or teacher (name, weights sha256, layer, config; with the
     geometry branch on) differ from the training cache's; the error names every differing field with both
-    values. Checkpoints written before a record existed are checked against what they record."""
+    values. Checkpoints written before a record existed are checked against what they record. A cache without
+    features (built with --teacher none) has no feature size or teacher to compare; ``check_teacher_features``
+    refuses it where features would be read."""
     diffs: list[tuple[str, Any, Any]] = []
 
     def check(name: str, want: Any, got: Any) -> None:

@@ -1,8 +1,8 @@
 """`wam-cache build --teacher none`: a cache without teacher features, for evaluation and prediction.
 
 The demo world's test split is built twice through the real `wam-cache` CLI, with the tiny teacher and with
-`--teacher none`; one small checkpoint (two steps on the shared trainer cache) is evaluated and run for
-prediction on both through the real `wam-train` CLI. Planning never reads teacher features, so every number
+`--teacher none`; one small checkpoint (two steps on the shared trainer cache) is evaluated, run for
+prediction and drawn on both through the real `wam-train` CLI. Planning never reads teacher features, so every number
 and every trajectory must be the same; what needs the features (reading them, training with geometry
 distillation) is refused with one line, and so is resuming one kind of store as the other.
 """
@@ -83,7 +83,7 @@ def trained(demo_dataset, tmp_path_factory) -> Path:
     return out
 
 
-def test_eval_and_predict_give_exactly_what_the_cache_with_a_teacher_gives(caches, trained, tmp_path):
+def test_eval_predict_and_visualize_give_exactly_what_the_cache_with_a_teacher_gives(caches, trained, tmp_path):
     full, none = caches
     reports = {}
     for c in (full, none):
@@ -104,6 +104,14 @@ def test_eval_and_predict_give_exactly_what_the_cache_with_a_teacher_gives(cache
         pickles.append(out.read_bytes())
     # Same tokens in the same order with bit-identical poses: the same bytes.
     assert pickles[0] == pickles[1] and CacheReader(none, features=False).tokens[0].encode() in pickles[1]
+
+    pictures = []
+    for c in (full, none):
+        out = tmp_path / f"{c.stem}.png"
+        r = _train("visualize", "--checkpoint", trained, "--cache", c, "--out", out, "--device", "cpu")
+        assert r.exit_code == 0, r.stderr
+        pictures.append(out.read_bytes())
+    assert pictures[0] == pictures[1]
 
 
 def test_inspect_and_verify_say_what_it_is_and_it_has_no_features_array(caches):
