@@ -68,7 +68,8 @@ class CacheReader:
     ``frame_mask`` (T,), ``ego_valid`` (T,), ``trajectory`` (8, 3), ``trajectory_valid`` (), ``command``, ``current_index``,
     ``sample_index``; batches add a leading (B,) axis. ``images=False`` / ``features=False`` leave those keys
     out and never touch their arrays. A cache built without a teacher (``has_features`` False) is read with
-    ``features=False``; a batch read with features from it raises CacheNoFeaturesError. ``max_gap`` merges runs separated by at most that many frames.
+    ``features=False``; a batch read with features from it raises CacheNoFeaturesError. ``max_gap`` merges
+    runs separated by at most that many frames.
     ``path`` is a directory or an fsspec URL; ``storage_options`` go to fsspec for a URL (endpoint,
     credentials; by default fsspec's and the AWS SDK's environment configuration apply). ``ranged_reads=False``
     reads a remote store through zarr's own slicing instead of coalesced ranged GETs (cache._ranges).
