@@ -29,6 +29,8 @@ from typing import Any, Callable, Mapping, Protocol
 
 import torch
 
+from pipeline.teachers import NO_TEACHER
+
 
 class TeacherError(ValueError):
     """A teacher cannot be built or its weights cannot be loaded; names the teacher/file and the problem."""
@@ -148,7 +150,8 @@ def teacher_options(name: str) -> dict[str, Any]:
     """The options teacher ``name`` takes (its factory's keyword parameters): option -> annotation."""
     _import_builtin()
     if name not in _REGISTRY:
-        raise TeacherError(f"unknown teacher {name!r}; available: {sorted(_REGISTRY)}")
+        raise TeacherError(f"unknown teacher {name!r}; available: {sorted(_REGISTRY)} (or {NO_TEACHER!r}: "
+                           "a cache without features)")
     factory = _REGISTRY[name]
     hints = typing.get_type_hints(factory, include_extras=True)
     return {p.name: hints.get(p.name, Any) for p in inspect.signature(factory).parameters.values()
