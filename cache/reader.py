@@ -60,6 +60,16 @@ def _sample_extent(n: int) -> str:
     return f"the cache has {n} sample{'s' if n != 1 else ''} ({'0' if n == 1 else f'0..{n - 1}'})"
 
 
+def feature_batch_shapes(layout: schema.CacheLayout) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Per frame of a sample, the shape and dtype of each feature array a batch holds (``features``; in an
+    int8 store also ``feature_scale`` and, for token_channel, ``feature_channel_scale``)."""
+    M, S, D = layout.num_cameras, layout.num_patches, layout.feature_dim
+    shapes = {schema.FEATURES: ((M, S, D), np.dtype(layout.feature_dtype)),
+              schema.FEATURE_SCALE: ((M, S), np.dtype(np.float32)),
+              schema.FEATURE_CHANNEL_SCALE: ((M, D), np.dtype(np.float32))}
+    return {name: shapes[name] for name in layout.feature_arrays}
+
+
 class CacheReader:
     """Read-only access to a finished cache.
 
@@ -111,8 +121,9 @@ class CacheReader:
             st[name] = read_whole(open_array(group, name, self.path), name, self.path)
         st["frame_valid_np"] = np.asarray(st[schema.FRAME_VALID], bool)
         # A store without features has no array to open: asking it for features fails in get_batch.
-        with_features = self.load_features and layout.features
-        for name, wanted in ((schema.IMAGES, self.load_images), (schema.FEATURES, with_features)):
+        arrays = [(schema.IMAGES, self.load_images)] + [(n, self.load_features) for n in layout.feature_arrays]
+        st["frame_arrays"] = [n for n, wanted in arrays if wanted]
+        for name, wanted in arrays:
             st[name] = open_array(group, name, self.path) if wanted else None
             ranged = None
             if wanted and not loc.is_local and self.ranged_reads:
@@ -131,9 +142,9 @@ class CacheReader:
 
     @property
     def range_requests(self) -> int:
-        """Ranged GETs issued for images/features on a remote store (0 for a local one)."""
+        """Ranged GETs issued for images and the feature arrays on a remote store (0 for a local one)."""
         st = self._state or {}
-        return sum(r.requests for r in (st.get(f"{n}_ranged") for n in (schema.IMAGES, schema.FEATURES)) if r)
+        return sum(r.requests for r in (st.get(f"{n}_ranged") for n in st.get("frame_arrays", ())) if r)
 
     @property
     def schema_version(self) -> int:
@@ -155,7 +166,7 @@ class CacheReader:
         """Runs of images/features read straight from a local store's shard files (not through zarr)."""
         st = self._state or {}
         return {n: (st[f"{n}_direct"].runs if st.get(f"{n}_direct") else 0)
-                for n in (schema.IMAGES, schema.FEATURES)}
+                for n in dict.fromkeys((schema.IMAGES, schema.FEATURES, *st.get("frame_arrays", ())))}
 
     # -- metadata ------------------------------------------------------------------------------------------
     @property
@@ -343,12 +354,15 @@ class CacheReader:
             images[~exists] = 0
             out["images"] = images
         if self.load_features:
-            feats = self._destination(dst, "features", (B, T, M, L.num_patches, L.feature_dim), L.feature_dtype)
             # Runs over all needed frames (an invalid frame inside a run costs less than a second call);
-            # invalid frames are stored as NaN and handed out as zeros with frame_mask False.
-            self._read_runs(st["features"], st["features_ranged"], st["features_direct"], needed, fr, feats)
-            feats[~mask] = 0
-            out["features"] = feats
+            # invalid frames are stored as NaN (an int8 store: NaN scales) and handed out as zeros with
+            # frame_mask False. An int8 store's codes and scales are handed out as stored: the trainer
+            # dequantises them on its device (latentwam.teacher_features).
+            for name, (shape, dtype) in feature_batch_shapes(L).items():
+                arr = self._destination(dst, name, (B, T, *shape), dtype)
+                self._read_runs(st[name], st[f"{name}_ranged"], st[f"{name}_direct"], needed, fr, arr)
+                arr[~mask] = 0
+                out[name] = arr
         out["intrinsics"] = per_frame(schema.INTRINSICS, np.float32)
         out["cam2ego"] = per_frame(schema.CAM2EGO, np.float32)
         out["ego_status"] = per_frame(schema.EGO_STATUS, np.float32)

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from cache.quant import QUANT_SCHEMES
 from cache.sample import NUM_EGO_STATUS, NUM_TRAJECTORY_POSES
 
 FORMAT_NAME = "latent-wam-cache"
@@ -48,7 +49,11 @@ def has_chunk_checksums(schema_version: int) -> bool:
 # ---- arrays ---------------------------------------------------------------------------------------------
 IMAGES = "images"  # (F, M, H, W, 3) uint8: the exact crops the teacher saw
 FEATURES = "features"  # (F, M, S, D) float16/float32: teacher patch features, NaN where not computed;
-# absent from a store without features (CacheLayout.features False)
+# int8: their 8-bit codes (cache.quant); absent from a store without features (CacheLayout.features False)
+FEATURE_SCALE = "feature_scale"  # (F, M, S) float32, int8 stores only: each token's code step, NaN where the
+# features were not computed
+FEATURE_CHANNEL_SCALE = "feature_channel_scale"  # (F, M, D) float32, int8 stores with the token_channel scheme:
+# each camera's per-channel scale over the frame's tokens
 FRAME_VALID = "frame_valid"  # (F,) bool: usable for planning: every camera decoded and, in a store with
 # features, finite teacher features
 INTRINSICS = "intrinsics"  # (F, M, 3, 3) float32: K' in pixels of the crop
@@ -60,12 +65,12 @@ SAMPLE_FRAMES = "sample_frames"  # (N, T) int32: frame index per offset, -1 miss
 SAMPLE_TRAJECTORY = "sample_trajectory"  # (N, 8, 3) float32: target poses (x, y, heading) relative to current
 SAMPLE_COMMAND = "sample_command"  # (N,) int8: index of the current frame's driving command
 
-SHARD_ARRAYS = (IMAGES, FEATURES, FRAME_VALID)
+SHARD_ARRAYS = (IMAGES, FEATURES, FEATURE_SCALE, FEATURE_CHANNEL_SCALE, FRAME_VALID)
 FRAME_PLAN_ARRAYS = (INTRINSICS, CAM2EGO, EGO_STATUS, GLOBAL_POSE, TIMESTAMP)
 SAMPLE_PLAN_ARRAYS = (SAMPLE_FRAMES, SAMPLE_TRAJECTORY, SAMPLE_COMMAND)
 PLAN_ARRAYS = FRAME_PLAN_ARRAYS + SAMPLE_PLAN_ARRAYS
 ALL_ARRAYS = SHARD_ARRAYS + PLAN_ARRAYS
-"""Every array a store with features has; ``array_specs(layout)`` names those of a given layout."""
+"""Every array a store can have; ``array_specs(layout)`` names those of a given layout."""
 
 # ---- files inside the store (not Zarr nodes) --------------------------------------------------------------
 MANIFEST = "manifest.json"  # written last by finalize: the completion marker
@@ -151,12 +156,20 @@ IMAGE_ZSTD_LEVEL = 3
 PLAN_ZSTD_LEVEL = 3
 PLAN_CHUNK_ROWS = 16384
 """Plan-owned arrays are small (< 400 B per frame) and loaded whole by readers; big chunks, few files."""
-FEATURE_DTYPES = ("float16", "float32")
+FEATURE_DTYPES = ("float16", "float32", "int8")
 """float16 by default: the teacher runs in bf16 on GPU, and fp16 (11-bit mantissa) holds bf16 values (8-bit
-mantissa) exactly within fp16's range, at half the bytes of float32."""
+mantissa) exactly within fp16's range, at half the bytes of float32. int8: symmetric 8-bit codes with float32
+scales (cache.quant; ``feature_quant`` names the scheme), 0.50x the bytes of fp16 features."""
+FEATURE_QUANT_NONE = "none"
+"""``feature_quant`` of a float16/float32 store: the features are stored as they are."""
+DEFAULT_FEATURE_QUANT = "token_channel"
+"""The 8-bit scheme by default: the per-token scale alone lets ViT "massive activation" channels (50-100x the
+rest) set every token's step and loses the ordinary channels (docs/benchmarks.md "8-bit features")."""
 DEFAULT_FRAMES_PER_SHARD = 32
 
 
+LAYOUT_FEATURE_QUANT = "feature_quant"
+"""Layout record key of an int8 store's scheme (absent in float16/float32 stores)."""
 LAYOUT_FEATURES = "features"
 """Layout record key: False in a store built without a teacher; absent (True) in every store with features."""
 
@@ -191,6 +204,8 @@ class CacheLayout:
     features: bool = True
     """False: built without a teacher (``--teacher none``): no ``features`` array, ``num_patches`` and
     ``feature_dim`` 0. Such a cache serves evaluation and prediction, not training with geometry distillation."""
+    feature_quant: str = FEATURE_QUANT_NONE
+    """The 8-bit scheme of an int8 store (cache.quant.QUANT_SCHEMES); ``none`` for float16/float32."""
 
     def __post_init__(self) -> None:
         if self.frames_per_shard < 1:
@@ -205,6 +220,11 @@ class CacheLayout:
             raise ValueError("num_frames and num_samples must be >= 0")
         if not self.cameras:
             raise ValueError("cameras must not be empty")
+        quant_ok = (self.feature_quant in QUANT_SCHEMES if self.feature_dtype == "int8"
+                    else self.feature_quant == FEATURE_QUANT_NONE)
+        if not quant_ok:
+            raise ValueError(f"feature_quant {self.feature_quant!r} does not fit feature_dtype {self.feature_dtype!r} "
+                             f"(int8: one of {QUANT_SCHEMES}; float16/float32: {FEATURE_QUANT_NONE!r})")
         if not self.features and (self.num_patches or self.feature_dim):
             raise ValueError(f"a layout without features has num_patches and feature_dim 0, got "
                              f"{self.num_patches} and {self.feature_dim}")
@@ -248,7 +268,19 @@ class CacheLayout:
             # Only then: the record of a store with features stays as it was before the key existed, so the
             # plan fingerprint of a build started by earlier code still matches when it is resumed.
             d[LAYOUT_FEATURES] = False
+        if self.feature_dtype == "int8":  # likewise: only int8 stores record their scheme
+            d[LAYOUT_FEATURE_QUANT] = self.feature_quant
         return d
+
+    @property
+    def feature_arrays(self) -> tuple[str, ...]:
+        """The arrays that hold the teacher features: ``features`` (+ its scales in an int8 store); none
+        without features."""
+        if not self.features:
+            return ()
+        if self.feature_dtype != "int8":
+            return (FEATURES,)
+        return (FEATURES, FEATURE_SCALE) + ((FEATURE_CHANNEL_SCALE,) if self.feature_quant == "token_channel" else ())
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "CacheLayout":
@@ -265,6 +297,7 @@ class CacheLayout:
             # Caches written before the codec was a layout field stored their crops with zstd.
             image_codec=str(d.get("image_codec", "zstd")),
             features=_layout_features(d),
+            feature_quant=str(d.get(LAYOUT_FEATURE_QUANT, FEATURE_QUANT_NONE)),
         )
 
 
@@ -323,7 +356,14 @@ def array_specs(layout: CacheLayout, schema_version: int | None = None) -> dict[
         # Features uncompressed: fp16 features compress only ~1.03-1.19x with zstd and the decode would cost
         # ~1 s of CPU per GB read, more than the disk time it saves.
         ArraySpec(FEATURES, (F, M, S, D), layout.feature_dtype, (1, M, S, D), (p, M, S, D), "none", None,
-                  float("nan"), ("frame", "camera", "patch", "channel"), "shard", checked),
+                  0 if layout.feature_dtype == "int8" else float("nan"), ("frame", "camera", "patch", "channel"),
+                  "shard", checked),
+        # The 8-bit features' scales (cache.quant), chunked per frame like the codes; float32 so that
+        # dequantising is one multiply in the precision the loss runs in.
+        ArraySpec(FEATURE_SCALE, (F, M, S), "float32", (1, M, S), (p, M, S), "none", None, float("nan"),
+                  ("frame", "camera", "patch"), "shard", checked),
+        ArraySpec(FEATURE_CHANNEL_SCALE, (F, M, D), "float32", (1, M, D), (p, M, D), "none", None, float("nan"),
+                  ("frame", "camera", "channel"), "shard", checked),
         # Chunk = one shard's frames, so the shard's owner owns the whole chunk.
         ArraySpec(FRAME_VALID, (F,), "bool", (p,), None, "zstd", PLAN_ZSTD_LEVEL, False, ("frame",), "shard",
                   checked),
@@ -337,12 +377,26 @@ def array_specs(layout: CacheLayout, schema_version: int | None = None) -> dict[
              float("nan"), srows),
         plan(SAMPLE_COMMAND, (N,), "int8", ("sample",), -1, srows),
     ]
-    return {s.name: s for s in specs if layout.features or s.name != FEATURES}
+    feature_like = {FEATURES, FEATURE_SCALE, FEATURE_CHANNEL_SCALE}
+    return {s.name: s for s in specs if s.name not in feature_like or s.name in layout.feature_arrays}
 
 
 def shard_arrays(layout: CacheLayout) -> tuple[str, ...]:
-    """The shard-owned arrays of a store with this layout (``SHARD_ARRAYS`` less ``features`` without them)."""
-    return tuple(n for n in SHARD_ARRAYS if layout.features or n != FEATURES)
+    """The shard-owned arrays of a store with this layout (``SHARD_ARRAYS`` that ``array_specs`` has)."""
+    specs = array_specs(layout)
+    return tuple(n for n in SHARD_ARRAYS if n in specs)
+
+
+def frame_nbytes(layout: CacheLayout) -> dict[str, int]:
+    """Stored bytes of one frame in each per-frame array (images and the feature arrays), before any codec."""
+    specs = array_specs(layout)
+    return {name: int(np.prod(specs[name].shape[1:])) * np.dtype(specs[name].dtype).itemsize
+            for name in frame_chunked_arrays(layout)}
+
+
+def frame_chunked_arrays(layout: CacheLayout) -> tuple[str, ...]:
+    """The shard arrays chunked per frame (each frame's chunk with its own CRC-32C): images and the features'."""
+    return (IMAGES,) + layout.feature_arrays
 
 
 def shard_chunk_key(spec: ArraySpec, shard: int) -> str:

@@ -21,6 +21,7 @@ from cache.errors import CacheError, CacheLayoutError
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
 from cache.plan import FrameStatus
+from cache.quant import quantize
 from cache.records import json_bytes, load_marker, load_markers
 from cache.shards import crc32c_buffers, encode_shard, finite_frames
 
@@ -118,7 +119,7 @@ class CacheWriter:
         valid = np.array([s.valid for s in statuses], bool)
         data = {schema.IMAGES: images, schema.FRAME_VALID: valid}
         if features is not None:
-            data[schema.FEATURES] = self._stored_features(shard, start, features, valid, check_finite)
+            data.update(self._stored_features(shard, start, features, valid, check_finite))
         loc = self.location
         # A marker left from an earlier write would vouch for data we are about to replace.
         loc.delete(schema.done_marker_name(shard))
@@ -168,10 +169,25 @@ class CacheWriter:
                                    expected=n, actual=len(statuses))
 
     def _stored_features(self, shard: int, start: int, features: np.ndarray, valid: np.ndarray,
-                         check_finite: bool) -> np.ndarray:
-        """``features`` as stored: the layout's dtype, NaN for the frames not ``valid`` (in a copy: never the
-        caller's array). With ``check_finite``, raise CacheLayoutError if a valid frame is not finite."""
-        feats = np.asarray(features, dtype=self.layout.feature_dtype)
+                         check_finite: bool) -> dict[str, np.ndarray]:
+        """The feature arrays as stored: ``features`` in the layout's dtype, NaN for the frames not ``valid``
+        (in a copy: never the caller's array); in an int8 store their codes and scales (cache.quant; a frame
+        not valid has NaN scales). With ``check_finite``, raise CacheLayoutError if a valid frame is not
+        finite."""
+        L = self.layout
+        int8 = L.feature_dtype == "int8"
+        feats = self._float_features(shard, start, features, valid, check_finite, np.float32 if int8 else L.feature_dtype)
+        if not int8:
+            return {schema.FEATURES: feats}
+        codes, scale, channel = quantize(feats, L.feature_quant)  # per frame and camera
+        out = {schema.FEATURES: codes, schema.FEATURE_SCALE: scale}
+        if channel is not None:
+            out[schema.FEATURE_CHANNEL_SCALE] = channel
+        return out
+
+    def _float_features(self, shard: int, start: int, features: np.ndarray, valid: np.ndarray,
+                        check_finite: bool, dtype) -> np.ndarray:
+        feats = np.asarray(features, dtype=dtype)
         if (~valid).any() and not np.isnan(feats[~valid]).all():
             feats = feats.copy() if feats is features else feats  # never change the caller's array
             feats[~valid] = np.nan

@@ -158,7 +158,9 @@ def _layout_fields(layout: schema.CacheLayout) -> dict[str, Any]:
         "num_patches": layout.num_patches,
         "feature_dim": layout.feature_dim,
         "feature_dtype": layout.feature_dtype,
+        "feature_quant": layout.feature_quant,  # int8 stores: the 8-bit scheme (cache.quant); else none
         "features": layout.features,  # False: built with --teacher none (no features array)
+        "frame_nbytes": schema.frame_nbytes(layout),  # per frame and array, uncompressed
     }
 
 
@@ -172,8 +174,12 @@ def _human_bytes(nbytes: int) -> str:
 
 
 def _features_line(d: dict[str, Any]) -> str:
+    per = d.get("frame_nbytes", {})
+    size = (f"; per frame {_human_bytes(sum(per.values()))}: "
+            + ", ".join(f"{k} {_human_bytes(v)}" for k, v in per.items())) if per else ""
     if d.get("features", True):
-        return f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']})"
+        quant = f", {d['feature_quant']} scales" if d.get("feature_dtype") == "int8" else ""
+        return f"  features: {d['num_patches']} patches x {d['feature_dim']} ({d['feature_dtype']}{quant}){size}"
     return ("  features: none (built with --teacher none): crops, calibration, ego status and targets only, for "
             "evaluation and prediction; training with geometry distillation (L_align) needs a cache with a teacher")
 

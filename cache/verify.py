@@ -191,7 +191,11 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
         return
     report.shards_checked += 1
     mvalid = np.asarray(marker.get("valid", []), bool)
-    features_spec = schema.array_specs(layout, version).get(schema.FEATURES)
+    # The array whose values say whether a frame's features are finite: the features, or in an int8 store
+    # their token scales (NaN where the features were not computed; the codes are always finite).
+    finite_name = schema.FEATURE_SCALE if layout.feature_dtype == "int8" else schema.FEATURES
+    features_spec = schema.array_specs(layout, version).get(finite_name)
+    per_frame = schema.frame_chunked_arrays(layout)
     for name, f in marker.get("files", {}).items():
         try:
             data = loc.read_bytes(f["key"])
@@ -201,9 +205,9 @@ def _check_shard(report: VerifyReport, loc: CacheLocation, layout: schema.CacheL
         if crc32c_buffers([data]) != f.get("crc32c"):
             report.add("shard", f"shard {k}: {name} object {f['key']} checksum mismatch (corrupted or rewritten "
                                 "after the shard was marked done)")
-            if report.chunk_checksums and name in (schema.IMAGES, schema.FEATURES):
+            if report.chunk_checksums and name in per_frame:
                 _check_frame_chunks(report, layout, name, k, f["key"], data)
-        if name == schema.FEATURES and features_spec and check_features and mvalid.shape == (b - a,):
+        if name == finite_name and features_spec and check_features and mvalid.shape == (b - a,):
             _check_features(report, features_spec, k, a, b, data, mvalid)
         del data
     if not layout.features:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from cache.reader import CacheReader
+from cache.reader import CacheReader, feature_batch_shapes
 
 from latentwam.config import DataConfig
 from latentwam.shared_slots import (CheckedLoader, SharedBatchSlots, SlotDataset, SlotLoader, SlotPlan, collate,
@@ -48,9 +48,9 @@ class CacheDataset(SlotDataset):
         L = self.reader.layout
         shapes: dict[str, tuple[tuple[int, ...], np.dtype]] = {
             "images": ((L.num_offsets, L.num_cameras, *L.crop_hw, 3), np.dtype(np.uint8))}
-        if self.features:
-            shapes["features"] = ((L.num_offsets, L.num_cameras, L.num_patches, L.feature_dim),
-                                  np.dtype(L.feature_dtype))
+        if self.features:  # an int8 store's scales too: they travel with the codes (cache.reader)
+            shapes.update({name: ((L.num_offsets, *shape), dtype)
+                           for name, (shape, dtype) in feature_batch_shapes(L).items()})
         return shapes
 
     def __len__(self) -> int:

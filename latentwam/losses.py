@@ -26,6 +26,8 @@ import torch.nn.functional as F
 from cache.sample import ACCELERATION_SLICE, COMMAND_SLICE, VELOCITY_SLICE
 from wamcore.config import ConfigError
 
+from latentwam.teacher_features import teacher_features
+
 
 @dataclass
 class LossConfig:
@@ -141,10 +143,9 @@ def trajectory_loss(outputs: dict, batch: dict, mask: torch.Tensor) -> torch.Ten
 def alignment_loss(outputs: dict, batch: dict, valid: torch.Tensor) -> torch.Tensor:
     """1 - cos(LN(phi(X)), LN(f_g)) per patch, averaged over the patches of the frames in ``valid`` (B, T')."""
     pred = outputs["geometry_pred"].float()  # (B, T', M, S, D_g)
-    teacher = batch["features"]  # (B, T, M, S, D_g)
-    if pred.shape[1] != teacher.shape[1]:  # only some frames were encoded (world model off)
-        teacher = teacher[:, outputs["geometry_frames"]]
-    teacher = teacher.float()
+    # Only some frames were encoded with the world model off; an int8 cache's codes are dequantised here.
+    some = pred.shape[1] != batch["features"].shape[1]
+    teacher = teacher_features(batch, outputs["geometry_frames"] if some else None)  # (B, T', M, S, D_g)
     teacher = torch.where(valid[..., None, None, None], teacher, torch.zeros((), device=teacher.device))
     d = pred.shape[-1]
     cos = F.cosine_similarity(F.layer_norm(pred, (d,)), F.layer_norm(teacher, (d,)), dim=-1, eps=1e-6)

@@ -142,7 +142,7 @@ def local_world_size() -> int:
     return n
 
 
-_TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float16): torch.float16,
+_TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int8): torch.int8, np.dtype(np.float16): torch.float16,
                  np.dtype(np.float32): torch.float32, np.dtype(np.bool_): torch.bool}
 SLOT_KEY = "_slot"  # (worker, slot, generation) of a batch whose bulk arrays are in SharedBatchSlots
 WORKER_ERROR_KEY = "_worker_error"  # the batch of a worker whose read failed: the error, raised by CheckedLoader

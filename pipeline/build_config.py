@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from cache import schema
+from cache.quant import QUANT_SCHEMES
 from wamcore.device import parse_device_spec
 
 from .geometry import PreprocessConfig
@@ -87,7 +88,9 @@ class BuildConfig:
     """Frames per Zarr shard (plan); 32 frames of 2048-d fp16 features = 201 MB objects: large enough
 that object stores and file systems serve them at full rate, small enough for one writer to hold a shard."""
     feature_dtype: str = "float16"
-    """Stored feature dtype: float16 or float32 (plan)."""
+    """Stored feature dtype: float16, float32 or int8 (8-bit codes + scales, cache.quant) (plan)."""
+    feature_quant: str = schema.DEFAULT_FEATURE_QUANT
+    """The 8-bit scheme of ``feature_dtype: int8`` (token or token_channel; plan); unused otherwise."""
     image_codec: str = "none"
     """How the crops are stored: none or zstd (plan; cache.schema.IMAGE_CODECS says when zstd pays)."""
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
@@ -121,6 +124,8 @@ zarr's event-loop thread and torch's thread pools in an undefined state and can 
             raise ValueError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.feature_dtype not in schema.FEATURE_DTYPES:
             raise ValueError(f"feature_dtype must be one of {schema.FEATURE_DTYPES}, got {self.feature_dtype!r}")
+        if self.feature_quant not in QUANT_SCHEMES:
+            raise ValueError(f"feature_quant must be one of {QUANT_SCHEMES}, got {self.feature_quant!r}")
         if self.image_codec not in schema.IMAGE_CODECS:
             raise ValueError(f"image_codec must be one of {schema.IMAGE_CODECS}, got {self.image_codec!r}")
         parse_device_spec(self.device)
@@ -153,6 +158,8 @@ zarr's event-loop thread and torch's thread pools in an undefined state and can 
             "batch_size": self.batch_size,
             "frames_per_shard": self.frames_per_shard,
             "feature_dtype": self.feature_dtype,
+            # Only an int8 build records its scheme: a float build's record (and fingerprint) stays as before.
+            **({"feature_quant": self.feature_quant} if self.feature_dtype == "int8" else {}),
             "image_codec": self.image_codec,
             "sample": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.sample).items()},
         }

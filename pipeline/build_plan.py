@@ -173,6 +173,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
         crop_hw=cfg.preprocess.crop_hw, num_patches=num_patches, feature_dim=int(teacher_info["feature_dim"]),
         frame_offsets=tuple(scfg.frame_offsets), frames_per_shard=cfg.frames_per_shard,
         feature_dtype=cfg.feature_dtype, image_codec=cfg.image_codec, features=cfg.has_teacher,
+        feature_quant=cfg.feature_quant if cfg.feature_dtype == "int8" else schema.FEATURE_QUANT_NONE,
     )
     intrinsics, cam2ego, ego_status, pose = _frame_arrays(ordered, scfg.cameras, cfg.preprocess)
     cache_plan = CachePlan(

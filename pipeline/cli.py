@@ -95,7 +95,11 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
               help="This process's index: it fills the store's shards k with k % num-shards == shard-index.")
 @click.option("--strict", is_flag=True, help="Fail on the first bad input frame instead of recording it invalid.")
 @click.option("--frames-per-shard", default=32, show_default=True, type=int, help="Frames per Zarr shard.")
-@click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "float32"]))
+@click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "float32", "int8"]),
+              help="int8: 8-bit codes with float32 scales, half the bytes of float16 (docs/design.md).")
+@click.option("--feature-quant", default="token_channel", show_default=True,
+              type=click.Choice(["token", "token_channel"]),
+              help="--feature-dtype int8: a scale per token, or per channel and token (ViT outlier channels).")
 @click.option("--image-codec", default="none", show_default=True, type=click.Choice(["none", "zstd"]),
               help="How the crops are stored: none reads fastest; zstd is smaller when features are small.")
 @click.option("--source-size", default=None, help="WxH of the camera images (default 1920x1080).")
@@ -115,7 +119,7 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @_storage_option
 def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
               device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,
-              image_codec, source_size, executor, address, max_retries, shards_per_task, ray_num_cpus, ray_num_gpus,
+              feature_quant, image_codec, source_size, executor, address, max_retries, shards_per_task, ray_num_cpus, ray_num_gpus,
               storage_options) -> None:
     """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done.
     --out may be a directory or an object-store URL (s3://bucket/prefix/name.zarr). Exit status 1 when shards
@@ -138,7 +142,8 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
         devkit_root=devkit_root, teacher=teacher, teacher_weights=teacher_weights,
         teacher_options=_teacher_options(teacher_options), device=device, batch_size=batch_size,
         workers=workers, num_shards=num_shards, shard_index=shard_index, strict=strict,
-        frames_per_shard=frames_per_shard, feature_dtype=feature_dtype, image_codec=image_codec, preprocess=pp,
+        frames_per_shard=frames_per_shard, feature_dtype=feature_dtype, feature_quant=feature_quant,
+        image_codec=image_codec, preprocess=pp,
         storage_options=_storage_options(storage_options), executor=executor,
         ray=RayConfig(address=address, max_retries=max_retries, shards_per_task=shards_per_task,
                       num_cpus=ray_num_cpus, num_gpus=ray_num_gpus),

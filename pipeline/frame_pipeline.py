@@ -110,8 +110,10 @@ class _ShardBuffers:
             self.made += 1
             # Every frame of a shard is written before the shard is handed over (images by the decoder or
             # zeroed, features by the teacher or set to NaN), so the features need no fill.
+            # An int8 store's features are quantised by the shard writer from the teacher's float16 output.
+            dtype = np.float16 if L.feature_dtype == "int8" else L.feature_dtype
             return (np.zeros((L.frames_per_shard, L.num_cameras, H, W, 3), np.uint8),
-                    np.empty((L.frames_per_shard, L.num_cameras, L.num_patches, L.feature_dim), L.feature_dtype))
+                    np.empty((L.frames_per_shard, L.num_cameras, L.num_patches, L.feature_dim), dtype))
         return self.free.get()
 
     def release(self, buffers: tuple[np.ndarray, np.ndarray]) -> None:

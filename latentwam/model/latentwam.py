@@ -17,6 +17,8 @@ from itertools import chain
 import torch
 from torch import nn
 
+from latentwam.teacher_features import teacher_features
+
 from .blocks import MLP
 from .config import EmaConfig, ModelConfig
 from .encoder import SceneEncoder
@@ -105,7 +107,7 @@ class LatentWAM(nn.Module):
         """(B, L, D_l) current world status, plus projected frozen teacher tokens in 'concat' mode."""
         if self.geometry_kv is None:
             return world_status_now
-        feats = batch["features"][:, self.config.current_index]  # (B, M, S, D_g)
+        feats = teacher_features(batch, self.config.current_index)  # (B, M, S, D_g)
         geo = self.geometry_kv(feats.flatten(1, 2).to(self.geometry_kv.weight.dtype))  # (B, M*S, D_l)
         return torch.cat([world_status_now, geo.to(world_status_now.dtype)], dim=1)
 
