@@ -55,3 +55,33 @@ def test_slots_table_of_the_loader_benchmark_times_every_slot_count_and_the_fall
     for mode in ("cold", "warm"):
         assert all(table[mode][name]["samples_per_s"] > 0 and len(table[mode][name]["epochs"]) == 1 for name in rows)
     assert "| DataLoader's own transfer, prefetch 2 | (per batch) |" in r.stdout
+
+
+def test_feature_benchmark_counts_stored_bytes_and_shows_what_channel_scales_keep(tmp_path):
+    """A small run of benchmarks/bench_features.py: the byte counts are the stored arrays' (int8 codes, float32
+    scales per token and per camera-channel) at the paper's sizes, and on features with 100x channels the
+    per-token scale alone loses the ordinary channels while the channel scale keeps them."""
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "benchmarks/bench_features.py", "--frames", "1", "--feature-dim", "64",
+                        "--image-size", "480x270", "--json", str(out)], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    rows = res["bytes"]["rows"]
+    m, s, d = 3, 512, 2048
+    crops = m * 224 * 448 * 3
+    assert rows["fp16"]["features"] == 2 * m * s * d and rows["fp16"]["frame"] == 2 * m * s * d + crops
+    assert rows["token"]["features"] == m * s * d + 4 * m * s
+    assert rows["token_channel"]["features"] == m * s * d + 4 * m * s + 4 * m * d
+    assert rows["token_channel"]["sample"] == 4 * (rows["token_channel"]["features"] + crops)  # offsets -3, 0, 4, 8
+    assert rows["token_channel"]["features_met"] and rows["token_channel"]["frame_met"]
+    fid = res["fidelity"]
+    assert list(fid) == ["tiny teacher", "N(0, 1)", "N(0, 1) + outliers"]
+    for dist in fid.values():
+        assert 0.01 < dist["l_align_original"] < 0.9  # the student is neither the teacher nor unrelated to it
+        for scheme in ("token", "token_channel"):
+            assert 0.9 < dist[scheme]["cos_worst"] <= dist[scheme]["cos_mean"] <= 1.0 + 1e-6
+            assert 0 <= dist[scheme]["dl_align"] < 0.05
+    outliers = fid["N(0, 1) + outliers"]
+    assert outliers["token"]["ordinary_cos_worst"] < 0.9 < 0.999 < outliers["token_channel"]["ordinary_cos_worst"]
+    assert "| N(0, 1) + outliers (1 frame, 1,536 tokens) | `token_channel` |" in r.stdout
