@@ -105,6 +105,7 @@ def bytes_markdown(res: dict) -> str:
 def tiny_teacher_features(work: Path, frames: int, feature_dim: int, image_size: tuple[int, int]) -> np.ndarray:
     """(frames, M, S, D) float32: the first distinct valid frames of a demo cache built with the tiny teacher,
     read as a trainer reads them (``CacheReader.get_batch``)."""
+    # The smallest demo world: 2 logs (one train, one held-out), 14 frames each (a NAVSIM scene is 4 + 10).
     cache = build_demo_cache(work, logs=2, frames_per_log=max(14, frames), feature_dim=feature_dim,
                              image_size=image_size)
     reader = CacheReader(cache, images=False)
