@@ -33,7 +33,8 @@ def describe_machine(packages: tuple[str, ...] = ()) -> str:
 
 
 def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int,
-                     image_size: tuple[int, int] = (1920, 1080), image_codec: str = "none") -> Path:
+                     image_size: tuple[int, int] = (1920, 1080), image_codec: str = "none",
+                     feature_dtype: str = "float16") -> Path:
     """The synthetic world (L0/F0/R0 images only) built into ``work/cache.zarr`` by the real build path, with
     every log in one split, using the tiny teacher at ``feature_dim``."""
     import yaml
@@ -50,7 +51,7 @@ def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: in
     out = work / "cache.zarr"
     run_build(BuildConfig(out=str(out), split_file=str(split), data_split=ds.data_split, data_root=str(ds.root),
                           teacher="tiny", teacher_options={"feature_dim": feature_dim}, workers=1,
-                          image_codec=image_codec,
+                          image_codec=image_codec, feature_dtype=feature_dtype,
                           preprocess=ds.preprocess_config(), progress=False), log=lambda s: None)
     return out
 

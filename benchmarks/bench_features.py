@@ -217,6 +217,44 @@ def fidelity_markdown(fid: dict, picked: str | None) -> str:
 
 # -- main ----------------------------------------------------------------------------------------------------
 
+def device_dequant_ms(device: str, batch: int = 16, repeats: int = 20) -> dict:
+    """ms per micro-batch to dequantise int8 codes + scales on ``device`` (latentwam.teacher_features, the
+    trainer's path) at the paper's shapes (B = micro_batch_size 16, T = 4, M = 3, S = 512, D = 2048), against
+    L_align itself on the same batch; CUDA events on a GPU, mean of ``repeats`` after 3 warm-up runs."""
+    from cache import schema
+    from latentwam.teacher_features import teacher_features
+
+    g = torch.Generator(device="cpu").manual_seed(0)
+    shape = (batch, len(FRAME_OFFSETS), len(CAMERAS), S, D)
+    b = {schema.FEATURES: torch.randint(-127, 128, shape, generator=g, dtype=torch.int8).to(device),
+         schema.FEATURE_SCALE: torch.rand(shape[:-1], generator=g).to(device),
+         schema.FEATURE_CHANNEL_SCALE: torch.rand((*shape[:3], D), generator=g).to(device)}
+    pred = torch.randn(shape, generator=g).to(device, torch.bfloat16)
+    valid = torch.ones(shape[:2], dtype=torch.bool, device=device)
+    out = {"geometry_pred": pred, "geometry_frames": torch.arange(shape[1], device=device)}
+
+    def timed(fn) -> float:
+        for _ in range(3):
+            fn()
+        if device.startswith("cuda"):
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            for _ in range(repeats):
+                fn()
+            end.record()
+            torch.cuda.synchronize()
+            return start.elapsed_time(end) / repeats
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        return (time.perf_counter() - t0) / repeats * 1e3
+
+    return {"device": torch.cuda.get_device_name(0) if device.startswith("cuda") else "cpu", "batch": batch,
+            "dequant_ms": timed(lambda: teacher_features(b)),
+            "align_loss_ms_int8": timed(lambda: alignment_loss(out, b, valid)),
+            "align_loss_ms_float16": timed(lambda: alignment_loss(out, {schema.FEATURES: pred.half()}, valid))}
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
     p.add_argument("--frames", type=int, default=8, help="frames of each feature distribution (default 8)")
@@ -225,6 +263,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--image-size", default="1920x1080", help="demo world image size WxH (default NAVSIM's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, help="write every table's numbers here")
+    p.add_argument("--device-dequant", metavar="DEVICE",
+                   help="only the dequantisation cost per micro-batch on DEVICE (cuda: the GPU check)")
+    p.add_argument("--dequant-batch", type=int, default=16, help="--device-dequant: micro-batch (paper: 16)")
+    p.add_argument("--dequant-repeats", type=int, default=20, help="--device-dequant: timed runs")
     args = p.parse_args(argv)
     if args.frames < 1 or args.feature_dim < 2:
         p.error("--frames must be >= 1 and --feature-dim >= 2")
@@ -238,6 +280,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.device_dequant:
+        r = device_dequant_ms(args.device_dequant, batch=args.dequant_batch, repeats=args.dequant_repeats)
+        print(f"{r['device']}, micro-batch {r['batch']} x 4 frames x 3 x 512 x 2048: dequantise {r['dequant_ms']:.2f} ms; "
+              f"L_align {r['align_loss_ms_int8']:.2f} ms from int8 (dequantisation included), "
+              f"{r['align_loss_ms_float16']:.2f} ms from float16")
+        if args.json:
+            args.json.write_text(json.dumps(r, indent=2))
+        return 0
     started = time.perf_counter()
     res: dict = {"machine": describe_machine(("numpy",)),
                  "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),

@@ -29,6 +29,10 @@ shards rewritten without the 4-byte chunk checksums, recorded as schema version 
 (ms per batch, warm page cache, best of 5, the two stores in turn) and through the trainer's loader (cold and
 warm epochs in turn); reported as ratios checked/unchecked within the run, with the CRC-32C rate alone.
 
+Int8 table (``--int8-table``, only this part): samples/s of the trainer's loader on an int8 store (8-bit codes +
+token and channel scales, ``--feature-dtype int8``) against a float16 store of the same world, both built by the
+real build path, cold and warm epochs in turn; with the bytes per sample and one-process ms per batch.
+
 Data-wait fraction: a short training run of configs/demo.yaml on the demo cache, from its metrics.jsonl.
 
 GPU (only with CUDA): per-module inference latency of the paper configuration at batch 1 in bf16 (3 warm-up
@@ -36,7 +40,7 @@ passes, mean of 10, as paper App. C) and training samples/s per GPU with synthet
 
     .venv/bin/python benchmarks/bench_loader.py [--logs 4] [--frames-per-log 40] [--workers 2] [--batch 4]
                                                 [--epochs 2] [--train-steps 30] [--json out.json]
-                                                [--slots-table] [--checksum-table]
+                                                [--slots-table] [--checksum-table] [--int8-table]
 """
 
 from __future__ import annotations
@@ -389,6 +393,42 @@ def checksum_benchmark(work: Path, args) -> dict:
     return out
 
 
+def int8_benchmark(work: Path, args) -> dict:
+    """Loader samples/s of an int8 store (token_channel codes + scales) against a float16 store of the same
+    world, built by the real build path, epochs in turn; bytes per sample and one-process ms per batch."""
+    stores = {dt: build_demo_cache(work / dt, args.logs, args.frames_per_log, args.feature_dim, feature_dtype=dt)
+              for dt in ("float16", "int8")}
+    sets = {k: CacheDataset(str(v)) for k, v in stores.items()}
+    out: dict = {"num_samples": len(sets["float16"]),
+                 "sample_bytes": {k: slot_bytes(s.slot_shapes(), 1) for k, s in sets.items()}}
+    ms: dict[str, list[float]] = {k: [] for k in stores}
+    for _ in range(5):  # in turn, so drift of a shared machine falls on both alike
+        for k in stores:
+            ms[k].append(in_process_ms_per_batch(sets[k], batch=args.batch, repeats=1))
+    out["in_process_ms_per_batch"] = {k: min(v) for k, v in ms.items()}
+    cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
+    loaders = {k: TimedLoader(CacheDataset(str(v)), v, batch=args.batch, cfg=cfg) for k, v in stores.items()}
+    for mode in ("cold", "warm"):
+        r = out[mode] = time_interleaved(loaders, epochs=args.epochs, cold=mode == "cold")
+        r["ratio_int8_vs_float16"] = r["int8"]["samples_per_s"] / r["float16"]["samples_per_s"]
+        r["median_ratio_int8_vs_float16"] = r["int8"]["median_samples_per_s"] / r["float16"]["median_samples_per_s"]
+    return out
+
+
+def print_int8_table(r: dict) -> None:
+    b, ms = r["sample_bytes"], r["in_process_ms_per_batch"]
+    print(f"| read | float16 | int8 (token_channel) | int8 / float16 |\n|---|---|---|---|\n"
+          f"| bytes per sample (images + feature arrays, 4 frames) | {b['float16'] / 1e6:.2f} MB | "
+          f"{b['int8'] / 1e6:.2f} MB | {b['int8'] / b['float16']:.3f} |\n"
+          f"| one process, ms per batch (warm) | {ms['float16']:.2f} | {ms['int8']:.2f} | "
+          f"{ms['int8'] / ms['float16']:.3f} |")
+    for mode in ("cold", "warm"):
+        f, i = r[mode]["float16"], r[mode]["int8"]
+        print(f"| loader {mode}, samples/s best (median) | {f['samples_per_s']:.1f} ({f['median_samples_per_s']:.1f}) "
+              f"| {i['samples_per_s']:.1f} ({i['median_samples_per_s']:.1f}) "
+              f"| {r[mode]['ratio_int8_vs_float16']:.3f} ({r[mode]['median_ratio_int8_vs_float16']:.3f}) |")
+
+
 def print_checksum_table(r: dict) -> None:
     ms = r["in_process_ms_per_batch"]
     rates = ", ".join(f"{k} {v:.1f} GB/s" for k, v in r["crc32c_gb_per_s"].items())
@@ -541,6 +581,8 @@ def main() -> None:
                     help="only samples/s against shared slots per worker and the DataLoader's own transfer")
     ap.add_argument("--checksum-table", action="store_true",
                     help="only the per-batch cost of the chunk checksums: a checked store against an unchecked copy")
+    ap.add_argument("--int8-table", action="store_true",
+                    help="only loader samples/s of an int8 store against a float16 store of the same world")
     ap.add_argument("--gpu-smoke-on-cpu", action="store_true",
                     help="run the GPU section's code on CPU with the demo config (checks the code; numbers mean nothing)")
     ap.add_argument("--json", type=Path)
@@ -549,9 +591,12 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_loader_"))
     work.mkdir(parents=True, exist_ok=True)
     report: dict = {"machine": machine(), "torch_threads": torch.get_num_threads()}
-    only_part = args.slots_table or args.checksum_table  # the sections below are skipped
+    only_part = args.slots_table or args.checksum_table or args.int8_table  # the sections below are skipped
     try:
-        if args.checksum_table:
+        if args.int8_table:
+            report["int8_table"] = int8_benchmark(work, args)
+            print_int8_table(report["int8_table"])
+        elif args.checksum_table:
             report["checksum_table"] = checksum_benchmark(work, args)
             print_checksum_table(report["checksum_table"])
         elif args.slots_table:

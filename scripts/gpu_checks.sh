@@ -3,11 +3,12 @@
 #   1. bench_loader's GPU section: the paper configuration's per-module latency (batch 1, bf16) and training
 #      samples/s per GPU with synthetic inputs of the paper's shapes;
 #   2. bench_teacher's GPU branch (geometry-teacher throughput and memory), with its docs table;
-#   3. bench_build on CUDA with 8 decode workers (build overlap: wall vs the slowest stage).
+#   3. bench_features: the device cost of dequantising an int8 cache's features per micro-batch (paper shapes);
+#   4. bench_build on CUDA with 8 decode workers (build overlap: wall vs the slowest stage).
 #
 #   bash scripts/gpu_checks.sh --prepare   # here (pip reaches a registry): wheels the GPU image lacks -> .whl/
 #   bash scripts/gpu_checks.sh             # there (device run, carry [".whl"], timeout_s 600): results -> $OUT
-# The steps are capped at 150 + 180 + 180 s so that the whole script fits one 10-minute device call.
+# The steps are capped at 150 + 180 + 60 + 180 s so that the whole script fits one 10-minute device call.
 #
 # The GPU image has Python 3.12 with CUDA torch, numpy, pyarrow, opencv, click, pyyaml, safetensors and
 # tensorboard, but not zarr and its codecs; those travel as wheels (nothing can be fetched there). Each step's
@@ -55,6 +56,7 @@ step() {  # step NAME TIMEOUT_S CMD...: run one check, its log in $OUT/NAME.log
 
 step loader_gpu 150 python3 benchmarks/bench_loader.py --skip-loader --skip-train --json "$OUT/loader_gpu.json"
 step teacher_gpu 180 python3 benchmarks/bench_teacher.py --repeats 3 --write-docs --json-out "$OUT/teacher_gpu.json"
+step features_gpu 60 python3 benchmarks/bench_features.py --device-dequant cuda --json "$OUT/features_gpu.json"
 step build_cuda 180 python3 benchmarks/bench_build.py --device cuda --workers 8 --repeats 2 --json "$OUT/build_cuda.json"
 cp docs/benchmarks.md "$OUT/benchmarks.md"  # bench_teacher --write-docs rewrote its section there
 exit $failed

@@ -214,7 +214,8 @@ def test_parallel_shard_writers_give_the_same_bytes(demo_dataset, clean_build, t
     r = subprocess.run([WAM, "finalize", str(out)], env=ENV, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert shard_files(out) == shard_files(clean_build)
-    for meta in ("zarr.json", *(f"{n}/zarr.json" for n in schema.ALL_ARRAYS)):
+    arrays = schema.array_specs(CacheReader(clean_build).layout)  # every array of this store
+    for meta in ("zarr.json", *(f"{n}/zarr.json" for n in arrays)):
         assert (out / meta).read_bytes() == (clean_build / meta).read_bytes(), meta
     assert verify_cache(out).ok
 

@@ -56,7 +56,8 @@ def test_inspect_json_and_summary(store, demo_dataset):
     assert feats["bytes_raw"] == 36 * 3 * 512 * 32 * 2 and feats["bytes_stored"] >= feats["bytes_raw"]
     img = d["arrays"]["images"]
     assert img["codec"] == "none" and img["bytes_stored"] >= img["bytes_raw"]  # the default: uncompressed crops
-    for name in schema.ALL_ARRAYS:
+    assert set(d["arrays"]) == set(schema.array_specs(CacheReader(store).layout))  # every array of the store
+    for name in d["arrays"]:
         assert {"shape", "dtype", "chunks", "shards", "bytes_stored", "bytes_raw"} <= set(d["arrays"][name])
     text = run("inspect", store).stdout
     for needle in ("samples: 14", "frames: 36", "logs: 2", "shards done: 5/5", "license: Apache-2.0", "features",

@@ -109,7 +109,8 @@ def test_cache_on_s3_is_whole_identical_verifies_and_inspects(s3, s3_cache, loca
     assert d["path"] == s3_cache and d["finalized"] and d["shards_done"] == d["shards_total"] == 6
     assert d["num_samples"] == 7 and d["num_frames"] == 18 and d["failed_shards"] == []
     local_d = json.loads(run_cli("inspect", local_cache, "--json").stdout)
-    for name in schema.ALL_ARRAYS:
+    assert set(d["arrays"]) == set(local_d["arrays"]) == set(schema.array_specs(CacheReader(local_cache).layout))
+    for name in d["arrays"]:
         assert d["arrays"][name]["bytes_stored"] == local_d["arrays"][name]["bytes_stored"] > 0, name
     # An endpoint that does not answer is one clear line (no retries here: botocore options pass through).
     r = run_cli("inspect", s3_cache, "--storage-option", "endpoint_url=http://127.0.0.1:9", "--storage-option", "key=a",
