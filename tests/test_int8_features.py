@@ -5,7 +5,7 @@ the shared float16 trainer cache of the same logs (same teacher, same crops). Th
 what it is, and its arrays read by plain zarr and dequantised with the documented formula equal what the
 trainer's path delivers (codes + scales from the reader, dequantised on the device by
 latentwam.teacher_features) and stay within half a code step of the float16 features; L_align on the same
-student output differs by < 1e-3; a run trains on it through DataLoader workers with shared slots; and resuming
+student output differs by < 1e-3; a run trains on it through DataLoader workers with shared slots and evaluates on it; and resuming
 the float16 store with --feature-dtype int8 is refused naming the field.
 """
 
@@ -119,6 +119,11 @@ def test_training_runs_on_an_int8_cache_through_shared_slots(caches, tmp_path):
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     steps = [rec for rec in records if "loss/align" in rec]
     assert len(steps) == 2 and all(0 < rec["loss/align"] < 2 for rec in steps), steps
+    # ... and its checkpoint evaluates on it (planning reads no features).
+    ev = CliRunner().invoke(train_cli, ["eval", "--checkpoint", str(tmp_path / "run"), "--cache", str(int8), "--json",
+                                        "--no-ego-baseline", "--no-vision-check"], prog_name="wam-train")
+    assert ev.exit_code == 0, ev.stderr
+    assert json.loads(ev.stdout)["num_samples"] == 21
 
 
 def test_resuming_a_float16_store_as_int8_is_refused_naming_the_field(demo_dataset, caches, tmp_path):
