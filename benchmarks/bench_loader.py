@@ -422,11 +422,16 @@ def print_int8_table(r: dict) -> None:
           f"{b['int8'] / 1e6:.2f} MB | {b['int8'] / b['float16']:.3f} |\n"
           f"| one process, ms per batch (warm) | {ms['float16']:.2f} | {ms['int8']:.2f} | "
           f"{ms['int8'] / ms['float16']:.3f} |")
+    print_loader_rows(r, ("float16", "int8"), ("int8", "float16"))
+
+
+def print_loader_rows(r: dict, columns: tuple[str, str], ratio: tuple[str, str]) -> None:
+    """The cold and warm loader rows of a two-store table: samples/s of the stores ``columns`` and the ratio
+    ``ratio[0] / ratio[1]`` (as the table's benchmark stored it)."""
     for mode in ("cold", "warm"):
-        f, i = r[mode]["float16"], r[mode]["int8"]
-        print(f"| loader {mode}, samples/s best (median) | {f['samples_per_s']:.1f} ({f['median_samples_per_s']:.1f}) "
-              f"| {i['samples_per_s']:.1f} ({i['median_samples_per_s']:.1f}) "
-              f"| {r[mode]['ratio_int8_vs_float16']:.3f} ({r[mode]['median_ratio_int8_vs_float16']:.3f}) |")
+        cells = [f"{r[mode][c]['samples_per_s']:.1f} ({r[mode][c]['median_samples_per_s']:.1f})" for c in columns]
+        best, median = r[mode][f"ratio_{ratio[0]}_vs_{ratio[1]}"], r[mode][f"median_ratio_{ratio[0]}_vs_{ratio[1]}"]
+        print(f"| loader {mode}, samples/s best (median) | {cells[0]} | {cells[1]} | {best:.3f} ({median:.3f}) |")
 
 
 def print_checksum_table(r: dict) -> None:
@@ -436,11 +441,7 @@ def print_checksum_table(r: dict) -> None:
     print(f"| read | checked | unchecked | checked / unchecked |\n|---|---|---|---|\n"
           f"| one process, ms per batch (warm) | {ms['checked']:.2f} | {ms['unchecked']:.2f} "
           f"| {r['in_process_ratio_checked_vs_unchecked']:.3f} |")
-    for mode in ("cold", "warm"):
-        c, u = r[mode]["checked"], r[mode]["unchecked"]
-        print(f"| loader {mode}, samples/s best (median) | {c['samples_per_s']:.1f} ({c['median_samples_per_s']:.1f}) "
-              f"| {u['samples_per_s']:.1f} ({u['median_samples_per_s']:.1f}) "
-              f"| {r[mode]['ratio_checked_vs_unchecked']:.3f} ({r[mode]['median_ratio_checked_vs_unchecked']:.3f}) |")
+    print_loader_rows(r, ("checked", "unchecked"), ("checked", "unchecked"))
 
 
 # ---------------------------------------------------------------------------------------------- GPU

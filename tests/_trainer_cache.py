@@ -7,6 +7,8 @@ It is built once per test session under pytest's base temp directory; a second m
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import yaml
@@ -43,3 +45,22 @@ def ensure_trainer_cache(demo_dataset, base: Path) -> tuple[Path, list[str], lis
             workers=0, preprocess=demo_dataset.preprocess_config(), progress=False,
         ), log=lambda s: None)
     return out, sorted(demo_dataset.train_logs), sorted(demo_dataset.test_logs)
+
+
+def ensure_trained_checkpoint(cache: tuple[Path, list[str], list[str]], base: Path) -> Path:
+    """A run directory of configs/demo.yaml trained 2 steps on ``ensure_trainer_cache``'s store with its
+    held-out logs held out, made once per test session and shared by the modules that only read it (eval,
+    predict, the vision check, the NAVSIM agent)."""
+    from latentwam.checkpoint import list_checkpoints
+    from latentwam.config import load_experiment
+    from latentwam.train import run
+
+    path, _, test_logs = cache
+    out = base / "trained_demo_2steps"
+    if [s for s, _ in list_checkpoints(out / "checkpoints")] == [2]:
+        return out
+    shutil.rmtree(out, ignore_errors=True)  # a run cut short by an earlier session's stop
+    experiment = load_experiment(Path(__file__).resolve().parents[1] / "configs/demo.yaml",
+                                 [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=2"])
+    run(experiment, path, out, progress=False)
+    return out

@@ -13,26 +13,19 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import inspect
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from _trainer_cache import FAST, ensure_trainer_cache
+from _trainer_cache import ensure_trained_checkpoint, ensure_trainer_cache
 from cache.index import read_samples_table
-from latentwam.config import load_experiment
 from latentwam.evaluate import predict
-from latentwam.train import run
 from navsim_agent import navsim_types as nt
 from navsim_agent.agent import LatentWAMAgent, agent_config_path
 from navsim_agent.agent_input import agent_input_from_log
 from navsim_agent.errors import AgentError, AgentInputError
 from pipeline.navsim_logs import load_log
-
-REPO = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
 def cache(demo_dataset, tmp_path_factory):
@@ -41,12 +34,7 @@ def cache(demo_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trained(cache, tmp_path_factory):
-    path, _, test_logs = cache
-    out = tmp_path_factory.mktemp("agent_trained")
-    experiment = load_experiment(REPO / "configs/demo.yaml",
-                                 [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=2"])
-    run(experiment, path, out, progress=False)
-    return out
+    return ensure_trained_checkpoint(cache, tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="module")

@@ -96,21 +96,20 @@ def test_eval_predict_and_visualize_give_exactly_what_the_cache_with_a_teacher_g
     # Every number to the last bit (repr round-trips a float; NaN compares as its text).
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
-    pickles = []
-    for c in (full, none):
-        out = tmp_path / f"{c.stem}.pkl"
-        r = _train("predict", "--checkpoint", trained, "--cache", c, "--out", out, "--device", "cpu")
-        assert r.exit_code == 0, r.stderr
-        pickles.append(out.read_bytes())
+    def written(command: str, suffix: str) -> list[bytes]:
+        """The file ``command`` writes from each cache."""
+        files = []
+        for c in (full, none):
+            out = tmp_path / f"{c.stem}{suffix}"
+            r = _train(command, "--checkpoint", trained, "--cache", c, "--out", out, "--device", "cpu")
+            assert r.exit_code == 0, r.stderr
+            files.append(out.read_bytes())
+        return files
+
+    pickles = written("predict", ".pkl")
     # Same tokens in the same order with bit-identical poses: the same bytes.
     assert pickles[0] == pickles[1] and CacheReader(none, features=False).tokens[0].encode() in pickles[1]
-
-    pictures = []
-    for c in (full, none):
-        out = tmp_path / f"{c.stem}.png"
-        r = _train("visualize", "--checkpoint", trained, "--cache", c, "--out", out, "--device", "cpu")
-        assert r.exit_code == 0, r.stderr
-        pictures.append(out.read_bytes())
+    pictures = written("visualize", ".png")
     assert pictures[0] == pictures[1]
 
 

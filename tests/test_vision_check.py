@@ -5,7 +5,6 @@ target is a known function of the ego status."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,16 +12,13 @@ import torch
 from click.testing import CliRunner
 
 import latentwam.dataset as dataset_module
-from _trainer_cache import FAST, ensure_trainer_cache
+from _trainer_cache import ensure_trained_checkpoint, ensure_trainer_cache
 from cache.reader import CacheReader
 from latentwam import ego_baseline
 from latentwam.cli import main as cli
-from latentwam.config import load_experiment
 from latentwam.evaluate import (GREY, constant_velocity_trajectory, evaluate, format_report, grey_images,
                                 shuffled_crop_sources, swapped_images, trajectory_metrics, vision_reliance)
-from latentwam.train import run
 
-REPO = Path(__file__).resolve().parents[1]
 VARIANTS = ("images_grey", "images_shuffled")
 
 
@@ -33,12 +29,7 @@ def cache(demo_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trained(cache, tmp_path_factory):
-    path, _, test_logs = cache
-    out = tmp_path_factory.mktemp("vision_trained")
-    experiment = load_experiment(REPO / "configs/demo.yaml",
-                                 [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=2"])
-    run(experiment, path, out, progress=False)
-    return out
+    return ensure_trained_checkpoint(cache, tmp_path_factory.getbasetemp())
 
 
 def _eval_json(trained, path, *extra):
