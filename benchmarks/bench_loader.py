@@ -374,22 +374,29 @@ def checksum_benchmark(work: Path, args) -> dict:
     sets["checked"].read_batch(np.arange(args.batch), None)  # opened: the shard indexes are read once per process
     a, b = (sets[k].read_batch(np.arange(args.batch), None) for k in stores)
     assert all(np.array_equal(a[k], b[k]) for k in PER_FRAME), "the two stores must hold the same data"
+    out: dict = {"crc32c_gb_per_s": crc_gb_per_s(), "num_samples": len(sets["checked"]),
+                 "micro_batch_bytes": slot_bytes(sets["checked"].slot_shapes(), args.batch),
+                 **time_two_stores(stores, sets, args, ("checked", "unchecked"))}
+    out["in_process_ratio_checked_vs_unchecked"] = (out["in_process_ms_per_batch"]["checked"]
+                                                    / out["in_process_ms_per_batch"]["unchecked"])
+    return out
+
+
+def time_two_stores(stores: dict[str, Path], sets: dict[str, CacheDataset], args, ratio: tuple[str, str]) -> dict:
+    """Two stores read in turn: one-process ms per warm batch (best of 5 rounds), then the trainer's loader,
+    cold and warm epochs interleaved, with samples/s ratios ``ratio[0] / ratio[1]`` (best and median)."""
+    a, b = ratio
     ms: dict[str, list[float]] = {k: [] for k in stores}
     for _ in range(5):  # in turn, so drift of a shared machine falls on both alike
         for k in stores:
             ms[k].append(in_process_ms_per_batch(sets[k], batch=args.batch, repeats=1))
-    out: dict = {"crc32c_gb_per_s": crc_gb_per_s(), "num_samples": len(sets["checked"]),
-                 "micro_batch_bytes": slot_bytes(sets["checked"].slot_shapes(), args.batch),
-                 "in_process_ms_per_batch": {k: min(v) for k, v in ms.items()}}
-    out["in_process_ratio_checked_vs_unchecked"] = (out["in_process_ms_per_batch"]["checked"]
-                                                    / out["in_process_ms_per_batch"]["unchecked"])
+    out: dict = {"in_process_ms_per_batch": {k: min(v) for k, v in ms.items()}}
     cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
     loaders = {k: TimedLoader(CacheDataset(str(v)), v, batch=args.batch, cfg=cfg) for k, v in stores.items()}
     for mode in ("cold", "warm"):
         r = out[mode] = time_interleaved(loaders, epochs=args.epochs, cold=mode == "cold")
-        r["ratio_checked_vs_unchecked"] = r["checked"]["samples_per_s"] / r["unchecked"]["samples_per_s"]
-        r["median_ratio_checked_vs_unchecked"] = (r["checked"]["median_samples_per_s"]
-                                                  / r["unchecked"]["median_samples_per_s"])
+        r[f"ratio_{a}_vs_{b}"] = r[a]["samples_per_s"] / r[b]["samples_per_s"]
+        r[f"median_ratio_{a}_vs_{b}"] = r[a]["median_samples_per_s"] / r[b]["median_samples_per_s"]
     return out
 
 
@@ -399,20 +406,9 @@ def int8_benchmark(work: Path, args) -> dict:
     stores = {dt: build_demo_cache(work / dt, args.logs, args.frames_per_log, args.feature_dim, feature_dtype=dt)
               for dt in ("float16", "int8")}
     sets = {k: CacheDataset(str(v)) for k, v in stores.items()}
-    out: dict = {"num_samples": len(sets["float16"]),
-                 "sample_bytes": {k: slot_bytes(s.slot_shapes(), 1) for k, s in sets.items()}}
-    ms: dict[str, list[float]] = {k: [] for k in stores}
-    for _ in range(5):  # in turn, so drift of a shared machine falls on both alike
-        for k in stores:
-            ms[k].append(in_process_ms_per_batch(sets[k], batch=args.batch, repeats=1))
-    out["in_process_ms_per_batch"] = {k: min(v) for k, v in ms.items()}
-    cfg = DataConfig(num_workers=args.workers, prefetch_factor=2, start_method="forkserver", persistent_workers=True)
-    loaders = {k: TimedLoader(CacheDataset(str(v)), v, batch=args.batch, cfg=cfg) for k, v in stores.items()}
-    for mode in ("cold", "warm"):
-        r = out[mode] = time_interleaved(loaders, epochs=args.epochs, cold=mode == "cold")
-        r["ratio_int8_vs_float16"] = r["int8"]["samples_per_s"] / r["float16"]["samples_per_s"]
-        r["median_ratio_int8_vs_float16"] = r["int8"]["median_samples_per_s"] / r["float16"]["median_samples_per_s"]
-    return out
+    return {"num_samples": len(sets["float16"]),
+            "sample_bytes": {k: slot_bytes(s.slot_shapes(), 1) for k, s in sets.items()},
+            **time_two_stores(stores, sets, args, ("int8", "float16"))}
 
 
 def print_int8_table(r: dict) -> None:

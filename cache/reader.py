@@ -33,8 +33,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cache import schema
-from cache._ranges import FrameRangeReader, LocalFrameReader
-from cache._ranges import missing_shard
+from cache._ranges import FrameRangeReader, LocalFrameReader, missing_shard
 from cache._store import open_array, open_root, read_layout, read_whole, schema_version
 from cache.errors import (CacheDamagedError, CacheError, CacheIncompleteError, CacheLayoutError, CacheNoFeaturesError,
                           SampleNotFoundError)
@@ -63,11 +62,8 @@ def _sample_extent(n: int) -> str:
 def feature_batch_shapes(layout: schema.CacheLayout) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """Per frame of a sample, the shape and dtype of each feature array a batch holds (``features``; in an
     int8 store also ``feature_scale`` and, for token_channel, ``feature_channel_scale``)."""
-    M, S, D = layout.num_cameras, layout.num_patches, layout.feature_dim
-    shapes = {schema.FEATURES: ((M, S, D), np.dtype(layout.feature_dtype)),
-              schema.FEATURE_SCALE: ((M, S), np.dtype(np.float32)),
-              schema.FEATURE_CHANNEL_SCALE: ((M, D), np.dtype(np.float32))}
-    return {name: shapes[name] for name in layout.feature_arrays}
+    specs = schema.array_specs(layout)  # a batch frame is one row of the stored array
+    return {name: (specs[name].shape[1:], np.dtype(specs[name].dtype)) for name in layout.feature_arrays}
 
 
 class CacheReader:
