@@ -175,14 +175,20 @@ class CacheWriter:
         not valid has NaN scales). With ``check_finite``, raise CacheLayoutError if a valid frame is not
         finite."""
         L = self.layout
-        int8 = L.feature_dtype == "int8"
-        feats = self._float_features(shard, start, features, valid, check_finite, np.float32 if int8 else L.feature_dtype)
-        if not int8:
-            return {schema.FEATURES: feats}
-        codes, scale, channel = quantize(feats, L.feature_quant)  # per frame and camera
-        out = {schema.FEATURES: codes, schema.FEATURE_SCALE: scale}
-        if channel is not None:
-            out[schema.FEATURE_CHANNEL_SCALE] = channel
+        if L.feature_dtype != "int8":
+            return {schema.FEATURES: self._float_features(shard, start, features, valid, check_finite, L.feature_dtype)}
+        # Quantised from the teacher's own dtype (float16), one frame at a time: the quantiser's float32 and
+        # float64 temporaries of a whole 32-frame shard would be ~2 GB at the paper's size, a frame's ~60 MB.
+        feats = self._float_features(shard, start, features, valid, check_finite, features.dtype)
+        out: dict[str, np.ndarray] = {schema.FEATURES: np.empty(feats.shape, np.int8),  # (n, M, S, D)
+                                      schema.FEATURE_SCALE: np.empty(feats.shape[:-1], np.float32)}  # (n, M, S)
+        if L.feature_quant == "token_channel":
+            out[schema.FEATURE_CHANNEL_SCALE] = np.empty((*feats.shape[:2], feats.shape[-1]), np.float32)  # (n, M, D)
+        for i, frame in enumerate(feats):
+            codes, scale, channel = quantize(frame, L.feature_quant)  # per camera of the frame
+            out[schema.FEATURES][i], out[schema.FEATURE_SCALE][i] = codes, scale
+            if channel is not None:
+                out[schema.FEATURE_CHANNEL_SCALE][i] = channel
         return out
 
     def _float_features(self, shard: int, start: int, features: np.ndarray, valid: np.ndarray,
