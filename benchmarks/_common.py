@@ -34,9 +34,10 @@ def describe_machine(packages: tuple[str, ...] = ()) -> str:
 
 def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int,
                      image_size: tuple[int, int] = (1920, 1080), image_codec: str = "none",
-                     feature_dtype: str = "float16") -> Path:
-    """The synthetic world (L0/F0/R0 images only) built into ``work/cache.zarr`` by the real build path, with
-    every log in one split, using the tiny teacher at ``feature_dim``."""
+                     feature_dtype: str = "float16", world_workers: int = 2) -> Path:
+    """The synthetic world (L0/F0/R0 images only, its logs rendered by ``world_workers`` processes) built into
+    ``work/cache.zarr`` by the real build path, with every log in one split, using the tiny teacher at
+    ``feature_dim``."""
     import yaml
 
     from pipeline.build import run_build
@@ -44,7 +45,7 @@ def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: in
     from pipeline.demo_world import write_demo_dataset
 
     ds = write_demo_dataset(work / "data", num_logs=logs, frames_per_log=frames_per_log, seed=0, image_size=image_size,
-                            image_cameras=CAMERAS, workers=2)
+                            image_cameras=CAMERAS, workers=world_workers)
     split = work / "all_logs.yaml"
     split.write_text(yaml.safe_dump({"num_history_frames": 4, "num_future_frames": 10, "frame_interval": 1,
                                      "has_route": True, "log_names": ds.train_logs + ds.test_logs}))

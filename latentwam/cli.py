@@ -20,16 +20,30 @@ def main() -> None:
 @main.command("model-summary")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), required=True, help="Experiment YAML.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override, e.g. model.encoder.backbone=vits14.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object of integer parameter counts.")
-def model_summary(config_path: str, overrides: tuple[str, ...], as_json: bool) -> None:
-    """Parameters per module of the configured model (built on the meta device: instant, no weights)."""
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object of integer parameter counts (and "
+              "the --flops report).")
+@click.option("--flops", "with_flops", is_flag=True, help="Also count FLOPs per sample of a training step and of "
+              "planning, by module (meta device, a few seconds); with --json under the key \"flops\".")
+def model_summary(config_path: str, overrides: tuple[str, ...], as_json: bool, with_flops: bool) -> None:
+    """Parameters (and with --flops FLOPs per sample) per module of the configured model, built on the meta
+    device: no memory, no weights."""
     import json
 
     from latentwam.config import load_experiment
+    from latentwam.model.flops import flop_report, format_flops
     from latentwam.model.summary import format_summary, summarize
 
-    summary = summarize(load_experiment(config_path, overrides).model)
-    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
+    experiment = load_experiment(config_path, overrides)
+    summary = summarize(experiment.model)
+    report = flop_report(experiment.model, experiment.loss) if with_flops else None
+    if as_json:
+        payload: dict[str, object] = {**summary, **({"flops": report.as_dict()} if report is not None else {})}
+        click.echo(json.dumps(payload, indent=2))
+        return
+    click.echo(format_summary(summary))
+    if report is not None:
+        click.echo("\nFLOPs per sample (matrix products; training = forward + losses + backward + EMA target)")
+        click.echo(format_flops(report))
 
 
 # ---- training, evaluation, export, pictures (latentwam.train / evaluate / submission / visualize) ---------------

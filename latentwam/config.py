@@ -129,6 +129,18 @@ class TrainConfig:
     """Limit validation to this many micro-batches (None: all). A runtime field."""
     find_unused_parameters: bool = False
     """DDP option; needed only by ablations that leave modules without gradient."""
+    compile: Literal["auto", "on", "off"] = "auto"
+    """torch.compile the repeated ViT block (regional: one compiled block serves the 12 online and 12 EMA
+    blocks, so compilation takes about a minute, not one per block) and the loss (fused, so L_align's float32
+    LayerNorm and cosine never materialise); auto = on for CUDA, off on the CPU (a short CPU run spends more
+    compiling than it saves). A runtime field: it changes rounding, not the maths."""
+    compile_backend: str = "inductor"
+    """torch.compile backend: inductor generates fused kernels; aot_eager only traces (checks, tests)."""
+    fused_optimizer: Literal["auto", "on", "off"] = "auto"
+    """AdamW as one fused kernel per step that also skips a step with a non-finite gradient on the device
+    (found_inf), so the step needs no host read; auto = on for CUDA. Off: the foreach AdamW, whose non-finite
+    check reads the gradient norm on the host once per step (the CPU runs' numbers were measured with it). A
+    runtime field: it changes rounding, not the maths."""
     allow_missing_supervision: bool = False
     """Start even when a loss term with non-zero weight has no training sample to be computed on (e.g. L_wm on
     a cache whose future frames have no images); by default the trainer refuses, naming the term."""

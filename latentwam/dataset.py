@@ -21,7 +21,7 @@ from cache.reader import CacheReader, feature_batch_shapes
 
 from latentwam.config import DataConfig
 from latentwam.shared_slots import (CheckedLoader, SharedBatchSlots, SlotDataset, SlotLoader, SlotPlan, collate,
-                                    size_slots)
+                                    in_place_pinning_possible, size_slots)
 from wamcore.processes import die_with_parent
 
 
@@ -97,7 +97,9 @@ def build_loader(dataset: Dataset, sampler: Sampler | Sequence[int] | None, *, b
         dataset.slots = None  # a previous loader's slots are not this one's
         if workers > 0 and cfg.shared_batches:
             if plan is None:
-                plan = size_slots(dataset, batch_size=batch_size, cfg=cfg, pin=pin)
+                # Slots page-locked in place hand out views, which the prefetcher reads until its copy has
+                # ended: they need the slot count of unpinned views, not of a pinned copy.
+                plan = size_slots(dataset, batch_size=batch_size, cfg=cfg, pin=pin and not in_place_pinning_possible())
             if plan.slots_per_worker:
                 slots = SharedBatchSlots(dataset.slot_shapes(), batch_size=batch_size, num_workers=workers,
                                          slots_per_worker=plan.slots_per_worker)

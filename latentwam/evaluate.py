@@ -42,6 +42,7 @@ from latentwam import ego_baseline
 from latentwam.checkpoint import load_trained_model
 from latentwam.compat import check_cache_compatible
 from latentwam.dataset import CacheDataset, build_loader
+from latentwam.model import check_current_index
 from latentwam.sampling import split_by_log
 
 HORIZONS_S = (1, 2, 3, 4)
@@ -163,8 +164,9 @@ def model_batch(batch: dict, experiment, device) -> dict:
     """The batch on ``device`` for ``plan`` / the eval forward. Neither reads teacher features in 'distill'
     mode (only the training loss does), but the model's input check asks for their shape: a stride-0 zero
     view satisfies it without reading 2048-d features from the cache or allocating them."""
-    out = {k: v.to(device) for k, v in batch.items()}
     mcfg = experiment.model
+    check_current_index(batch, mcfg)  # on the CPU batch: forward and plan check only shapes (no host read)
+    out = {k: v.to(device) for k, v in batch.items()}
     if mcfg.geometry.mode == "distill" and "features" not in out:
         b, t = out["images"].shape[:2]
         gh, gw = mcfg.encoder.grid_hw

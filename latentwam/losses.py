@@ -22,6 +22,7 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from cache.sample import ACCELERATION_SLICE, COMMAND_SLICE, VELOCITY_SLICE
 from wamcore.config import ConfigError
@@ -108,13 +109,14 @@ def loss_masks(outputs: dict, batch: dict, config: LossConfig) -> LossMasks:
     return LossMasks(traj, align, wm, ego)
 
 
-def valid_fractions(masks: LossMasks) -> dict[str, float]:
-    """``valid_frac_<term>``: the fraction of the term's units (see ``LossMasks``) it was computed on."""
+def valid_fractions(masks: LossMasks) -> dict[str, torch.Tensor]:
+    """``valid_frac_<term>``: the fraction of the term's units (see ``LossMasks``) it was computed on, as a
+    0-d float32 tensor on the masks' device (the trainer reads it on logging steps only: no host sync)."""
     out = {}
     for name in ("traj", "align", "wm", "ego"):
         m = getattr(masks, name)
         if m is not None:
-            out[f"valid_frac_{name}"] = float(m.float().mean()) if m.numel() else 0.0
+            out[f"valid_frac_{name}"] = m.float().mean() if m.numel() else m.new_zeros((), dtype=torch.float32)
     return out
 
 
@@ -141,15 +143,32 @@ def trajectory_loss(outputs: dict, batch: dict, mask: torch.Tensor) -> torch.Ten
 
 
 def alignment_loss(outputs: dict, batch: dict, valid: torch.Tensor) -> torch.Tensor:
-    """1 - cos(LN(phi(X)), LN(f_g)) per patch, averaged over the patches of the frames in ``valid`` (B, T')."""
-    pred = outputs["geometry_pred"].float()  # (B, T', M, S, D_g)
+    """1 - cos(LN(phi(X)), LN(f_g)) per patch, averaged over the patches of the frames in ``valid`` (B, T').
+
+    Computed one frame at a time under activation checkpointing: the float32 copies and LayerNorm outputs of
+    one frame (B, M, S, D_g) exist at a time, in the forward and again in the backward, and nothing of that
+    size is kept for the backward but the projector's output itself (at the paper's shapes a whole-batch
+    float32 copy is 805 MB, and the unchunked graph kept three of them). Each token's cosine is the same
+    arithmetic as on the whole tensor, so the loss and its gradient are the same bits."""
+    pred = outputs["geometry_pred"]  # (B, T', M, S, D_g), the compute dtype
     # Only some frames were encoded with the world model off; an int8 cache's codes are dequantised here.
     some = pred.shape[1] != batch["features"].shape[1]
-    teacher = teacher_features(batch, outputs["geometry_frames"] if some else None)  # (B, T', M, S, D_g)
-    teacher = torch.where(valid[..., None, None, None], teacher, torch.zeros((), device=teacher.device))
+    frames = outputs["geometry_frames"] if some else None  # (T',) long: the frames pred covers
+    cos = torch.stack([
+        checkpoint(_frame_cosine, frame_pred, batch, frames[i:i + 1] if frames is not None else slice(i, i + 1),
+                   valid[:, i], use_reentrant=False)
+        for i, frame_pred in enumerate(pred.unbind(1))], dim=1)  # (B, T', M, S)
+    return _masked_mean(1.0 - cos, valid)
+
+
+def _frame_cosine(pred: torch.Tensor, batch: dict, frame: torch.Tensor | slice, valid: torch.Tensor) -> torch.Tensor:
+    """cos(LN(pred), LN(teacher)) per token of one frame: pred (B, M, S, D_g), the teacher's frame ``frame``
+    (a 1-element index along T), ``valid`` (B,) -> (B, M, S) float32. Frames without features are zeroed first
+    so that NaN there cannot reach the gradient."""
+    teacher = teacher_features(batch, frame)[:, 0]  # (B, M, S, D_g) float32
+    teacher = torch.where(valid[:, None, None, None], teacher, torch.zeros((), device=teacher.device))
     d = pred.shape[-1]
-    cos = F.cosine_similarity(F.layer_norm(pred, (d,)), F.layer_norm(teacher, (d,)), dim=-1, eps=1e-6)
-    return _masked_mean(1.0 - cos, valid)  # cos (B, T', M, S)
+    return F.cosine_similarity(F.layer_norm(pred.float(), (d,)), F.layer_norm(teacher, (d,)), dim=-1, eps=1e-6)
 
 
 def world_model_loss(outputs: dict, config: LossConfig, valid: torch.Tensor) -> torch.Tensor:

@@ -55,6 +55,34 @@ class SharedBatchSlots:
     def nbytes(self) -> int:
         return sum(a.numel() * a.element_size() for a in self.arrays.values())
 
+    def register_pinned(self) -> bool:
+        """Page-lock the slots in place with the CUDA driver (cudaHostRegister), once: host-to-device copies
+        from slot views are then asynchronous DMA, with no per-batch pinned copy on the host. False where that
+        is not possible (no CUDA, or the driver refuses); the slots stay as they were."""
+        if not in_place_pinning_possible():
+            return False
+        cudart = torch.cuda.cudart()
+        done: list[int] = []
+        for a in self.arrays.values():
+            if int(cudart.cudaHostRegister(a.data_ptr(), a.numel() * a.element_size(), 0)) != 0:
+                for ptr in done:
+                    cudart.cudaHostUnregister(ptr)
+                return False
+            done.append(a.data_ptr())
+        weakref.finalize(self, _unregister, done)
+        return True
+
+
+def in_place_pinning_possible() -> bool:
+    """Whether shared slots can be page-locked in place here (a CUDA build that sees a GPU)."""
+    return torch.cuda.is_available() and hasattr(torch.cuda.cudart(), "cudaHostRegister")
+
+
+def _unregister(ptrs: list[int]) -> None:
+    cudart = torch.cuda.cudart()
+    for ptr in ptrs:
+        cudart.cudaHostUnregister(ptr)
+
 
 _LIVE_SLOTS: "weakref.WeakSet[SharedBatchSlots]" = weakref.WeakSet()  # this process's slots (e.g. train + val)
 
@@ -243,8 +271,10 @@ class CheckedLoader:
 
 class SlotLoader(CheckedLoader):
     """The DataLoader of a dataset with shared slots: batches arrive with their slot number, and the bulk
-    arrays are put back in as views of the slot (zero-copy; on CUDA with pinning, a pinned copy, so the
-    slot is free at once). Iterates like the DataLoader it wraps.
+    arrays are put back in as views of the slot (zero-copy). With ``pin`` (CUDA) the slots are page-locked in
+    place once, so the views are pinned and copy to the GPU asynchronously (``latentwam.prefetch``); where that
+    is not possible each batch is copied into pinned memory instead, and its slot is free at once. Iterates
+    like the DataLoader it wraps.
 
     Guard: a batch's slot is rewritten once the batch after the next has been requested (``slots_needed``).
     If a handed-out view is still referenced two batches later (someone kept it, e.g. ``list(loader)``),
@@ -254,6 +284,10 @@ class SlotLoader(CheckedLoader):
     def __init__(self, loader: DataLoader, slots: SharedBatchSlots, *, pin: bool):
         super().__init__(loader)
         self.slots, self.pin = slots, pin
+        self.pinned_in_place = pin and slots.register_pinned()
+        if pin and not self.pinned_in_place:
+            _warn("shared batch slots could not be page-locked in place (cudaHostRegister): each batch is copied "
+                  "into pinned memory on the main thread instead")
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         handed: deque = deque()  # (batch number, weakrefs of its slot views), the last two batches
@@ -263,8 +297,9 @@ class SlotLoader(CheckedLoader):
             batch = collate(batch)  # the small arrays came as numpy (pickled by value), see build_loader
             size = int(batch["sample_index"].shape[0])
             views = {name: a[w, s, :size] for name, a in self.slots.arrays.items()}
-            if self.pin:
+            if self.pin:  # the small arrays (KB): pinned so that their copies are asynchronous too
                 batch = {k: v.pin_memory() for k, v in batch.items()}
+            if self.pin and not self.pinned_in_place:
                 batch.update({name: v.pin_memory() for name, v in views.items()})
             else:
                 batch.update(views)
@@ -333,6 +368,6 @@ def _warn(message: str) -> None:
 
 __all__ = [
     "SHM_BUDGET_FRACTION", "SharedBatchRetainedError", "SharedBatchSlots", "SlotDataset", "SlotLoader", "SlotPlan",
-    "check_shared_memory", "collate", "local_world_size", "plan_slots", "shm_space", "size_slots", "slot_bytes",
+    "check_shared_memory", "collate", "in_place_pinning_possible", "local_world_size", "plan_slots", "shm_space", "size_slots", "slot_bytes",
     "slots_needed",
 ]

@@ -10,9 +10,9 @@ import torch
 from cache.schema import FEATURE_CHANNEL_SCALE, FEATURE_SCALE, FEATURES
 
 
-def teacher_features(batch: dict, frames: torch.Tensor | int | None = None) -> torch.Tensor:
-    """float32 features (B, T', M, S, D) of the frames ``frames`` (indices along T; all when None; an int
-    drops the axis: (B, M, S, D)) of ``batch``'s ``features`` (B, T, M, S, D)."""
+def teacher_features(batch: dict, frames: torch.Tensor | int | slice | None = None) -> torch.Tensor:
+    """float32 features (B, T', M, S, D) of the frames ``frames`` (indices or a slice along T; all when None;
+    an int drops the axis: (B, M, S, D)) of ``batch``'s ``features`` (B, T, M, S, D)."""
 
     def pick(t: torch.Tensor) -> torch.Tensor:
         return t if frames is None else t[:, frames]

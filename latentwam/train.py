@@ -28,7 +28,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Callable, TextIO, cast
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ from cache.coverage import frame_offset_coverage, read_coverage_arrays, supervis
 from cache.index import read_samples_table
 from cache.reader import CacheReader
 from cache.sample import POSE_INTERVAL_S
-from wamcore.device import resolve_device
+from wamcore.device import mfu, peak_bf16_flops, resolve_device
 from wamcore.progress import Progress
 from wamcore.version import code_version
 
@@ -51,6 +51,8 @@ from latentwam.dataset import CacheDataset, build_loader
 from latentwam.evaluate import HORIZONS_S
 from latentwam.losses import compute_losses, loss_masks, valid_fractions
 from latentwam.model import LatentWAM, build_model, ema_momentum
+from latentwam.model.flops import training_flops_per_sample
+from latentwam.prefetch import DevicePrefetcher, copier_for
 from latentwam.sampling import EpochSampler, split_by_log, steps_per_epoch
 
 
@@ -58,6 +60,7 @@ from latentwam.sampling import EpochSampler, split_by_log, steps_per_epoch
 RUNTIME_FIELDS = frozenset({
     "train.stop_at_step", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
     "train.val_every", "train.val_batches", "train.trace_samples", "train.device", "train.allow_missing_supervision",
+    "train.compile", "train.compile_backend", "train.fused_optimizer",
     "data.num_workers", "data.prefetch_factor", "data.start_method", "data.pin_memory", "data.persistent_workers",
 })
 
@@ -250,10 +253,6 @@ class RunResult:
     val: dict[str, float] | None
 
 
-def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-
-
 def _config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     """Dotted keys whose values differ between two plain-data configs."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -276,10 +275,9 @@ def validate(model, loader, loss_cfg, cfg: TrainConfig, dist: Dist) -> dict[str,
     model.eval()
     sums: dict[str, float] = {}
     n = 0
-    for i, batch in enumerate(loader):
+    for i, batch in enumerate(DevicePrefetcher(iter(loader), copier_for(dist.device))):
         if cfg.val_batches is not None and i >= cfg.val_batches:
             break
-        batch = _to_device(batch, dist.device)
         b = int(batch["images"].shape[0])
         with _autocast(cfg, dist.device):
             outputs = model(batch)
@@ -338,10 +336,13 @@ class TrainState:
     manager: CheckpointManager
     log: MetricsLog
     trace: TextIO | None
+    loss_fn: Callable[..., dict[str, torch.Tensor]]  # compute_losses, compiled with train.compile
+    meter: StepMeter
+    fused: bool  # the optimiser skips a non-finite step on the device (found_inf)
     step: int = 0
     epoch: int = 0
     position: int = 0  # samples of this epoch this rank has consumed
-    batches: Any = None  # the running iterator over data.loader
+    batches: DevicePrefetcher | None = None  # the running iterator over data.loader, on the device
 
     @property
     def cfg(self) -> TrainConfig:
@@ -486,15 +487,32 @@ def _weight(experiment: ExperimentConfig, key: str) -> float:
 
 
 def build_model_and_optimizer(experiment: ExperimentConfig, dist: Dist) -> tuple[LatentWAM, torch.optim.Optimizer]:
-    """The model (identical init on every rank: seeded) on this rank's device and its AdamW optimiser."""
+    """The model (identical init on every rank: seeded) on this rank's device and its AdamW optimiser (fused
+    per ``train.fused_optimizer``)."""
     cfg = experiment.train
     torch.manual_seed(cfg.seed)
     model = build_model(experiment.model).to(dist.device)
     model.reset_target()
     groups = (model.optimizer_param_groups(cfg.weight_decay) if not cfg.decay_norms_and_biases else
               [{"params": [p for p in model.parameters() if p.requires_grad], "weight_decay": cfg.weight_decay}])
-    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, fused=dist.device.type == "cuda" or None)
+    fused = _on(cfg.fused_optimizer, dist.device)
+    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, fused=fused or None)
     return model, optimizer
+
+
+def _on(setting: str, device: torch.device) -> bool:
+    """An ``auto|on|off`` train setting: auto is on for CUDA."""
+    return setting == "on" or (setting == "auto" and device.type == "cuda")
+
+
+def compiled_regions(model: LatentWAM, cfg: TrainConfig, device: torch.device) -> Callable[..., dict[str, torch.Tensor]]:
+    """With ``train.compile`` on: compile every ViT block of the model in place (one compiled graph serves all
+    of them) and return the loss function compiled; otherwise ``compute_losses`` as it is."""
+    if not _on(cfg.compile, device):
+        return compute_losses
+    model.compile_blocks(backend=cfg.compile_backend)
+    return cast(Callable[..., dict[str, torch.Tensor]],
+                torch.compile(compute_losses, backend=cfg.compile_backend, fullgraph=True))
 
 
 def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, resume: bool) -> TrainState:
@@ -510,6 +528,7 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, re
         print(f"wam-train: note: resuming on cache {cache} (checkpoint trained on {state.get('cache')})",
               file=sys.stderr)
     model, optimizer = build_model_and_optimizer(experiment, dist)
+    loss_fn = compiled_regions(model, cfg, dist.device)
     random.seed(cfg.seed + dist.rank)
     np.random.seed((cfg.seed + dist.rank) % 2**32)
     torch.manual_seed(cfg.seed + dist.rank)
@@ -519,22 +538,33 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, re
     ddp_model: LatentWAM | DDP = model
     if dist.enabled:
         ddp_model = DDP(model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
-                        find_unused_parameters=cfg.find_unused_parameters)
+                        find_unused_parameters=cfg.find_unused_parameters,
+                        # The gradients are views into DDP's all-reduce buckets: no second copy of every
+                        # gradient (86M parameters at the paper size: 344 MB) and no copy per step.
+                        gradient_as_bucket_view=True,
+                        # The only buffers are the constant ImageNet mean/std (no BatchNorm): nothing to send.
+                        broadcast_buffers=False,
+                        # Left off: it only pays where unused parameters are searched for or reentrant
+                        # checkpointing is used, and neither is (L_align's checkpoint is non-reentrant).
+                        static_graph=False)
     model.train()
     log = MetricsLog(out, enabled=dist.is_main, resume_step=step if resume else None)
     trace = None
     if cfg.trace_samples:
         (out / "trace").mkdir(parents=True, exist_ok=True)
         trace = open(out / "trace" / f"rank_{dist.rank}.txt", "a", buffering=1)
+    meter = StepMeter(dist.device, flops_per_sample=training_flops(experiment, dist.device))
     if dist.is_main:
         (out / "config.json").write_text(json.dumps(resolved, indent=1) + "\n")
         log.write({"event": "start", "step": step, "total_steps": data.total_steps,
                    "steps_per_epoch": data.steps_per_epoch, "world_size": dist.world_size,
                    "grad_accum_steps": data.grad_accum_steps, "train_samples": data.train_samples,
                    "val_samples": data.val_samples, "samples_without_target": data.samples_without_target,
-                   "device": str(dist.device), "resumed": resume})
+                   "device": str(dist.device), "resumed": resume, "compile": loss_fn is not compute_losses,
+                   "fused_optimizer": _on(cfg.fused_optimizer, dist.device),
+                   "train_flops_per_sample": meter.flops_per_sample})
     return TrainState(experiment, dist, out, cache, resolved, data, model, ddp_model, optimizer, manager, log, trace,
-                      step, epoch, position)
+                      loss_fn, meter, _on(cfg.fused_optimizer, dist.device), step, epoch, position)
 
 
 def restore(model: LatentWAM, optimizer: torch.optim.Optimizer, state: dict[str, Any], rank: int
@@ -547,90 +577,175 @@ def restore(model: LatentWAM, optimizer: torch.optim.Optimizer, state: dict[str,
 
 
 def next_batch(ts: TrainState) -> dict[str, torch.Tensor]:
-    """The next micro-batch of this rank; at the end of an epoch the sampler moves on to the next one."""
+    """The next micro-batch of this rank, on the device (its copy was started one micro-batch earlier); at the
+    end of an epoch the sampler moves on to the next one."""
+    assert ts.batches is not None  # train_loop starts the iterator
     try:
         batch = next(ts.batches)
     except StopIteration:
+        ts.meter.data_wait += ts.batches.data_wait_s()
         ts.epoch, ts.position = ts.epoch + 1, 0
         ts.data.sampler.set_state(ts.epoch, 0)
-        ts.batches = iter(ts.data.loader)
+        ts.batches = start_batches(ts)
         batch = next(ts.batches)
     ts.position += int(batch["sample_index"].shape[0])
-    if ts.trace is not None:
+    if ts.trace is not None:  # sample_index stays on the host (latentwam.prefetch): no device read
         ts.trace.write(f"{ts.step + 1} " + " ".join(map(str, batch["sample_index"].tolist())) + "\n")
     return batch
 
 
-@dataclass
-class StepStats:
-    """What one optimiser step reports to the log."""
-
-    lr: float
-    terms: dict[str, float]  # loss terms of this rank, averaged over the micro-steps
-    valid_fracs: dict[str, float]  # valid_frac_<term>: fraction of the term's units it was computed on, averaged
-    # over the micro-steps (units: samples for traj, frames for align, predicted frames for wm and ego)
-    grad_norm: float
-    momentum: float
-    data_wait_s: float
-    step_time_s: float
+def start_batches(ts: TrainState) -> DevicePrefetcher:
+    """An epoch of the training loader, prefetched to the device."""
+    return DevicePrefetcher(iter(ts.data.loader), copier_for(ts.dist.device))
 
 
-def train_step(ts: TrainState) -> StepStats:
+class StepMeter:
+    """What the log reports, accumulated on the device between logging steps: per micro-step the loss terms
+    and valid fractions are stacked into one tensor and added, so that nothing is read on the host until
+    ``read()`` (one transfer, on logging steps). Also counts optimiser steps whose gradient norm was not finite
+    (skipped on the device by a fused optimiser) and remembers the first of them."""
+
+    def __init__(self, device: torch.device, *, flops_per_sample: float | None):
+        self.device = device
+        self.flops_per_sample = flops_per_sample
+        self.names: list[str] = []
+        self.sums: torch.Tensor | None = None  # (len(names),) float32: sums over the optimiser steps
+        self.grad_norm = torch.zeros((), dtype=torch.float32, device=device)  # its sum over the steps
+        self.first_bad = torch.full((), -1, dtype=torch.int64, device=device)
+        self.steps = 0  # optimiser steps since the last read
+        self.data_wait = 0.0  # seconds, added when a prefetcher is replaced (its wait would be lost)
+        self.since = time.perf_counter()  # the start of the interval the next log line reports
+        self.excluded = 0.0  # seconds of that interval spent validating and checkpointing, not stepping
+
+    def add_micro(self, values: dict[str, torch.Tensor], accum: int) -> None:
+        names = list(values)
+        if self.sums is None:
+            self.names = names
+            self.sums = torch.zeros(len(names), dtype=torch.float32, device=self.device)
+        assert names == self.names, (names, self.names)  # the same terms every micro-step (our invariant)
+        self.sums += torch.stack([v.detach().float() for v in values.values()]) / accum
+
+    def add_step(self, grad_norm: torch.Tensor, step: int) -> None:
+        """One optimiser step done (``step``: its 1-based number) with this gradient norm (a device tensor)."""
+        self.grad_norm += grad_norm.detach().float()
+        bad = ~torch.isfinite(grad_norm)
+        self.first_bad = torch.where(bad & (self.first_bad < 0), step, self.first_bad)
+        self.steps += 1
+
+    def read(self) -> tuple[dict[str, float], int]:
+        """(means over the steps since the last read, the first non-finite step or -1), in one host transfer;
+        resets the sums."""
+        assert self.sums is not None and self.steps > 0
+        values = torch.cat([self.sums / self.steps, (self.grad_norm / self.steps)[None],
+                            self.first_bad.to(torch.float32)[None]]).tolist()
+        out = dict(zip([*self.names, "grad_norm"], values[:-1]))
+        self.sums.zero_()
+        self.grad_norm.zero_()
+        self.steps = 0
+        return out, int(values[-1])
+
+    def first_nonfinite_step(self) -> int:
+        """The first step with a non-finite gradient norm since the start, or -1 (one host read)."""
+        return int(self.first_bad)
+
+
+def train_step(ts: TrainState) -> float:
     """One optimiser step (§4.1): set the LR (warm-up 10%, cosine to 1e-6); micro-steps with gradient
-    accumulation (DDP all-reduces gradients only on the last one); clip, stopping before the update if the norm
-    is not finite (it is the same on all ranks); AdamW step; EMA target update with the momentum schedule."""
+    accumulation (DDP all-reduces gradients only on the last one); clip; AdamW step, skipped for a non-finite
+    gradient norm (the same on all ranks); EMA target update with the momentum schedule. Nothing is read on the
+    host here, except the non-finite check of a non-fused optimiser (one read per step); the log reads the
+    device sums on logging steps (``StepMeter``). Returns the step's LR."""
     cfg, dist, accum, total = ts.cfg, ts.dist, ts.data.grad_accum_steps, ts.data.total_steps
     lr = lr_at(ts.step, total, cfg)
     for g in ts.optimizer.param_groups:
         g["lr"] = lr
-    t_step = time.perf_counter()
-    wait = 0.0
-    terms: dict[str, float] = {}
-    fracs: dict[str, float] = {}
     for micro in range(accum):
-        t0 = time.perf_counter()
         batch = next_batch(ts)
-        wait += time.perf_counter() - t0
-        batch = _to_device(batch, dist.device)
         sync = ts.ddp_model.no_sync() if isinstance(ts.ddp_model, DDP) and micro < accum - 1 else nullcontext()
         with sync:
             with _autocast(cfg, dist.device):
                 outputs = ts.ddp_model(batch)
-                losses = compute_losses(outputs, batch, ts.experiment.loss)
+                losses = ts.loss_fn(outputs, batch, ts.experiment.loss)
             (losses["total"] / accum).backward()
-        for k, v in losses.items():
-            terms[k] = terms.get(k, 0.0) + float(v.detach()) / accum  # CPU-GPU sync point (logging)
-        for k, f in valid_fractions(loss_masks(outputs, batch, ts.experiment.loss)).items():
-            fracs[k] = fracs.get(k, 0.0) + f / accum
+        fracs = valid_fractions(loss_masks(outputs, batch, ts.experiment.loss))
+        ts.meter.add_micro({**losses, **fracs}, accum)
     params = [p for g in ts.optimizer.param_groups for p in g["params"]]
     max_norm = cfg.grad_clip if cfg.grad_clip is not None else float("inf")
-    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
-    if not math.isfinite(grad_norm):
-        raise TrainingError(f"step {ts.step + 1}: non-finite gradient norm {grad_norm} (rank {dist.rank} losses "
-                            f"{terms}); stopped before the optimiser update; the last checkpoint is intact")
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm, foreach=True)  # a device tensor
+    if ts.fused:  # the fused kernel leaves parameters and state as they were when found_inf is 1
+        ts.optimizer.found_inf = (~torch.isfinite(grad_norm)).float()  # type: ignore[attr-defined]
+    elif not bool(torch.isfinite(grad_norm)):  # the step's one host read (foreach AdamW cannot skip itself)
+        raise nonfinite_error(ts, ts.step + 1, skipped=False)
     ts.optimizer.step()
     ts.optimizer.zero_grad(set_to_none=True)
-    momentum = ema_momentum(ts.step, total, ts.experiment.model.ema)
-    ts.model.update_ema(momentum)
+    ts.model.update_ema(ema_momentum(ts.step, total, ts.experiment.model.ema))
     ts.step += 1
-    return StepStats(lr, terms, fracs, grad_norm, momentum, wait, time.perf_counter() - t_step)
+    ts.meter.add_step(grad_norm, ts.step)
+    return lr
 
 
-def log_step(ts: TrainState, stats: StepStats, bar: Progress) -> None:
-    """A metrics line every ``log_every`` steps and at the last (loss terms averaged over ranks)."""
-    cfg, dt, wait = ts.cfg, stats.step_time_s, stats.data_wait_s
+def nonfinite_error(ts: TrainState, step: int, *, skipped: bool) -> TrainingError:
+    what = "the update was skipped on the device and training stopped" if skipped else \
+        "stopped before the optimiser update"
+    return TrainingError(f"step {step}: non-finite gradient norm (rank {ts.dist.rank}); {what}; the last "
+                         "checkpoint is intact (lower train.lr or check the cache with `wam-cache verify`)")
+
+
+def log_step(ts: TrainState, lr: float, bar: Progress) -> None:
+    """A metrics line every ``log_every`` steps and at the last: the loss terms, valid fractions and gradient
+    norm averaged over the steps since the previous line and over ranks (one host transfer, one all-reduce),
+    the throughput over those steps, and on CUDA the MFU and peak memory."""
+    cfg = ts.cfg
     if not (ts.step % cfg.log_every == 0 or ts.step == ts.data.total_steps):
         bar.update(1)
         return
-    terms = _mean_over_ranks(stats.terms, ts.dist)
-    rec = {"step": ts.step, "epoch": ts.epoch, "lr": stats.lr, "loss": terms.pop("total")}
-    rec.update({f"loss/{k}": v for k, v in terms.items()})
-    rec.update(_mean_over_ranks(stats.valid_fracs, ts.dist))
-    rec.update({"grad_norm": stats.grad_norm, "ema_momentum": stats.momentum,
-                "samples_per_s": cfg.global_batch_size / dt, "data_wait_frac": wait / dt,
-                "step_time_s": dt, "time": time.time()})
+    steps = ts.meter.steps
+    means = read_meter(ts)
+    now = time.perf_counter()
+    dt = (now - ts.meter.since - ts.meter.excluded) / steps  # per optimiser step, over the interval
+    wait = ts.meter.data_wait + (ts.batches.data_wait_s() if ts.batches is not None else 0.0)
+    ts.meter.since, ts.meter.data_wait, ts.meter.excluded = now, 0.0, 0.0
+    rec: dict[str, Any] = {"step": ts.step, "epoch": ts.epoch, "lr": lr, "loss": means.pop("total")}
+    grad_norm = means.pop("grad_norm")
+    rec.update({f"loss/{k}": v for k, v in means.items() if not k.startswith("valid_frac_")})
+    rec.update({k: v for k, v in means.items() if k.startswith("valid_frac_")})
+    samples_per_s = cfg.global_batch_size / dt
+    rec.update({"grad_norm": grad_norm, "ema_momentum": ema_momentum(ts.step - 1, ts.data.total_steps,
+                                                                     ts.experiment.model.ema),
+                "samples_per_s": samples_per_s, "data_wait_frac": wait / (dt * steps), "step_time_s": dt,
+                "time": time.time()})
+    rec.update(device_metrics(ts, samples_per_s / ts.dist.world_size))
     ts.log.write(rec)
-    bar.update(1, postfix=f"loss {rec['loss']:.4f} lr {stats.lr:.2e} wait {100 * wait / dt:.0f}%")
+    bar.update(1, postfix=f"loss {rec['loss']:.4f} lr {lr:.2e} wait {100 * rec['data_wait_frac']:.0f}%")
+
+
+def read_meter(ts: TrainState) -> dict[str, float]:
+    """The meter's means over ranks; raises when some step's gradient norm was not finite."""
+    means, first_bad = ts.meter.read()
+    if first_bad >= 0:
+        raise nonfinite_error(ts, first_bad, skipped=True)
+    return _mean_over_ranks(means, ts.dist)
+
+
+def device_metrics(ts: TrainState, samples_per_s_per_device: float) -> dict[str, float]:
+    """On CUDA: ``mfu`` (model FLOPs utilisation: the counted training FLOPs per sample x samples/s of this
+    device over the device's dense bf16 peak, where the peak is known) and ``peak_mem_gib`` (the allocator's
+    peak since the start)."""
+    dev = ts.dist.device
+    if dev.type != "cuda":
+        return {}
+    out = {"peak_mem_gib": torch.cuda.max_memory_allocated(dev) / 2**30}
+    peak = peak_bf16_flops(torch.cuda.get_device_name(dev))
+    if peak and ts.meter.flops_per_sample:
+        out["mfu"] = mfu(ts.meter.flops_per_sample, samples_per_s_per_device, peak)
+    return out
+
+
+def training_flops(experiment: ExperimentConfig, device: torch.device) -> float | None:
+    """FLOPs of one training sample counted from the code (meta device, seconds), for the MFU; CUDA only."""
+    if device.type != "cuda":
+        return None
+    return training_flops_per_sample(experiment.model)
 
 
 def evaluate_val(ts: TrainState) -> dict[str, float]:
@@ -655,7 +770,11 @@ def checkpoint_state(ts: TrainState, rng: list[Any]) -> dict[str, Any]:
 
 
 def save(ts: TrainState) -> str | None:
-    """Write a checkpoint (rank 0) with every rank's RNG streams, for exact resume; its path on rank 0."""
+    """Write a checkpoint (rank 0) with every rank's RNG streams, for exact resume; its path on rank 0. Never
+    after a step whose update a fused optimiser skipped for a non-finite gradient: that stops the run."""
+    first_bad = ts.meter.first_nonfinite_step()
+    if first_bad >= 0:
+        raise nonfinite_error(ts, first_bad, skipped=True)
     rng = _all_gather_objects(capture_rng_state(), ts.dist)
     path = str(ts.manager.save(ts.step, checkpoint_state(ts, rng))) if ts.dist.is_main else None
     if ts.dist.enabled:
@@ -667,19 +786,22 @@ def train_loop(ts: TrainState, *, progress: bool) -> RunResult:
     """Steps until ``total_steps`` (or ``stop_at_step``): train, log, validate and checkpoint when due."""
     cfg, total = ts.cfg, ts.data.total_steps
     bar = Progress(total, "train", unit="steps", initial=ts.step, enabled=progress and ts.dist.is_main)
-    ts.batches = iter(ts.data.loader)
+    ts.batches = start_batches(ts)
+    ts.meter.since = time.perf_counter()
     last_ckpt = None
     val: dict[str, float] | None = None
     try:
         while ts.step < total:
-            stats = train_step(ts)
-            log_step(ts, stats, bar)
+            lr = train_step(ts)
+            log_step(ts, lr, bar)
             last = ts.step == total
             stop = cfg.stop_at_step is not None and ts.step >= cfg.stop_at_step
+            t0 = time.perf_counter()
             if ts.data.val_loader is not None and ((cfg.val_every and ts.step % cfg.val_every == 0) or last):
                 val = evaluate_val(ts)
             if ts.manager.due(ts.step, last=last or stop):
                 last_ckpt = save(ts)
+            ts.meter.excluded += time.perf_counter() - t0  # the throughput is the steps' own
             if stop and not last:
                 break
     except KeyboardInterrupt:

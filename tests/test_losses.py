@@ -227,7 +227,7 @@ def test_valid_fractions_count_the_units_each_term_averages_over():
     out, batch = fake(11)
     _off_current_frame(batch)
     _off_ego(batch)
-    frac = valid_fractions(loss_masks(out, batch, LossConfig()))
+    frac = {k: float(v) for k, v in valid_fractions(loss_masks(out, batch, LossConfig())).items()}  # 0-d tensors
     assert frac == pytest.approx({"valid_frac_traj": 1 / 2, "valid_frac_align": 7 / 8, "valid_frac_wm": 5 / 6,
                                   "valid_frac_ego": 5 / 6})
 

@@ -422,8 +422,9 @@ def test_batch_mismatches_are_clear_errors(demo_cfg, demo_model):
     with pytest.raises(ModelInputError, match="frame_offsets"):
         demo_model(bad)
     bad = dict(batch, current_index=torch.zeros(1, dtype=torch.long))
-    with pytest.raises(ModelInputError, match="current_index"):
-        demo_model.plan(bad)
+    with pytest.raises(ModelInputError, match="current_index"):  # the values: checked on the CPU batch
+        demo_model.check_batch(bad, training=False)
+    demo_model.check_batch(batch, training=False)
     bad = dict(batch, images=batch["images"].float())
     with pytest.raises(ModelInputError, match="uint8"):
         demo_model.plan(bad)

@@ -4,6 +4,9 @@ of torch's "Torch not compiled with CUDA enabled" traceback from deep inside a m
 
 ``auto`` is ``cuda`` when torch can use a GPU here and ``cpu`` otherwise, so on a CPU-only machine it behaves
 exactly as ``cpu``.
+
+``peak_bf16_flops`` and ``mfu``: the dense bf16 peak of a GPU by the name torch reports, and the model FLOPs
+utilisation of a measured rate against it.
 """
 
 from __future__ import annotations
@@ -85,3 +88,35 @@ def _check_cuda(spec: str, index: int | None, option: str) -> None:
             f"{option}={spec}: only {count} GPU{'s' if count > 1 else ''} visible (cuda:0 to cuda:{count - 1}); "
             f"pick one of those, or use {option}=cpu", spec=spec, expected=f"cuda:0 to cuda:{count - 1}",
             actual=spec)
+
+
+# Dense bf16 tensor-core peaks in FLOP/s, from the vendors' datasheets (dense, without sparsity), by the name
+# torch.cuda.get_device_name() reports. First match wins: the specific variants come before the plain names.
+PEAK_BF16_FLOPS: tuple[tuple[str, str, float], ...] = (
+    ("H100 NVL", r"\bH100\b.*\bNVL\b", 835e12),
+    ("H100 PCIe", r"\bH100\b.*\bPCIe\b", 756e12),
+    ("H100 SXM", r"\bH100\b.*\b(HBM3|SXM\w*)\b", 989e12),  # the SXM board reports "NVIDIA H100 80GB HBM3"
+    ("H200 NVL", r"\bH200\b.*\bNVL\b", 835e12),
+    ("H200", r"\bH200\b", 989e12),
+    ("A100", r"\bA100\b", 312e12),  # SXM4 and PCIe alike
+    ("B200", r"\bB200\b", 2250e12),
+    ("L40S", r"\bL40S\b", 362e12),
+    ("A10", r"\bA10\b", 125e12),  # not A100, not A10G (a different chip)
+)
+
+
+def peak_bf16_flops(device_name: str) -> float | None:
+    """Dense bf16 peak FLOP/s of the GPU torch names ``device_name`` (e.g. "NVIDIA H100 80GB HBM3"); None for a
+    GPU not in ``PEAK_BF16_FLOPS``."""
+    for _, pattern, peak in PEAK_BF16_FLOPS:
+        if re.search(pattern, device_name, flags=re.IGNORECASE):
+            return peak
+    return None
+
+
+def mfu(flops_per_sample: float, samples_per_s: float, peak: float) -> float:
+    """Model FLOPs utilisation: achieved FLOP/s (``flops_per_sample * samples_per_s``) as a fraction of ``peak``."""
+    if peak <= 0 or flops_per_sample < 0 or samples_per_s < 0:
+        raise ValueError(f"mfu needs peak > 0 and non-negative rates, got flops_per_sample={flops_per_sample}, "
+                         f"samples_per_s={samples_per_s}, peak={peak}")
+    return flops_per_sample * samples_per_s / peak

@@ -2,7 +2,7 @@
 
 from .config import ModelConfig
 from .errors import ModelInputError
-from .latentwam import LatentWAM, build_model, ema_momentum
+from .latentwam import LatentWAM, build_model, check_current_index, ema_momentum
 from .summary import format_summary, parameter_summary, summarize
 
 __all__ = [
@@ -10,6 +10,7 @@ __all__ = [
     "ModelConfig",
     "ModelInputError",
     "build_model",
+    "check_current_index",
     "ema_momentum",
     "format_summary",
     "parameter_summary",

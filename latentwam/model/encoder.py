@@ -62,7 +62,8 @@ class SceneEncoder(nn.Module):
         self.num_cameras = num_cameras
         self.latent_dim = latent_dim
         self.grid_hw = config.grid_hw
-        self.backbone = build_dinov2(config.backbone, **config.backbone_overrides())
+        # bf16 residual stream under autocast (§4.1 trains in BF16); fp32 runs are unchanged.
+        self.backbone = build_dinov2(config.backbone, residual_in_compute_dtype=True, **config.backbone_overrides())
         # mask_token is kept only so original checkpoints load; it is never used, and an unused parameter that
         # requires grad breaks DistributedDataParallel.
         self.backbone.mask_token.requires_grad_(False)

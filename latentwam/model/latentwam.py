@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from latentwam.teacher_features import teacher_features
+from wamcore.nn.dinov2 import Block
 
 from .blocks import MLP
 from .config import EmaConfig, ModelConfig
@@ -65,7 +66,18 @@ class LatentWAM(nn.Module):
 
     # ------------------------------------------------------------------------------------------------ input
 
+    def check_batch(self, batch: dict, *, training: bool = True) -> None:
+        """The whole input contract of ``forward`` (``training``) or ``plan``, including the values of ``current_index`` (a
+        host read): call it on the CPU batch (as the evaluation does), not inside a step on the device. The
+        trainer checks the cache's frame offsets once at setup instead (``check_cache_compatible``), which fixes
+        every sample's current index."""
+        need = self.config.geometry.mode != "off" if training else self.geometry_kv is not None
+        self._check_batch(batch, need_features=need)
+        check_current_index(batch, self.config)
+
     def _check_batch(self, batch: dict, *, need_features: bool) -> None:
+        """Keys and shapes only (tensor metadata): no host read, so ``forward`` queues work at once and traces
+        without a graph break (torch.compile fullgraph)."""
         cfg = self.config
         for key in ("images", "ego_status", "command", "current_index", "frame_mask"):
             if key not in batch:
@@ -81,10 +93,8 @@ class LatentWAM(nn.Module):
             raise ModelInputError("ego_status", str((b, t, cfg.ego.status_dim)), str(tuple(batch["ego_status"].shape)))
         if tuple(batch["frame_mask"].shape) != (b, t):
             raise ModelInputError("frame_mask", str((b, t)), str(tuple(batch["frame_mask"].shape)))
-        ci = batch["current_index"]
-        if not bool((ci == cfg.current_index).all()):
-            raise ModelInputError("current_index", f"{cfg.current_index} (offset 0 in {list(cfg.world_model.frame_offsets)})",
-                                  str(ci.tolist()), "set model.world_model.frame_offsets to the cache's offsets")
+        if tuple(batch["current_index"].shape) != (b,):
+            raise ModelInputError("current_index", str((b,)), str(tuple(batch["current_index"].shape)))
         if need_features:
             if "features" not in batch:
                 raise ModelInputError("features", "present (geometry mode needs teacher features)", "missing")
@@ -242,6 +252,14 @@ class LatentWAM(nn.Module):
         target, online = self._ema_pairs()
         torch._foreach_copy_(target, online)
 
+    def compile_blocks(self, *, backend: str = "inductor") -> None:
+        """torch.compile every ViT block in place (regional compilation: the blocks share one code object, so
+        one compiled graph, per grad mode and shape, serves the online and the EMA encoders' blocks), fullgraph
+        so that a graph break is an error, not a silent slow path."""
+        for module in self.modules():
+            if isinstance(module, Block):
+                module.compile(backend=backend, fullgraph=True)
+
     # ----------------------------------------------------------------------------------------- optimisation
 
     def optimizer_param_groups(self, weight_decay: float) -> list[dict]:
@@ -255,6 +273,15 @@ class LatentWAM(nn.Module):
             tokenish = any(s in name for s in ("pos_embed", "cls_token", "register_tokens", "queries"))
             (no_decay if p.ndim < 2 or tokenish else decay).append(p)
         return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def check_current_index(batch: dict, config: ModelConfig) -> None:
+    """Every sample's ``current_index`` is the model's (offset 0 of its frame offsets): a host read of the
+    batch's values, so callers do it on the CPU batch, before it goes to the device."""
+    ci = batch["current_index"]
+    if not bool((ci == config.current_index).all()):
+        raise ModelInputError("current_index", f"{config.current_index} (offset 0 in {list(config.world_model.frame_offsets)})",
+                              str(ci.tolist()), "set model.world_model.frame_offsets to the cache's offsets")
 
 
 def ema_momentum(step: int, total_steps: int, config: EmaConfig) -> float:

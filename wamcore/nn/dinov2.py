@@ -65,12 +65,16 @@ class PatchEmbed(nn.Module):
 
 
 class LayerScale(nn.Module):
-    def __init__(self, dim: int, init_values: float):
+    """``x * gamma``; with ``in_input_dtype`` gamma is cast to x's dtype, so that a bf16 branch under autocast
+    stays bf16 (an fp32 gamma would promote it, and with it the residual stream, to fp32)."""
+
+    def __init__(self, dim: int, init_values: float, *, in_input_dtype: bool = False):
         super().__init__()
         self.gamma = nn.Parameter(torch.full((dim,), float(init_values)))
+        self.in_input_dtype = in_input_dtype
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.gamma
+        return x * (self.gamma.to(x.dtype) if self.in_input_dtype else self.gamma)
 
 
 class Mlp(nn.Module):
@@ -121,7 +125,10 @@ class Attention(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-norm transformer block with LayerScale (DINOv2 / VGGT style)."""
+    """Pre-norm transformer block with LayerScale (DINOv2 / VGGT style). ``residual_in_compute_dtype``: under
+    autocast the residual stream keeps the dtype it comes in with (bf16 for the student encoder, whose tokens
+    are cast at the input), instead of being promoted to fp32 by the fp32 LayerScale; without autocast (fp32)
+    nothing changes."""
 
     def __init__(
         self,
@@ -132,14 +139,16 @@ class Block(nn.Module):
         init_values: float | None = 1.0,
         qk_norm: bool = False,
         eps: float = 1e-6,
+        residual_in_compute_dtype: bool = False,
     ):
         super().__init__()
+        keep = residual_in_compute_dtype
         self.norm1 = nn.LayerNorm(dim, eps=eps)
         self.attn = Attention(dim, num_heads, qk_norm=qk_norm)
-        self.ls1 = LayerScale(dim, init_values) if init_values else nn.Identity()
+        self.ls1 = LayerScale(dim, init_values, in_input_dtype=keep) if init_values else nn.Identity()
         self.norm2 = nn.LayerNorm(dim, eps=eps)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
-        self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
+        self.ls2 = LayerScale(dim, init_values, in_input_dtype=keep) if init_values else nn.Identity()
 
     def forward(self, x: torch.Tensor, rope=None, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), rope=rope, attn_mask=attn_mask))
@@ -147,11 +156,17 @@ class Block(nn.Module):
 
 
 class DinoVisionTransformer(nn.Module):
-    """DINOv2 ViT. ``forward_tokens(x, extra)`` returns all final-normed tokens."""
+    """DINOv2 ViT. ``forward_tokens(x, extra)`` returns all final-normed tokens.
 
-    def __init__(self, spec: DinoV2Spec, in_chans: int = 3):
+    ``residual_in_compute_dtype``: the cls/register/extra tokens and the position embedding are cast to the
+    patch embedding's dtype and the blocks keep it (see ``Block``), so under bf16 autocast the residual stream
+    is bf16 end to end (only LayerNorm computes its statistics in fp32). The student encoder trains this way
+    (paper §4.1: BF16); the geometry teacher keeps the fp32 residual of its reference implementation."""
+
+    def __init__(self, spec: DinoV2Spec, in_chans: int = 3, *, residual_in_compute_dtype: bool = False):
         super().__init__()
         self.spec = spec
+        self.residual_in_compute_dtype = residual_in_compute_dtype
         d = spec.embed_dim
         self.embed_dim = d
         self.patch_size = spec.patch_size
@@ -166,7 +181,8 @@ class DinoVisionTransformer(nn.Module):
         )
         self.mask_token = nn.Parameter(torch.zeros(1, d))  # kept for checkpoint compatibility; unused
         self.blocks = nn.ModuleList(
-            [Block(d, spec.num_heads, spec.mlp_ratio, init_values=spec.layerscale_init) for _ in range(spec.depth)]
+            [Block(d, spec.num_heads, spec.mlp_ratio, init_values=spec.layerscale_init,
+                   residual_in_compute_dtype=residual_in_compute_dtype) for _ in range(spec.depth)]
         )
         self.norm = nn.LayerNorm(d, eps=1e-6)
         self._init_weights()
@@ -209,10 +225,11 @@ class DinoVisionTransformer(nn.Module):
         n, _, hh, ww = x.shape
         h, w = hh // self.patch_size, ww // self.patch_size
         tokens = self.patch_embed(x)
-        tokens = torch.cat([self.cls_token.expand(n, -1, -1), tokens], dim=1)
-        tokens = tokens + self.interpolate_pos_encoding(h, w)
+        dtype = tokens.dtype if self.residual_in_compute_dtype else None  # None: promote as torch does
+        tokens = torch.cat([self.cls_token.to(dtype).expand(n, -1, -1), tokens], dim=1)
+        tokens = tokens + self.interpolate_pos_encoding(h, w).to(dtype)
         if self.register_tokens is not None:
-            tokens = torch.cat([tokens[:, :1], self.register_tokens.expand(n, -1, -1), tokens[:, 1:]], dim=1)
+            tokens = torch.cat([tokens[:, :1], self.register_tokens.to(dtype).expand(n, -1, -1), tokens[:, 1:]], dim=1)
         return tokens
 
     def forward_tokens(
@@ -230,7 +247,8 @@ class DinoVisionTransformer(nn.Module):
         """
         tokens = self.prepare_tokens(x)
         if extra_tokens is not None:
-            tokens = torch.cat([tokens, extra_tokens], dim=1)
+            tokens = torch.cat([tokens, extra_tokens.to(tokens.dtype if self.residual_in_compute_dtype else None)],
+                               dim=1)
         attn_maps = []
         first_attn = len(self.blocks) - return_attention_layers
         for i, blk in enumerate(self.blocks):
@@ -245,11 +263,11 @@ class DinoVisionTransformer(nn.Module):
         return self.forward_tokens(x)
 
 
-def build_dinov2(name: str, **overrides) -> DinoVisionTransformer:
+def build_dinov2(name: str, *, residual_in_compute_dtype: bool = False, **overrides) -> DinoVisionTransformer:
     """``build_dinov2("vitb14")``; ``overrides`` replace DinoV2Spec fields (e.g. depth for a tiny model)."""
     if name not in DINOV2_SPECS:
         raise ValueError(f"unknown DINOv2 variant {name!r}; known: {sorted(DINOV2_SPECS)}")
     spec = DINOV2_SPECS[name]
     if overrides:
         spec = DinoV2Spec(**{**spec.__dict__, **overrides})
-    return DinoVisionTransformer(spec)
+    return DinoVisionTransformer(spec, residual_in_compute_dtype=residual_in_compute_dtype)
