@@ -32,6 +32,15 @@ def describe_machine(packages: tuple[str, ...] = ()) -> str:
             f"({torch.get_num_threads()} threads){versions}")
 
 
+def parse_image_size(parser, text: str) -> tuple[int, int]:
+    """``WxH`` (e.g. 1920x1080) as (width, height); an argparse error naming --image-size otherwise."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        parser.error(f"--image-size must be WxH, got {text!r}")
+    return w, h
+
+
 def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: int,
                      image_size: tuple[int, int] = (1920, 1080), image_codec: str = "none",
                      feature_dtype: str = "float16", world_workers: int = 2) -> Path:

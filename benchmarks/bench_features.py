@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _common import build_demo_cache, describe_machine  # noqa: E402
+from _common import build_demo_cache, describe_machine, parse_image_size  # noqa: E402
 from cache.quant import QUANT_SCHEMES, dequantize, quantize  # noqa: E402
 from cache.reader import CacheReader  # noqa: E402
 from cache.sample import CAMERAS, FRAME_OFFSETS  # noqa: E402
@@ -270,11 +270,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.frames < 1 or args.feature_dim < 2:
         p.error("--frames must be >= 1 and --feature-dim >= 2")
-    try:
-        w, h = (int(v) for v in args.image_size.lower().split("x"))
-    except ValueError:
-        p.error(f"--image-size must be WxH, got {args.image_size!r}")
-    args.image_wh = (w, h)
+    args.image_wh = parse_image_size(p, args.image_size)
     return args
 
 

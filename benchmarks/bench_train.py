@@ -44,7 +44,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _common import build_demo_cache, describe_machine  # noqa: E402
+from _common import build_demo_cache, describe_machine, parse_image_size  # noqa: E402
 
 RUNS = {"fp16_eager": ("float16", False), "fp16_compiled": ("float16", True), "int8_compiled": ("int8", True)}
 MIN_RUN_S = 20.0  # a build or run is not started with less of --budget-s left
@@ -74,11 +74,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     unknown = [r for r in args.runs.split(",") if r not in RUNS]
     if unknown:
         ap.error(f"unknown runs {unknown}; choose from {list(RUNS)}")
-    try:
-        w, h = (int(v) for v in args.image_size.lower().split("x"))
-    except ValueError:
-        ap.error(f"--image-size must be WxH, got {args.image_size!r}")
-    args.image_wh = (w, h)
+    args.image_wh = parse_image_size(ap, args.image_size)
     return args
 
 

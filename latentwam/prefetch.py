@@ -146,8 +146,8 @@ class CudaCopier:
 
 class DevicePrefetcher:
     """Iterates ``batches`` (host batches of a loader) as device batches, one copy ahead where the copier
-    overlaps copies (see the module docstring for the slot rule). ``data_wait_s()``: the compute stream's wait
-    for data since its last call."""
+    overlaps copies (see the module docstring for the slot rule). The copier keeps the data-wait clock, so one
+    copier can serve the prefetchers of successive epochs."""
 
     def __init__(self, batches: Iterator[dict[str, torch.Tensor]], copier: Copier):
         self._batches = batches
@@ -179,9 +179,6 @@ class DevicePrefetcher:
             self._previous = current
             self._pending = self._fetch()
         return self._copier.hand_over(current)
-
-    def data_wait_s(self) -> float:
-        return self._copier.data_wait_s()
 
 
 def copier_for(device: torch.device) -> Copier:

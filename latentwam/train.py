@@ -52,7 +52,7 @@ from latentwam.evaluate import HORIZONS_S
 from latentwam.losses import compute_losses, loss_masks, valid_fractions
 from latentwam.model import LatentWAM, build_model, ema_momentum
 from latentwam.model.flops import training_flops_per_sample
-from latentwam.prefetch import DevicePrefetcher, copier_for
+from latentwam.prefetch import Copier, DevicePrefetcher, copier_for
 from latentwam.sampling import EpochSampler, split_by_log, steps_per_epoch
 
 
@@ -338,7 +338,7 @@ class TrainState:
     trace: TextIO | None
     loss_fn: Callable[..., dict[str, torch.Tensor]]  # compute_losses, compiled with train.compile
     meter: StepMeter
-    fused: bool  # the optimiser skips a non-finite step on the device (found_inf)
+    copier: Copier  # the host-to-device copies of every epoch's prefetcher (one side stream, one wait clock)
     step: int = 0
     epoch: int = 0
     position: int = 0  # samples of this epoch this rank has consumed
@@ -347,6 +347,11 @@ class TrainState:
     @property
     def cfg(self) -> TrainConfig:
         return self.experiment.train
+
+    @property
+    def fused(self) -> bool:
+        """The optimiser is the fused AdamW, which skips a non-finite step on the device (found_inf)."""
+        return bool(self.optimizer.defaults.get("fused"))
 
 
 def run(experiment: ExperimentConfig, cache: str | Path, out: str | Path, *, resume: bool = False,
@@ -561,10 +566,10 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, dist: Dist, *, re
                    "grad_accum_steps": data.grad_accum_steps, "train_samples": data.train_samples,
                    "val_samples": data.val_samples, "samples_without_target": data.samples_without_target,
                    "device": str(dist.device), "resumed": resume, "compile": loss_fn is not compute_losses,
-                   "fused_optimizer": _on(cfg.fused_optimizer, dist.device),
+                   "fused_optimizer": bool(optimizer.defaults.get("fused")),
                    "train_flops_per_sample": meter.flops_per_sample})
     return TrainState(experiment, dist, out, cache, resolved, data, model, ddp_model, optimizer, manager, log, trace,
-                      loss_fn, meter, _on(cfg.fused_optimizer, dist.device), step, epoch, position)
+                      loss_fn, meter, copier_for(dist.device), step, epoch, position)
 
 
 def restore(model: LatentWAM, optimizer: torch.optim.Optimizer, state: dict[str, Any], rank: int
@@ -583,7 +588,6 @@ def next_batch(ts: TrainState) -> dict[str, torch.Tensor]:
     try:
         batch = next(ts.batches)
     except StopIteration:
-        ts.meter.data_wait += ts.batches.data_wait_s()
         ts.epoch, ts.position = ts.epoch + 1, 0
         ts.data.sampler.set_state(ts.epoch, 0)
         ts.batches = start_batches(ts)
@@ -595,8 +599,9 @@ def next_batch(ts: TrainState) -> dict[str, torch.Tensor]:
 
 
 def start_batches(ts: TrainState) -> DevicePrefetcher:
-    """An epoch of the training loader, prefetched to the device."""
-    return DevicePrefetcher(iter(ts.data.loader), copier_for(ts.dist.device))
+    """An epoch of the training loader, prefetched to the device by the run's copier (its data-wait clock runs
+    on across epochs, so the epoch boundary reads nothing on the host)."""
+    return DevicePrefetcher(iter(ts.data.loader), ts.copier)
 
 
 class StepMeter:
@@ -613,7 +618,6 @@ class StepMeter:
         self.grad_norm = torch.zeros((), dtype=torch.float32, device=device)  # its sum over the steps
         self.first_bad = torch.full((), -1, dtype=torch.int64, device=device)
         self.steps = 0  # optimiser steps since the last read
-        self.data_wait = 0.0  # seconds, added when a prefetcher is replaced (its wait would be lost)
         self.since = time.perf_counter()  # the start of the interval the next log line reports
         self.excluded = 0.0  # seconds of that interval spent validating and checkpointing, not stepping
 
@@ -703,8 +707,8 @@ def log_step(ts: TrainState, lr: float, bar: Progress) -> None:
     means = read_meter(ts)
     now = time.perf_counter()
     dt = (now - ts.meter.since - ts.meter.excluded) / steps  # per optimiser step, over the interval
-    wait = ts.meter.data_wait + (ts.batches.data_wait_s() if ts.batches is not None else 0.0)
-    ts.meter.since, ts.meter.data_wait, ts.meter.excluded = now, 0.0, 0.0
+    wait = ts.copier.data_wait_s()
+    ts.meter.since, ts.meter.excluded = now, 0.0
     rec: dict[str, Any] = {"step": ts.step, "epoch": ts.epoch, "lr": lr, "loss": means.pop("total")}
     grad_norm = means.pop("grad_norm")
     rec.update({f"loss/{k}": v for k, v in means.items() if not k.startswith("valid_frac_")})

@@ -225,12 +225,17 @@ class DinoVisionTransformer(nn.Module):
         n, _, hh, ww = x.shape
         h, w = hh // self.patch_size, ww // self.patch_size
         tokens = self.patch_embed(x)
-        dtype = tokens.dtype if self.residual_in_compute_dtype else None  # None: promote as torch does
+        dtype = self._residual_dtype(tokens)
         tokens = torch.cat([self.cls_token.to(dtype).expand(n, -1, -1), tokens], dim=1)
         tokens = tokens + self.interpolate_pos_encoding(h, w).to(dtype)
         if self.register_tokens is not None:
             tokens = torch.cat([tokens[:, :1], self.register_tokens.to(dtype).expand(n, -1, -1), tokens[:, 1:]], dim=1)
         return tokens
+
+    def _residual_dtype(self, tokens: torch.Tensor) -> torch.dtype | None:
+        """The dtype tokens joining the residual stream are cast to: ``tokens``' own with
+        ``residual_in_compute_dtype``, else None (no cast: torch's type promotion, the reference behaviour)."""
+        return tokens.dtype if self.residual_in_compute_dtype else None
 
     def forward_tokens(
         self,
@@ -247,8 +252,7 @@ class DinoVisionTransformer(nn.Module):
         """
         tokens = self.prepare_tokens(x)
         if extra_tokens is not None:
-            tokens = torch.cat([tokens, extra_tokens.to(tokens.dtype if self.residual_in_compute_dtype else None)],
-                               dim=1)
+            tokens = torch.cat([tokens, extra_tokens.to(self._residual_dtype(tokens))], dim=1)
         attn_maps = []
         first_attn = len(self.blocks) - return_attention_layers
         for i, blk in enumerate(self.blocks):
