@@ -38,21 +38,21 @@ import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _common import describe_machine  # noqa: E402
-from cache import sample as contract  # noqa: E402
-from cache import schema  # noqa: E402
-from cache.create import create_store  # noqa: E402
-from cache.plan import FrameStatus  # noqa: E402
-from cache.reader import CacheReader  # noqa: E402
-from cache.shard_writer import CacheWriter  # noqa: E402
-from cache.summary import describe  # noqa: E402
-from pipeline.build import run_build  # noqa: E402
-from pipeline.build_config import BuildConfig  # noqa: E402
-from pipeline.build_plan import num_patches_for, plan_build, resolve_inputs  # noqa: E402
-from pipeline.decode import DecodeTask, Decoder  # noqa: E402
-from pipeline.frame_pipeline import build_teacher_for, run_teacher  # noqa: E402
-from pipeline.demo_world import write_demo_dataset  # noqa: E402
-from wamcore.device import DeviceError, resolve_device  # noqa: E402
+from _common import describe_machine
+from cache import sample as contract
+from cache import schema
+from cache.create import create_store
+from cache.plan import FrameStatus
+from cache.reader import CacheReader
+from cache.shard_writer import CacheWriter
+from cache.summary import describe
+from pipeline.build import run_build
+from pipeline.build_config import BuildConfig
+from pipeline.build_plan import num_patches_for, plan_build, resolve_inputs
+from pipeline.decode import DecodeTask, Decoder
+from pipeline.frame_pipeline import build_teacher_for, run_teacher
+from demoworld.dataset import write_demo_dataset
+from wamcore.device import DeviceError, resolve_device
 
 CAMERAS = contract.CAMERAS
 
@@ -201,9 +201,10 @@ def run_repeats(args: argparse.Namespace, ds, split_file: Path, work: Path) -> l
                           teacher="tiny", teacher_options={"feature_dim": args.feature_dim}, device=args.device,
                           batch_size=args.batch_size, workers=args.workers, frames_per_shard=args.frames_per_shard,
                           preprocess=ds.preprocess_config(), progress=False,
-                          image_codec=args.image_codec, mp_context="spawn")  # spawn: the decode workers are our children, so rusage counts them
+                          # spawn: the decode workers are our children, so rusage counts them
+                          image_codec=args.image_codec, mp_context="spawn")
         c0, l0 = cpu_s(), os.getloadavg()[0]
-        res = run_build(cfg, log=lambda s: None)
+        res = run_build(cfg)
         build_cpu = cpu_s() - c0  # includes planning (small) besides shard processing
         standalone, standalone_split = standalone_stages(cfg, out, work)
         runs.append({"res": res, "build_cpu": build_cpu, "load": l0, "standalone": standalone,
@@ -233,7 +234,8 @@ def timing_results(runs: list[dict], device: str) -> dict:
         "frames_per_s": round(res.frames_per_s, 2),
         "process_wall_s": round(res.process_s, 2),
         "stage_s_standalone": {k: round(v, 2) for k, v in {**standalone, **standalone_split}.items()},
-        "stage_s_in_build": {"decode_summed": round(st["decode_s"], 2), "preprocess_summed": round(st["preprocess_s"], 2),
+        "stage_s_in_build": {"decode_summed": round(st["decode_s"], 2),
+                             "preprocess_summed": round(st["preprocess_s"], 2),
                              "decode+preprocess_per_worker": round(st["decode_pool_s"], 2),
                              "teacher": round(st["teacher_s"], 2), "write": round(st["write_s"], 2),
                              "main_waiting_for_decode": round(st["wait_decode_s"], 2),

@@ -33,11 +33,11 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _common import build_demo_cache, describe_machine, parse_image_size  # noqa: E402
-from cache.quant import QUANT_SCHEMES, dequantize, quantize  # noqa: E402
-from cache.reader import CacheReader  # noqa: E402
-from cache.sample import CAMERAS, FRAME_OFFSETS  # noqa: E402
-from latentwam.losses import alignment_loss  # noqa: E402
+from _common import build_demo_cache, describe_machine, parse_image_size
+from cache.quant import QUANT_SCHEMES, dequantize, quantize
+from cache.reader import CacheReader
+from cache.sample import CAMERAS, FRAME_OFFSETS
+from latentwam.losses import alignment_loss
 
 M, S, D = len(CAMERAS), 512, 2048  # the paper's cache: 3 cameras, 16 x 32 patches, WorldMirror's 2048 channels
 CROP_HW = (224, 448)
@@ -278,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.device_dequant:
         r = device_dequant_ms(args.device_dequant, batch=args.dequant_batch, repeats=args.dequant_repeats)
-        print(f"{r['device']}, micro-batch {r['batch']} x 4 frames x 3 x 512 x 2048: dequantise {r['dequant_ms']:.2f} ms; "
+        print(f"{r['device']}, micro-batch {r['batch']} x 4 frames x 3 x 512 x 2048: "
+              f"dequantise {r['dequant_ms']:.2f} ms; "
               f"L_align {r['align_loss_ms_int8']:.2f} ms from int8 (dequantisation included), "
               f"{r['align_loss_ms_float16']:.2f} ms from float16")
         if args.json:

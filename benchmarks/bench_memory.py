@@ -43,18 +43,18 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.append(str(REPO))  # appended: a PYTHONPATH checkout (or the installed package) is imported first
 
-import torch  # noqa: E402
-from torch import nn  # noqa: E402
-from torch._subclasses.fake_tensor import FakeTensorMode  # noqa: E402
-from torch.utils._pytree import tree_flatten  # noqa: E402
-from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
-from torch.utils.weak import WeakIdKeyDictionary  # noqa: E402
+import torch
+from torch import nn
+from torch._subclasses.fake_tensor import FakeTensorMode
+from torch.utils._pytree import tree_flatten
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.weak import WeakIdKeyDictionary
 
-import latentwam  # noqa: E402
-from latentwam.config import ExperimentConfig, load_experiment  # noqa: E402
-from latentwam.losses import compute_losses  # noqa: E402
-from latentwam.model import LatentWAM, build_model  # noqa: E402
-from latentwam.model.config import ModelConfig  # noqa: E402
+import latentwam
+from latentwam.config import ExperimentConfig, load_experiment
+from latentwam.losses import compute_losses
+from latentwam.model import LatentWAM, build_model
+from latentwam.model.config import ModelConfig
 
 KINDS = ("parameters", "inputs", "activations", "backward", "gradients")
 MB = 1e6

@@ -12,8 +12,11 @@ on the CPU), for each variant:
 
 Each variant: its first call (compilation included) timed alone, then ``--warmup`` calls, then ``--repeats``
 calls each timed between device synchronisations (perf_counter): median, p90, mean, min; the largest
-difference of its trajectory from the eager one's; peak memory on CUDA. A failing variant records its error
-and the others go on; the JSON is rewritten after each variant.
+difference of its trajectory from the eager one's; peak memory on CUDA. Right after the eager variant (before
+any compiled one), the per-module latency: the encoder (SCWE on the frame's crops) and the trajectory decoder,
+each called alone (eager) with the inputs ``plan_current`` gives it, timed the same way (paper App. C reports
+these two at batch 1). A failing variant or module records its error and the others go on; the JSON is
+rewritten after each.
 
     python benchmarks/bench_plan.py --json plan.json                                   # CUDA, paper config
     python benchmarks/bench_plan.py --device cpu --config configs/demo.yaml --repeats 5 # CPU smoke test
@@ -35,13 +38,14 @@ from typing import Any, Callable
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import torch  # noqa: E402
+import torch
 
-from _common import describe_machine  # noqa: E402
-from latentwam.config import load_experiment  # noqa: E402
-from latentwam.model import LatentWAM, build_model  # noqa: E402
+from _common import describe_machine
+from latentwam.config import load_experiment
+from latentwam.model import LatentWAM, build_model
 
 VARIANTS = ("eager", "compile", "cudagraphs")
+MODULES = ("encoder", "trajectory_decoder")  # timed alone with the inputs plan_current gives them
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -99,11 +103,67 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _autocast(args: argparse.Namespace, device: torch.device):
+    return torch.autocast(device.type, dtype=torch.bfloat16) if args.dtype == "bf16" else nullcontext()
+
+
+def _timed_calls(fn: Callable[[], Any], args: argparse.Namespace, device: torch.device) -> list[float]:
+    """``args.repeats`` calls of ``fn`` after ``args.warmup``, each timed between device synchronisations (ms)."""
+    for _ in range(args.warmup):
+        fn()
+    ms = []
+    for _ in range(args.repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return sorted(ms)
+
+
+def _stats(ms: list[float]) -> dict[str, Any]:
+    """Median, p90, mean and min of sorted milliseconds."""
+    return {"median_ms": statistics.median(ms), "p90_ms": ms[min(len(ms) - 1, int(0.9 * len(ms)))],
+            "mean_ms": statistics.fmean(ms), "min_ms": ms[0], "calls": len(ms)}
+
+
+def module_inputs(model: LatentWAM, x: tuple) -> dict[str, tuple[tuple, dict]]:
+    """The (args, kwargs) each of MODULES is called with in one eager ``plan_current(*x)`` (forward pre-hooks)."""
+    got: dict[str, tuple[tuple, dict]] = {}
+
+    def catch(name: str):
+        def hook(module, hook_args, hook_kwargs) -> None:
+            got.setdefault(name, (hook_args, hook_kwargs))
+        return hook
+
+    hooks = [getattr(model, n).register_forward_pre_hook(catch(n), with_kwargs=True) for n in MODULES]
+    try:
+        model.plan_current(*x)
+    finally:
+        for h in hooks:
+            h.remove()
+    return got
+
+
+def time_modules(model: LatentWAM, x: tuple, args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    """Per-module latency (eager): each of MODULES called alone with its inputs from ``plan_current``."""
+    out: dict[str, Any] = {}
+    with torch.inference_mode(), _autocast(args, device):
+        inputs_of = module_inputs(model, x)
+        for name in MODULES:
+            try:
+                call_args, call_kwargs = inputs_of[name]
+                module = getattr(model, name)
+                out[name] = _stats(_timed_calls(lambda: module(*call_args, **call_kwargs), args, device))  # noqa: B023 (called at once)
+            except Exception as exc:
+                out[name] = {"error": f"{type(exc).__name__}: {exc}"[:2000]}
+    return out
+
+
 def time_variant(fn: Callable[..., dict[str, torch.Tensor]], x: tuple, args: argparse.Namespace,
                  device: torch.device, reference: torch.Tensor | None) -> dict[str, Any]:
     """First call, warm-up, then ``args.repeats`` synchronised calls (ms)."""
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if args.dtype == "bf16" else nullcontext()
-    with torch.inference_mode(), autocast:
+    with torch.inference_mode(), _autocast(args, device):
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         _sync(device)
@@ -111,19 +171,8 @@ def time_variant(fn: Callable[..., dict[str, torch.Tensor]], x: tuple, args: arg
         out = fn(*x)["trajectory"].float().clone()
         _sync(device)
         first_s = time.perf_counter() - t0
-        for _ in range(args.warmup):
-            fn(*x)
-        ms = []
-        for _ in range(args.repeats):
-            _sync(device)
-            t0 = time.perf_counter()
-            fn(*x)
-            _sync(device)
-            ms.append((time.perf_counter() - t0) * 1e3)
-    ms.sort()
-    res: dict[str, Any] = {"first_call_s": first_s, "median_ms": statistics.median(ms),
-                           "p90_ms": ms[min(len(ms) - 1, int(0.9 * len(ms)))], "mean_ms": statistics.fmean(ms),
-                           "min_ms": ms[0], "calls": len(ms), "trajectory": out}
+        ms = _timed_calls(lambda: fn(*x), args, device)
+    res: dict[str, Any] = {"first_call_s": first_s, **_stats(ms), "trajectory": out}
     if reference is not None:
         res["max_abs_diff_vs_eager_m"] = float((out - reference).abs().max())
     if device.type == "cuda":
@@ -142,13 +191,13 @@ def main(argv: list[str] | None = None) -> int:
                            "config": str(args.config), "device": args.device,
                            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
                            "dtype": args.dtype, "backend": args.backend, "compile_mode": args.compile_mode,
-                           "repeats": args.repeats, "warmup": args.warmup, "variants": {}}
+                           "repeats": args.repeats, "warmup": args.warmup, "variants": {}, "modules": {}}
     x = inputs(model, device)
     reference = None
     for variant in args.variants:
         try:
             r = time_variant(planner(model, variant, args), x, args, device, reference)
-        except Exception as exc:  # noqa: BLE001 - recorded; the other variants go on
+        except Exception as exc:
             r = {"error": f"{type(exc).__name__}: {exc}"[:2000],
                  "traceback_tail": traceback.format_exc().splitlines()[-8:]}
         traj = r.pop("trajectory", None)
@@ -158,12 +207,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{variant}: " + (f"median {r['median_ms']:.2f} ms, p90 {r['p90_ms']:.2f} ms, first call "
                                 f"{r['first_call_s']:.1f} s" if "error" not in r else f"FAILED: {r['error']}"),
               flush=True)
-        if args.json:  # after each variant: a run stopped by a time limit keeps the finished ones
-            tmp = args.json.with_name(args.json.name + ".tmp")
-            tmp.write_text(json.dumps(res, indent=1) + "\n")
-            os.replace(tmp, args.json)
+        _write(args.json, res)  # after each variant: a run stopped by a time limit keeps the finished ones
+        # Before the compiled variants: after one, eager calls of the modules ran ~1.5x slower (CPU, aot_eager).
+        if variant == "eager" or (variant == args.variants[-1] and not res["modules"]):
+            modules(model, x, args, device, res)
     print(json.dumps(res, indent=1))
-    return 0 if all("error" not in r for r in res["variants"].values()) else 1
+    parts = list(res["variants"].values()) + list(res["modules"].values())
+    return 0 if all("error" not in r for r in parts) else 1
+
+
+def modules(model: LatentWAM, x: tuple, args: argparse.Namespace, device: torch.device, res: dict[str, Any]) -> None:
+    """Time MODULES into ``res["modules"]``, print them and rewrite the JSON."""
+    res["modules"] = time_modules(model, x, args, device)
+    print("modules (eager): " + ", ".join(f"{n} " + (f"median {m['median_ms']:.2f} ms" if "error" not in m else
+                                                     f"FAILED: {m['error']}") for n, m in res["modules"].items()),
+          flush=True)
+    _write(args.json, res)
+
+
+def _write(path: Path | None, res: dict[str, Any]) -> None:
+    if path is not None:
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(res, indent=1) + "\n")
+        os.replace(tmp, path)
 
 
 if __name__ == "__main__":

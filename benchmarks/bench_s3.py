@@ -7,7 +7,7 @@ server mode, a real HTTP endpoint), and read back with ``cache.reader.CacheReade
 * ``local, warm``: the store on local disk, in the page cache;
 * ``local, cold``: the same after evicting its files from the page cache (posix_fadvise DONTNEED);
 * ``s3, ranged``: the s3:// URL with the reader's coalesced reads (one ranged GET per run of frames and shard,
-  a batch's GETs issued at once; cache._ranges);
+  a batch's GETs issued at once; cache.frame_reads.FrameRangeReader);
 * ``s3, zarr slicing``: the same URL through zarr's own FsspecStore slicing (index + one GET per frame);
 * the same local and s3 (ranged) through a DataLoader with spawn workers (the trainer's setting).
 
@@ -40,10 +40,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _common import build_demo_cache, describe_machine, evict  # noqa: E402
-from cache.location import CacheLocation  # noqa: E402
-from cache.reader import CacheReader  # noqa: E402
-from cache.verify import verify_cache  # noqa: E402
+from _common import build_demo_cache, describe_machine, evict
+from cache.location import CacheLocation
+from cache.reader import CacheReader
+from cache.verify import verify_cache
 
 KEY = SECRET = "bench"
 
@@ -252,7 +252,8 @@ def print_report(info: dict, args) -> None:
     print(f"machine: {info['machine']}")
     print(f"store: {st['bytes'] / 1e9:.2f} GB, {st['samples']} samples, {st['shards']} shards, "
           f"{info['MB_per_sample']:.1f} MB of tensors per sample; upload {st['upload_MB_per_s']:.0f} MB/s, "
-          f"stage to local disk {st['stage_MB_per_s']:.0f} MB/s ({st['stage_s']:.1f} s) + verify {st['verify_staged_s']:.1f} s")
+          f"stage to local disk {st['stage_MB_per_s']:.0f} MB/s ({st['stage_s']:.1f} s) "
+          f"+ verify {st['verify_staged_s']:.1f} s")
     print(f"\n| read path (batch {args.batch}, {args.batches} batches) | samples/s | MB/s | s/batch | GETs/batch |")
     print("|---|---|---|---|---|")
     for name, r in rows.items():

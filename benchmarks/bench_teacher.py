@@ -13,6 +13,7 @@ All timings run the whole teacher path (uint8 crops + K' + cam2world -> features
 
     .venv/bin/python benchmarks/bench_teacher.py                # print results (JSON + markdown)
     .venv/bin/python benchmarks/bench_teacher.py --write-docs   # also update docs/benchmarks.md
+    python3 benchmarks/bench_teacher.py --no-cpu --json teacher.json   # GPU only (scripts/gpu_checks.sh)
 """
 
 from __future__ import annotations
@@ -31,15 +32,16 @@ from torch.utils.flop_counter import FlopCounterMode
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _common import cpu_model  # noqa: E402
-from pipeline.teachers.base import TeacherInfo, build_teacher  # noqa: E402
-from pipeline.teachers.geometry_teacher import GeometryTeacher  # noqa: E402
-from pipeline.teachers.geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer  # noqa: E402
+from _common import cpu_model
+from pipeline.teachers.base import TeacherInfo, build_teacher
+from pipeline.teachers.geometry_teacher import GeometryTeacher
+from pipeline.teachers.geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
 
 H, W, VIEWS = 224, 448, 3
 QUOTED_TFLOP = 3.9  # a quoted per-frame cost of WorldMirror on 3 views, compared with our FLOP count
 FULL = GeometryTransformerConfig(enable_cond=True)  # released WorldMirror: ViT-L/14 reg4 + 24 x (frame, global)
-REDUCED = GeometryTransformerConfig(enable_cond=True, embed_dim=256, num_heads=4, depth=4, dino_depth=4, dino_num_heads=4)
+REDUCED = GeometryTransformerConfig(enable_cond=True, embed_dim=256, num_heads=4, depth=4, dino_depth=4,
+                                    dino_num_heads=4)
 SECTION = "## Teacher throughput"
 
 
@@ -124,10 +126,10 @@ def bench_cpu(repeats: int) -> dict:
         torch.set_num_threads(n_threads)
         teacher = make()
         inputs = frame_inputs(b)
-        sec = time_calls(lambda: teacher(*inputs), repeats)
+        sec = time_calls(lambda: teacher(*inputs), repeats)  # noqa: B023 (called at once, in this iteration)
         torch.set_num_threads(threads)
-        run = {"model": label, "threads": n_threads, "batch_frames": b, "s_per_call": sec, "ms_per_frame": 1e3 * sec / b,
-               "frames_per_s": b / sec}
+        run = {"model": label, "threads": n_threads, "batch_frames": b, "s_per_call": sec,
+               "ms_per_frame": 1e3 * sec / b, "frames_per_s": b / sec}
         if label == reduced:
             run["gflop_per_frame"] = count_flops(REDUCED) / 1e9
             run["achieved_gflop_s"] = run["gflop_per_frame"] * run["frames_per_s"]
@@ -150,7 +152,7 @@ def bench_gpu(batches: list[int], repeats: int) -> dict:
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats()
         try:
-            sec = time_calls(lambda: teacher(*inputs), repeats, sync)
+            sec = time_calls(lambda: teacher(*inputs), repeats, sync)  # noqa: B023 (called at once, in this iteration)
         except torch.OutOfMemoryError:
             out["runs"].append({"batch_frames": b, "error": "out of memory"})
             break
@@ -189,8 +191,9 @@ def _markdown_header(res: dict) -> list[str]:
         SECTION,
         "",
         f"`benchmarks/bench_teacher.py`, {res['date']}. Machine: {m['nproc']} CPUs ({m['cpu']}), torch {m['torch']}, "
-        f"{m['torch_threads']} torch threads, load average {m['load_average_at_start']:.1f} at the start (shared machine: "
-        "times are the best of the repeats)" + (f"; GPU {res['gpu']['device']}" if res.get("gpu") else "; no GPU in this run") + ".",
+        f"{m['torch_threads']} torch threads, load average {m['load_average_at_start']:.1f} at the start "
+        "(shared machine: times are the best of the repeats)"
+        + (f"; GPU {res['gpu']['device']}" if res.get("gpu") else "; no GPU in this run") + ".",
         "Random weights (throughput does not depend on them); the whole teacher path is timed: uint8 crops + K' + "
         "cam2world -> priors -> geometry transformer -> last block's concat(frame, global) patch tokens.",
         "",
@@ -199,11 +202,14 @@ def _markdown_header(res: dict) -> list[str]:
         "",
         "| count | TFLOP | vs quoted 3.9 |",
         "|---|---|---|",
-        f"| torch.utils.flop_counter (meta device) | {res['flops']['counted_tflop']:.3f} | {res['flops']['counted_tflop'] / QUOTED_TFLOP:.2f}x |",
-        f"| analytic (24 d^2 per token per block + 4 T^2 d attention) | {res['flops']['analytic_tflop']:.3f} | {res['flops']['analytic_tflop'] / QUOTED_TFLOP:.2f}x |",
+        f"| torch.utils.flop_counter (meta device) | {res['flops']['counted_tflop']:.3f} | "
+        f"{res['flops']['counted_tflop'] / QUOTED_TFLOP:.2f}x |",
+        f"| analytic (24 d^2 per token per block + 4 T^2 d attention) | {res['flops']['analytic_tflop']:.3f} | "
+        f"{res['flops']['analytic_tflop'] / QUOTED_TFLOP:.2f}x |",
         "",
         "The count covers the geometry transformer, which is all the teacher runs (DINOv2 ViT-L "
-        f"{parts['dinov2_blocks']:.2f}, frame blocks {parts['frame_blocks']:.2f}, global blocks {parts['global_blocks']:.2f} "
+        f"{parts['dinov2_blocks']:.2f}, frame blocks {parts['frame_blocks']:.2f}, "
+        f"global blocks {parts['global_blocks']:.2f} "
         f"TFLOP); the quoted ~3.9 is {QUOTED_TFLOP / res['flops']['counted_tflop']:.2f}x our count. Both counts agree "
         "with each other, so the quote was presumably made differently (e.g. including prediction heads); the quoted "
         "10-15 ms per frame on an H100 corresponds to 210-320 TFLOP/s on our count.",
@@ -223,10 +229,12 @@ def _markdown_cpu(cpu: dict) -> list[str]:
     ]
     for r in runs:
         gf = f"{r['achieved_gflop_s']:.1f}" if "achieved_gflop_s" in r else "-"
-        lines.append(f"| {r['model']} | {r['threads']} | {r['batch_frames']} | {r['ms_per_frame']:.1f} | {r['frames_per_s']:.2f} | {gf} |")
+        lines.append(f"| {r['model']} | {r['threads']} | {r['batch_frames']} | {r['ms_per_frame']:.1f} | "
+                     f"{r['frames_per_s']:.2f} | {gf} |")
     if runs[1]["threads"] != 1:
         lines += ["", f"Tiny teacher, one frame per call: {runs[0]['ms_per_frame']:.1f} ms on one torch thread vs "
-                  f"{runs[1]['ms_per_frame']:.1f} ms on {runs[1]['threads']} (ratio {runs[1]['ms_per_frame'] / runs[0]['ms_per_frame']:.2f}); "
+                  f"{runs[1]['ms_per_frame']:.1f} ms on {runs[1]['threads']} "
+                  f"(ratio {runs[1]['ms_per_frame'] / runs[0]['ms_per_frame']:.2f}); "
                   "on a busy machine a multi-threaded GEMM waits for its slowest thread."]
     return lines + [
         "",
@@ -253,7 +261,8 @@ def _markdown_gpu(g: dict) -> list[str]:
                          f"{r['peak_memory_gib']:.2f} | {r['achieved_tflop_s']:.0f} |")
     a = g["bf16_vs_fp32"]
     return lines + ["", f"bf16 vs fp32 features (random weights): mean cosine {a['mean_cosine']:.5f}, min "
-                    f"{a['min_cosine']:.5f}, max abs diff {a['max_abs_diff']:.3g} (feature std {a['fp32_std']:.3g}).", ""]
+                    f"{a['min_cosine']:.5f}, max abs diff {a['max_abs_diff']:.3g} "
+                    f"(feature std {a['fp32_std']:.3g}).", ""]
 
 
 def write_section(path: Path, body: str) -> None:
@@ -277,7 +286,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--batches", default="1,2,4,8,16,32", help="GPU batch sweep (frames per call)")
     ap.add_argument("--no-cpu", action="store_true", help="skip the CPU runs (e.g. on the GPU machine)")
     ap.add_argument("--write-docs", action="store_true", help="update the '## Teacher throughput' section")
-    ap.add_argument("--json-out", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
     args = ap.parse_args(argv)
     res = {
         "date": time.strftime("%Y-%m-%d"),
@@ -298,8 +307,8 @@ def main(argv=None) -> dict:
         print(md)
         if args.write_docs:
             write_section(REPO / "docs" / "benchmarks.md", md)
-    if args.json_out:
-        args.json_out.write_text(json.dumps(res, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
     return res
 
 

@@ -7,7 +7,10 @@ checkpoint at the end) on it in a subprocess per run and reads the run's ``metri
 
 * ``fp16_eager``: float16 cache, ``train.compile=off``;
 * ``fp16_compiled``: float16 cache, ``train.compile=on`` with ``train.compile_backend`` (inductor on CUDA);
-* ``int8_compiled``: int8 cache (codes + scales, dequantised on the device), compiled; eager if that fails.
+* ``int8_compiled``: int8 cache (codes + scales, dequantised on the device), compiled; eager if that fails;
+* ``model_only`` (not run by default): the model's training step alone (bf16 autocast forward + losses,
+  backward, AdamW, EMA; eager) on one random micro-batch (``--micro-batch``) of the config's shapes, no cache
+  and no loader: 3 warm-up steps, then the mean of ``--steps`` steps, in a subprocess too.
 
 Per run: samples/s over the steady steps (the first logged interval, which holds compilation and warm-up, is
 left out), the data-wait fraction, MFU and peak memory where the trainer logs them (CUDA), and the
@@ -25,6 +28,7 @@ processes (one per log, up to the core count).
     python benchmarks/bench_train.py --budget-s 270 --json train.json        # GPU (scripts/gpu_checks.sh)
     python benchmarks/bench_train.py --device cpu --config configs/demo.yaml --steps 3 --logs 2 \\
         --frames-per-log 16 --feature-dim 64                                 # CPU smoke test of the same code
+    python benchmarks/bench_train.py --runs model_only --json model.json    # the model's step alone
 """
 
 from __future__ import annotations
@@ -44,9 +48,10 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _common import build_demo_cache, describe_machine, parse_image_size  # noqa: E402
+from _common import build_demo_cache, describe_machine, parse_image_size
 
 RUNS = {"fp16_eager": ("float16", False), "fp16_compiled": ("float16", True), "int8_compiled": ("int8", True)}
+MODEL_ONLY = "model_only"  # a run of its own (no cache, no trainer), not among the default runs
 MIN_RUN_S = 20.0  # a build or run is not started with less of --budget-s left
 TAIL_LINES = 15
 SHM_MIN_GIB = 16  # paper-size micro-batches (16 x 28.8 MB) from 8 workers x 2-3 slots, at half of /dev/shm
@@ -66,14 +71,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--log-every", type=int, default=1, help="train.log_every")
     ap.add_argument("--workers", type=int, help="data.num_workers (default: the config's)")
     ap.add_argument("--compile-backend", help="train.compile_backend (default inductor on CUDA, aot_eager on CPU)")
-    ap.add_argument("--runs", default=",".join(RUNS), help=f"comma-separated, of {', '.join(RUNS)}")
+    ap.add_argument("--runs", default=",".join(RUNS), help=f"comma-separated, of {', '.join([*RUNS, MODEL_ONLY])}")
     ap.add_argument("--budget-s", type=float, help="wall seconds for the whole benchmark (builds and runs)")
     ap.add_argument("--work", type=Path, help="scratch folder, kept (default: a temporary one, removed)")
     ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("--model-only-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    unknown = [r for r in args.runs.split(",") if r not in RUNS]
+    unknown = [r for r in args.runs.split(",") if r not in (*RUNS, MODEL_ONLY)]
     if unknown:
-        ap.error(f"unknown runs {unknown}; choose from {list(RUNS)}")
+        ap.error(f"unknown runs {unknown}; choose from {[*RUNS, MODEL_ONLY]}")
     args.image_wh = parse_image_size(ap, args.image_size)
     return args
 
@@ -96,29 +102,16 @@ def resolve(args: argparse.Namespace) -> None:
                              "that paper-size batches from the config's workers need")
 
 
-def compile_support(config: Path, backend: str) -> str | None:
-    """None when the trainer's config has ``train.compile`` and ``train.compile_backend``; else its error."""
-    from latentwam.config import load_experiment
-    from wamcore.config import ConfigError
-
-    try:
-        load_experiment(config, ["train.compile=on", f"train.compile_backend={backend}"])
-    except ConfigError as exc:
-        return str(exc)
-    return None
-
-
-def overrides(args: argparse.Namespace, compiled: bool | None) -> list[str]:
-    """The ``--set`` values of one run; ``compiled`` None: the trainer has no compile option, none is set."""
+def overrides(args: argparse.Namespace, compiled: bool) -> list[str]:
+    """The ``--set`` values of one run."""
     sets = [f"train.max_steps={args.steps}", f"train.global_batch_size={args.global_batch}",
             f"train.micro_batch_size={args.micro_batch}", f"train.log_every={args.log_every}",
             f"train.checkpoint_every={args.steps}", "train.keep_checkpoints=1", "data.val_fraction=0.0"]
     if args.workers is not None:
         sets.append(f"data.num_workers={args.workers}")
-    if compiled is not None:
-        sets.append(f"train.compile={'on' if compiled else 'off'}")
-        if compiled:
-            sets.append(f"train.compile_backend={args.compile_backend}")
+    sets.append(f"train.compile={'on' if compiled else 'off'}")
+    if compiled:
+        sets.append(f"train.compile_backend={args.compile_backend}")
     return sets
 
 
@@ -250,7 +243,7 @@ def build_cache(args: argparse.Namespace, dtype: str, budget: Budget) -> dict[st
     try:
         path = build_demo_cache(work, args.logs, args.frames_per_log, args.feature_dim, image_size=args.image_wh,
                                 feature_dtype=dtype, world_workers=max(1, min(args.logs, os.cpu_count() or 1)))
-    except Exception as exc:  # noqa: BLE001 - recorded; the runs on the other cache go on
+    except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
     d = describe(path)
     shutil.rmtree(work / "data", ignore_errors=True)  # the world's JPEGs: the cache holds the crops
@@ -258,9 +251,9 @@ def build_cache(args: argparse.Namespace, dtype: str, budget: Budget) -> dict[st
             "samples": d["num_samples"], "bytes": sum(f.stat().st_size for f in path.rglob("*") if f.is_file())}
 
 
-def attempt(args: argparse.Namespace, name: str, cache: dict[str, Any], compiled: bool | None,
+def attempt(args: argparse.Namespace, name: str, cache: dict[str, Any], compiled: bool,
             budget: Budget) -> dict[str, Any]:
-    """One trainer run into ``work/runs/name`` (``compiled`` None: no compile option set)."""
+    """One trainer run into ``work/runs/name``."""
     mode = "compiled" if compiled else "eager"
     if budget.left() < MIN_RUN_S:
         return {"mode": mode, "error": f"not run: {budget.left():.0f} s of --budget-s left"}
@@ -272,19 +265,12 @@ def attempt(args: argparse.Namespace, name: str, cache: dict[str, Any], compiled
     return rec
 
 
-def one_run(args: argparse.Namespace, name: str, cache: dict[str, Any], no_compile: str | None,
-            budget: Budget) -> dict[str, Any]:
-    """Run ``name`` (see RUNS). The int8 run is compiled, or eager when compiling fails or the trainer has no
-    compile option (``no_compile``: why not); a compiled float16 run without the option is an error."""
+def one_run(args: argparse.Namespace, name: str, cache: dict[str, Any], budget: Budget) -> dict[str, Any]:
+    """Run ``name`` (see RUNS). The int8 run is compiled, or eager when compiling fails."""
     dtype, compiled = RUNS[name]
     if "error" in cache:
         return {"mode": None, "error": f"no {dtype} cache: {cache['error']}"}
     fallback = dtype == "int8"
-    if no_compile is not None:
-        if compiled and not fallback:
-            return {"mode": "compiled", "error": f"the trainer has no compile option: {no_compile}"}
-        rec = attempt(args, name, cache, None, budget)
-        return rec | ({"compile_unavailable": no_compile} if compiled else {})
     rec = attempt(args, name, cache, compiled, budget)
     if compiled and fallback and "samples_per_s" not in rec:
         eager = attempt(args, f"{name}_eager", cache, False, budget)
@@ -292,26 +278,112 @@ def one_run(args: argparse.Namespace, name: str, cache: dict[str, Any], no_compi
     return rec
 
 
+def random_batch(exp: Any, dev: Any, b: int) -> dict[str, Any]:
+    """A training batch of ``b`` random samples shaped as ``exp``'s model expects."""
+    import torch
+
+    T, M = exp.model.num_frames, exp.model.num_cameras
+    H, W = exp.model.encoder.crop_hw
+    gh, gw = exp.model.encoder.grid_hw
+    status = torch.zeros(b, T, 8, device=dev)
+    status[..., 1] = 1
+    status[..., 4] = 8.0
+    return {"images": torch.randint(0, 256, (b, T, M, H, W, 3), dtype=torch.uint8, device=dev),
+            "features": torch.randn(b, T, M, gh * gw, exp.model.geometry.teacher_feature_dim, device=dev).half(),
+            "ego_status": status, "frame_mask": torch.ones(b, T, dtype=torch.bool, device=dev),
+            "ego_valid": torch.ones(b, T, dtype=torch.bool, device=dev),
+            "trajectory_valid": torch.ones(b, dtype=torch.bool, device=dev),
+            "command": torch.ones(b, dtype=torch.long, device=dev),
+            "current_index": torch.full((b,), exp.model.current_index, dtype=torch.long, device=dev),
+            "trajectory": torch.randn(b, 8, 3, device=dev)}
+
+
+def model_only_step(args: argparse.Namespace) -> dict[str, Any]:
+    """In the child: the model's training step alone (bf16 autocast forward + losses, backward, AdamW, EMA) on
+    one random micro-batch of ``args.micro_batch`` samples: 3 warm-up steps, then ``args.steps`` timed (mean)."""
+    import torch
+
+    from latentwam.config import load_experiment
+    from latentwam.losses import compute_losses
+    from latentwam.model import build_model
+
+    exp = load_experiment(args.config)
+    dev = torch.device(args.device)
+    torch.manual_seed(0)
+    model = build_model(exp.model).to(dev).train()
+    opt = torch.optim.AdamW(model.optimizer_param_groups(0.05), lr=2e-4, fused=(dev.type == "cuda") or None)
+    batch = random_batch(exp, dev, args.micro_batch)
+
+    def step() -> None:
+        with torch.autocast(dev.type, dtype=torch.bfloat16):
+            loss = compute_losses(model(batch), batch, exp.loss)["total"]
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        model.update_ema(0.996)
+
+    def sync() -> None:
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    for _ in range(3):
+        step()
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(args.steps):
+        step()
+    sync()
+    step_s = (time.perf_counter() - t0) / args.steps
+    return {"micro_batch": args.micro_batch, "warmup_steps": 3, "steps": args.steps, "steady_step_time_s": step_s,
+            "samples_per_s": args.micro_batch / step_s,
+            "peak_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if dev.type == "cuda" else None}
+
+
+def model_only_run(args: argparse.Namespace, budget: Budget) -> dict[str, Any]:
+    """The ``model_only`` run: ``model_only_step`` in a child process of this script (its CUDA context, and
+    the GPU memory it holds, end with it)."""
+    if budget.left() < MIN_RUN_S:
+        return {"mode": "eager", "error": f"not run: {budget.left():.0f} s of --budget-s left"}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--model-only-child", "--config", str(args.config),
+           "--device", args.device, "--steps", str(args.steps), "--micro-batch", str(args.micro_batch)]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    t0 = time.perf_counter()
+    rc, output = run_group(cmd, env, budget.timeout())
+    rec: dict[str, Any] = {"mode": "eager", "wall_s": time.perf_counter() - t0}
+    tail = output.splitlines()[-TAIL_LINES:]
+    if rc != 0:
+        why = f"timed out after {budget.timeout():.0f} s" if rc is None else f"the child exited with {rc}"
+        return rec | {"error": why, "stderr_tail": tail}
+    try:
+        return rec | json.loads(tail[-1])
+    except (ValueError, IndexError):
+        return rec | {"error": "the child printed no JSON line", "stderr_tail": tail}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     resolve(args)
+    if args.model_only_child:
+        print(json.dumps(model_only_step(args)))
+        return 0
     budget = Budget(args.budget_s)
     keep = args.work is not None
     args.work = args.work or Path(tempfile.mkdtemp(prefix="bench_train_"))
     args.work.mkdir(parents=True, exist_ok=True)
-    no_compile = compile_support(args.config, args.compile_backend)
-    res: dict[str, Any] = {"machine": None, "date": time.strftime("%Y-%m-%d %H:%M"),
-                           "settings": _settings(args), "trainer_compile_option": no_compile is None,
+    res: dict[str, Any] = {"machine": None, "date": time.strftime("%Y-%m-%d %H:%M"), "settings": _settings(args),
                            "dev_shm_gib": _shm_gib(), "workers_note": args.workers_note, "caches": {}, "runs": {}}
-    if no_compile is not None:
-        res["trainer_compile_option_error"] = no_compile
     try:
         for name in args.runs.split(","):
-            dtype = RUNS[name][0]
-            if dtype not in res["caches"]:
-                res["caches"][dtype] = build_cache(args, dtype, budget)
-                _write(args.json, res)
-            res["runs"][name] = one_run(args, name, res["caches"][dtype], no_compile, budget)
+            if name == MODEL_ONLY:
+                res["runs"][name] = model_only_run(args, budget)
+            else:
+                dtype = RUNS[name][0]
+                if dtype not in res["caches"]:
+                    res["caches"][dtype] = build_cache(args, dtype, budget)
+                    _write(args.json, res)
+                res["runs"][name] = one_run(args, name, res["caches"][dtype], budget)
             print(f"{name}: {_line(res['runs'][name])}", flush=True)
             _write(args.json, res)
     finally:
@@ -344,6 +416,8 @@ def _line(r: dict[str, Any]) -> str:
         return f"FAILED ({r.get('mode')}): {r.get('error')}; " + " | ".join(r.get("stderr_tail", [])[-3:])
     mfu = f", MFU {r['mfu']:.1%}" if r.get("mfu") is not None else ""
     mem = f", peak {r['peak_mem_gib']:.1f} GiB" if r.get("peak_mem_gib") is not None else ""
+    if "data_wait_frac" not in r:  # model_only: no loader, no compilation
+        return f"{r['mode']}, model only: {r['samples_per_s']:.1f} samples/s{mem}"
     return (f"{r['mode']}: {r['samples_per_s']:.1f} samples/s, data wait {r['data_wait_frac']:.1%}{mfu}{mem}, "
             f"compile/warm-up {r['compile_warmup_s']:.1f} s")
 

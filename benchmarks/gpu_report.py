@@ -3,10 +3,11 @@
 Reads ``OUT/steps.tsv`` (one ``name<TAB>exit status<TAB>seconds<TAB>limit`` line per step, as the script writes
 it) and ``OUT/<name>.json`` of the steps ``train`` (bench_train), ``plan`` (bench_plan), ``teacher``
 (bench_teacher), ``features`` (bench_features --device-dequant) and ``build`` (bench_build); prints a markdown
-table (step, what, numbers) and writes the same rows, with their numbers as data, to ``OUT/summary.json``.
+table (step, what, numbers) and writes the same rows, with their numbers as data, to ``OUT/summary.json``
+(or ``--json PATH``).
 Standard library only. A missing or unreadable JSON is a row saying so.
 
-    python3 benchmarks/gpu_report.py OUT
+    python3 benchmarks/gpu_report.py OUT [--json OUT/summary.json]
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ def train_rows(r: dict[str, Any]) -> list[Row]:
         values = {k: run.get(k) for k in keys}
         if "samples_per_s" not in run:
             text = f"FAILED ({run.get('mode')}): {run.get('error')}"
+        elif "data_wait_frac" not in run:  # bench_train's model_only run: the model's step alone
+            text = (f"model only, {run['mode']}: {_num(run['samples_per_s'], '.1f')} samples/s, peak "
+                    f"{_num(run.get('peak_mem_gib'), '.1f', ' GiB')}")
         else:
             text = (f"{run['mode']}: {_num(run['samples_per_s'], '.1f')} samples/s, data wait "
                     f"{_num(run.get('data_wait_frac'), '.1%')}, MFU {_num(run.get('mfu'), '.1%')}, peak "
@@ -49,6 +53,11 @@ def plan_rows(r: dict[str, Any]) -> list[Row]:
         text = (f"FAILED: {v['error']}" if "error" in v else
                 f"median {v['median_ms']:.2f} ms, p90 {v['p90_ms']:.2f} ms, first call {v['first_call_s']:.1f} s")
         rows.append({"what": f"{name} (batch 1, {r.get('dtype')})", "values": values, "text": text})
+    for name, m in r.get("modules", {}).items():
+        values = {k: m.get(k) for k in ("median_ms", "p90_ms", "mean_ms")}
+        text = (f"FAILED: {m['error']}" if "error" in m else
+                f"median {m['median_ms']:.2f} ms, p90 {m['p90_ms']:.2f} ms, mean {m['mean_ms']:.2f} ms")
+        rows.append({"what": f"{name} alone (batch 1, {r.get('dtype')}, eager)", "values": values, "text": text})
     return rows
 
 
@@ -131,10 +140,11 @@ def markdown(summary: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out", type=Path, help="the folder of the steps' JSON files (the script's $OUT)")
+    ap.add_argument("--json", type=Path, help="write the summary here (default: OUT/summary.json)")
     args = ap.parse_args(argv)
     summary = report(args.out)
     print(markdown(summary))
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (args.json or args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return 0
 
 

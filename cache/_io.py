@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import uuid
@@ -10,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 from cache.checksum import crc32c, crc32c_hex
-from cache.errors import CacheError, CacheNotFoundError
 from wamcore.faults import fault_point
 from wamcore.processes import owner_tag
 
@@ -69,20 +67,6 @@ def _write_all(fd: int, bufs: list[memoryview], iov_max: int = IOV_MAX) -> None:
             bufs[i] = bufs[i][n:]
 
 
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True, allow_nan=True) + "\n").encode())
-
-
-def read_json(path: str | Path) -> Any:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise CacheNotFoundError("file not found", path=path) from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CacheError(f"not valid JSON ({exc})", path=path) from None
 
 
 def crc32c_file(path: str | Path, block: int = 1 << 24) -> str:

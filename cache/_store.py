@@ -13,7 +13,7 @@ import numpy as np
 import zarr
 
 from cache import schema
-from cache.errors import CacheDamagedError, CacheError, CacheNotFoundError, CacheVersionError
+from cache.errors import CacheDamagedError, CacheError, CacheNotFoundError, CacheValueError, CacheVersionError
 from cache.location import CacheLocation, as_location
 
 T = TypeVar("T")
@@ -44,13 +44,13 @@ def _metadata_errors(file: str) -> Iterator[None]:
     try:
         yield
     except json.JSONDecodeError as exc:
-        raise CacheError(f"metadata file is not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno} "
-                         "(the store is damaged: restore or rebuild it)", path=file) from None
+        raise CacheValueError(f"metadata file is not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno} "
+                              "(the store is damaged: restore or rebuild it)", path=file) from None
     except CacheError:
         raise
     except (ValueError, TypeError, KeyError) as exc:
-        raise CacheError(f"metadata file is not valid Zarr v3 metadata ({type(exc).__name__}: {exc}); the store "
-                         "is damaged: restore or rebuild it", path=file) from None
+        raise CacheValueError(f"metadata file is not valid Zarr v3 metadata ({type(exc).__name__}: {exc}); the store "
+                              "is damaged: restore or rebuild it", path=file) from None
 
 
 def check_attrs(attrs: dict[str, Any], path: str | Path, *, writable: bool = False) -> None:
@@ -58,7 +58,7 @@ def check_attrs(attrs: dict[str, Any], path: str | Path, *, writable: bool = Fal
     the one it writes; shards of an older layout are never added to, so a store is of one version whole)."""
     missing = [k for k in schema.REQUIRED_ATTRS if k not in attrs]
     if attrs.get(schema.ATTR_FORMAT) != schema.FORMAT_NAME or missing:
-        raise CacheError(
+        raise CacheValueError(
             f"not a {schema.FORMAT_NAME} store (missing attributes {missing})",
             path=path,
             expected=schema.FORMAT_NAME,
@@ -90,8 +90,8 @@ def read_attr(group: zarr.Group, key: str, kind: type[T]) -> T:
     TypeError further on."""
     value = group.attrs.get(key)
     if not isinstance(value, kind):
-        raise CacheError(f"root attribute {key!r} has the wrong type", path=str(group.store),
-                         expected=kind.__name__, actual=type(value).__name__)
+        raise CacheValueError(f"root attribute {key!r} has the wrong type", path=str(group.store),
+                              expected=kind.__name__, actual=type(value).__name__)
     return value
 
 
@@ -104,9 +104,9 @@ def open_array(group: zarr.Group, name: str, path: str | Path) -> zarr.Array:
         with _metadata_errors(f"{path}/{name}/zarr.json"):
             arr = group[name]
     except KeyError:
-        raise CacheError(f"array {name!r} missing from the store", path=path) from None
+        raise CacheValueError(f"array {name!r} missing from the store", path=path) from None
     if not isinstance(arr, zarr.Array):
-        raise CacheError(f"{name!r} is not an array", path=path)
+        raise CacheValueError(f"{name!r} is not an array", path=path)
     return arr
 
 
@@ -124,7 +124,7 @@ def read_whole(arr: zarr.Array, name: str, path: str | Path) -> np.ndarray:
     naming the array and the chunk, instead of the codec's bare error."""
     try:
         return np.asarray(arr[...])
-    except Exception:  # noqa: BLE001 - a damaged chunk fails in the codec in many ways; found chunk by chunk
+    except Exception:
         bad = damaged_chunks(arr)
         if not bad:
             raise
@@ -141,6 +141,6 @@ def damaged_chunks(arr: zarr.Array) -> list[tuple[str, str]]:
     for key, sel in chunk_slices(arr):
         try:
             arr[sel]
-        except Exception as exc:  # noqa: BLE001 - the codec's own error, reported with the chunk
+        except Exception as exc:
             bad.append((key, f"{type(exc).__name__}: {exc}"))
     return bad

@@ -25,7 +25,7 @@ from typing import Literal
 import numpy as np
 
 from cache import schema
-from cache._store import open_array, open_root, read_layout
+from cache._store import open_array, open_root, read_layout, read_whole
 from cache.errors import CacheIncompleteError
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
@@ -76,8 +76,8 @@ def read_coverage_arrays(path: str | Path | CacheLocation) -> CoverageArrays:
     group = open_root(loc, mode="r")
     layout = read_layout(group)
 
-    def arr(name: str) -> np.ndarray:
-        return np.asarray(open_array(group, name, loc.display())[...])
+    def arr(name: str) -> np.ndarray:  # a damaged chunk: CacheDamagedError naming the store, array and chunk
+        return read_whole(open_array(group, name, loc.display()), name, loc.display())
 
     frames = read_frames_table(loc)
     return coverage_arrays(layout.frame_offsets, arr(schema.SAMPLE_FRAMES), arr(schema.FRAME_VALID),

@@ -31,7 +31,7 @@ from cache.index import FrameTable, write_frames_table, write_samples_table
 from cache.location import CacheLocation, as_location
 from cache.plan import PENDING, CachePlan, check_plan
 from cache.records import json_bytes
-from cache.shards import create_array
+from cache.shard_format import create_array
 
 
 def _check_writable(path: Path) -> None:

@@ -1,6 +1,14 @@
-"""Typed errors of the cache format. All are ``ValueError``s (some also ``FileNotFoundError``) so callers
-can catch them with builtins; each carries the path of the store or file and, where it applies, what was
-expected and what was found.
+"""Typed errors of the cache format, all rooted in ``CacheError`` (what the CLIs catch); each carries the
+path of the store or file and, where it applies, what was expected and what was found. Each kind is also a
+builtin, so callers can tell a bad value from a bad disk with builtins too:
+
+* ``CacheValueError`` (a ``ValueError``): what a store holds, or what was asked of it, does not fit the
+  format: an unfinished or foreign store, another schema version or plan, bad metadata, an unknown sample
+  (``SampleNotFoundError``, also a ``LookupError``), no cache at the path (``CacheNotFoundError``, also a
+  ``FileNotFoundError``);
+* ``CacheStorageError`` (an ``OSError``, not a ``ValueError``): the storage fails: stored bytes that are
+  damaged or gone (``CacheDamagedError``), a location that cannot be written (``CacheWriteError``), an
+  object store that refuses or fails a request.
 """
 
 from __future__ import annotations
@@ -9,8 +17,9 @@ from pathlib import Path
 from typing import Any
 
 
-class CacheError(ValueError):
-    """Something about a cache on disk is wrong. ``path`` names the store or file."""
+class CacheError(Exception):
+    """Something about a cache is wrong; the root of the cache's errors. ``path`` names the store or file.
+    Raise one of its kinds (CacheValueError, CacheStorageError or a subclass), which are builtins too."""
 
     def __init__(
         self,
@@ -42,37 +51,54 @@ def _rebuild(cls: type[CacheError], message: str, attrs: dict[str, Any]) -> Cach
     return err
 
 
-class CacheNotFoundError(CacheError, FileNotFoundError):
-    """No cache (or no file the cache needs) exists at ``path``."""
+class CacheValueError(CacheError, ValueError):
+    """A store's contents, or what was asked of it, do not fit the cache format (bad metadata or tables,
+    a wrong attribute, a URL without a bucket). A ValueError."""
 
 
-class CacheIncompleteError(CacheError):
+class CacheStorageError(CacheError, OSError):
+    """The storage fails: stored bytes damaged or gone, a location that cannot be written, an object store
+    that refuses or fails a request. An OSError and not a ValueError: the data asked for is fine, the disk
+    or the service is not."""
+
+
+class CacheNotFoundError(CacheValueError, FileNotFoundError):
+    """No cache (or no file the cache needs) exists at ``path`` (a FileNotFoundError)."""
+
+
+class CacheIncompleteError(CacheValueError):
     """The cache exists but is not finalized (``manifest.json`` missing) or has shards not yet done."""
 
 
-class CacheVersionError(CacheError):
+class CacheVersionError(CacheValueError):
     """The cache was written with a schema version this code cannot read."""
 
 
-class CachePlanMismatchError(CacheError):
+class CachePlanMismatchError(CacheValueError):
     """A store already exists at the path but was created from a different plan (other frames, teacher,
     preprocessing or layout); the message names the differing fields."""
 
 
-class CacheWriteError(CacheError, OSError):
+class CacheWriteError(CacheStorageError):
     """The output location cannot be written (permissions, not a directory, disk full)."""
 
 
-class CacheLayoutError(CacheError):
+class CacheLayoutError(CacheValueError):
     """Data handed to the writer does not match the store's layout (shape, dtype, shard range)."""
 
 
-class CacheNoFeaturesError(CacheError):
+class CachePreprocessError(CacheValueError):
+    """The resize + centre crop of a cache's images (``cache.preprocess``) cannot be applied: a preprocessing
+    record (a cache's ``preprocess`` attribute, or the one a checkpoint kept of its training cache) that does
+    not describe a resize and crop, or an image that is not a (H, W, 3) uint8 array of the source size."""
+
+
+class CacheNoFeaturesError(CacheValueError):
     """Teacher features were asked of a cache built without a teacher (``wam-cache build --teacher none``),
     which has none: such a cache serves evaluation and prediction, not training with geometry distillation."""
 
 
-class SampleNotFoundError(CacheError, LookupError):
+class SampleNotFoundError(CacheValueError, LookupError):
     """A sample asked for by index or token is not in the cache: an index out of range or an unknown token.
     ``sample`` is what was asked for; ``closest`` the most similar tokens of the cache (for a token). A
     LookupError but not a KeyError, whose str() would quote the whole message."""
@@ -84,7 +110,7 @@ class SampleNotFoundError(CacheError, LookupError):
         self.closest = closest
 
 
-class CacheDamagedError(CacheError):
+class CacheDamagedError(CacheStorageError):
     """Stored bytes of a finished cache are damaged or gone: a chunk whose CRC-32C does not match, a shard
     object that is missing or has no chunk for a frame. ``path`` is the store; ``array``, ``shard``, ``frame``
     and ``file`` (the object's key in the store) say where; ``expected``/``actual`` the checksums or sizes.

@@ -24,7 +24,7 @@ from cache import schema
 from cache._io import temp_writer
 from cache._store import open_array
 from cache.coverage import coverage_arrays, frame_offset_coverage, future_images_warning, supervision_coverage
-from cache.errors import CacheError, CacheIncompleteError
+from cache.errors import CacheIncompleteError, CacheValueError
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table, write_frames_table
 from cache.location import CacheLocation, as_location
 from cache.plan import PENDING
@@ -98,7 +98,7 @@ def write_progress_report(path: str | Path | CacheLocation) -> dict[str, Any]:
     reasons: Counter = Counter()
     bad: list[dict[str, Any]] = []
     tokens = None
-    for k, m in markers.items():
+    for m in markers.values():
         reasons.update(m["reason"])
         for i, (r, d) in enumerate(zip(m["reason"], m["detail"])):
             if r in schema.ERROR_REASONS:
@@ -194,7 +194,7 @@ def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
     for k, m in markers.items():
         a, b = m["start"], m["stop"]
         if m["tokens"] != frames.token[a:b]:
-            raise CacheError(f"shard {k} marker tokens do not match the frame table", path=w.marker_path(k))
+            raise CacheValueError(f"shard {k} marker tokens do not match the frame table", path=w.marker_path(k))
         valid[a:b] = m["valid"]
         reason[a:b] = m["reason"]
         detail[a:b] = m["detail"]

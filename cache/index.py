@@ -24,7 +24,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from cache import schema
-from cache.errors import CacheError, CacheNotFoundError
+from cache.errors import CacheNotFoundError, CacheStorageError
 from cache.location import CacheLocation, as_location
 from cache.sample import NUM_TRAJECTORY_POSES
 
@@ -87,7 +87,7 @@ def _read_table(store: str | Path | CacheLocation, key: str) -> pa.Table:
     try:
         return pq.read_table(pa.BufferReader(owned))
     except (pa.ArrowInvalid, OSError) as exc:
-        raise CacheError(f"cannot read Parquet table ({exc})", path=loc.display(key)) from None
+        raise CacheStorageError(f"cannot read Parquet table ({exc})", path=loc.display(key)) from None
 
 
 def write_frames_table(store: str | Path | CacheLocation, frames: FrameTable) -> None:
@@ -123,7 +123,8 @@ def read_frames_table(store: str | Path | CacheLocation) -> FrameTable:
     )
 
 
-def write_samples_table(store: str | Path | CacheLocation, samples: SampleTable, frame_offsets: tuple[int, ...]) -> None:
+def write_samples_table(store: str | Path | CacheLocation, samples: SampleTable,
+                        frame_offsets: tuple[int, ...]) -> None:
     n = len(samples)
     T = len(frame_offsets)
     fi = np.asarray(samples.frame_indices, np.int32).reshape(n, T)

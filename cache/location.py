@@ -33,7 +33,7 @@ from typing import Any, Iterable, Iterator, Mapping
 
 from cache._io import atomic_write_bytes, crc32c_file
 from cache.checksum import crc32c, crc32c_hex
-from cache.errors import CacheError, CacheNotFoundError, CacheWriteError
+from cache.errors import CacheError, CacheNotFoundError, CacheStorageError, CacheValueError, CacheWriteError
 
 _CRC_BLOCK = 1 << 24  # 16 MiB per streamed read when checksumming a remote object
 _LISTING_CACHE_PROTOCOLS = ("s3", "s3a", "gs", "gcs", "az", "abfs", "abfss")
@@ -65,7 +65,8 @@ class CacheLocation:
             self.protocol, _, rest = s.partition("://")
             self.root = rest.rstrip("/")
             if not self.root or self.root.startswith("/"):
-                raise CacheError("a store URL needs a bucket and a path, e.g. s3://bucket/caches/navtrain.zarr", path=s)
+                raise CacheValueError("a store URL needs a bucket and a path, e.g. s3://bucket/caches/navtrain.zarr",
+                                      path=s)
             self.url = f"{self.protocol}://{self.root}"
         self._fs = None
 
@@ -111,8 +112,8 @@ class CacheLocation:
                 self._fs = fsspec.filesystem(self.protocol, **self.fs_options())
             except ImportError as exc:
                 extra = " (pip install 'latent-wam[s3]')" if self.protocol in ("s3", "s3a") else ""
-                raise CacheError(f"no file system for {self.protocol}:// URLs is installed{extra}: {exc}",
-                                 path=self.url) from None
+                raise CacheValueError(f"no file system for {self.protocol}:// URLs is installed{extra}: {exc}",
+                                      path=self.url) from None
         return self._fs
 
     def fs_options(self) -> dict[str, Any]:
@@ -152,11 +153,11 @@ class CacheLocation:
         except (CacheError, FileNotFoundError, FileExistsError):
             raise
         except PermissionError as exc:
-            raise CacheError(f"access denied ({exc}); check the credentials", path=self.display(key)) from None
-        except Exception as exc:  # noqa: BLE001 - botocore/aiohttp errors share no useful base class
-            raise CacheError(f"object store {what} failed ({type(exc).__name__}: {exc}); check the endpoint and "
-                             "credentials (--storage-option endpoint_url=..., AWS_ENDPOINT_URL, AWS_*)",
-                             path=self.display(key)) from None
+            raise CacheStorageError(f"access denied ({exc}); check the credentials", path=self.display(key)) from None
+        except Exception as exc:
+            raise CacheStorageError(f"object store {what} failed ({type(exc).__name__}: {exc}); check the endpoint "
+                                    "and credentials (--storage-option endpoint_url=..., AWS_ENDPOINT_URL, AWS_*)",
+                                    path=self.display(key)) from None
 
     def _info(self, key: str) -> dict[str, Any] | None:
         with self._remote(key):
@@ -205,7 +206,7 @@ class CacheLocation:
             v = got.get(self.key(k))
             if isinstance(v, BaseException):
                 if not isinstance(v, FileNotFoundError):
-                    raise CacheError(f"cannot read ({type(v).__name__}: {v})", path=self.display(k))
+                    raise CacheStorageError(f"cannot read ({type(v).__name__}: {v})", path=self.display(k))
                 v = None
             out[k] = v
         return out
@@ -319,7 +320,7 @@ class CacheLocation:
         try:
             return FsspecStore.from_url(self.url, storage_options=self.fs_options() or None, read_only=read_only)
         except ImportError as exc:
-            raise CacheError(f"cannot open {self.protocol}:// stores: {exc}", path=self.url) from None
+            raise CacheValueError(f"cannot open {self.protocol}:// stores: {exc}", path=self.url) from None
 
     # -- checks -----------------------------------------------------------------------------------------------
     def check_writable(self) -> None:
@@ -346,9 +347,10 @@ class CacheLocation:
         except (OSError, ValueError) as exc:
             raise CacheWriteError(f"output location is not writable ({type(exc).__name__}: {exc})",
                                   path=self.url) from None
-        except Exception as exc:  # noqa: BLE001 - botocore endpoint/credential errors have no common base here
+        except Exception as exc:
             raise CacheWriteError(f"cannot reach the object store ({type(exc).__name__}: {exc}); check the endpoint "
-                                  "and credentials (--storage-option, AWS_ENDPOINT_URL, AWS_*)", path=self.url) from None
+                                  "and credentials (--storage-option, AWS_ENDPOINT_URL, AWS_*)",
+                                  path=self.url) from None
 
 
 def as_location(path: "str | os.PathLike | CacheLocation", storage_options: Mapping[str, Any] | None = None

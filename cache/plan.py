@@ -80,7 +80,8 @@ class CachePlan:
             "cam2ego": (F, M, 4, 4),
         }
         for name, shape in expect.items():
-            got = np.shape(getattr(self, name)) if not isinstance(getattr(self, name), list) else (len(getattr(self, name)),)
+            got = (np.shape(getattr(self, name)) if not isinstance(getattr(self, name), list)
+                   else (len(getattr(self, name)),))
             if tuple(got) != shape:
                 raise CacheLayoutError(f"plan field {name} has the wrong shape", expected=shape, actual=tuple(got))
         unknown = sorted({e.get("reason") for e in self.excluded_samples} - set(schema.SAMPLE_EXCLUSION_REASONS),
@@ -90,7 +91,8 @@ class CachePlan:
                                    actual=unknown)
         s = self.samples
         if len(s) != N or np.shape(s.frame_indices) != (N, T):
-            raise CacheLayoutError("plan samples do not match the layout", expected=(N, T), actual=np.shape(s.frame_indices))
+            raise CacheLayoutError("plan samples do not match the layout", expected=(N, T),
+                                   actual=np.shape(s.frame_indices))
         if N and (s.frame_indices.max() >= F or s.frame_indices.min() < -1):
             raise CacheLayoutError("sample frame index out of range", expected=f"[-1, {F})",
                                    actual=(int(s.frame_indices.min()), int(s.frame_indices.max())))

@@ -14,14 +14,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cache.errors import CacheError
+from cache.errors import CacheValueError
 from cache.reader import CacheReader
 
 TRAJECTORY_BGR = (255, 0, 255)  # magenta: rare in road scenes, easy to find in tests
 FRONT_CAMERA = "CAM_F0"
 
 
-def project_trajectory(trajectory: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_trajectory(trajectory: np.ndarray, intrinsics: np.ndarray,
+                       cam2ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (N, 2) and depth (N,) of trajectory points (N, 3: x, y, heading) at z = 0 in the ego frame."""
     pts = np.zeros((len(trajectory), 4))
     pts[:, 0], pts[:, 1], pts[:, 3] = trajectory[:, 0], trajectory[:, 1], 1.0  # (N, 4) homogeneous, z = 0
@@ -34,11 +35,16 @@ def project_trajectory(trajectory: np.ndarray, intrinsics: np.ndarray, cam2ego: 
     return uv, z
 
 
+def _sample_index(reader: CacheReader, sample: str | int) -> int:
+    """The index of ``sample`` (a token or an index 0..N-1; a negative index is refused naming 0..N-1)."""
+    return reader.resolve_sample(sample)  # a token or an index; a clear error naming the range or closest tokens
+
+
 def render_sample(path: str | Path, sample: str | int, out: str | Path,
                   storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Draw ``sample`` of the cache at ``path`` (a directory or a URL) to the local image file ``out``."""
     reader = CacheReader(path, images=True, features=False, storage_options=storage_options)
-    i = reader.resolve_sample(sample)  # a token or an index; a clear error naming the range or closest tokens
+    i = _sample_index(reader, sample)
     s = reader[i]
     layout = reader.layout
     t = int(s["current_index"])
@@ -64,12 +70,13 @@ def render_sample(path: str | Path, sample: str | int, out: str | Path,
     canvas = np.concatenate(panels, axis=1)  # (H, M * W, 3)
     footer = np.zeros((22, canvas.shape[1], 3), np.uint8)
     token = reader.tokens[i]
-    cv2.putText(footer, f"sample {i} token {token} command {int(s['command'])} frames {s['frame_mask'].astype(int).tolist()}",
+    cv2.putText(footer, f"sample {i} token {token} command {int(s['command'])} "
+                f"frames {s['frame_mask'].astype(int).tolist()}",
                 (6, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     canvas = np.concatenate([canvas, footer], axis=0)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), canvas):
-        raise CacheError("cannot write the rendered image (unsupported extension or unwritable folder)", path=out)
+        raise CacheValueError("cannot write the rendered image (unsupported extension or unwritable folder)", path=out)
     return {"out": str(out), "sample": i, "token": token, "front_camera": cams[front],
             "front_view_x": [front * W, (front + 1) * W], "trajectory_points_in_view": int(visible)}

@@ -9,10 +9,11 @@ trainer, evaluation and agents that read it. Every other module takes these fact
   NAVSIM's ``EgoStatus`` (driving_command, ego_velocity, ego_acceleration) in TransFuser's order.
 * Driving command order (OpenScene ``driving_command``): left, forward, right, unknown.
 * Trajectory target: ``NUM_TRAJECTORY_POSES`` SE(2) poses (x forward, y left, heading CCW in rad, wrapped to
-  [-pi, pi]) at ``POSE_INTERVAL_S`` steps, local to the current ego pose (NAVSIM's 4 s horizon).
+  [-pi, pi] as ``wamcore.rigid.wrap_angle`` does) at ``POSE_INTERVAL_S`` steps, local to the current ego pose
+  (NAVSIM's 4 s horizon).
 * The crop the encoder sees: ``CROP_HW`` (height, width) = 224 x 448, a centre crop of the 1920x1080 camera
   image resized to 455x256 (paper App. B.1). Sizes are (height, width) everywhere in code; only the on-disk
-  preprocessing record of the cache keeps its original ``*_size_wh`` keys (see ``cache.schema``).
+  preprocessing record of the cache keeps its original ``*_size_wh`` keys (see ``cache.preprocess``).
 """
 
 from __future__ import annotations
@@ -69,10 +70,3 @@ def ego_status_row(driving_command: np.ndarray, velocity: np.ndarray, accelerati
 def command_index(driving_command: np.ndarray) -> int:
     """Index in ``COMMAND_NAMES`` of a driving-command one-hot (the sample's ``command``)."""
     return int(np.argmax(np.asarray(driving_command)))
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Wrap angles to [-pi, pi] the way NAVSIM does (``atan2(sin a, cos a)``), in float64."""
-    a = np.asarray(angle, dtype=np.float64)
-    wrapped: np.ndarray = np.arctan2(np.sin(a), np.cos(a))
-    return wrapped

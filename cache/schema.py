@@ -343,8 +343,8 @@ def array_specs(layout: CacheLayout, schema_version: int | None = None) -> dict[
 
     def plan(name: str, shape: tuple[int, ...], dtype: str, dims: tuple[str, ...], fill: float | int,
              chunk_rows: int) -> ArraySpec:
-        return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims, "plan",
-                         checked)
+        return ArraySpec(name, shape, dtype, (chunk_rows,) + shape[1:], None, "zstd", PLAN_ZSTD_LEVEL, fill, dims,
+                         "plan", checked)
 
     checked = has_chunk_checksums(SCHEMA_VERSION if schema_version is None else schema_version)
 

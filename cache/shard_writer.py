@@ -15,15 +15,14 @@ from typing import Any
 import numpy as np
 
 from cache import schema
-from cache._ranges import frame_shard_buffers
 from cache._store import open_array, open_root, read_attr, read_layout
-from cache.errors import CacheError, CacheLayoutError
+from cache.errors import CacheLayoutError, CacheValueError
 from cache.index import read_frames_table
 from cache.location import CacheLocation, as_location
 from cache.plan import FrameStatus
 from cache.quant import quantize
 from cache.records import json_bytes, load_marker, load_markers
-from cache.shards import crc32c_buffers, encode_shard, finite_frames
+from cache.shard_format import crc32c_buffers, encode_shard, finite_frames, frame_shard_buffers
 
 
 class CacheWriter:
@@ -76,7 +75,7 @@ class CacheWriter:
     def shard_files(self, shard: int) -> dict[str, Path]:
         """Paths of shard ``shard``'s objects in a local store, by array."""
         if not self.location.is_local:
-            raise CacheError("shard_files() is for local stores; use shard_keys()", path=self.path)
+            raise CacheValueError("shard_files() is for local stores; use shard_keys()", path=self.path)
         return {name: self.location.path / key for name, key in self.shard_keys(shard).items()}
 
     def _encode(self, shard: int, start: int, stop: int, data: dict[str, np.ndarray]) -> dict[str, list]:

@@ -126,7 +126,8 @@ def _coverage(loc: CacheLocation, finalized: bool) -> dict[str, Any]:
     if not finalized:
         return {"frame_offset_coverage": None, "supervision_coverage": None}
     arrays = read_coverage_arrays(loc)
-    return {"frame_offset_coverage": frame_offset_coverage(arrays), "supervision_coverage": supervision_coverage(arrays)}
+    return {"frame_offset_coverage": frame_offset_coverage(arrays),
+            "supervision_coverage": supervision_coverage(arrays)}
 
 
 def _coverage_lines(d: dict[str, Any]) -> list[str]:
@@ -187,12 +188,15 @@ def _features_line(d: dict[str, Any]) -> str:
 def format_summary(d: dict[str, Any]) -> str:
     t = d["teacher"]
     lines = [
-        f"cache {d['path']}  ({d['format']} v{d['schema_version']}, {'finalized' if d['finalized'] else 'NOT finalized'})",
-        f"  split: {d['split']}  (data split {d['source'].get('data_split')}, data root {d['source'].get('data_root')})",
+        f"cache {d['path']}  ({d['format']} v{d['schema_version']}, "
+        f"{'finalized' if d['finalized'] else 'NOT finalized'})",
+        f"  split: {d['split']}  (data split {d['source'].get('data_split')}, "
+        f"data root {d['source'].get('data_root')})",
         f"  samples: {d['num_samples']}   frames: {d['num_frames']}   logs: {d['num_logs']}",
         f"  shards done: {d['shards_done']}/{d['shards_total']}  ({d['frames_per_shard']} frames per shard)"
         + (f"   FAILED shards: {', '.join(str(f['shard']) for f in d['failed_shards'])}" if d["failed_shards"] else ""),
-        f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   crop (H, W): {tuple(d['crop_hw'])}",
+        f"  cameras: {', '.join(d['cameras'])}   frame offsets: {d['frame_offsets']}   "
+        f"crop (H, W): {tuple(d['crop_hw'])}",
         _features_line(d),
         "  chunk checksums: " + ("crc32c on every chunk (checked on every read)" if d["chunk_checksums"] == "crc32c"
                                  else "none: UNCHECKED (an older schema version; rebuild to get them)"),
@@ -206,11 +210,13 @@ def format_summary(d: dict[str, Any]) -> str:
     for f in d["failed_shards"][:10]:
         lines.append(f"    failed shard {f['shard']} after {f['attempts']} attempts: {f['error']}")
     lines += _coverage_lines(d)
-    lines.append(f"  teacher: {t.get('name')}  source {t.get('source')}  D={t.get('feature_dim')}  layer {t.get('layer')}")
+    lines.append(f"  teacher: {t.get('name')}  source {t.get('source')}  D={t.get('feature_dim')}  "
+                 f"layer {t.get('layer')}")
     lines.append(f"    license: {t.get('license_name')}   weights sha256: {t.get('weights_sha256')}")
     lines.append(f"  code version: {d['code_version']}")
     lines.append(f"  arrays ({_human_bytes(d['bytes_stored'])} stored, {_human_bytes(d['bytes_raw'])} raw):")
-    lines.append(f"    {'name':<18} {'shape':<28} {'dtype':<8} {'chunks':<24} {'shards':<24} {'codec':<14} {'stored':>10} {'raw':>10}")
+    lines.append(f"    {'name':<18} {'shape':<28} {'dtype':<8} {'chunks':<24} {'shards':<24} "
+                 f"{'codec':<14} {'stored':>10} {'raw':>10}")
     for name, a in d["arrays"].items():
         lines.append(
             f"    {name:<18} {str(tuple(a['shape'])):<28} {a['dtype']:<8} {str(tuple(a['chunks'])):<24} "

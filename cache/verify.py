@@ -25,13 +25,13 @@ import numpy as np
 import zarr
 
 from cache import schema
-from cache._ranges import CRC_NBYTES, parse_shard_index, shard_index_nbytes
 from cache._store import damaged_chunks, open_array, open_root, read_attr, read_layout, schema_version
 from cache.errors import CacheError
 from cache.index import FrameTable, SampleTable, read_frames_table, read_samples_table
 from cache.location import CacheLocation, as_location
 from cache.records import load_markers
-from cache.shards import crc32c_buffers, decode_shard, finite_frames
+from cache.shard_format import (CRC_NBYTES, EMPTY_ENTRY, crc32c_buffers, decode_shard, finite_frames,
+                                parse_shard_index, shard_index_nbytes)
 from wamcore.progress import Progress
 
 _Table = TypeVar("_Table")
@@ -92,7 +92,8 @@ class VerifyReport:
         return "\n".join(lines)
 
 
-def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = True, progress: bool = False) -> VerifyReport:
+def verify_cache(path: str | Path | CacheLocation, *, check_features: bool = True,
+                 progress: bool = False) -> VerifyReport:
     """Run every check and return the report (never raises for a problem in the data; raises CacheError only
     if there is no cache at ``path`` at all). ``path`` is a directory or a URL. Each shard object is read
     once: its CRC-32C is computed and its features decoded from the same bytes. ``check_features=False``
@@ -146,7 +147,7 @@ def _read_small_arrays(report: VerifyReport, arrays: dict[str, Any]) -> dict[str
         try:
             out[name] = np.asarray(arrays[name][...])
             continue
-        except Exception:  # noqa: BLE001 - a damaged chunk fails in the codec in many ways; found chunk by chunk
+        except Exception:
             out[name] = None
         bad = damaged_chunks(arrays[name]) or [("?", "the array cannot be read")]
         for key, why in bad:
@@ -154,7 +155,8 @@ def _read_small_arrays(report: VerifyReport, arrays: dict[str, Any]) -> dict[str
     return out
 
 
-def _open_arrays(report: VerifyReport, group: zarr.Group, layout: schema.CacheLayout, loc: CacheLocation) -> dict[str, Any] | None:
+def _open_arrays(report: VerifyReport, group: zarr.Group, layout: schema.CacheLayout,
+                 loc: CacheLocation) -> dict[str, Any] | None:
     """Every array of the schema, or None (after reporting why) when one is missing or not the layout's shape."""
     arrays = {}
     specs = schema.array_specs(layout)  # a store without features has every array but ``features``
@@ -232,7 +234,7 @@ def _check_frame_chunks(report: VerifyReport, layout: schema.CacheLayout, name: 
     view, bad, absent = memoryview(data), [], []
     for j in range(b - a):
         off, nbytes = (int(v) for v in index[j])
-        if off == 2**64 - 1 or nbytes < CRC_NBYTES or off + nbytes > len(data) - n:
+        if off == int(EMPTY_ENTRY) or nbytes < CRC_NBYTES or off + nbytes > len(data) - n:
             absent.append(a + j)
             continue
         chunk = view[off : off + nbytes]
@@ -244,11 +246,12 @@ def _check_frame_chunks(report: VerifyReport, layout: schema.CacheLayout, name: 
         report.add("shard", f"shard {k}: {name} object {key} has no valid chunk for frames {absent[:10]}")
 
 
-def _check_features(report: VerifyReport, spec: schema.ArraySpec, k: int, a: int, b: int, data: bytes, mvalid: np.ndarray) -> None:
+def _check_features(report: VerifyReport, spec: schema.ArraySpec, k: int, a: int, b: int, data: bytes,
+                    mvalid: np.ndarray) -> None:
     """Shard ``k``'s features decode and are finite on every frame its marker calls valid."""
     try:
         feats = decode_shard(spec, k, a, b, data)  # (n, M, S, D)
-    except Exception as exc:  # noqa: BLE001 - a corrupt shard can fail in the codec in many ways
+    except Exception as exc:
         report.add("features", f"shard {k}: cannot decode features ({type(exc).__name__}: {exc})")
         return
     finite = finite_frames(feats)

@@ -14,7 +14,7 @@ model:
     num_heads: 2
     mlp_ratio: 2.0
     crop_hw: [224, 448]
-    compression: true
+    use_scene_queries: true
     num_scene_queries: 4
     projection_hidden_dim: 64
   geometry:

@@ -14,7 +14,7 @@ model:
     num_heads: null               # the variant's own (12)
     mlp_ratio: null               # the variant's own (4)
     crop_hw: [224, 448]           # (H, W) App. B.1, must equal the cache's crop; pos-embed interpolated to 16x32
-    compression: true             # scene queries (Table 3)
+    use_scene_queries: true             # scene queries (Table 3)
     num_scene_queries: 16         # N per camera (§4.1)
     projection_hidden_dim: 256    # silent: D_e -> D_l MLP as LLaVA-1.5's 2-layer GELU projector (hidden = D_l)
     shared_projection: true       # §3.2 "an MLP" projects both query and patch outputs

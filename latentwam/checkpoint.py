@@ -27,7 +27,7 @@ from __future__ import annotations
 import os
 import random
 import re
-import sys
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +35,13 @@ import numpy as np
 import torch
 
 from latentwam.config import experiment_from_dict, migrate_recorded
+from latentwam.errors import LatentWAMError
 from wamcore.faults import fault_point
+from wamcore.pickle_scan import weights_only_refusal
 from wamcore.processes import owner_alive, owner_tag, this_host
 from latentwam.model import build_model
+
+logger = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 _STEP_RE = re.compile(r"^step-(\d{8})\.pt$")
@@ -52,7 +56,7 @@ _OLD_FORMAT_GLOBALS: list[Any] = [np.ndarray, np.dtype, type(np.dtype(np.uint32)
                                   getattr(np, "_core", np).multiarray._reconstruct]
 
 
-class CheckpointError(ValueError):
+class CheckpointError(LatentWAMError):
     """A checkpoint is missing, unreadable, of another format version, or incompatible with the run."""
 
 
@@ -107,12 +111,6 @@ def _candidates(path: Path) -> list[Path]:
     if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint file or directory")
     raise CheckpointError(f"{path}: no step-NNNNNNNN.pt checkpoint in it or in its checkpoints/ folder")
-
-
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint file, or the latest one in a checkpoint directory or a run directory (``<out>``)."""
-    path = Path(path)
-    return path if path.is_file() else _candidates(path)[0]
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
@@ -171,8 +169,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
             first = first or exc
             continue
         if first is not None:
-            print(f"wam-train: note: the latest checkpoint {candidates[0]} cannot be read ({first.reason}); "
-                  f"using the previous one, {candidate}", file=sys.stderr)
+            logger.warning("the latest checkpoint %s cannot be read (%s); using the previous one, %s",
+                           candidates[0], first.reason, candidate)
         return state
     assert first is not None
     raise first
@@ -185,6 +183,9 @@ def _load_file(path: Path, map_location: str | torch.device) -> dict[str, Any]:
         with torch.serialization.safe_globals(_OLD_FORMAT_GLOBALS):
             state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several unrelated types for a corrupt file
+        refused = weights_only_refusal(path, exc, _OLD_FORMAT_GLOBALS)  # a crafted file: one line, no unsafe advice
+        if refused is not None:
+            raise CheckpointUnreadableError(f"{path}: refused: {refused}", refused) from None
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointUnreadableError(f"{path}: cannot read checkpoint: {exc}", reason) from exc
     if not isinstance(state, dict) or any(k not in state for k in REQUIRED_KEYS):

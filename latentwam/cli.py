@@ -1,5 +1,6 @@
 """`wam-train`: command-line entry point of the Latent-WAM model and trainer. Only parses arguments and calls
-library code. Library errors (rooted in builtin exception types) become one clear line and exit code 2.
+library code. Library errors (rooted in builtin exception types, and in the package roots named below) become
+one clear line and exit code 2.
 """
 
 from __future__ import annotations
@@ -7,9 +8,14 @@ from __future__ import annotations
 import click
 
 from wamcore.cli import ErrorReportingGroup
+from wamcore.logs import setup_logging
 
 
-@click.group(cls=ErrorReportingGroup)
+# The root error of every package this CLI runs (by name: `--help` imports none of them).
+PACKAGE_ERRORS = ("latentwam.errors.LatentWAMError", "cache.errors.CacheError", "navsim_io.errors.NavsimInputError")
+
+
+@click.group(cls=ErrorReportingGroup, package_errors=PACKAGE_ERRORS)
 def main() -> None:
     """Train, evaluate and export the Latent-WAM planner from a wam-cache feature cache."""
 
@@ -19,7 +25,8 @@ def main() -> None:
 
 @main.command("model-summary")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), required=True, help="Experiment YAML.")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override, e.g. model.encoder.backbone=vits14.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Config override, e.g. model.encoder.backbone=vits14.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object of integer parameter counts (and "
               "the --flops report).")
 @click.option("--flops", "with_flops", is_flag=True, help="Also count FLOPs per sample of a training step and of "
@@ -55,9 +62,10 @@ def model_summary(config_path: str, overrides: tuple[str, ...], as_json: bool, w
 @click.option("--cache", required=True, type=click.Path(), help="wam-cache store to train on.")
 @click.option("--out", default=None, type=click.Path(),
               help="Run directory (default $NAVSIM_EXP_ROOT/runs/<config name>; runs/<config name> when unset).")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override, e.g. train.max_steps=100.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Config override, e.g. train.max_steps=100.")
 @click.option("--resume", is_flag=True, help="Continue exactly from the latest checkpoint in --out.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar, and warnings only (no info lines).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None,
               help="Sets train.device (default: the config's): auto, cpu, or cuda (a torchrun rank's own GPU).")
 def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
@@ -69,6 +77,8 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
     from latentwam.config import experiment_from_dict, load_experiment
     from wamcore.config import apply_overrides
 
+    if quiet:
+        setup_logging("wam-train", "quiet")
     overrides = (*overrides, f"train.device={device}") if device else overrides
     if config_path is None:
         if not (resume and out):
@@ -96,7 +106,8 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
 @click.option("--subset", type=click.Choice(["all", "val", "train"]), default="all", show_default=True,
               help="all samples, or the held-out (val) / training logs of the checkpoint's data config.")
 @click.option("--batch-size", default=8, show_default=True, type=click.IntRange(min=1))
-@click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
+@click.option("--device", default="auto", show_default=True,
+              help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 @click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader workers.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, "
               "images_grey, images_shuffled, vision_reliance, ego_mlp, num_samples).")
@@ -125,14 +136,16 @@ def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json, no
 @click.option("--checkpoint", required=True, type=click.Path(), help="Checkpoint file or run directory (latest).")
 @click.option("--cache", required=True, type=click.Path(), help="Cache of the first-stage (original) scenes.")
 @click.option("--second-stage-cache", type=click.Path(), help="Cache of the synthetic (stage-two) scenes, if any.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output pickle (NAVSIM expects submission.pkl).")
+@click.option("--out", required=True, type=click.Path(dir_okay=False),
+              help="Output pickle (NAVSIM expects submission.pkl).")
 @click.option("--team-name", default="Latent-WAM", show_default=True)
 @click.option("--authors", default="", help="Comma-separated author names.")
 @click.option("--email", default="")
 @click.option("--institution", default="")
 @click.option("--country", "country_region", default="", help='Value of the "country / region" field.')
 @click.option("--batch-size", default=8, show_default=True, type=click.IntRange(min=1))
-@click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
+@click.option("--device", default="auto", show_default=True,
+              help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 def predict_cmd(checkpoint, cache, second_stage_cache, out, team_name, authors, email, institution, country_region,
                 batch_size, device) -> None:
     """Write a NAVSIM v2 submission pickle of the planner's trajectories (loadable with numpy 1.x)."""
@@ -155,10 +168,12 @@ def predict_cmd(checkpoint, cache, second_stage_cache, out, team_name, authors, 
 @click.option("--checkpoint", required=True, type=click.Path(), help="Checkpoint file or run directory (latest).")
 @click.option("--cache", required=True, type=click.Path())
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file.")
-@click.option("--sample", "samples", multiple=True, help="Sample index or token (repeatable; default: one per command).")
+@click.option("--sample", "samples", multiple=True,
+              help="Sample index or token (repeatable; default: one per command).")
 @click.option("--layers", default=1, show_default=True, type=click.IntRange(min=1),
               help="Average over the last N encoder blocks.")
-@click.option("--device", default="auto", show_default=True, help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
+@click.option("--device", default="auto", show_default=True,
+              help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 def visualize_cmd(checkpoint, cache, out, samples, layers, device) -> None:
     """Scene-query attention maps over the camera crops (paper Fig. 4) as a PNG."""
     from latentwam.visualize import render_attention

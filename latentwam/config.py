@@ -9,6 +9,7 @@ one. A user YAML with a retired key gets the usual unknown-key error plus a hint
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -92,7 +93,7 @@ class TrainConfig:
     """§4.1: 100 epochs."""
     max_steps: int | None = None
     """Stop after this many optimiser steps; the LR and EMA schedules then span max_steps."""
-    stop_at_step: int | None = None
+    pause_after_step: int | None = None
     """End this invocation after this step with a checkpoint, schedules unchanged (e.g. to fit a Slurm time
     slot); ``--resume`` continues exactly. A runtime field: it may change on resume."""
     lr: float = 2e-4
@@ -158,13 +159,25 @@ class TrainConfig:
                 f"{self.micro_batch_size}; pick a micro_batch_size that divides it", key="train.micro_batch_size")
         if not 0.0 <= self.warmup_fraction < 1.0:
             raise ConfigError(f"must be in [0, 1), got {self.warmup_fraction}", key="train.warmup_fraction")
-        if self.min_lr > self.lr:
-            raise ConfigError(f"min_lr {self.min_lr} exceeds lr {self.lr}", key="train.min_lr")
-        for name in ("max_steps", "stop_at_step", "val_every", "val_batches"):
+        # Written so that NaN fails each check too (every comparison with NaN is False).
+        if not 0.0 < self.lr < math.inf:
+            raise ConfigError(f"must be a number > 0 (the peak learning rate), got {self.lr}", key="train.lr")
+        if not 0.0 <= self.min_lr <= self.lr:
+            raise ConfigError(f"must satisfy 0 <= min_lr <= lr (lr is {self.lr}), got {self.min_lr}",
+                              key="train.min_lr")
+        if not 0.0 <= self.weight_decay < math.inf:
+            raise ConfigError(f"must be a number >= 0, got {self.weight_decay}", key="train.weight_decay")
+        if not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ConfigError(f"each must be in [0, 1), got {list(self.betas)}", key="train.betas")
+        for name, zero in (("checkpoint_every", "only at the end"), ("keep_checkpoints", "keep all"), ("seed", "")):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"must be >= 0{f' (0: {zero})' if zero else ''}, got {getattr(self, name)}",
+                                  key=f"train.{name}")
+        for name in ("max_steps", "pause_after_step", "val_every", "val_batches"):
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ConfigError(f"must be >= 1 or null, got {v}", key=f"train.{name}")
-        if self.grad_clip is not None and self.grad_clip <= 0:
+        if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError(f"must be > 0 or null, got {self.grad_clip}", key="train.grad_clip")
 
     def grad_accum_steps(self, world_size: int) -> int:
@@ -196,22 +209,34 @@ RETIRED_KEYS: dict[str, str] = {
     "data.crop_hw": "the cache's layout records the crop; set model.encoder.crop_hw to it",
     "data.interpolation": "the cache's own preprocessing record is used; remove the key",
     "model.encoder.image_size_hw": "renamed model.encoder.crop_hw",
+    "model.encoder.compression": "renamed model.encoder.use_scene_queries",
+    "train.stop_at_step": "renamed train.pause_after_step",
+}
+# Renamed keys: old dotted key -> new dotted key (recorded configs are migrated; a YAML gets the hint above).
+RENAMED_KEYS: dict[str, str] = {
+    "model.encoder.image_size_hw": "model.encoder.crop_hw",
+    "model.encoder.compression": "model.encoder.use_scene_queries",
+    "train.stop_at_step": "train.pause_after_step",
 }
 
 
 def migrate_recorded(config: dict[str, Any]) -> dict[str, Any]:
     """A recorded (checkpoint) config in the current form: drops data.cameras / resize_hw / crop_hw /
-    interpolation (the trainer now reads them from the cache) and renames model.encoder.image_size_hw to
-    model.encoder.crop_hw. Checkpoints of format_version 1 written before this change hold the old keys; a
-    current config passes unchanged. Returns a new dict."""
+    interpolation (the trainer now reads them from the cache) and gives renamed keys (``RENAMED_KEYS``) their
+    new names. Checkpoints written before those changes hold the old keys; a current config passes unchanged.
+    Returns a new dict."""
     out = copy.deepcopy(config)
     data = out.get("data")
     if isinstance(data, dict):
         for key in ("cameras", "resize_hw", "crop_hw", "interpolation"):
             data.pop(key, None)
-    encoder = out.get("model", {}).get("encoder") if isinstance(out.get("model"), dict) else None
-    if isinstance(encoder, dict) and "image_size_hw" in encoder:
-        encoder.setdefault("crop_hw", encoder.pop("image_size_hw"))
+    for old, new in RENAMED_KEYS.items():
+        *parents, old_leaf = old.split(".")
+        node: Any = out
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and old_leaf in node:
+            node.setdefault(new.split(".")[-1], node.pop(old_leaf))  # a rename within the same section
     return out
 
 

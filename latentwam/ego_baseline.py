@@ -19,6 +19,7 @@ from torch import nn
 
 from cache.reader import CacheReader
 from cache.sample import ACCELERATION_SLICE, NUM_COMMANDS, NUM_TRAJECTORY_POSES, VELOCITY_SLICE
+from latentwam.errors import LatentWAMError
 
 HIDDEN = 128
 """Width of the two hidden layers: the input is 8 numbers, so a few thousand weights per layer already fit
@@ -37,7 +38,7 @@ READ_CHUNK = 8192
 """Samples per ``get_batch`` when reading a training cache (bounds the RAM of the per-frame arrays)."""
 
 
-class EgoBaselineError(ValueError):
+class EgoBaselineError(LatentWAMError):
     """No usable training samples, or arrays of mismatching shapes."""
 
     def __init__(self, message: str, *, path: str | None = None, expected=None, actual=None):

@@ -34,13 +34,14 @@ import torch
 from cache.index import read_samples_table
 from cache.reader import CacheReader
 from cache.sample import (ACCELERATION_SLICE, COMMAND_NAMES, COMMAND_SLICE, NUM_TRAJECTORY_POSES, POSE_INTERVAL_S,
-                          VELOCITY_SLICE, wrap_angle)
+                          VELOCITY_SLICE)
 from wamcore.device import resolve_device
 from wamcore.progress import Progress
+from wamcore.rigid import wrap_angle
 
 from latentwam import ego_baseline
 from latentwam.checkpoint import load_trained_model
-from latentwam.compat import check_cache_compatible
+from latentwam.cache_fit import check_cache_compatible
 from latentwam.dataset import CacheDataset, build_loader
 from latentwam.model import check_current_index
 from latentwam.sampling import split_by_log
@@ -223,8 +224,9 @@ def swapped_images(batch: dict, source: np.ndarray, previous: torch.Tensor | Non
 
 
 @dataclass
-class _Collected:
-    """Per-batch outputs of the evaluation loop, concatenated at the end (valid samples only)."""
+class PlansAndTargets:
+    """What the evaluation loop keeps per batch (samples with a full target only): the plans (as they are and
+    with grey / swapped crops), the targets, commands and current ego status; concatenated at the end."""
 
     preds: list[np.ndarray]
     grey: list[np.ndarray]
@@ -236,10 +238,10 @@ class _Collected:
 
 
 def _run_loader(loader, model, experiment, device, source: np.ndarray | None, use_ego: bool,
-                ego: EgoStatusAccumulator, bar: Progress) -> _Collected:
+                ego: EgoStatusAccumulator, bar: Progress) -> PlansAndTargets:
     """Plan every batch (and the vision-check variants when ``source`` is given: read positions in
     ``shuffled_crop_sources`` order); each batch is read from the cache once."""
-    c = _Collected([], [], [], [], [], [])
+    c = PlansAndTargets([], [], [], [], [], [])
     start, previous = 0, None
     for batch in loader:
         valid = batch["trajectory_valid"].numpy().astype(bool)
@@ -285,7 +287,8 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     ``vision_check`` adds ``images_grey``, ``images_shuffled`` and ``vision_reliance``: two more ``plan``
     passes per batch on the batch already read (zero extra cache reads; the samples are read in the seeded
     order of ``shuffled_crop_sources``: the same bytes as in cache order, in more and shorter runs per batch;
-    ``vision_check`` in the result records the seed and batch size that define who sees whose crops). ``ego_baseline_cache`` fits ``ego_mlp`` on that cache's samples
+    ``vision_check`` in the result records the seed and batch size that define who sees whose crops).
+    ``ego_baseline_cache`` fits ``ego_mlp`` on that cache's samples
     (ego status, command and targets only) and adds its metrics on the same samples; without it (and with
     ``fit_ego_baseline``) the checkpoint's own training cache is used where it is on this machine, so every
     evaluation shows the model beside constant velocity and the ego-status MLP."""
@@ -334,7 +337,8 @@ def _training_cache_if_here(info: dict[str, Any]) -> str | None:
     return str(recorded) if recorded and Path(str(recorded)).is_dir() else None
 
 
-def _add_variants(result: dict[str, Any], c: _Collected, gt, cmd, status, ego_fit, ego_cache, vision_check) -> None:
+def _add_variants(result: dict[str, Any], c: PlansAndTargets, gt, cmd, status, ego_fit, ego_cache,
+                  vision_check) -> None:
     """The vision-check variants and the ego-status MLP, each with the keys of ``result["model"]``
     (``ego_status``: the world model's decoders, not measured for these: null)."""
     if vision_check:
@@ -376,7 +380,8 @@ def format_report(r: dict[str, Any]) -> str:
             ("fde", "FDE"), ("heading_error", "head[rad]")]
     lines = [f"checkpoint {r['checkpoint']} (step {r['step']})",
              f"cache {r['cache']}: {r['num_samples']} samples ({r['subset']})"
-             + (f", {r['skipped_without_target']} without a full target skipped" if r["skipped_without_target"] else "")]
+             + (f", {r['skipped_without_target']} without a full target skipped"
+                if r["skipped_without_target"] else "")]
     head = f"{'':22s}" + "".join(f"{c[1]:>10s}" for c in cols)
     lines.append(head)
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import gc
 import math
+import logging
 import os
-import sys
 import weakref
 from collections import deque
 from dataclasses import dataclass
@@ -28,6 +28,9 @@ from cache.errors import CacheError
 from wamcore.config import ConfigError
 
 from latentwam.config import DataConfig
+from latentwam.errors import LatentWAMError
+
+logger = logging.getLogger(__name__)
 
 SHM_BUDGET_FRACTION = 0.5
 """Share of /dev/shm's size the batch slots of a node's ranks may take when ``data.shm_budget_gb`` is null: the
@@ -176,7 +179,7 @@ SLOT_KEY = "_slot"  # (worker, slot, generation) of a batch whose bulk arrays ar
 WORKER_ERROR_KEY = "_worker_error"  # the batch of a worker whose read failed: the error, raised by CheckedLoader
 
 
-class SharedBatchRetainedError(RuntimeError):
+class SharedBatchRetainedError(LatentWAMError, RuntimeError):
     """A batch handed out from shared slots was still referenced after its slot had been reused."""
 
 
@@ -360,14 +363,14 @@ _WARNED: set[str] = set()
 
 
 def _warn(message: str) -> None:
-    """One line on stderr, once per process (a train and a val loader that fall back alike say it once)."""
+    """A warning, once per process (a train and a val loader that fall back alike say it once)."""
     if message not in _WARNED:
         _WARNED.add(message)
-        print(f"warning: {message}", file=sys.stderr, flush=True)
+        logger.warning(message)
 
 
 __all__ = [
     "SHM_BUDGET_FRACTION", "SharedBatchRetainedError", "SharedBatchSlots", "SlotDataset", "SlotLoader", "SlotPlan",
-    "check_shared_memory", "collate", "in_place_pinning_possible", "local_world_size", "plan_slots", "shm_space", "size_slots", "slot_bytes",
-    "slots_needed",
+    "check_shared_memory", "collate", "in_place_pinning_possible", "local_world_size", "plan_slots", "shm_space",
+    "size_slots", "slot_bytes", "slots_needed",
 ]

@@ -32,15 +32,15 @@ import importlib
 import io
 import os
 import pickle
-import pickletools
 import sys
 import types
 from pathlib import Path
-from typing import Any, Iterator, Mapping, TypeVar
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-T = TypeVar("T")
+from latentwam.errors import LatentWAMError
+from wamcore.pickle_scan import pickle_globals
 
 TRAJECTORY_MODULE = "navsim.common.dataclasses"
 SAMPLING_MODULE = "nuplan.planning.simulation.trajectory.trajectory_sampling"
@@ -51,7 +51,7 @@ PICKLE_PROTOCOL = 4  # the default protocol of the NAVSIM environment's Python 3
 TEAM_KEYS = ("team_name", "authors", "email", "institution", "country / region")
 
 
-class SubmissionError(ValueError):
+class SubmissionError(LatentWAMError):
     """A submission cannot be written or does not have NAVSIM's structure."""
 
 
@@ -197,42 +197,3 @@ def write_submission(
         os.fsync(f.fileno())
     os.replace(tmp, path)
     return path
-
-
-def _opcode_arg(arg: object, kind: type[T]) -> T:
-    """A pickle opcode's argument, which pickletools decodes to a str or an int by the opcode's definition."""
-    if not isinstance(arg, kind):
-        raise ValueError(f"pickle opcode argument {arg!r} is not a {kind.__name__}")
-    return arg
-
-
-def pickle_globals(data: bytes) -> list[tuple[str, str]]:
-    """All (module, name) global references in a pickle, from its opcodes (GLOBAL and STACK_GLOBAL)."""
-    out: list[tuple[str, str]] = []
-    strings: list[str] = []  # recent string pushes, for STACK_GLOBAL's two operands
-    memo: dict[int, Any] = {}
-    last: Any = None
-    for op, arg, _ in pickletools.genops(data):
-        if op.name == "GLOBAL":
-            module, name = _opcode_arg(arg, str).split(" ", 1)
-            out.append((module, name))
-        elif op.name in ("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE"):
-            strings.append(_opcode_arg(arg, str))
-            last = arg
-            continue
-        elif op.name == "MEMOIZE":
-            memo[len(memo)] = last
-            continue
-        elif op.name in ("BINPUT", "LONG_BINPUT", "PUT"):
-            memo[_opcode_arg(arg, int)] = last
-            continue
-        elif op.name in ("BINGET", "LONG_BINGET", "GET"):
-            value = memo.get(_opcode_arg(arg, int))
-            if isinstance(value, str):
-                strings.append(value)
-                last = value
-                continue
-        elif op.name == "STACK_GLOBAL":
-            out.append((strings[-2], strings[-1]))
-        last = None
-    return out

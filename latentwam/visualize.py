@@ -20,7 +20,8 @@ from cache.sample import COMMAND_NAMES
 from wamcore.device import resolve_device
 
 from latentwam.checkpoint import load_trained_model
-from latentwam.compat import check_cache_compatible
+from latentwam.cache_fit import check_cache_compatible
+from latentwam.errors import LatentWAMError
 from latentwam.evaluate import model_batch
 
 # Distinct BGR colours (Tableau 10) for the curves.
@@ -29,7 +30,7 @@ _PALETTE = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-class PlotError(ValueError):
+class PlotError(LatentWAMError):
     """The metrics log cannot be plotted (missing, unreadable, or without the requested series)."""
 
 
@@ -235,8 +236,8 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
         idx = pick_samples_by_command(read_samples_table(cache).command) or [0]
     model, experiment, info = load_trained_model(checkpoint, device=device)
     check_cache_compatible(str(cache), reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
-    if not experiment.model.encoder.compression:
-        raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.compression is false")
+    if not experiment.model.encoder.use_scene_queries:
+        raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.use_scene_queries is false")
     depth = len(model.encoder.backbone.blocks)
     if not 1 <= num_layers <= depth:
         raise PlotError(f"--layers {num_layers}: the checkpoint's encoder has {depth} blocks; give 1..{depth}")

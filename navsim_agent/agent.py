@@ -3,13 +3,14 @@
 It plans from what navsim hands an agent, an ``AgentInput``, along the model's inference path (paper §3.4,
 App. C): the SCWE encoder on the current frame's views, the ego encoder on the current ego status and the
 command-selected trajectory decoder; no other frame, no LiDAR, no teacher. The views are cut from the raw
-camera images by the cache build's own resize + centre crop (``pipeline.geometry.preprocess_image``) with the
+camera images by the cache build's own resize + centre crop (``cache.preprocess.preprocess_image``) with the
 preprocessing and camera order the checkpoint recorded of its training cache, so the agent sees exactly the
 crops ``wam-train predict`` reads from a cache of the same frames. (The planner reads no calibration: K' and the
 extrinsics feed only the geometry teacher at build time.)
 
 With the NAVSIM devkit importable (v1.x for navtest PDMS, v2.x for EPDMS) it subclasses navsim's
-``AbstractAgent`` and returns navsim's ``Trajectory``; without it, the same class on ``torch.nn.Module`` with this package's dataclasses of the same
+``AbstractAgent`` and returns navsim's ``Trajectory``; without it, the same class on ``torch.nn.Module``
+with this package's dataclasses of the same
 fields (``navsim_agent.navsim_types``).
 """
 
@@ -24,9 +25,8 @@ import numpy as np
 import torch
 
 from cache import sample as contract
+from cache.preprocess import PreprocessConfig, preprocess_from_record, preprocess_image
 from latentwam.checkpoint import load_trained_model
-from pipeline.build_plan import preprocess_from_record
-from pipeline.geometry import PreprocessConfig, preprocess_image
 from wamcore.device import resolve_device
 
 from . import navsim_types as nt

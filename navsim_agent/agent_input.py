@@ -6,8 +6,8 @@ It is built the way navsim's ``AgentInput.from_scene_dict_list`` builds it for `
 ``ego_acceleration`` from ``ego_dynamic_state`` (float32, each in its own frame's ego axes) and the raw
 ``driving_command``; per frame a ``Cameras`` in which the cameras the SensorConfig asks for at that history
 index hold their decoded image and calibration and every other camera is ``Camera()``; an empty ``Lidar()``
-per frame (the agent asks for no LiDAR). Images are decoded by the cache build's own decoder
-(``pipeline.navsim_logs.load_image``: libjpeg-turbo, as navsim's PIL load), so an agent fed this input sees
+per frame (the agent asks for no LiDAR). Images are decoded by the decoder the cache build uses
+(``navsim_io.images.load_image``: libjpeg-turbo, as navsim's PIL load), so an agent fed this input sees
 the very pixels the cache's crops were cut from.
 """
 
@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.geometry import absolute_to_relative_se2
-from pipeline.navsim_logs import FrameRecord, load_image, load_log, parse_frame_parts
+from navsim_io.images import load_image
+from navsim_io.logs import FrameRecord, load_log, parse_frame_parts
+from wamcore.rigid import absolute_to_relative_se2
 
 from . import navsim_types as nt
 from .errors import AgentInputError

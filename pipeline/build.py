@@ -10,7 +10,8 @@ The job, in order:
    (log, frame) is stored once, in (log, timestamp) order, and samples reference frames by index. Frames
    whose log entry is unusable (missing camera, non-finite pose, bad calibration) are marked invalid here.
 3. **Create** the store from the plan (cache.create.create_store: any process may do it, one wins).
-4. **Process shards** (pipeline.frame_pipeline) owned by this process (``k % num_shards == shard_index``), skipping done ones:
+4. **Process shards** (pipeline.frame_pipeline) owned by this process (``k % num_shards == shard_index``),
+   skipping done ones:
    image decode + preprocessing run in a pool of worker processes (forkserver/spawn: no forked zarr or
    torch threads) and flow through a bounded window into teacher inference, batched over frames within a
    shard (so the batches, and hence the features, are the same however the work is split or resumed),
@@ -31,11 +32,11 @@ Bad input never stops a build unless ``strict``: the frame is stored invalid wit
 from __future__ import annotations
 
 import json
-import sys
+import logging
 import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 from cache import schema
 from cache.create import check_output_writable, create_store
@@ -53,6 +54,8 @@ from .frame_pipeline import StageTimes, build_teacher_for, process_shards
 from .ray_executor import RayShardExecutor
 from .teachers import NO_TEACHER
 from .teachers.base import TeacherInfo, parse_teacher_options
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -76,6 +79,9 @@ class BuildResult:
     """Shards that kept failing (Ray executor): shard -> {attempts, error, ...}; the build is not finalized."""
     warnings: list[str] = field(default_factory=list)
     """The finalized build report's warnings (e.g. future frames without images), printed last."""
+    recorded_problems: dict[str, int] = field(default_factory=dict)
+    """Frames written by this run with a recorded problem, by reason; an ``ok`` frame by what its log entry
+    lost (its ego status or route). Each is in the frame table with its detail, and in build_report.json."""
 
     @property
     def frames_per_s(self) -> float:
@@ -100,13 +106,19 @@ class BuildResult:
             f"{self.shards_skipped} already done; store has {self.shards_done}/{self.shards_total} shards done"
             + (", finalized" if self.finalized else ""),
             f"  frames: {reasons}",
-            self._throughput_line(),
         ]
+        if self.recorded_problems:
+            n = sum(self.recorded_problems.values())
+            lines.append(f"  recorded problems: {n} frame{'s' if n != 1 else ''} ("
+                         + ", ".join(f"{k} {v}" for k, v in sorted(self.recorded_problems.items()))
+                         + f"), each listed with its detail in the frame table and {schema.BUILD_REPORT}")
+        lines.append(self._throughput_line())
         if self.failed_shards:
             lines.append(f"  FAILED: {len(self.failed_shards)} shards kept failing and were not written "
                          f"(recorded in {schema.BUILD_REPORT} and {schema.FAILED_DIR}/); the others are done:")
             for k, f in sorted(self.failed_shards.items())[:10]:
-                lines.append(f"    shard {k} (frames {f.get('start')}-{f.get('stop', 0) - 1}) after {f.get('attempts')} "
+                lines.append(f"    shard {k} (frames {f.get('start')}-{f.get('stop', 0) - 1}) "
+                             f"after {f.get('attempts')} "
                              f"attempts: {f.get('error')}")
             if len(self.failed_shards) > 10:
                 lines.append(f"    ... and {len(self.failed_shards) - 10} more")
@@ -116,10 +128,6 @@ class BuildResult:
                          f"when all are done run: wam-cache finalize {self.out}")
         lines += [f"  WARNING: {w}" for w in self.warnings]
         return "\n".join(lines)
-
-
-def _stderr(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 class BuildInterrupted(KeyboardInterrupt):
@@ -150,18 +158,18 @@ def _interrupted(cfg: BuildConfig) -> BuildInterrupted:
     return BuildInterrupted(out.display(), len(writer.done_shards()), writer.num_shards)
 
 
-def run_build(cfg: BuildConfig, *, log: Callable[[str], None] = _stderr) -> BuildResult:
+def run_build(cfg: BuildConfig) -> BuildResult:
     """Plan, create, fill this process's shards and finalize when every shard is done (module doc).
     Ctrl-C raises BuildInterrupted, which says how many shards are done and kept."""
     try:
-        return _run_build(cfg, log)
+        return _run_build(cfg)
     except BuildInterrupted:
         raise
     except KeyboardInterrupt:
         raise _interrupted(cfg) from None
 
 
-def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
+def _run_build(cfg: BuildConfig) -> BuildResult:
     t_start = time.perf_counter()
     if cfg.has_teacher:
         # Every --teacher-option of the teacher's own type (and range), so a bad one fails before anything is
@@ -177,9 +185,9 @@ def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
     executor = None
     try:
         if cfg.executor == "ray":
-            executor = RayShardExecutor(cfg, log=log)  # connects; refuses resources the cluster cannot give
-        teacher, info = _teacher_and_info(cfg, executor, log)
-        plan = _plan(cfg, info, inputs, log)
+            executor = RayShardExecutor(cfg)  # connects; refuses resources the cluster cannot give
+        teacher, info = _teacher_and_info(cfg, executor)
+        plan = _plan(cfg, info, inputs)
         L = plan.cache_plan.layout
         created = create_store(out, plan.cache_plan)
         if not created:  # a resume: what killed processes left (their temp files) goes first
@@ -188,7 +196,8 @@ def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
         owned = shards_for_process(L.num_shards, cfg.num_shards, cfg.shard_index)
         done_before = set(writer.done_shards())
         todo = [k for k in owned if k not in done_before]
-        log(f"store {out.display()} {'created' if created else 'exists'}: {len(owned)} shards owned by this process "
+        logger.info(
+            f"store {out.display()} {'created' if created else 'exists'}: {len(owned)} shards owned by this process "
             f"({cfg.shard_index}/{cfg.num_shards}), {len(owned) - len(todo)} already done, {len(todo)} to write"
             + (f" with Ray ({executor.describe()})" if executor is not None else ""))
         t_proc = time.perf_counter()
@@ -198,23 +207,25 @@ def _run_build(cfg: BuildConfig, log: Callable[[str], None]) -> BuildResult:
         if executor is not None:
             executor.close()
     done, finalized = _finish(cfg, out, writer, todo, failed)
+    written = [k for k in todo if k not in failed]
     result = BuildResult(
         out=out.display(), created=created, shards_total=L.num_shards, shards_owned=len(owned),
         shards_skipped=len(owned) - len(todo), shards_written=len(todo) - len(failed), frames_written=frames_done,
         statuses=dict(counts), finalized=finalized, shards_done=len(done), wall_s=time.perf_counter() - t_start,
+        recorded_problems=_recorded_problems(plan, done, written),
         process_s=process_s, stages=times.as_dict(), teacher=info, executor=cfg.executor, failed_shards=failed,
         warnings=_report_warnings(out) if finalized else [],
     )
-    log(result.summary())
+    logger.info(result.summary())
     return result
 
 
-def _teacher_and_info(cfg: BuildConfig, executor: RayShardExecutor | None,
-                      log: Callable[[str], None]) -> tuple[Any, dict[str, Any]]:
+def _teacher_and_info(cfg: BuildConfig, executor: RayShardExecutor | None) -> tuple[Any, dict[str, Any]]:
     """(the teacher of a local build, else None; its provenance record), logged. ``--teacher none`` loads
     nothing: its record says so."""
     if not cfg.has_teacher:
-        log(f"teacher: {NO_TEACHER} (no teacher is loaded or run): the cache gets crops, calibration, ego status, "
+        logger.info(
+            f"teacher: {NO_TEACHER} (no teacher is loaded or run): the cache gets crops, calibration, ego status, "
             "targets and the index but no features; it serves evaluation and prediction, not training with "
             "geometry distillation")
         return None, _no_teacher_info()
@@ -223,7 +234,8 @@ def _teacher_and_info(cfg: BuildConfig, executor: RayShardExecutor | None,
     else:
         teacher = build_teacher_for(cfg)
         info = teacher.info.to_dict()
-    log(f"teacher {info['name']} ({info['source']}), license: {info['license_name']} — {info['license_notice']}")
+    logger.info(f"teacher {info['name']} ({info['source']}), "
+                f"license: {info['license_name']} — {info['license_notice']}")
     return teacher, info
 
 
@@ -241,7 +253,7 @@ def _report_warnings(out: CacheLocation) -> list[str]:
     return [str(w) for w in report.get("warnings", [])]
 
 
-def _plan(cfg: BuildConfig, info: dict[str, Any], inputs: tuple, log: Callable[[str], None]) -> BuildPlan:
+def _plan(cfg: BuildConfig, info: dict[str, Any], inputs: tuple) -> BuildPlan:
     """The build plan, logged; ``--strict`` refuses a plan with unusable log entries."""
     plan = plan_build(cfg, info, num_patches=num_patches_for(info, cfg.preprocess.crop_hw), inputs=inputs)
     bad = [f for f in plan.frames if f.record is None or f.detail]  # an unusable entry or field
@@ -253,7 +265,7 @@ def _plan(cfg: BuildConfig, info: dict[str, Any], inputs: tuple, log: Callable[[
     L = plan.cache_plan.layout
     refs = int((plan.cache_plan.samples.frame_indices >= 0).sum())
     excluded = plan.cache_plan.excluded_samples
-    log(f"plan: {L.num_samples} samples, {L.num_frames} unique frames for {refs} frame references, "
+    logger.info(f"plan: {L.num_samples} samples, {L.num_frames} unique frames for {refs} frame references, "
         f"{L.num_shards} shards of {L.frames_per_shard} frames"
         + (f"; {len(excluded)} scenes excluded ({excluded_summary(excluded)}, listed in {schema.BUILD_REPORT}), "
            f"e.g. {excluded[0]['token']}: {excluded[0]['detail']}" if excluded else ""))
@@ -272,11 +284,31 @@ def _fill(cfg: BuildConfig, plan: BuildPlan, writer: CacheWriter, todo: list[int
     return frames_done, times, counts, {}
 
 
+def _recorded_problems(plan: BuildPlan, markers: dict[int, dict[str, Any]], shards: list[int]) -> dict[str, int]:
+    """The frames of ``shards`` whose done marker records a problem (a detail), by reason; an ``ok`` frame
+    (its images are fine) by what its log entry lost: its ego status (NaN dynamics or command) or its route."""
+    counts: Counter = Counter()
+    for k in shards:
+        m = markers.get(k)
+        if m is None:
+            continue
+        for i, (reason, detail) in enumerate(zip(m["reason"], m.get("detail", ()))):
+            if not detail:
+                continue
+            entry = plan.frames[m["start"] + i].entry if reason == schema.REASON_OK else None
+            if entry is not None:
+                lost = [what for what, gone in (("ego status", not entry.ego_known), ("route", not entry.has_route))
+                        if gone]
+                reason = f"ok without {' and '.join(lost) or 'a usable field'}"
+            counts[reason] += 1
+    return dict(counts)
+
+
 def _finish(cfg: BuildConfig, out: CacheLocation, writer: CacheWriter, todo: list[int],
-            failed: dict[int, dict[str, Any]]) -> tuple[list[int], bool]:
-    """Finalize when every shard of the store is done; else record failed shards. Returns (done shards,
-    finalized)."""
-    done = writer.done_shards()
+            failed: dict[int, dict[str, Any]]) -> tuple[dict[int, dict[str, Any]], bool]:
+    """Finalize when every shard of the store is done; else record failed shards. Returns (the done shards'
+    markers, finalized)."""
+    done = writer.markers()
     if cfg.finalize and len(done) == writer.layout.num_shards:
         if todo or not is_finalized(out):  # a re-run over a finished cache leaves its manifest alone
             finalize(out)

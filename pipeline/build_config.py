@@ -9,10 +9,10 @@ from pathlib import Path
 from typing import Any
 
 from cache import schema
+from cache.preprocess import PreprocessConfig
 from cache.quant import QUANT_SCHEMES
 from wamcore.device import parse_device_spec
 
-from .geometry import PreprocessConfig
 from .splits import SampleConfig
 from .teachers import NO_TEACHER
 

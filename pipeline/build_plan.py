@@ -22,14 +22,15 @@ from cache import sample as contract
 from cache import schema
 from cache.index import SampleTable
 from cache.plan import CachePlan, FrameStatus
+from cache.preprocess import PreprocessConfig, adjust_intrinsics, preprocess_record
+from navsim_io.errors import FrameError, ImagePathError, LogReadError, MissingCameraError
+from navsim_io.logs import FrameRecord, load_log, logs_dir, parse_frame_parts, resolve_data_root, sensor_root
 from wamcore.progress import Progress
+from wamcore.rigid import cam2ego_matrix
 from wamcore.version import code_version_string
 
 from .build_config import BuildConfig
-from .errors import BuildInputError, FrameError, LogReadError, PipelineError, SampleError
-from .geometry import PreprocessConfig, adjust_intrinsics, cam2ego_matrix
-from .navsim_logs import (FrameRecord, ImagePathError, MissingCameraError, load_log, logs_dir, parse_frame_parts,
-                          resolve_data_root, sensor_root)
+from .errors import BuildInputError, PipelineError, SampleError
 from .splits import (Scene, SampleSpec, build_sample, filter_scenes, resolve_split, resolve_split_file,
                      sample_timestamp_problem)
 from .teachers import NO_TEACHER
@@ -300,34 +301,6 @@ def _sample_table(samples: list[_PlannedSample], index_of: dict[_FrameKey, int],
     )
 
 
-def preprocess_record(pp: PreprocessConfig) -> dict[str, Any]:
-    """The cache's record of the preprocessing (its ``preprocess`` attribute). The ``*_size_wh`` keys are
-    on-disk keys of format 1 and hold (width, height) pairs: they stay as they are so that caches (and the
-    plan fingerprint over this record) keep their bytes; code uses (height, width) ``*_hw`` everywhere else."""
-    return {"source_size_wh": [pp.source_hw[1], pp.source_hw[0]],
-            "resize_size_wh": [pp.resize_hw[1], pp.resize_hw[0]],
-            "crop_size_wh": [pp.crop_hw[1], pp.crop_hw[0]], "interpolation": pp.interpolation,
-            "crop": "centre, integer offsets (resize - crop) // 2", "normalization": "none (uint8 RGB)",
-            "teacher_pose_input": "camera-to-world relative to view 0 (OpenCV axes)"}
-
-
-def preprocess_from_record(record: Any, *, source: str) -> PreprocessConfig:
-    """The PreprocessConfig a ``preprocess_record`` describes (a cache's, or the one a checkpoint kept of its
-    training cache), so that images met later (an agent's raw camera images) are cut exactly as the training
-    crops were. ``source`` names where the record came from, for the error."""
-    keys = ("source_size_wh", "resize_size_wh", "crop_size_wh", "interpolation")
-    if not isinstance(record, dict) or any(k not in record for k in keys):
-        raise PipelineError(f"no usable preprocessing record (expected the keys {list(keys)}, got {record!r})",
-                            path=source)
-    try:
-        hw = {k: (int(record[k][1]), int(record[k][0])) for k in keys[:3]}  # on disk (width, height)
-        return PreprocessConfig(source_hw=hw["source_size_wh"], resize_hw=hw["resize_size_wh"],
-                                crop_hw=hw["crop_size_wh"], interpolation=record["interpolation"])
-    except (TypeError, ValueError, IndexError) as exc:
-        raise PipelineError(f"preprocessing record {record!r} does not describe a resize and crop ({exc})",
-                            path=source) from None
-
-
 def resolve_inputs(cfg: BuildConfig):
     """(data_root, data_split, scene_filter) without reading any log: a missing data root, an unknown split
     and logs named by the split but absent fail here, at once."""
@@ -335,7 +308,8 @@ def resolve_inputs(cfg: BuildConfig):
     if cfg.split is not None:
         data_split, scene_filter = resolve_split(cfg.split, cfg.devkit_root)
         if cfg.data_split is not None and cfg.data_split != data_split:
-            raise PipelineError(f"split {cfg.split!r} reads data split {data_split!r}, not --data-split {cfg.data_split!r}")
+            raise PipelineError(f"split {cfg.split!r} reads data split {data_split!r}, "
+                                f"not --data-split {cfg.data_split!r}")
     else:
         assert cfg.split_file is not None  # BuildConfig requires exactly one of split / split_file
         data_split, scene_filter = resolve_split_file(cfg.split_file, data_root, cfg.data_split)

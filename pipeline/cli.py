@@ -1,6 +1,7 @@
 """`wam-cache`: command-line entry point of the cache pipeline. Only parses arguments and calls library code.
 
-Library errors (all rooted in builtin exception types) become one clear line on stderr and exit code 2.
+Library errors (all rooted in builtin exception types, and in the package roots named below) become one
+clear line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -14,7 +15,12 @@ import click
 from wamcore.cli import ErrorReportingGroup
 
 
-@click.group(cls=ErrorReportingGroup)
+# The root error of every package this CLI runs (by name: `--help` imports none of them).
+PACKAGE_ERRORS = ("cache.errors.CacheError", "pipeline.errors.PipelineError", "navsim_io.errors.NavsimInputError",
+                  "demoworld.errors.DemoDataError")
+
+
+@click.group(cls=ErrorReportingGroup, package_errors=PACKAGE_ERRORS)
 def main() -> None:
     """Build, inspect and verify Latent-WAM feature caches from NAVSIM/OpenScene logs."""
 
@@ -95,7 +101,8 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
               help="This process's index: it fills the store's shards k with k % num-shards == shard-index.")
 @click.option("--strict", is_flag=True, help="Fail on the first bad input frame instead of recording it invalid.")
 @click.option("--frames-per-shard", default=32, show_default=True, type=int, help="Frames per Zarr shard.")
-@click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "float32", "int8"]),
+@click.option("--feature-dtype", default="float16", show_default=True,
+              type=click.Choice(["float16", "float32", "int8"]),
               help="int8: 8-bit codes with float32 scales, half the bytes of float16 (docs/design.md).")
 @click.option("--feature-quant", default="token_channel", show_default=True,
               type=click.Choice(["token", "token_channel"]),
@@ -119,7 +126,8 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @_storage_option
 def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
               device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,
-              feature_quant, image_codec, source_size, executor, address, max_retries, shards_per_task, ray_num_cpus, ray_num_gpus,
+              feature_quant, image_codec, source_size, executor, address, max_retries, shards_per_task, ray_num_cpus,
+              ray_num_gpus,
               storage_options) -> None:
     """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done.
     --out may be a directory or an object-store URL (s3://bucket/prefix/name.zarr). Exit status 1 when shards
@@ -128,7 +136,7 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
 
     from pipeline.build import run_build
     from pipeline.build_config import BuildConfig, RayConfig
-    from pipeline.geometry import PreprocessConfig
+    from cache.preprocess import PreprocessConfig
 
     if out is None:
         from wamcore.paths import default_cache_path
@@ -148,7 +156,7 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
         ray=RayConfig(address=address, max_retries=max_retries, shards_per_task=shards_per_task,
                       num_cpus=ray_num_cpus, num_gpus=ray_num_gpus),
     )
-    result = run_build(cfg, log=lambda s: click.echo(s, err=True))
+    result = run_build(cfg)
     if result.failed_shards:
         sys.exit(1)
 
@@ -261,10 +269,12 @@ def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, mis
 @main.command("demo-data")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--logs", "num_logs", type=click.IntRange(min=2), default=4, show_default=True, help="Number of logs.")
-@click.option("--frames-per-log", type=click.IntRange(min=14), default=40, show_default=True, help="Frames per log (2 Hz).")
+@click.option("--frames-per-log", type=click.IntRange(min=14), default=40, show_default=True,
+              help="Frames per log (2 Hz).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed; the data is a pure function of it.")
 @click.option("--image-size", default="1920x1080", show_default=True, help="Rendered image size WxH.")
-@click.option("--workers", type=click.IntRange(min=1), default=None, help="Processes (default: CPU count, at most --logs).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Processes (default: CPU count, at most --logs).")
 @click.option("--navtrain-style-images", is_flag=True,
               help="Write the train logs' images only for their scenes' current and history frames, as NAVSIM's "
                    "navtrain sensor download holds them (the test logs keep every image); recorded in "
@@ -278,12 +288,13 @@ def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_si
     import os
     import time
 
-    from .demo_world import write_demo_dataset
+    from demoworld.dataset import write_demo_dataset
 
     try:
         w, h = (int(v) for v in image_size.lower().split("x"))
     except ValueError:
-        raise click.BadParameter(f"expected WxH such as 1920x1080, got {image_size!r}", param_hint="--image-size")
+        raise click.BadParameter(f"expected WxH such as 1920x1080, got {image_size!r}",
+                                 param_hint="--image-size") from None
     if workers is None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         workers = max(1, min(cpus, num_logs))
@@ -293,8 +304,10 @@ def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_si
     elapsed = time.perf_counter() - start
     images = ds.num_images
     style = " (train logs: current and history frames only, navtrain-style)" if navtrain_style_images else ""
-    click.echo(f"wrote {num_logs} logs x {frames_per_log} frames of the {world} world, {images} images ({w}x{h}){style} "
+    click.echo(f"wrote {num_logs} logs x {frames_per_log} frames of the {world} world, "
+               f"{images} images ({w}x{h}){style} "
                f"to {ds.root} in {elapsed:.1f} s")
     click.echo(f"splits: {ds.train_split} ({len(ds.train_logs)} logs), {ds.test_split} ({len(ds.test_logs)} logs), "
                f"data split {ds.data_split!r}")
-    click.echo(f"use it with: export OPENSCENE_DATA_ROOT={ds.root.resolve()} NAVSIM_DEVKIT_ROOT={ds.devkit_root.resolve()}")
+    click.echo(f"use it with: export OPENSCENE_DATA_ROOT={ds.root.resolve()} "
+               f"NAVSIM_DEVKIT_ROOT={ds.devkit_root.resolve()}")

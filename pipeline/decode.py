@@ -10,6 +10,7 @@ import signal
 import time
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,11 +19,12 @@ import numpy as np
 
 from cache import schema
 from cache.plan import FrameStatus
+from cache.preprocess import PreprocessConfig, preprocess_image
+from navsim_io.errors import ImageError
+from navsim_io.images import image_path_problem, load_image
+from pipeline.errors import DecodeWorkerError
+from wamcore.faults import fault_point
 from wamcore.processes import die_with_parent
-
-from .errors import ImageError
-from .geometry import PreprocessConfig, preprocess_image
-from .navsim_logs import image_path_problem, load_image
 
 
 @dataclass(frozen=True)
@@ -56,8 +58,10 @@ def _worker_init(sensor: str, preprocess: PreprocessConfig, owner_pid: int) -> N
     _WORKER["preprocess"] = preprocess
 
 
-def decode_frame(task: DecodeTask, sensor: str | None = None, preprocess: PreprocessConfig | None = None) -> DecodedFrame:
+def decode_frame(task: DecodeTask, sensor: str | None = None,
+                 preprocess: PreprocessConfig | None = None) -> DecodedFrame:
     """Decode and preprocess the M camera images of one frame; failures are reported per camera."""
+    fault_point(f"decode:{task.frame}")  # tests: a worker killed mid-build (wamcore.faults)
     sensor = sensor if sensor is not None else _WORKER["sensor"]
     pp = preprocess if preprocess is not None else _WORKER["preprocess"]
     ch, cw = pp.crop_hw
@@ -106,6 +110,15 @@ def frame_status(decoded: DecodedFrame, needs_images: bool) -> FrameStatus:
     return FrameStatus(False, schema.REASON_MISSING_IMAGE, f"image not found: {missing[0]}")
 
 
+def _how_it_ended(exitcode: int) -> str:
+    if exitcode < 0:
+        try:
+            return f"was killed by signal {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"was killed by signal {-exitcode}"
+    return f"exited with code {exitcode}"
+
+
 class Decoder:
     """In-order stream of DecodedFrames with at most ``window`` frames in flight (the bounded queue)."""
 
@@ -131,9 +144,24 @@ class Decoder:
     def next(self) -> DecodedFrame:
         if self.pool is None:
             return decode_frame(self.tasks.popleft(), self.sensor, self.preprocess)
-        fut = self.pending.popleft()
-        self._fill()
-        return fut.result()
+        try:
+            fut = self.pending.popleft()
+            self._fill()
+            return fut.result()
+        except BrokenProcessPool:  # a worker died: the pool is gone, with every frame in flight
+            raise self._worker_died() from None
+
+    def _worker_died(self) -> DecodeWorkerError:
+        """The error of a broken pool, naming the dead worker(s) by pid and how they ended."""
+        # (pid, exit code) of the workers that ended; the pool then SIGTERMs the others, so the one that broke
+        # it is the one that did not end by SIGTERM (unless that is how it was killed).
+        procs = getattr(self.pool, "_processes", None) or {}
+        ended = [(int(pid), int(p.exitcode)) for pid, p in list(procs.items()) if p.exitcode not in (None, 0)]
+        dead = [w for w in ended if w[1] != -signal.SIGTERM] or ended
+        if not dead:
+            return DecodeWorkerError("a decode worker process died")
+        return DecodeWorkerError(", ".join(f"decode worker pid {pid} {_how_it_ended(code)}" for pid, code in dead),
+                                 workers=tuple(dead))
 
     def close(self) -> None:
         if self.pool is not None:

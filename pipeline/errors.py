@@ -1,98 +1,29 @@
-"""Typed errors of the cache pipeline's input side (data root, split files, log pickles, frames, images).
+"""Typed errors of the cache pipeline's own checks (split files, samples, a strict build).
 
 Every error is a ``ValueError`` (so the CLI turns it into one line and a non-zero exit) and carries the
 file and, where there is one, the frame token, so a build can report exactly which input is bad and a
-caller can tell the cases apart by type:
+caller can tell the cases apart by type. The errors of the NAVSIM input itself (data root, log pickles,
+frames, images) are ``navsim_io.errors``'s.
 
-* ``DataRootError``  the OpenSCENE data root (or a folder inside it) is missing
 * ``SplitError``     an unknown split, a missing devkit checkout, a bad split / scene-filter YAML
-* ``LogReadError``   a log pickle that is truncated, unreadable or not a list of frame dicts
-* ``FrameError``     a frame that lacks a configured camera or a key, has a non-finite pose or
-                     calibration, or a K that is not 3x3
-* ``MissingCameraError`` a frame without a configured camera (a ``FrameError``)
-* ``ImagePathError`` a camera ``data_path`` that points outside the sensor root (a ``FrameError``)
-* ``DuplicateTokenError`` two log entries with one token (a ``LogReadError``; names both)
-* ``ImageError``     a camera image that is missing, unreadable, corrupt or of the wrong size
 * ``SampleError``    a sample whose trajectory frames are not in the log
 * ``BuildInputError`` ``--strict``: a bad input frame stops the build
+* ``DecodeWorkerError`` a decode worker process died mid-build (names it; a re-run resumes)
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-
-class PipelineError(ValueError):
-    """Base of the pipeline's input errors. ``path`` and ``token`` say where; the message says what."""
-
-    def __init__(self, message: str, *, path: str | Path | None = None, token: str | None = None):
-        parts = []
-        if path is not None:
-            parts.append(str(path))
-        if token is not None:
-            parts.append(f"token {token}")
-        where = ", ".join(parts) + ": " if parts else ""
-        super().__init__(f"{where}{message}")
-        self.path = str(path) if path is not None else None
-        self.token = token
-        self.detail = message
+from wamcore.errors import LocatedInputError
 
 
-class DataRootError(PipelineError):
-    """The data root (``--data-root`` / ``$OPENSCENE_DATA_ROOT``) or a folder inside it does not exist."""
+class PipelineError(LocatedInputError):
+    """Base of the pipeline's errors. ``path`` and ``token`` say where; the message says what."""
 
 
 class SplitError(PipelineError):
     """A split cannot be resolved: unknown name, no devkit checkout, bad YAML, unknown filter keys."""
-
-
-class LogReadError(PipelineError):
-    """A ``navsim_logs`` pickle cannot be read (truncated, unreadable, not a list of frame dicts)."""
-
-
-class FrameError(PipelineError):
-    """One frame dict of a log is unusable; ``camera`` names the camera when the problem is one."""
-
-    def __init__(
-        self,
-        message: str,
-        *,
-        path: str | Path | None = None,
-        token: str | None = None,
-        camera: str | None = None,
-    ):
-        if camera is not None:
-            message = f"camera {camera}: {message}"
-        super().__init__(message, path=path, token=token)
-        self.camera = camera
-
-
-class MissingCameraError(FrameError):
-    """A frame lacks a configured camera (or its ``cams`` entry is not a dict of cameras)."""
-
-
-class ImagePathError(FrameError):
-    """A camera's ``data_path`` is absolute or climbs out of the sensor root with ``..``: never read."""
-
-
-class DuplicateTokenError(LogReadError):
-    """Two log entries carry the same token: a token must name one frame. ``path``/``index`` are the first
-    entry, ``other_path``/``other_index`` the second (the same file for a duplicate inside one log)."""
-
-    def __init__(self, token: str, *, path: str | Path, index: int, other_path: str | Path, other_index: int):
-        where = (f"entries {index} and {other_index} of this log" if str(path) == str(other_path)
-                 else f"entry {index} of this log and entry {other_index} of {other_path}")
-        super().__init__(f"token {token} is used twice, by {where}; a token must name one frame", path=path)
-        self.token = token
-        self.index = index
-        self.other_path = str(other_path)
-        self.other_index = other_index
-        self.expected = "unique frame tokens"
-        self.actual = f"{path}[{index}], {other_path}[{other_index}]"
-
-
-class ImageError(PipelineError):
-    """A camera image is missing, cannot be decoded (corrupt data included), or has an unexpected size."""
 
 
 class SampleError(PipelineError):
@@ -101,3 +32,14 @@ class SampleError(PipelineError):
 
 class BuildInputError(PipelineError):
     """``--strict``: a frame of the input is bad (names the file and token)."""
+
+
+class DecodeWorkerError(PipelineError):
+    """A decode worker process died (killed, e.g. by the OOM killer, or crashed), which breaks the pool; the
+    message names the worker (``workers``: (pid, exit code) of the dead ones, negative codes are signals)
+    and, raised by the build, the shard and that re-running the same command resumes from the done shards."""
+
+    def __init__(self, message: str, *, path: str | Path | None = None,
+                 workers: tuple[tuple[int, int], ...] = ()):
+        super().__init__(message, path=path)
+        self.workers = workers

@@ -20,14 +20,15 @@ import torch
 from cache import schema
 from cache.plan import FrameStatus
 from cache.shard_writer import CacheWriter
-from cache.shards import finite_frames
+from cache.shard_format import finite_frames
 from wamcore.device import resolve_device
 from wamcore.progress import Progress
+from wamcore.rigid import relative_cam2world
 
 from .build_config import BuildConfig
 from .build_plan import PlannedFrame, ShardInputs, strict_error
 from .decode import DecodeTask, Decoder, frame_status
-from .geometry import relative_cam2world
+from .errors import DecodeWorkerError
 from .teachers.base import build_teacher
 
 
@@ -75,7 +76,7 @@ class _ShardWriterThread:
                 # Features were cast to the storage dtype and tested finite frame by frame already.
                 self.writer.write_shard(k, images, features, statuses, self.info, check_finite=False)
                 self.written.append(k)
-            except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+            except BaseException as exc:
                 self.error = exc
             self.times.write_s += time.perf_counter() - t0
             self.release(buffers)
@@ -123,7 +124,8 @@ class _ShardBuffers:
 
 def _to_torch_inputs(crops: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarray):
     c2w = np.stack([relative_cam2world(c) for c in cam2ego]).astype(np.float32)  # (B, M, 4, 4)
-    return (torch.from_numpy(np.ascontiguousarray(crops)), torch.from_numpy(np.ascontiguousarray(intrinsics, np.float32)),
+    return (torch.from_numpy(np.ascontiguousarray(crops)),
+            torch.from_numpy(np.ascontiguousarray(intrinsics, np.float32)),
             torch.from_numpy(c2w))
 
 
@@ -155,7 +157,8 @@ class _ShardFiller:
     batches whichever process builds the shard, or whether it is a resume."""
 
     def __init__(self, cfg: BuildConfig, inputs: ShardInputs, teacher, decoder: Decoder, times: StageTimes, bar):
-        self.cfg, self.inputs, self.teacher, self.decoder, self.times, self.bar = cfg, inputs, teacher, decoder, times, bar
+        self.cfg, self.inputs, self.teacher, self.decoder, self.times, self.bar = (
+            cfg, inputs, teacher, decoder, times, bar)
 
     def fill(self, a: int, b: int, images: np.ndarray, feats: np.ndarray) -> list[FrameStatus]:
         """Frames [a, b) into images (n, M, H, W, 3) and feats (n, M, S, D); returns their statuses."""
@@ -260,7 +263,13 @@ def process_shards(cfg: BuildConfig, inputs: ShardInputs, writer: CacheWriter, s
                 a, b = L.shard_range(k)
                 buffers = pool.take()
                 images, feats = buffers[0][: b - a], buffers[1][: b - a]  # (n, M, H, W, 3), (n, M, S, D)
-                sts = filler.fill(a, b, images, feats)
+                try:
+                    sts = filler.fill(a, b, images, feats)
+                except DecodeWorkerError as exc:  # the shards handed to the writer are still written (finally)
+                    raise DecodeWorkerError(
+                        f"{exc.detail} while shard {k} (frames {a}-{b - 1}) was being built; the shards done before "
+                        "it are kept: re-run the same command to resume from them", path=writer.path,
+                        workers=exc.workers) from None
                 statuses_count.update(st.reason for st in sts)
                 wthread.put((k, images, feats if L.features else None, sts, buffers))
                 frames_done += b - a

@@ -22,10 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+from navsim_io.logs import logs_dir, resolve_data_root
+
 from .build_config import BuildConfig
 from .build_plan import plan_samples, check_logs_exist, scan_scenes
 from .errors import SplitError
-from .navsim_logs import logs_dir, resolve_data_root
 from .splits import SampleConfig, SceneFilter, resolve_split, resolve_split_file
 
 __all__ = ["NeededImage", "NeededImages", "needed_images", "format_summary", "write_list",

@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
+import logging
 import os
 import socket
 from collections import Counter
@@ -48,6 +49,8 @@ from wamcore.progress import Progress
 from .build_config import BuildConfig, RayConfig
 from .errors import BuildInputError, PipelineError
 from .frame_pipeline import StageTimes, build_teacher_for, process_shards
+
+logger = logging.getLogger(__name__)
 
 
 class RayExecutorError(PipelineError):
@@ -113,13 +116,12 @@ def _error_text(exc: BaseException) -> tuple[str, str]:
 class RayShardExecutor:
     """Connects to Ray, builds the teacher info on a worker, runs shard tasks with retries (see module doc)."""
 
-    def __init__(self, cfg: BuildConfig, *, log: Callable[[str], None]):
+    def __init__(self, cfg: BuildConfig):
         ray = _import_ray()
         self.ray = ray
         self.cfg = dataclasses.replace(cfg, progress=False)  # what each task gets: no progress bars in workers
         self.driver_cfg = cfg
         self.rcfg: RayConfig = cfg.ray
-        self.log = log
         if cfg.device not in ("auto", "cpu", "cuda"):
             raise RayExecutorError(f"--executor ray places each task on a GPU itself: use --device cuda (or auto), "
                                    f"not {cfg.device!r}")
@@ -226,7 +228,7 @@ class RayShardExecutor:
                 ray.cancel(ref)
             raise
         if st.hosts:
-            self.log("shards written per node: " + ", ".join(f"{h} {n}" for h, n in sorted(st.hosts.items())))
+            logger.info("shards written per node: " + ", ".join(f"{h} {n}" for h, n in sorted(st.hosts.items())))
         return st.frames_done, st.times, st.counts, st.failed
 
     def _task_failed(self, exc: BaseException, group: list[int], writer: CacheWriter, st: "_RunState", bar,
@@ -253,9 +255,9 @@ class RayShardExecutor:
                 writer.record_failure(k, record)
                 a, b = writer.layout.shard_range(k)
                 st.failed[k] = {"start": a, "stop": b, **record}
-                self.log(f"shard {k} failed {st.attempts[k]} times, giving up on it: {line}")
+                logger.warning(f"shard {k} failed {st.attempts[k]} times, giving up on it: {line}")
             else:
-                self.log(f"shard {k} failed (attempt {st.attempts[k]} of {max_retries + 1}), retrying: {line}")
+                logger.warning(f"shard {k} failed (attempt {st.attempts[k]} of {max_retries + 1}), retrying: {line}")
                 submit([k])
 
 

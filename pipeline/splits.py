@@ -28,13 +28,14 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from cache import sample as contract
+from navsim_io.errors import DataRootError, DuplicateTokenError, FrameError
+from navsim_io.logs import ALL_CAMERAS, FrameRecord, load_log, logs_dir
 from wamcore import scene_filter as _sf
 from wamcore.scene_filter import DEVKIT_ROOT_ENV, SPLIT_CONFIG_DIR, SceneFilter, SceneFilterError
 from wamcore.progress import Progress
+from wamcore.rigid import absolute_to_relative_se2
 
-from .errors import DataRootError, DuplicateTokenError, FrameError, SampleError, SplitError
-from .geometry import absolute_to_relative_se2
-from .navsim_logs import ALL_CAMERAS, FrameRecord, load_log, logs_dir
+from .errors import SampleError, SplitError
 
 __all__ = ["DEVKIT_ROOT_ENV", "SPLIT_CONFIG_DIR", "SceneFilter", "load_scene_filter", "resolve_devkit_root",
            "available_splits", "resolve_split", "find_data_split", "resolve_split_file", "Scene", "filter_scenes",
@@ -257,7 +258,8 @@ def _steps(seconds: float, name: str) -> int:
     steps = seconds / contract.FRAME_INTERVAL_S
     if seconds <= 0 or abs(steps - round(steps)) > 1e-9:
         raise SplitError(
-            f"{name} must be a positive multiple of the log's {contract.FRAME_INTERVAL_S} s frame interval, got {seconds}"
+            f"{name} must be a positive multiple of the log's {contract.FRAME_INTERVAL_S} s frame interval, "
+            f"got {seconds}"
         )
     return int(round(steps))
 

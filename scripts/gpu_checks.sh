@@ -6,7 +6,8 @@
 #                int8 cache compiled (eager if compiling fails): samples/s, data-wait fraction, MFU, peak
 #                memory, compile/warm-up time;
 #   2. plan      benchmarks/bench_plan.py: the NAVSIM agent's plan_current at batch 1, bf16: eager,
-#                torch.compile, CUDA graphs (reduce-overhead): median and p90 latency;
+#                torch.compile, CUDA graphs (reduce-overhead): median and p90 latency; then the encoder's
+#                and the trajectory decoder's latency alone (eager);
 #   3. teacher   benchmarks/bench_teacher.py: the full geometry teacher's throughput and memory on the GPU;
 #   4. features  benchmarks/bench_features.py: the device cost of dequantising an int8 micro-batch;
 #   5. build     benchmarks/bench_build.py on CUDA with 8 decode workers (build overlap: wall vs slowest stage).
@@ -78,7 +79,7 @@ step() {  # step NAME TIMEOUT_S CMD...: run one check, its log in $OUT/NAME.log,
 
 step train 280 python3 benchmarks/bench_train.py --budget-s 270 --json "$OUT/train.json"
 step plan 100 python3 benchmarks/bench_plan.py --json "$OUT/plan.json"
-step teacher 55 python3 benchmarks/bench_teacher.py --no-cpu --repeats 3 --batches 1,8,32 --json-out "$OUT/teacher.json"
+step teacher 55 python3 benchmarks/bench_teacher.py --no-cpu --repeats 3 --batches 1,8,32 --json "$OUT/teacher.json"
 step features 30 python3 benchmarks/bench_features.py --device-dequant cuda --json "$OUT/features.json"
 step build 45 python3 benchmarks/bench_build.py --device cuda --workers 8 --repeats 1 --frames-per-log 60 \
   --json "$OUT/build.json"

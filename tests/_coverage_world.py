@@ -67,7 +67,7 @@ def delete_future_only_images(cfg: BuildConfig, break_frames: tuple[int, ...] = 
     return deleted
 
 
-def build_without_future_images(demo_dataset, base: Path, name: str, *, log=lambda s: None,
+def build_without_future_images(demo_dataset, base: Path, name: str, *,
                                 break_frames: tuple[int, ...] = (), **split) -> Path:
     """A finished cache ``base/<name>.zarr`` of a world whose future-only frames have no images (module doc),
     ``break_frames`` as in ``delete_future_only_images``; ``split`` goes to ``build_config``. Built once per
@@ -77,5 +77,5 @@ def build_without_future_images(demo_dataset, base: Path, name: str, *, log=lamb
         root = copy_world(demo_dataset, base / f"{name}_world")
         cfg = build_config(demo_dataset, root, out, **split)
         assert delete_future_only_images(cfg, break_frames), "the split has no future-only frames"
-        run_build(cfg, log=log)
+        run_build(cfg)
     return out

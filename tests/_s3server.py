@@ -14,7 +14,6 @@ import time
 import urllib.request
 from dataclasses import dataclass
 
-import pytest
 
 
 @dataclass
@@ -90,12 +89,3 @@ def start_s3_server(timeout: float = 30.0) -> S3Server:
                 raise RuntimeError(f"moto server did not answer on {url} within {timeout} s") from None
             time.sleep(0.1)
     return S3Server(url, proc)
-
-
-@pytest.fixture(scope="module")
-def s3():
-    """A real S3-compatible server (moto) on 127.0.0.1 with the bucket "wam", one per test module."""
-    server = start_s3_server()
-    server.make_bucket("wam")
-    yield server
-    server.stop()

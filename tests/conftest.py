@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.demo_world import DemoDataset, write_demo_dataset
+from _s3server import start_s3_server
+from _trainer_cache import ensure_trained_checkpoint, ensure_trainer_cache
+from wamcore.logs import reset_logging
+from demoworld.dataset import DemoDataset, write_demo_dataset
 
 
 @pytest.fixture(scope="session")
@@ -27,3 +30,35 @@ def demo_env(demo_dataset, monkeypatch) -> DemoDataset:
     monkeypatch.setenv("OPENSCENE_DATA_ROOT", str(demo_dataset.root))
     monkeypatch.setenv("NAVSIM_DEVKIT_ROOT", str(demo_dataset.devkit_root))
     return demo_dataset
+
+
+@pytest.fixture(scope="session")
+def trainer_cache(demo_dataset, tmp_path_factory):
+    """(store path, train logs, held-out logs): every log of ``demo_dataset`` built once per session with the
+    real build path (tiny teacher, feature size 64 as configs/demo.yaml expects). Treat it as read-only."""
+    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def trained_run(trainer_cache, tmp_path_factory):
+    """A run directory of configs/demo.yaml trained 2 steps (tests/_trainer_cache.FAST) on ``trainer_cache``
+    with its held-out logs held out, made once per session, for the tests that only read a checkpoint."""
+    return ensure_trained_checkpoint(trainer_cache, tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """A real S3-compatible server (moto) on 127.0.0.1 with the bucket "wam", one per test module."""
+    server = start_s3_server()
+    server.make_bucket("wam")
+    yield server
+    server.stop()
+
+
+@pytest.fixture(autouse=True)
+def _library_logging_as_without_a_cli():
+    """A CLI run in-process (click's CliRunner) sets up the project's loggers (wamcore.logs); undo it after
+    the test, so that the next test sees library records as a library user does (propagated to the root
+    logger, where caplog captures them) whatever ran before it."""
+    yield
+    reset_logging()

@@ -1,33 +1,83 @@
-"""The GPU checks run only where CUDA is (scripts/gpu_checks.sh on a lent machine): their code is checked here,
-on CPU with the demo configuration, so that a session with a GPU does not spend its minutes on a broken script."""
+"""The benchmarks' code, checked here on CPU with small sizes (the GPU ones with the demo configuration, so that
+a session with a GPU does not spend its minutes on a broken script), and what every benchmark script promises:
+``--help``, a docstring with its command, ``--json PATH``, and only the project's public modules."""
 
 from __future__ import annotations
 
+import ast
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from test_gpu_checks import HELP_CODE
+
 REPO = Path(__file__).resolve().parents[1]
+BENCHMARKS = sorted(p for p in (REPO / "benchmarks").glob("*.py") if not p.name.startswith("_"))
+PACKAGES = ("cache", "wamcore", "pipeline", "latentwam", "navsim_agent", "demoworld", "navsim_io")
+
+
+def test_every_benchmark_script_has_help_a_docstring_with_its_command_and_json_output():
+    """All in one interpreter (torch is imported once): each script answers --help with exit 0 and lists
+    ``--json``; its docstring says what it measures and shows the command that runs it."""
+    assert {"bench_loader.py", "bench_slots.py", "bench_checksum.py", "bench_int8.py"} <= {p.name for p in BENCHMARKS}
+    for path in BENCHMARKS:
+        doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+        assert f"benchmarks/{path.name}" in doc, f"{path.name}: its docstring shows no command"
+        assert len(doc.splitlines()) <= 40, f"{path.name}: a docstring of {len(doc.splitlines())} lines"
+    r = subprocess.run([sys.executable, "-c", HELP_CODE, *(str(p.relative_to(REPO)) for p in BENCHMARKS)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0 and "HELP " in r.stdout, r.stderr[-3000:]
+    helps = json.loads(r.stdout.split("HELP ", 1)[1])
+    for path, (code, text) in helps.items():
+        assert code == 0, f"{path} --help: {code}"
+        assert "--json" in re.findall(r"--[a-z][a-z0-9-]*", text), f"{path}: no --json in its --help"
+
+
+def private_imports(path: Path) -> list[str]:
+    """The underscore modules (or names) of project packages that ``path`` imports."""
+    names = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names += [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+    return [n for n in names if n.split(".")[0] in PACKAGES and any(p.startswith("_") for p in n.split(".")[1:])]
+
+
+def test_benchmarks_use_only_the_public_modules_and_methods_of_the_project(tmp_path):
+    """No benchmark imports an underscore module of a project package (``cache._store``) or reaches into a
+    reader's private state: what a benchmark needs is public API (benchmarks/_common.py is the benchmarks' own)."""
+    scripts = BENCHMARKS + [REPO / "benchmarks" / "_common.py"]
+    assert {p.name: private_imports(p) for p in scripts if private_imports(p)} == {}
+    assert [p.name for p in scripts if "._open(" in p.read_text() or "._state" in p.read_text()] == []
+    # The check finds one where there is one.
+    probe = tmp_path / "probe.py"
+    probe.write_text("import cache._io\nfrom cache._store import open_root\nfrom cache import _store\n"
+                     "from cache.reader import CacheReader\nimport torch._dynamo\n")
+    assert private_imports(probe) == ["cache._io", "cache._store", "cache._store.open_root", "cache._store"]
 
 
 @pytest.mark.slow
-def test_gpu_section_of_the_loader_benchmark_runs_on_cpu(tmp_path):
+def test_model_only_run_of_the_train_benchmark_times_the_models_step_on_cpu(tmp_path):
+    """bench_train's ``model_only`` run (the model's training step alone on random batches, no cache): on CPU
+    with the demo config it times its steps in a child process and builds no cache."""
     out = tmp_path / "r.json"
-    r = subprocess.run([sys.executable, "benchmarks/bench_loader.py", "--skip-loader", "--skip-train",
-                        "--gpu-smoke-on-cpu", "--json", str(out)], cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run([sys.executable, "benchmarks/bench_train.py", "--device", "cpu", "--config", "configs/demo.yaml",
+                        "--runs", "model_only", "--steps", "1", "--json", str(out)], cwd=REPO, capture_output=True,
+                       text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads(out.read_text())
-    smoke = res["gpu_smoke_cpu"]
-    for key in ("encoder_ms", "trajectory_decoder_ms", "plan_total_ms", "train_step_ms", "train_samples_per_s"):
-        assert smoke[key] > 0, key
-    # Batch 1 planning includes the encoder, so it cannot be faster than the encoder alone by much.
-    assert smoke["plan_total_ms"] > 0.5 * smoke["encoder_ms"]
-    assert res["gpu"].startswith("not run") or isinstance(res["gpu"], dict)
+    assert res["caches"] == {} and list(res["runs"]) == ["model_only"]
+    run = res["runs"]["model_only"]
+    assert run["mode"] == "eager" and run["micro_batch"] == 1 and run["steps"] == 1 and run["warmup_steps"] == 3
+    assert run["steady_step_time_s"] > 0 and run["samples_per_s"] == pytest.approx(1 / run["steady_step_time_s"])
+    assert run["wall_s"] > run["steady_step_time_s"] and run["peak_mem_gib"] is None  # CUDA only
+    assert "model_only: eager, model only:" in r.stdout
 
 
 def test_gpu_checks_script_refuses_a_machine_without_cuda(tmp_path):
@@ -41,9 +91,9 @@ def test_gpu_checks_script_refuses_a_machine_without_cuda(tmp_path):
 
 
 @pytest.mark.slow
-def test_slots_table_of_the_loader_benchmark_times_every_slot_count_and_the_fallback(tmp_path):
+def test_slots_benchmark_times_every_slot_count_and_the_fallback(tmp_path):
     out = tmp_path / "r.json"
-    r = subprocess.run([sys.executable, "benchmarks/bench_loader.py", "--slots-table", "--logs", "2",
+    r = subprocess.run([sys.executable, "benchmarks/bench_slots.py", "--logs", "2",
                         "--frames-per-log", "20", "--feature-dim", "64", "--epochs", "1", "--json", str(out)],
                        cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]

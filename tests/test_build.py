@@ -7,8 +7,10 @@ fails naming the file and token) and nothing already written is lost.
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -28,9 +30,10 @@ from cache.shard_writer import CacheWriter
 from cache.verify import verify_cache
 from pipeline.build import run_build
 from pipeline.build_config import BuildConfig
+from cache.preprocess import adjust_intrinsics, preprocess_image
+from navsim_io.images import load_image
 from pipeline.errors import BuildInputError
-from pipeline.geometry import adjust_intrinsics, preprocess_image, relative_cam2world
-from pipeline.navsim_logs import load_image
+from wamcore.rigid import relative_cam2world
 
 WAM = str(Path(sys.executable).with_name("wam-cache"))
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # same thread count in every build process: same bits
@@ -82,7 +85,7 @@ def test_build_stores_teacher_features_of_the_stored_crops(demo_dataset, tmp_pat
 
     ds = demo_dataset
     out = tmp_path / "c.zarr"
-    result = run_build(config(ds, out, workers=2), log=lambda s: None)
+    result = run_build(config(ds, out, workers=2))
     assert result.finalized and result.statuses == {"ok": result.frames_written}
     r = CacheReader(out)
     frames = read_frames_table(out)
@@ -194,6 +197,33 @@ def test_kill_at_a_named_point_then_resume_is_bit_identical(demo_dataset, clean_
     assert verify_cache(out).ok
 
 
+@pytest.mark.slow
+def test_a_killed_decode_worker_stops_the_build_naming_it_and_a_rerun_resumes(demo_dataset, clean_build, tmp_path):
+    """A decode worker SIGKILLed mid-build (the OOM killer's way) broke the pool with "A child process terminated
+    abruptly", naming no worker and not saying how to go on: the build stops with one line naming the worker's
+    pid and the shard and saying that the same command resumes; it does, bit-identical to a clean build."""
+    out = tmp_path / "broken.zarr"
+    frame = 20  # shard 6 of 12: shards before it are written and kept
+    killed = subprocess.run(cli_args(demo_dataset, out), env={**ENV, faults.ENV_VAR: f"decode:{frame}"},
+                            capture_output=True, text=True, timeout=300)
+    assert killed.returncode == 2, (killed.returncode, killed.stderr[-3000:])
+    assert "Traceback" not in killed.stderr and "terminated abruptly" not in killed.stderr, killed.stderr[-3000:]
+    errors = [line for line in killed.stderr.splitlines() if line.startswith("wam-cache: error: ")]
+    assert len(errors) == 1 and killed.stderr.rstrip().endswith(errors[0]), killed.stderr[-3000:]
+    done = CacheWriter(out).done_shards()  # the shards before the one being built (decoding runs ahead)
+    assert done == list(range(len(done))) and 1 <= len(done) <= frame // FPS, done
+    assert not (out / schema.MANIFEST).exists()
+    line = errors[0]
+    assert str(out) in line and "decode worker" in line and "killed by signal SIGKILL" in line, line
+    assert re.search(r"pid \d+", line) and f"shard {len(done)} " in line, line
+    assert "re-run the same command to resume" in line, line
+    r = subprocess.run(cli_args(demo_dataset, out), env=ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"{len(done)} already done" in r.stderr, r.stderr
+    assert shard_files(out) == shard_files(clean_build)
+    assert verify_cache(out).ok
+
+
 def test_rerun_over_a_finished_cache_says_nothing_to_do(demo_dataset, clean_build, tmp_path):
     out = tmp_path / "again.zarr"
     shutil.copytree(clean_build, out)
@@ -242,11 +272,12 @@ def _bad_copy(ds, tmp_path):
     return bad, log, truth, jpg, pkl
 
 
-def test_bad_input_is_recorded_and_strict_fails_naming_it(demo_dataset, tmp_path):
+def test_bad_input_is_recorded_and_strict_fails_naming_it(demo_dataset, tmp_path, caplog):
     ds, log, truth, jpg, pkl = _bad_copy(demo_dataset, tmp_path)
-    messages = []
     out = tmp_path / "bad.zarr"
-    result = run_build(config(ds, out, workers=0), log=messages.append)
+    with caplog.at_level(logging.INFO, logger="pipeline"):
+        result = run_build(config(ds, out, workers=0))
+    messages = [r.getMessage() for r in caplog.records if r.name == "pipeline.build"]
     assert result.finalized
     frames = read_frames_table(out)
     where = {frames.log_index[i]: i for i in range(len(frames)) if frames.log[i] == log}
@@ -289,13 +320,13 @@ def test_bad_input_is_recorded_and_strict_fails_naming_it(demo_dataset, tmp_path
     # --strict: the NaN pose is known from the log alone, so it fails before anything is written.
     with pytest.raises(BuildInputError, match=rf"nonfinite_pose.*{pkl.name}.*token {truth.tokens[12]}|"
                                               rf"token {truth.tokens[12]}.*nonfinite_pose.*{pkl.name}"):
-        run_build(config(ds, tmp_path / "strict.zarr", workers=0, strict=True), log=lambda s: None)
+        run_build(config(ds, tmp_path / "strict.zarr", workers=0, strict=True))
     assert not (tmp_path / "strict.zarr").exists()
     # Without it, strict stops at the corrupt JPEG (shard 1), after shard 0 is safely written.
     frames_raw = pickle.loads(pkl.read_bytes())
     frames_raw[12]["ego2global_translation"] = np.array([0.0, 0.0, 0.0]) + frames_raw[11]["ego2global_translation"]
     pkl.write_bytes(pickle.dumps(frames_raw))
     with pytest.raises(BuildInputError, match=rf"token {truth.tokens[4]}.*corrupt_image.*{jpg.name}"):
-        run_build(config(ds, tmp_path / "strict2.zarr", workers=0, strict=True), log=lambda s: None)
+        run_build(config(ds, tmp_path / "strict2.zarr", workers=0, strict=True))
     w = CacheWriter(tmp_path / "strict2.zarr")
     assert w.done_shards() == [0] and not (tmp_path / "strict2.zarr" / schema.MANIFEST).exists()

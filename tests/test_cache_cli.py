@@ -13,6 +13,7 @@ import yaml
 from click.testing import CliRunner
 
 from cache import schema
+from cache.errors import CacheDamagedError
 from cache.index import read_samples_table, write_samples_table
 from cache.reader import CacheReader
 from cache.render import TRAJECTORY_BGR
@@ -51,7 +52,8 @@ def test_inspect_json_and_summary(store, demo_dataset):
     assert d["shards_done"] == d["shards_total"] == 5 and d["num_invalid_frames"] == 0
     assert d["teacher"]["name"] == "tiny" and d["teacher"]["feature_dim"] == 32
     feats = d["arrays"]["features"]
-    assert feats["shape"] == [36, 3, 512, 32] and feats["chunks"] == [1, 3, 512, 32] and feats["shards"] == [8, 3, 512, 32]
+    assert (feats["shape"] == [36, 3, 512, 32] and feats["chunks"] == [1, 3, 512, 32]
+            and feats["shards"] == [8, 3, 512, 32])
     assert feats["dtype"] == "float16" and feats["codec"] == "none"
     assert feats["bytes_raw"] == 36 * 3 * 512 * 32 * 2 and feats["bytes_stored"] >= feats["bytes_raw"]
     img = d["arrays"]["images"]
@@ -195,5 +197,5 @@ def test_verify_reports_a_damaged_chunk_of_a_small_array_naming_array_and_chunk(
     assert any(p["check"] == "arrays" and f"array {array}: chunk {key} cannot be read" in p["message"]
                for p in problems), problems
     assert f"chunk {key}" in run("verify", bad).stdout
-    with pytest.raises(ValueError, match=rf"array '{array}': chunk {key} cannot be read"):
-        CacheReader(bad).get_batch([0])
+    with pytest.raises(CacheDamagedError, match=rf"array '{array}': chunk {key} cannot be read"):
+        CacheReader(bad).get_batch([0])  # damaged bytes: an OSError (CacheStorageError), not a ValueError

@@ -222,7 +222,8 @@ assert g.attrs["format"] == "latent-wam-cache" and g.attrs["layout"]["cameras"][
 samples = pq.read_table({str(path / 'index/samples.parquet')!r})
 np.save({str(tmp_path / 'img.npy')!r}, img); np.save({str(tmp_path / 'feat.npy')!r}, feat)
 print(f, samples.column("token")[2].as_py())
-ours = [m for m in sys.modules if m.split(".")[0] in ("cache", "pipeline", "latentwam", "wamcore")]
+ours = [m for m in sys.modules if m.split(".")[0] in ("cache", "pipeline", "latentwam", "wamcore", "navsim_io",
+                                                      "navsim_agent", "demoworld")]
 assert not ours, ours
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path,
@@ -251,7 +252,7 @@ def test_create_is_deterministic_and_safe_to_race(tmp_path):
     def create():
         try:
             results.append(create_store(tmp_path / "race.zarr", plan))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             errors.append(exc)
 
     threads = [threading.Thread(target=create) for _ in range(8)]
@@ -376,11 +377,11 @@ def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path, image_code
     ]
     for max_gap in (0, 2):
         fast = CacheReader(path, max_gap=max_gap)
-        fast._open()
-        fast._state[schema.FEATURES] = fast._state[schema.IMAGES] = NoZarr()
+        for src in fast._open().frames.values():
+            src.array = NoZarr()
         slow = CacheReader(path, max_gap=max_gap)
-        slow._open()
-        slow._state["features_direct"] = slow._state["images_direct"] = None  # the generic zarr path
+        for src in slow._open().frames.values():
+            src.direct = None  # the generic zarr path
         runs_total = 0
         for idx in batches:
             got, ref = fast.get_batch(idx), slow.get_batch(idx)
@@ -403,7 +404,7 @@ def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path, image_code
         assert slow.direct_reads == {schema.FEATURES: 0, schema.IMAGES: 0}
         assert fast.storage_reads == slow.storage_reads == 2 * runs_total
     # One preadv per run and shard (plus a break at each frame a max_gap run does not need).
-    assert fast._state["features_direct"].reads >= runs_total
+    assert fast._open().frames[schema.FEATURES].direct.reads >= runs_total
 
 
 @pytest.mark.parametrize("feature_dtype, image_codec", [("float16", "none"), ("float32", "none"), ("float16", "zstd")])
@@ -411,7 +412,7 @@ def test_writer_lays_out_shards_byte_identical_to_zarr(tmp_path, feature_dtype, 
     """The writer lays out image and feature shard objects itself (features written straight from the
     caller's array); the bytes must be exactly what zarr-python's own sharded encoder writes, so the store
     stays a plain Zarr v3 store. 43 frames in shards of 5: a partial last shard; frames 5, 12 invalid (NaN)."""
-    from cache.shards import encode_shard
+    from cache.shard_format import encode_shard
 
     plan, images, feats, status = make_world(log_lengths=(30, 21), fps=5, no_image_frames=(5, 12),
                                              feature_dtype=feature_dtype, image_codec=image_codec)
@@ -451,7 +452,7 @@ def test_atomic_write_of_many_buffers_is_their_concatenation(tmp_path):
 
 
 def test_finite_frames_finds_nan_and_inf_anywhere():
-    from cache.shards import finite_frames
+    from cache.shard_format import finite_frames
 
     x = np.zeros((5, 3, 70_001), np.float16)  # frames span several test blocks
     x[1, 2, -1] = np.nan  # last value of a frame
@@ -486,7 +487,7 @@ def test_cold_batches_are_announced_to_the_kernel_and_warm_ones_are_not(tmp_path
     r = CacheReader(path)
     idx = [0, 9, 17, 30, 31]
     ref = r.get_batch(idx)  # warms the page cache and the shard indexes
-    direct = [r._state[f"{n}_direct"] for n in (schema.IMAGES, schema.FEATURES)]
+    direct = [r._open().frames[n].direct for n in (schema.IMAGES, schema.FEATURES)]
     probe = tmp_path / "probe"
     probe.write_bytes(b"x" * 4096)
     fd = os.open(probe, os.O_RDONLY)
@@ -514,7 +515,7 @@ def test_cold_batches_are_announced_to_the_kernel_and_warm_ones_are_not(tmp_path
 
 def test_reads_fall_back_to_blocking_where_page_cache_only_reads_are_refused(built, monkeypatch):
     """A file system that rejects RWF_NOWAIT (EOPNOTSUPP) gets plain blocking reads, the same batch."""
-    import cache._ranges as ranges
+    import cache.frame_reads as frame_reads
 
     path, plan, images, feats, status = built
     ref = CacheReader(path).get_batch([0, 3, 7])
@@ -525,10 +526,11 @@ def test_reads_fall_back_to_blocking_where_page_cache_only_reads_are_refused(bui
             raise OSError(errno.EOPNOTSUPP, "not supported")
         return real(fd, buffers, offset, *flags)
 
-    monkeypatch.setattr(ranges.os, "preadv", preadv)
+    monkeypatch.setattr(frame_reads.os, "preadv", preadv)
     r = CacheReader(path)
     got = r.get_batch([0, 3, 7])
-    assert not r._state["features_direct"].nowait and r._state["features_direct"].hints == 0
+    direct = r._open().frames[schema.FEATURES].direct
+    assert direct is not None and not direct.nowait and direct.hints == 0
     for k in ref:
         np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
 

@@ -21,14 +21,12 @@ import click
 import pytest
 from click.testing import CliRunner
 
-from _trainer_cache import FAST, ensure_trainer_cache
+from cache.errors import SampleNotFoundError
 from cache import schema
 from wamcore import faults
 from cache.reader import CacheReader
 from cache.shard_writer import CacheWriter
 from latentwam.checkpoint import list_checkpoints, load_checkpoint
-from latentwam.config import load_experiment
-from latentwam.train import run as train
 from wamcore.cli import ErrorReportingGroup
 from wamcore.version import code_version_string
 
@@ -52,19 +50,9 @@ def assert_one_error_line(out: subprocess.CompletedProcess, prog: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def cache(demo_dataset, tmp_path_factory):
-    path, _, test_logs = ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
+def cache(trainer_cache):
+    path, _, test_logs = trainer_cache
     return path, test_logs
-
-
-@pytest.fixture(scope="module")
-def trained(cache, tmp_path_factory):
-    path, test_logs = cache
-    out = tmp_path_factory.mktemp("usability_run")
-    experiment = load_experiment(REPO / "configs/demo.yaml",
-                                 [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=1"])
-    train(experiment, path, out, progress=False)
-    return out
 
 
 def _near_miss(token: str) -> str:
@@ -88,18 +76,20 @@ def test_render_names_the_valid_range_or_the_closest_tokens(cache, tmp_path):
     line = assert_one_error_line(cli(CACHE_CLI, "inspect", path, "--render", typo, "--out", png), "wam-cache")
     assert f"unknown sample token '{typo}'; closest: {reader.tokens[5]}" in line, line
     assert not png.exists()
-    # The same lookup accepts what is there: the last sample by a negative index, a sample by its token.
-    assert reader.resolve_sample("-1") == n - 1 and reader.resolve_sample(reader.tokens[5]) == 5
+    # The same lookup accepts what is there (a sample by its token or index) and nothing else: 0..N-1.
+    assert reader.resolve_sample(str(n - 1)) == n - 1 and reader.resolve_sample(reader.tokens[5]) == 5
+    with pytest.raises(SampleNotFoundError, match=rf"sample -1 is out of range: .*0\.\.{n - 1}"):
+        reader.resolve_sample("-1")
     ok = cli(CACHE_CLI, "inspect", path, "--render", reader.tokens[5], "--out", png)
     assert ok.returncode == 0 and f"rendered sample 5 ({reader.tokens[5]})" in ok.stderr, ok.stderr
 
 
-def test_visualize_names_the_valid_range_or_the_closest_tokens(cache, trained, tmp_path):
+def test_visualize_names_the_valid_range_or_the_closest_tokens(cache, trained_run, tmp_path):
     path, _ = cache
     reader = CacheReader(path, features=False)
     n = len(reader)
     png = tmp_path / "a.png"
-    base = ["visualize", "--checkpoint", trained, "--cache", path, "--out", png, "--sample", "0", "--sample"]
+    base = ["visualize", "--checkpoint", trained_run, "--cache", path, "--out", png, "--sample", "0", "--sample"]
     line = assert_one_error_line(cli(TRAIN_CLI, *base, "999"), "wam-train")
     assert line.endswith(f"sample 999 is out of range: the cache has {n} samples (0..{n - 1})"), line
     line = assert_one_error_line(cli(TRAIN_CLI, *base, "deadbeef"), "wam-train")
@@ -110,7 +100,7 @@ def test_visualize_names_the_valid_range_or_the_closest_tokens(cache, trained, t
     assert not png.exists()
 
 
-def test_every_sample_and_layer_a_user_can_name_is_one_line_or_works(cache, trained, tmp_path):
+def test_every_sample_and_layer_a_user_can_name_is_one_line_or_works(cache, trained_run, tmp_path):
     path, _ = cache
     n = len(CacheReader(path, features=False))
     png = tmp_path / "s.png"
@@ -120,19 +110,21 @@ def test_every_sample_and_layer_a_user_can_name_is_one_line_or_works(cache, trai
     for text in ("1.5", "", "0x1", "1e1"):
         line = assert_one_error_line(cli(CACHE_CLI, *render, text), "wam-cache")
         assert f"unknown sample token '{text}'" in line and f"0..{n - 1}" in line, line
+    line = assert_one_error_line(cli(CACHE_CLI, *render, "-1"), "wam-cache")  # no "last sample": 0..N-1
+    assert line.endswith(f"sample -1 is out of range: the cache has {n} samples (0..{n - 1})"), line
     assert not png.exists()
-    ok = cli(CACHE_CLI, *render, "-1")  # the last sample, counted from the end
+    ok = cli(CACHE_CLI, *render, str(n - 1))
     assert ok.returncode == 0 and f"rendered sample {n - 1} (" in ok.stderr, ok.stderr
     # visualize --layers: more blocks than the checkpoint's encoder has is one line naming the range
-    depth = load_checkpoint(trained / "checkpoints")["model"]
+    depth = load_checkpoint(trained_run / "checkpoints")["model"]
     depth = len({k.split(".")[3] for k in depth if k.startswith("encoder.backbone.blocks.")})
-    base = ["visualize", "--checkpoint", trained, "--cache", path, "--out", tmp_path / "a.png", "--layers"]
+    base = ["visualize", "--checkpoint", trained_run, "--cache", path, "--out", tmp_path / "a.png", "--layers"]
     line = assert_one_error_line(cli(TRAIN_CLI, *base, str(depth + 1)), "wam-train")
     assert line.endswith(f"--layers {depth + 1}: the checkpoint's encoder has {depth} blocks; give 1..{depth}"), line
     for bad in ("0", "-1"):  # refused by the option itself, as a usage error naming it
         out = cli(TRAIN_CLI, *base, bad)
         assert out.returncode == 2 and "Traceback" not in out.stderr and "'--layers'" in out.stderr, out.stderr
-    out = cli(TRAIN_CLI, "eval", "--checkpoint", trained, "--cache", path, "--batch-size", "0")
+    out = cli(TRAIN_CLI, "eval", "--checkpoint", trained_run, "--cache", path, "--batch-size", "0")
     assert out.returncode == 2 and "Traceback" not in out.stderr and "'--batch-size'" in out.stderr, out.stderr
     assert not (tmp_path / "a.png").exists()
 
@@ -175,12 +167,12 @@ def test_build_help_shows_the_modulo_unescaped():
     assert "k % num-shards == shard-index" in " ".join(text.split()) and "%%" not in text
 
 
-def test_version_is_what_caches_and_checkpoints_record(cache, trained):
+def test_version_is_what_caches_and_checkpoints_record(cache, trained_run):
     path, _ = cache
     recorded = CacheReader(path, images=False, features=False).attrs[schema.ATTR_CODE_VERSION]
     out = cli(CACHE_CLI, "--version")
     assert out.returncode == 0 and out.stdout == f"wam-cache {recorded}\n", out
-    ckpt = load_checkpoint(trained)
+    ckpt = load_checkpoint(trained_run)
     out = cli(TRAIN_CLI, "--version")
     assert out.returncode == 0 and out.stdout == f"wam-train {code_version_string(ckpt['code_version'])}\n", out
 
@@ -279,7 +271,7 @@ def test_ctrl_c_during_training_names_the_checkpoint_and_resume_continues(cache,
     assert (m[4], m[5]) == (str(path), str(out))
     # The printed command continues from that checkpoint (here for one more step).
     resumed = cli(TRAIN_CLI, "run", "--resume", "--cache", m[4], "--out", m[5], "--quiet",
-                  "--set", f"train.stop_at_step={ckpt_step + 1}")
+                  "--set", f"train.pause_after_step={ckpt_step + 1}")
     assert resumed.returncode == 0, resumed.stderr
     assert f"stopped at step {ckpt_step + 1}" in resumed.stderr
     assert list_checkpoints(out / "checkpoints")[-1][0] == ckpt_step + 1

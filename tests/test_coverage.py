@@ -165,7 +165,8 @@ def test_trainer_refuses_a_weighted_term_without_coverage(no_future_images, tmp_
 
 def test_trainer_trains_without_coverage_when_allowed(no_future_images, tmp_path):
     experiment = load_experiment(REPO / "configs/demo.yaml", [*FAST, "model.world_model.frame_offsets=[0,4,8]",
-                                                            "train.max_steps=2", "train.allow_missing_supervision=true"])
+                                                            "train.max_steps=2",
+                                                            "train.allow_missing_supervision=true"])
     result = run(experiment, no_future_images, tmp_path / "run", progress=False)
     assert result.finished and result.step == 2
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from _trainer_cache import FAST, ensure_trainer_cache
+from _trainer_cache import FAST
 from cache import schema
-from cache._ranges import parse_shard_index, shard_index_nbytes
 from cache.errors import CacheDamagedError, CacheVersionError
 from cache.finalize import finalize
 from cache.reader import CacheReader
+from cache.shard_format import parse_shard_index, shard_index_nbytes
 from cache.shard_writer import CacheWriter
 from cache.summary import describe
 from cache.verify import verify_cache
@@ -64,8 +64,8 @@ def _user_of(plan, frame: int) -> int:
 
 
 def _direct_off(reader: CacheReader) -> CacheReader:
-    reader._open()
-    reader._state["features_direct"] = reader._state["images_direct"] = None  # zarr's own slicing
+    for src in reader._open().frames.values():
+        src.direct = None  # zarr's own slicing
     return reader
 
 
@@ -126,6 +126,24 @@ def test_a_damaged_small_array_chunk_fails_its_checksum(store):
         CacheReader(path).get_batch([0])
 
 
+@pytest.mark.parametrize("array", [schema.SAMPLE_TRAJECTORY, schema.EGO_STATUS, schema.FRAME_VALID])
+def test_inspect_names_the_store_array_and_chunk_of_a_damaged_small_array(store, array):
+    """`wam-cache inspect` reads the small arrays whole (coverage): a chunk failing its checksum is one line
+    naming the store, the array and the chunk, as verify and the trainer name them, not zarr's bare text."""
+    path, _ = store
+    chunk = next(p for p in sorted((path / array / "c").rglob("*")) if p.is_file())
+    data = bytearray(chunk.read_bytes())
+    data[-1] ^= 0x01  # the stored CRC-32C no longer matches
+    chunk.write_bytes(bytes(data))
+    key = chunk.relative_to(path).as_posix()
+    for args in (["inspect", str(path)], ["inspect", str(path), "--json"]):
+        r = CliRunner().invoke(cache_cli, args, prog_name="wam-cache")
+        assert r.exit_code == 2 and "Traceback" not in r.output, (r.exit_code, r.output, r.exception)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"wam-cache: error: {path}: damaged cache: "), r.stderr
+        assert f"array '{array}'" in lines[0] and f"chunk {key}" in lines[0] and "checksum" in lines[0], lines[0]
+
+
 def _write_version_1_store(path, monkeypatch):
     """A store as schema version 1 wrote it: the same arrays without the ``crc32c`` codec."""
     plan, images, feats, status = make_world(fps=4)
@@ -160,11 +178,6 @@ def test_a_version_1_store_reads_and_is_reported_unchecked(tmp_path, monkeypatch
 
 
 # ---- the trainer ----------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def trainer_cache(demo_dataset, tmp_path_factory):
-    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
-
-
 def _run(cache, out, test_logs, *sets):
     return CliRunner().invoke(train_cli, ["run", "--config", DEMO, "--cache", str(cache), "--out", str(out),
                                           "--quiet", *_sets(*FAST, f"data.val_logs={json.dumps(test_logs)}",

@@ -3,6 +3,7 @@ refusal of a cache built for another config."""
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import re
@@ -11,18 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from _trainer_cache import ensure_trainer_cache
 from cache.reader import CacheReader
-from latentwam.compat import CacheMismatchError, check_cache_compatible
+from latentwam.cache_fit import CacheMismatchError, check_cache_compatible
 from latentwam.config import DataConfig, load_experiment
 from latentwam.dataset import CacheDataset, build_loader
 from latentwam.sampling import EpochSampler, split_by_log
 from wamcore.config import ConfigError
-
-
-@pytest.fixture(scope="module")
-def cache(demo_dataset, tmp_path_factory):
-    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
 
 
 def test_ranks_get_disjoint_shares_reshuffled_per_epoch():
@@ -63,8 +58,8 @@ def test_validation_is_carved_out_by_log():
         split_by_log(logs, DataConfig(val_logs=("zzz",)))
 
 
-def test_batch_read_equals_per_sample_reads_with_few_storage_calls(cache):
-    path, _, _ = cache
+def test_batch_read_equals_per_sample_reads_with_few_storage_calls(trainer_cache):
+    path, _, _ = trainer_cache
     ds = CacheDataset(str(path), [0, 1, 2, 3])
     batch = ds.__getitems__([0, 1, 2, 3])
     reads = ds.reader.storage_reads
@@ -76,8 +71,8 @@ def test_batch_read_equals_per_sample_reads_with_few_storage_calls(cache):
     assert batch["images"].shape[:3] == (4, 4, 3) and batch["features"].shape[-1] == 64
 
 
-def test_spawn_worker_loader_matches_main_process(cache):
-    path, _, _ = cache
+def test_spawn_worker_loader_matches_main_process(trainer_cache):
+    path, _, _ = trainer_cache
     cfg = DataConfig(num_workers=1, start_method="spawn", prefetch_factor=2, persistent_workers=True)
     ds = CacheDataset(str(path), np.arange(8))
     sampler = EpochSampler(len(ds), seed=3, epoch_length=8)
@@ -93,12 +88,12 @@ def test_spawn_worker_loader_matches_main_process(cache):
 
 
 @pytest.mark.parametrize("workers,prefetch", [(1, 1), (2, 2)])
-def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(cache, workers, prefetch):
+def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(trainer_cache, workers, prefetch):
     """Workers read into shared slots and send slot numbers; the batches are those of the DataLoader's own
     transfer (values, order, the short last batch), epoch after epoch with persistent workers."""
     from latentwam.shared_slots import SlotLoader
 
-    path, _, _ = cache
+    path, _, _ = trainer_cache
     ds_n = 10  # batches of 4: the last one of each epoch has 2 samples (drop_last=False)
     plain_cfg = DataConfig(num_workers=1, start_method="forkserver", shared_batches=False)
     cfg = DataConfig(num_workers=workers, start_method="forkserver", prefetch_factor=prefetch, shared_batches=True)
@@ -155,7 +150,7 @@ def test_slot_count_is_the_most_that_fit_in_the_ranks_share_of_the_node_budget()
     # The paper config (8 workers, 16 x 28.8 MB micro-batches): a 2 TiB node's 1 TiB /dev/shm at the default
     # half gives each of 8 ranks 64 GiB, room for 3 slots per worker (11.05 GB); a container's 2 GiB does not.
     one = 16 * (4 * 3 * 224 * 448 * 3 + 4 * 3 * 512 * 2048 * 2)
-    paper = lambda budget: plan_slots(budget, local_world_size=8, slot_bytes=one, num_workers=8,  # noqa: E731
+    paper = lambda budget: plan_slots(budget, local_world_size=8, slot_bytes=one, num_workers=8,
                                       prefetch_factor=2)
     assert paper(0.5 * 2**40).slots_per_worker == 3 and paper(0.5 * 2 * 2**30).slots_per_worker == 0
 
@@ -179,13 +174,13 @@ def fresh_slot_accounting(monkeypatch):
 
 
 def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_one_line_and_same_batches(
-        cache, capsys, monkeypatch, fresh_slot_accounting):
+        trainer_cache, caplog, monkeypatch, fresh_slot_accounting):
     """Through the real loader: a budget of 1 KiB falls back to the DataLoader's own transfer and says so in
     one line (once, however many loaders); 4 local ranks splitting room for 4.5 slots per rank get 2 slots
     at prefetch 1. Every way gives the batches of the full slot path, epoch after epoch."""
     from latentwam.shared_slots import SlotLoader, size_slots, slot_bytes
 
-    path, _, _ = cache
+    path, _, _ = trainer_cache
     ds_n = 10
     one = slot_bytes(CacheDataset(str(path)).slot_shapes(), 4)
     base = DataConfig(num_workers=2, start_method="forkserver", prefetch_factor=2, shared_batches=True)
@@ -198,10 +193,15 @@ def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_on
         return build_loader(CacheDataset(str(path), np.arange(ds_n)), sampler, batch_size=4, cfg=cfg, device=cpu,
                             drop_last=False), sampler
 
+    def warnings() -> list[str]:
+        said = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+        caplog.clear()
+        return said
+
     loaders = {"fallback": make(tiny), "fallback again": make(tiny)}
-    err = capsys.readouterr().err.splitlines()
+    err = warnings()
     assert len(err) == 1, err
-    assert re.fullmatch(r"warning: data\.shared_batches is off for this run .*need at least 0\.\d\d GiB of /dev/shm "
+    assert re.fullmatch(r"data\.shared_batches is off for this run .*need at least 0\.\d\d GiB of /dev/shm "
                         r"per rank \(2 workers x 2 slots x [\d.]+ MB micro-batch\) but this rank's share is 0\.00 GiB "
                         r"\(data\.shm_budget_gb 9\.53674e-07 GiB / LOCAL_WORLD_SIZE 1\); raise data\.shm_budget_gb or "
                         r"/dev/shm \(docker: --shm-size\)", err[0]), err[0]
@@ -209,8 +209,8 @@ def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_on
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
     loaders["4 local ranks"] = make(split)
     assert loaders["4 local ranks"][0].slots.slots_per_worker == 2 and loaders["4 local ranks"][0].prefetch_factor == 1
-    err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and err[0].startswith("warning: data.prefetch_factor lowered from 2 to 1 for this loader: "
+    err = warnings()
+    assert len(err) == 1 and err[0].startswith("data.prefetch_factor lowered from 2 to 1 for this loader: "
                                                "2 shared batch slots per worker fit"), err
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "8")  # room for 1.1 slots: not enough
     assert size_slots(CacheDataset(str(path)), batch_size=4, cfg=split, pin=False).slots_per_worker == 0
@@ -237,14 +237,14 @@ def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_on
                     assert torch.equal(a[k], b[k]), (name, epoch, k)
 
 
-def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(cache, fresh_slot_accounting):
+def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(trainer_cache, fresh_slot_accounting):
     """The fewest slots the loader takes (slots_needed) still leave the previous batch unchanged while the
     caller works on the next one, with the workers given time to fill every slot they may."""
     import time
 
     from latentwam.shared_slots import slots_needed
 
-    path, _, _ = cache
+    path, _, _ = trainer_cache
     for workers, prefetch in ((1, 2), (2, 2), (2, 1)):
         cfg = DataConfig(num_workers=workers, prefetch_factor=prefetch, start_method="forkserver")
         loader = build_loader(CacheDataset(str(path), np.arange(16)), EpochSampler(16, seed=1), batch_size=2,
@@ -263,10 +263,10 @@ def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(cache, fresh_
         del loader, prev, b
 
 
-def test_keeping_slot_batches_is_refused_not_silently_overwritten(cache):
+def test_keeping_slot_batches_is_refused_not_silently_overwritten(trainer_cache):
     from latentwam.shared_slots import SharedBatchRetainedError
 
-    path, _, _ = cache
+    path, _, _ = trainer_cache
     cfg = DataConfig(num_workers=1, start_method="forkserver", prefetch_factor=1, shared_batches=True)
     loader = build_loader(CacheDataset(str(path), np.arange(16)), EpochSampler(16, seed=0), batch_size=2, cfg=cfg,
                           device=torch.device("cpu"))
@@ -278,8 +278,8 @@ def test_keeping_slot_batches_is_refused_not_silently_overwritten(cache):
     assert len(kept) == 8
 
 
-def test_cache_built_for_another_config_is_refused_naming_the_field(cache):
-    path, _, _ = cache
+def test_cache_built_for_another_config_is_refused_naming_the_field(trainer_cache):
+    path, _, _ = trainer_cache
     reader = CacheReader(path, images=False, features=False)
     exp = load_experiment("configs/demo.yaml")
     check_cache_compatible(str(path), reader.layout, exp.model)  # the demo config fits

@@ -9,11 +9,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pipeline import demo_events
+from demoworld import events as demo_events
+from demoworld.dataset import write_demo_dataset
+from demoworld.ego import FUTURE_EVENTS
+from demoworld.errors import DemoDataError
+from navsim_io.images import load_image
+from navsim_io.logs import load_log, read_log
 from pipeline.cli import main
-from pipeline.demo_world import FUTURE_EVENTS, DemoDataError, write_demo_dataset
-from pipeline.geometry import ego2cam_matrix, project_points, quaternion_to_rotation
-from pipeline.navsim_logs import load_image, load_log, read_log
+from wamcore.rigid import ego2cam_matrix, project_points, quaternion_to_rotation
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,13 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
+from demoworld.dataset import write_demo_dataset
+from demoworld.errors import DemoDataError
+from navsim_io.images import load_image
+from navsim_io.logs import ALL_CAMERAS, load_log, read_log
 from pipeline.cli import main
-from pipeline.demo_world import DemoDataError, write_demo_dataset
-from pipeline.geometry import ego2cam_matrix, project_points, quaternion_to_rotation
-from pipeline.navsim_logs import ALL_CAMERAS, load_image, load_log, read_log
 from pipeline.splits import SampleConfig, build_sample, resolve_split
+from wamcore.rigid import ego2cam_matrix, project_points, quaternion_to_rotation
 
 
 def test_layout_and_split_files(demo_dataset):
@@ -78,7 +80,8 @@ def test_future_trajectory_is_visible_on_the_road(demo_dataset):
             # Image rectangles (padded) of the annotated vehicles: they hide the road behind them.
             occluders = []
             for x, y, zc, ln, wd, ht, yaw in raw[i]["anns"]["gt_boxes"]:
-                corners = np.array([[sx * ln / 2, sy * wd / 2, sz * ht / 2] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+                corners = np.array([[sx * ln / 2, sy * wd / 2, sz * ht / 2]
+                                    for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
                 rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
                 cuv, cz = project_points(cam.intrinsic, e2c, corners @ rz.T + [x, y, zc])
                 if (cz > 0).all():

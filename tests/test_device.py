@@ -8,7 +8,6 @@ no GPU.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -18,11 +17,9 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from _trainer_cache import FAST, ensure_trainer_cache
+from _trainer_cache import FAST
 from cache.shard_writer import CacheWriter
 from latentwam.cli import main as wam_train
-from latentwam.config import load_experiment
-from latentwam.train import run
 from pipeline.build_config import BuildConfig
 from pipeline.cli import main as wam_cache
 from wamcore.device import DeviceError, DeviceUnavailableError, parse_device_spec, resolve_device
@@ -95,14 +92,9 @@ def test_cuda_resolves_to_the_gpu_or_names_the_fix():
 
 
 @pytest.fixture(scope="module")
-def trained(demo_dataset, tmp_path_factory):
-    """(cache, checkpoint run directory): the shared tiny trainer cache and a 1-step run on it."""
-    path, _, test_logs = ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
-    out = tmp_path_factory.mktemp("device_run")
-    experiment = load_experiment(REPO / "configs/demo.yaml",
-                                 [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=1"])
-    run(experiment, path, out, progress=False)
-    return path, out
+def trained(trainer_cache, trained_run):
+    """(cache, checkpoint run directory): the session's trainer cache and its 2-step run."""
+    return trainer_cache[0], trained_run
 
 
 def _no_gpu(prog: str, module: str, *args, env=None) -> subprocess.CompletedProcess:
@@ -133,7 +125,7 @@ def test_wam_train_commands_device_cuda_is_one_line(trained, tmp_path):
         "predict": ["predict", "--checkpoint", ckpt, "--cache", cache, "--out", tmp_path / "submission.pkl"],
         "visualize": ["visualize", "--checkpoint", ckpt, "--cache", cache, "--out", tmp_path / "attention.png"],
     }
-    for name, args in commands.items():
+    for args in commands.values():
         res = _no_gpu("wam-train", "latentwam.cli", *args, "--device", "cuda")
         _assert_one_error_line(res, "wam-train", "--device")
     assert not any(tmp_path.iterdir())  # no pickle, no picture

@@ -83,7 +83,8 @@ def test_facebookresearch_pth_round_trip_with_chunked_blocks(tmp_path):
     plain = tmp_path / "dinov2_vitb14_pretrain.pth"
     torch.save(sd, plain)
     # A training checkpoint: wrapped, prefixed, blocks nested as blocks.{chunk}.{i} with global indices.
-    chunked = {f"backbone.{k.replace('blocks.1.', 'blocks.1.1.').replace('blocks.0.', 'blocks.0.0.')}": v for k, v in sd.items()}
+    chunked = {f"backbone.{k.replace('blocks.1.', 'blocks.1.1.').replace('blocks.0.', 'blocks.0.0.')}": v
+               for k, v in sd.items()}
     wrapped = tmp_path / "training_checkpoint.pth"
     torch.save({"teacher": chunked, "iteration": torch.tensor(7)}, wrapped)
     x = _images(1)

@@ -10,16 +10,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.demo_world import navsim_like_rig
-from pipeline.errors import ImageError
-from pipeline.geometry import (
-    PreprocessConfig,
+from cache.errors import CachePreprocessError
+from cache.preprocess import PreprocessConfig, adjust_intrinsics, crop_offsets, preprocess_image
+from demoworld.rig import navsim_like_rig
+from navsim_io.images import load_image
+from wamcore.config import ConfigError, from_dict
+from wamcore.rigid import (
     absolute_to_relative_se2,
-    adjust_intrinsics,
     cam2ego_matrix,
-    crop_offsets,
     ego2cam_matrix,
-    preprocess_image,
     project_points,
     quaternion_from_yaw_pitch_roll,
     quaternion_to_rotation,
@@ -28,8 +27,6 @@ from pipeline.geometry import (
     relative_to_absolute_se2,
     wrap_angle,
 )
-from pipeline.navsim_logs import load_image
-from wamcore.config import ConfigError, from_dict
 
 # ---------------------------------------------------------------------------------------------------
 # The dot test: project 3-D points with (K, T), render them into a full-size image, run the project's
@@ -169,9 +166,9 @@ def test_preprocess_config_loads_from_yaml_data():
 
 
 def test_preprocess_rejects_wrong_image_size():
-    with pytest.raises(ImageError, match="source size"):
+    with pytest.raises(CachePreprocessError, match="source size"):
         preprocess_image(np.zeros((270, 480, 3), np.uint8), PreprocessConfig())
-    with pytest.raises(ImageError, match="uint8"):
+    with pytest.raises(CachePreprocessError, match="uint8"):
         preprocess_image(np.zeros((1080, 1920, 3), np.float32), PreprocessConfig())
 
 
@@ -242,7 +239,8 @@ def test_se2_matches_homogeneous_matrices(pose, origin):
     np.testing.assert_allclose(local[:2], rel[:2, 2], atol=1e-9)
     assert abs(wrap_angle(local[2] - math.atan2(rel[1, 0], rel[0, 0]))) < 1e-9
     # x forward, y left: a point 1 m ahead of a north-facing origin has local (1, 0).
-    np.testing.assert_allclose(absolute_to_relative_se2(np.array([[0.0, 1.0, 0.0]]), np.array([0.0, 0.0, math.pi / 2]))[0],
+    np.testing.assert_allclose(absolute_to_relative_se2(np.array([[0.0, 1.0, 0.0]]),
+                                                        np.array([0.0, 0.0, math.pi / 2]))[0],
                                [1.0, 0.0, -math.pi / 2], atol=1e-12)
 
 

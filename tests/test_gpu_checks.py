@@ -173,7 +173,7 @@ def _smoke_log(out: Path) -> str:
 def test_bench_train_runs_the_real_trainer_eager_and_compiled_on_cpu(smoke):
     assert "train rc 0" in (smoke / "logs.txt").read_text(), _smoke_log(smoke)
     res = json.loads((smoke / "train.json").read_text())
-    assert res["trainer_compile_option"] is True and res["settings"]["compile_backend"] == "aot_eager"
+    assert "trainer_compile_option" not in res and res["settings"]["compile_backend"] == "aot_eager"
     assert set(res["caches"]) == {"float16", "int8"}
     for cache in res["caches"].values():
         assert cache["samples"] == 6 and cache["frames"] > 0 and cache["build_s"] > 0
@@ -199,6 +199,13 @@ def test_bench_plan_times_eager_and_compiled_planning_on_cpu(smoke):
     for v in res["variants"].values():
         assert v["calls"] == 5 and 0 < v["min_ms"] <= v["median_ms"] <= v["p90_ms"] and v["first_call_s"] > 0
     assert res["variants"]["compile"]["max_abs_diff_vs_eager_m"] < 1e-3  # the same plan, compiled
+    # Per-module latency: the encoder and the trajectory decoder alone, with the inputs plan_current gives them.
+    modules = res["modules"]
+    assert list(modules) == ["encoder", "trajectory_decoder"]
+    for m in modules.values():
+        assert m["calls"] == 5 and 0 < m["min_ms"] <= m["median_ms"] <= m["p90_ms"]
+    # Planning runs the encoder, so it cannot be faster than the encoder alone by much.
+    assert res["variants"]["eager"]["median_ms"] > 0.5 * modules["encoder"]["median_ms"]
 
 
 @pytest.mark.slow
@@ -218,6 +225,7 @@ def test_gpu_report_prints_one_table_of_the_smoke_results(smoke, tmp_path):
     assert "| train | step | ok in 75 s (limit 280 s) |" in text and "| teacher | step | TIMED OUT" in text
     assert re.search(r"\| train \| fp16_eager \| eager: [0-9.]+ samples/s, data wait [0-9.]+%, MFU -", text)
     assert re.search(r"\| plan \| compile \(batch 1, fp32\) \| median [0-9.]+ ms, p90 [0-9.]+ ms", text)
+    assert re.search(r"\| plan \| encoder alone \(batch 1, fp32, eager\) \| median [0-9.]+ ms, p90", text)
     assert "| build | results | none: the step wrote no build.json |" in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"]["teacher"] == {"rc": 124, "seconds": 55, "limit_s": 55}

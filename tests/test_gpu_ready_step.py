@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch.overrides import TorchFunctionMode
 
-from _trainer_cache import FAST, ensure_trainer_cache
+from _trainer_cache import FAST
 from latentwam.config import load_experiment
 from latentwam.dataset import CacheDataset, build_loader
 from latentwam.losses import compute_losses
@@ -45,20 +45,15 @@ class HostReadCounter(TorchFunctionMode):
         return func(*args, **(kwargs or {}))
 
 
-@pytest.fixture(scope="module")
-def cache(demo_dataset, tmp_path_factory):
-    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
-
-
 def _experiment(test_logs, *extra):
     return load_experiment(REPO / "configs/demo.yaml",
                            [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=6", *extra])
 
 
-def _reads_per_step(cache, out: Path, *extra: str) -> list[list[str]]:
+def _reads_per_step(trainer_cache, out: Path, *extra: str) -> list[list[str]]:
     """Host reads during the real train_step's non-logging optimiser steps 2 and 3 (step 1 warms up; step 4
     starts the next epoch, whose DataLoader iterator draws its workers' seed as a CPU tensor)."""
-    path, _, test_logs = cache
+    path, _, test_logs = trainer_cache
     experiment = _experiment(test_logs, "train.log_every=1000", *extra)
     ts = setup(experiment, str(path), out, init_distributed("cpu"), resume=False)
     ts.batches = start_batches(ts)
@@ -72,22 +67,22 @@ def _reads_per_step(cache, out: Path, *extra: str) -> list[list[str]]:
     return reads
 
 
-def test_a_training_step_reads_nothing_on_the_host_but_the_non_finite_check(cache, tmp_path):
+def test_a_training_step_reads_nothing_on_the_host_but_the_non_finite_check(trainer_cache, tmp_path):
     """Non-logging optimiser steps of the real train_step with gradient accumulation (2 micro-steps): the
     foreach AdamW of the CPU needs one read (is the gradient norm finite?), the fused AdamW none (it skips a
     non-finite step on the device). Before this change a step read 13 values per micro-step plus one."""
-    foreach = _reads_per_step(cache, tmp_path / "foreach", "train.fused_optimizer=off")
+    foreach = _reads_per_step(trainer_cache, tmp_path / "foreach", "train.fused_optimizer=off")
     assert foreach == [["__bool__"]] * 2, foreach
-    fused = _reads_per_step(cache, tmp_path / "fused", "train.fused_optimizer=on")
+    fused = _reads_per_step(trainer_cache, tmp_path / "fused", "train.fused_optimizer=on")
     assert fused == [[]] * 2, fused
 
 
 @pytest.mark.parametrize("fused", ["off", "on"])
-def test_a_non_finite_gradient_stops_the_run_before_a_checkpoint_holds_it(cache, tmp_path, fused):
+def test_a_non_finite_gradient_stops_the_run_before_a_checkpoint_holds_it(trainer_cache, tmp_path, fused):
     """An L_traj weight of 1e38 overflows float32: the first step's gradient norm is not finite. The run stops
     with one error naming the step, whether the optimiser checks on the host (foreach) or skips the update on
     the device and the log step reads it (fused), and writes no checkpoint."""
-    path, _, test_logs = cache
+    path, _, test_logs = trainer_cache
     experiment = _experiment(test_logs, "loss.traj_weight=1e38", f"train.fused_optimizer={fused}",
                              "train.log_every=2", "train.checkpoint_every=1")
     with pytest.raises(TrainingError, match="step 1: non-finite gradient norm"):
@@ -126,12 +121,12 @@ class LateCopier:
         return 0.0
 
 
-def test_prefetching_never_lets_a_slot_be_refilled_before_its_copy_has_ended(cache):
+def test_prefetching_never_lets_a_slot_be_refilled_before_its_copy_has_ended(trainer_cache):
     """One DataLoader worker with shared slots (the fewest slots that work: a slot is refilled once the batch
     after the next is requested) behind the prefetcher, copies ending as late as allowed: every batch arrives
     with exactly the bytes a direct read gives, and the log shows batch n's copy ended before batch n + 2 was
     requested from the loader."""
-    path, _, _ = cache
+    path, _, _ = trainer_cache
     experiment = load_experiment(REPO / "configs/demo.yaml", ["data.num_workers=1", "data.prefetch_factor=1",
                                                               "data.start_method=forkserver"])
     dataset = CacheDataset(str(path), np.arange(12), features=True)
@@ -216,11 +211,11 @@ def test_under_bf16_autocast_the_encoder_residual_stream_stays_bf16():
 
 
 @pytest.mark.slow
-def test_a_compiled_run_trains_like_the_eager_one(cache, tmp_path):
+def test_a_compiled_run_trains_like_the_eager_one(trainer_cache, tmp_path):
     """train.compile=on (regional: every ViT block compiled in place, and the loss; backend aot_eager, which
     traces exactly what inductor would get) trains 2 steps with the eager run's losses, to float32 rounding of
     the reassociated backward."""
-    path, _, test_logs = cache
+    path, _, test_logs = trainer_cache
     runs = {}
     for mode in ("off", "on"):
         experiment = _experiment(test_logs, f"train.compile={mode}", "train.compile_backend=aot_eager",

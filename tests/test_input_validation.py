@@ -8,6 +8,7 @@ is kept.
 
 from __future__ import annotations
 
+import logging
 import json
 import os
 import pickle
@@ -27,8 +28,9 @@ from cache.verify import verify_cache
 from pipeline.build import run_build
 from pipeline.build_config import BuildConfig
 from pipeline.cli import main
-from pipeline.errors import DuplicateTokenError, ImageError, SplitError
-from pipeline.navsim_logs import image_path_problem, load_image
+from navsim_io.errors import DuplicateTokenError, ImageError
+from navsim_io.images import image_path_problem, load_image
+from pipeline.errors import SplitError
 from pipeline.splits import TIMESTAMP_STEP_TOLERANCE_S, load_scene_filter
 
 CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
@@ -99,7 +101,7 @@ def test_corrupt_jpeg_payload_is_recorded_as_corrupt_image(demo_dataset, tmp_pat
     assert str(jpg) in str(info.value)
 
     out = tmp_path / "c.zarr"
-    run_build(_config(ds, out), log=lambda s: None)
+    run_build(_config(ds, out))
     frames = read_frames_table(out)
     row = _frame_row(out, log)[5]
     assert frames.reason[row] == schema.REASON_CORRUPT_IMAGE and not frames.valid[row]
@@ -123,7 +125,7 @@ def test_duplicate_token_in_a_log_or_across_logs_is_an_error_naming_both_entries
 
     pkl = _edit_log(ds, a, same_log)
     with pytest.raises(DuplicateTokenError) as info:
-        run_build(_config(ds, tmp_path / "dup.zarr"), log=lambda s: None)
+        run_build(_config(ds, tmp_path / "dup.zarr"))
     e = info.value
     assert (e.path, e.index, e.other_path, e.other_index) == (str(pkl), 3, str(pkl), 7)
     assert f"token {original[3]['token']}" in str(e) and "entries 3 and 7" in str(e) and str(pkl) in str(e)
@@ -148,7 +150,7 @@ def test_duplicate_token_in_a_log_or_across_logs_is_an_error_naming_both_entries
 # Timestamp steps
 
 
-def test_timestamp_gaps_and_swaps_exclude_the_windows_they_fall_in(demo_dataset, tmp_path):
+def test_timestamp_gaps_and_swaps_exclude_the_windows_they_fall_in(demo_dataset, tmp_path, caplog):
     ds = _copy(demo_dataset, tmp_path)
     a, b = sorted(ds.train_logs)
 
@@ -164,9 +166,10 @@ def test_timestamp_gaps_and_swaps_exclude_the_windows_they_fall_in(demo_dataset,
 
     _edit_log(ds, a, gap)
     _edit_log(ds, b, lambda f: (swap(f), jitter(f)))
-    messages: list[str] = []
     out = tmp_path / "t.zarr"
-    run_build(_config(ds, out), log=messages.append)
+    with caplog.at_level(logging.INFO, logger="pipeline"):
+        run_build(_config(ds, out))
+    messages = [r.getMessage() for r in caplog.records]
     # A sample (current frame c) spans log frames c-3 .. c+8; scenes have current frames 3 .. 9.
     gap_hit = [c for c in range(3, 10) if c - 3 <= 11 and c + 8 >= 12]  # 4 .. 9
     swap_hit = [c for c in range(3, 10) if c + 8 >= 15]  # 7 .. 9 (both steps 14->15->16->17 are off)
@@ -233,7 +236,7 @@ def test_image_paths_outside_the_sensor_root_are_recorded_and_never_read(demo_da
         load_image(sensor, str(outside))
 
     out = tmp_path / "p.zarr"
-    run_build(_config(ds, out), log=lambda s: None)
+    run_build(_config(ds, out))
     frames = read_frames_table(out)
     rows = _frame_row(out, log)
     for li, path in ((6, str(outside)), (8, climbing)):
@@ -264,7 +267,7 @@ def test_a_bad_field_invalidates_only_what_depends_on_it(demo_dataset, tmp_path)
 
     _edit_log(ds, log, damage)
     out = tmp_path / "f.zarr"
-    run_build(_config(ds, out), log=lambda s: None)
+    run_build(_config(ds, out))
     frames = read_frames_table(out)
     rows = _frame_row(out, log)
     assert [frames.reason[rows[li]] for li in (6, 12, 13, 14)] == [
@@ -290,3 +293,34 @@ def test_a_bad_field_invalidates_only_what_depends_on_it(demo_dataset, tmp_path)
     rep = _report(out)
     assert rep["num_frames_without_ego_status"] == 1 and rep["frames_without_ego_status"][0]["frame"] == rows[13]
     assert verify_cache(out).ok
+
+
+def test_the_build_summary_counts_the_frames_that_got_a_recorded_problem(demo_dataset, tmp_path):
+    """A frame whose ego dynamics are non-finite keeps reason ``ok`` (its images are fine) and was listed only
+    in build_report.json while the console said ``frames: ok ...``: the summary counts every frame with a
+    recorded problem, by reason, the ok ones by what they lost."""
+    ds = _copy(demo_dataset, tmp_path)
+    log = sorted(ds.train_logs)[0]
+
+    def damage(frames):
+        frames[13]["ego_dynamic_state"] = np.array([np.nan, 0.0, 0.0, 0.0])  # ok, without an ego status
+        frames[11]["roadblock_ids"] = None  # ok, without a route
+        del frames[12]["cams"]["CAM_R0"]  # missing_camera
+
+    _edit_log(ds, log, damage)
+    out = tmp_path / "s.zarr"
+    w, h = ds.image_size
+    r = CliRunner().invoke(main, ["build", "--split", ds.train_split, "--data-root", str(ds.root), "--devkit-root",
+                                  str(ds.devkit_root), "--out", str(out), "--teacher", "tiny", "--teacher-option",
+                                  "feature_dim=16", "--frames-per-shard", "8", "--workers", "0", "--source-size",
+                                  f"{w}x{h}"], prog_name="wam-cache")
+    assert r.exit_code == 0, (r.output, r.exception)
+    lines = r.stderr.splitlines()
+    frames_line = next(line for line in lines if line.startswith("  frames: "))
+    assert "missing_camera 1" in frames_line, r.stderr
+    recorded = [line for line in lines if "recorded problem" in line]
+    assert len(recorded) == 1, r.stderr
+    assert "3 frames" in recorded[0] and "missing_camera 1" in recorded[0], recorded[0]
+    assert "ok without ego status 1" in recorded[0] and "ok without route 1" in recorded[0], recorded[0]
+    assert schema.BUILD_REPORT in recorded[0], recorded[0]
+    assert _report(out)["num_frames_without_ego_status"] == 1

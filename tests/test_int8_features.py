@@ -5,7 +5,8 @@ the shared float16 trainer cache of the same logs (same teacher, same crops). Th
 what it is, and its arrays read by plain zarr and dequantised with the documented formula equal what the
 trainer's path delivers (codes + scales from the reader, dequantised on the device by
 latentwam.teacher_features) and stay within half a code step of the float16 features; L_align on the same
-student output differs by < 1e-3; a run trains on it through DataLoader workers with shared slots and evaluates on it; and resuming
+student output differs by < 1e-3; a run trains on it through DataLoader workers with shared slots and evaluates
+on it; and resuming
 the float16 store with --feature-dtype int8 is refused naming the field.
 """
 
@@ -87,7 +88,7 @@ def test_plain_zarr_dequantised_equals_the_trainer_path_and_stays_near_float16(c
     b = reader.get_batch(np.arange(len(reader)))
     assert b["features"].dtype == np.int8 and b["feature_scale"].dtype == np.float32
     x = teacher_features({k: torch.from_numpy(v) for k, v in b.items()}).numpy()  # (B, T, M, S, D)
-    sf = reader._open()[schema.SAMPLE_FRAMES][np.arange(len(reader))]
+    sf = reader._open().small[schema.SAMPLE_FRAMES][np.arange(len(reader))]
     hits = 0
     for i, t in zip(*np.nonzero(np.isin(sf, frames) & b["frame_mask"])):
         np.testing.assert_array_equal(x[i, t], plain[list(frames).index(sf[i, t])])

@@ -221,7 +221,7 @@ def test_checkpoint_rotation_removes_temp_files_of_killed_saves(demo_dataset, tm
                 "train.max_steps=2"]
     sets = [a for s in settings for a in ("--set", s)]
     r = _cli(TRAIN_CLI, "run", "--config", REPO / "configs/demo.yaml", "--cache", path, "--out", out, "--quiet",
-             *sets, "--set", "train.stop_at_step=1")
+             *sets, "--set", "train.pause_after_step=1")
     assert r.returncode == 0, r.stderr
     ckpts = out / "checkpoints"
     dead, host = _dead_pid(), socket.gethostname()

@@ -8,10 +8,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cache.sample import wrap_angle
 from latentwam.config import load_experiment
 from latentwam.losses import LossConfig, compute_losses, loss_masks, valid_fractions
 from wamcore.config import ConfigError
+from wamcore.rigid import wrap_angle
 
 ROOT = Path(__file__).resolve().parents[1]
 B, T, M, S, DG, L, D = 2, 4, 3, 6, 8, 5, 4

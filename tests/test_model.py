@@ -302,7 +302,8 @@ def test_ema_update_math(demo_cfg):
     model.update_ema(0.9)
     for n in online:
         torch.testing.assert_close(target[n], 0.9 * before[n] + 0.1 * online[n])
-    torch.testing.assert_close(model.target_ego_encoder.proj.weight, 0.9 * before_ego + 0.1 * model.ego_encoder.proj.weight)
+    torch.testing.assert_close(model.target_ego_encoder.proj.weight,
+                               0.9 * before_ego + 0.1 * model.ego_encoder.proj.weight)
     snap = {n: p.clone() for n, p in target.items()}
     model.update_ema(1.0)
     assert all(torch.equal(target[n], snap[n]) for n in target)
@@ -331,7 +332,7 @@ def test_ema_momentum_schedule():
     "sections",
     [
         {},
-        {"encoder": {"compression": False}, "world_model": {"enabled": False}, "ego": {"supervision": False}},
+        {"encoder": {"use_scene_queries": False}, "world_model": {"enabled": False}, "ego": {"supervision": False}},
         {"geometry": {"mode": "concat"}},
         {"geometry": {"mode": "off"}, "ego": {"supervision": False}},
         {"world_model": {"frame_offsets": (0, 8)}},
@@ -340,8 +341,8 @@ def test_ema_momentum_schedule():
         {"encoder": {"shared_projection": False}},
         {"encoder": {"shared_projection": False}, "geometry": {"mode": "off"}},
     ],
-    ids=["full", "no-compression", "geometry-concat", "geometry-off-no-ego", "offsets-0-8", "offsets-stride-2", "lora",
-         "two-projections", "two-projections-geometry-off"],
+    ids=["full", "no-scene-queries", "geometry-concat", "geometry-off-no-ego", "offsets-0-8", "offsets-stride-2",
+         "lora", "two-projections", "two-projections-geometry-off"],
 )
 def test_ablation_switches_run(demo_cfg, sections):
     cfg = with_model(demo_cfg.model, **sections)
@@ -403,7 +404,7 @@ def test_pretrained_backbone_weights_are_loaded(demo_cfg, tmp_path):
 
 def test_config_cross_checks_name_the_field(demo_cfg):
     with pytest.raises(ConfigError, match="model.world_model.enabled"):
-        with_model(demo_cfg.model, encoder={"compression": False})
+        with_model(demo_cfg.model, encoder={"use_scene_queries": False})
     with pytest.raises(ConfigError, match="frame_offsets"):
         with_model(demo_cfg.model, world_model={"frame_offsets": (-3, 4, 8)})
     with pytest.raises(ConfigError, match="rope_dims"):

@@ -18,28 +18,17 @@ import numpy as np
 import pytest
 import yaml
 
-from _trainer_cache import ensure_trained_checkpoint, ensure_trainer_cache
 from cache.index import read_samples_table
 from latentwam.evaluate import predict
 from navsim_agent import navsim_types as nt
 from navsim_agent.agent import LatentWAMAgent, agent_config_path
 from navsim_agent.agent_input import agent_input_from_log
 from navsim_agent.errors import AgentError, AgentInputError
-from pipeline.navsim_logs import load_log
+from navsim_io.logs import load_log
 
 @pytest.fixture(scope="module")
-def cache(demo_dataset, tmp_path_factory):
-    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture(scope="module")
-def trained(cache, tmp_path_factory):
-    return ensure_trained_checkpoint(cache, tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture(scope="module")
-def agent(trained):
-    a = LatentWAMAgent(str(trained), device="cpu")
+def agent(trained_run):
+    a = LatentWAMAgent(str(trained_run), device="cpu")
     a.initialize()
     return a
 
@@ -57,9 +46,9 @@ def _plans(agent, inputs):
     return {t: agent.compute_trajectory(ai) for t, ai in inputs.items()}
 
 
-def test_agent_trajectories_equal_predict_on_the_cache_for_every_token(demo_dataset, cache, trained, agent):
-    path = cache[0]
-    expected = predict(str(trained), str(path))  # token -> (8, 3), batches of 8 from the cache's crops
+def test_agent_trajectories_equal_predict_on_the_cache_for_every_token(demo_dataset, trainer_cache, trained_run, agent):
+    path = trainer_cache[0]
+    expected = predict(str(trained_run), str(path))  # token -> (8, 3), batches of 8 from the cache's crops
     plans = _plans(agent, _inputs(demo_dataset, path, agent))
     assert set(plans) == set(expected) and len(plans) >= 20
     worst = 0.0
@@ -69,7 +58,7 @@ def test_agent_trajectories_equal_predict_on_the_cache_for_every_token(demo_data
         worst = max(worst, float(np.abs(traj.poses - expected[token]).max()))
     assert worst < 1e-4, worst
     # The comparison can fail: the same inputs with the views in another order plan something else.
-    swapped = LatentWAMAgent(str(trained), device="cpu")
+    swapped = LatentWAMAgent(str(trained_run), device="cpu")
     swapped.initialize()
     swapped.cameras = swapped.cameras[::-1]
     token = next(iter(plans))
@@ -77,15 +66,15 @@ def test_agent_trajectories_equal_predict_on_the_cache_for_every_token(demo_data
     assert float(np.abs(other - expected[token]).max()) > 1e-3
 
 
-def test_sensor_config_asks_for_exactly_the_cameras_and_frame_the_agent_uses(demo_dataset, cache, agent):
+def test_sensor_config_asks_for_exactly_the_cameras_and_frame_the_agent_uses(demo_dataset, trainer_cache, agent):
     sc = agent.get_sensor_config()
     # navsim's 4 history frames, the current one last: L0, F0, R0 of index 3, nothing else, no LiDAR.
     assert {f.name: getattr(sc, f.name) for f in dataclasses.fields(sc)} == {
         "cam_f0": [3], "cam_l0": [3], "cam_l1": False, "cam_l2": False, "cam_r0": [3], "cam_r1": False,
         "cam_r2": False, "cam_b0": False, "lidar_pc": False}
     assert agent.cameras == ["cam_l0", "cam_f0", "cam_r0"]  # the training cache's view order
-    token = read_samples_table(cache[0]).token[0]
-    ai = _inputs(demo_dataset, cache[0], agent, {token})[token]
+    token = read_samples_table(trainer_cache[0]).token[0]
+    ai = _inputs(demo_dataset, trainer_cache[0], agent, {token})[token]
     # The scene loader loads only what was asked for: earlier frames and other cameras have no image.
     assert all(getattr(c, f).image is None for c in ai.cameras[:-1] for f in nt.CAMERA_FIELDS)
     assert [f for f in nt.CAMERA_FIELDS if getattr(ai.cameras[-1], f).image is not None] == ["cam_f0", "cam_l0",
@@ -109,10 +98,10 @@ def test_sensor_config_asks_for_exactly_the_cameras_and_frame_the_agent_uses(dem
         getattr(ai.cameras[-1], f).image = kept
 
 
-def test_agent_input_follows_navsim_conventions(demo_dataset, cache, agent):
-    table = read_samples_table(cache[0])
+def test_agent_input_follows_navsim_conventions(demo_dataset, trainer_cache, agent):
+    table = read_samples_table(trainer_cache[0])
     token, log = table.token[3], table.log[3]
-    ai = _inputs(demo_dataset, cache[0], agent, {token})[token]
+    ai = _inputs(demo_dataset, trainer_cache[0], agent, {token})[token]
     assert len(ai.ego_statuses) == len(ai.cameras) == len(ai.lidars) == 4
     now = ai.ego_statuses[-1]
     np.testing.assert_allclose(now.ego_pose, 0.0, atol=1e-6)  # poses local to the current frame
@@ -126,9 +115,9 @@ def test_agent_input_follows_navsim_conventions(demo_dataset, cache, agent):
         agent_input_from_log(log_path, demo_dataset.sensor_root, "f" * 16, sensor_config=agent.get_sensor_config())
 
 
-def test_agent_refuses_what_it_cannot_plan(trained, agent):
+def test_agent_refuses_what_it_cannot_plan(trained_run, agent):
     with pytest.raises(AgentError, match="8 poses at 0.5 s"):
-        LatentWAMAgent(str(trained), trajectory_sampling=nt.TrajectorySampling(num_poses=10, interval_length=0.1))
+        LatentWAMAgent(str(trained_run), trajectory_sampling=nt.TrajectorySampling(num_poses=10, interval_length=0.1))
     ai = nt.AgentInput(ego_statuses=[], cameras=[], lidars=[])
     with pytest.raises(AgentInputError, match="num_history_frames"):
         agent.compute_trajectory(ai)

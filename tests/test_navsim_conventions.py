@@ -140,7 +140,7 @@ def _write_filter(path: Path, *, log_names=None, tokens=None) -> Path:
 def test_token_filters_validate_on_the_listed_scenes_and_keep_their_logs_out_of_training(trainer_cache, tmp_path):
     path, train_logs, test_logs = trainer_cache
     logs, tokens = _samples(path)
-    of_log = {log: [i for i, l in enumerate(logs) if l == log] for log in set(logs)}
+    of_log = {log: [i for i, name in enumerate(logs) if name == log] for log in set(logs)}
     picked = of_log[train_logs[0]][1:4]
     # Tokens only: validation is exactly those samples; no sample of their log is trained on.
     only_tokens = _write_filter(tmp_path / "tokens.yaml", tokens=[tokens[i] for i in picked])

@@ -10,12 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.errors import DataRootError, FrameError, ImageError, LogReadError, PipelineError, SplitError
-from cache.sample import CAMERAS, wrap_angle
-from pipeline.geometry import absolute_to_relative_se2, quaternion_to_rotation
-from pipeline.navsim_logs import (
+from cache.sample import CAMERAS
+from navsim_io.errors import DataRootError, FrameError, ImageError, LogReadError, NavsimInputError
+from navsim_io.images import load_image
+from navsim_io.logs import (
     ALL_CAMERAS,
-    load_image,
     load_log,
     logs_dir,
     parse_frame,
@@ -23,6 +22,8 @@ from pipeline.navsim_logs import (
     resolve_data_root,
     sensor_root,
 )
+from pipeline.errors import PipelineError, SplitError
+from wamcore.rigid import absolute_to_relative_se2, quaternion_to_rotation, wrap_angle
 
 
 def _log_path(ds, name=None):
@@ -83,7 +84,8 @@ def test_yaw_uses_pyquaternion_formula_on_pitched_and_rolled_frames(demo_dataset
         w, x, y, z = frame["ego2global_rotation"]
         textbook = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
         diffs.append(abs(wrap_angle(textbook - true_heading)))
-        np.testing.assert_allclose(quaternion_to_rotation(frame["ego2global_rotation"]), frame["ego2global"][:3, :3], atol=1e-12)
+        np.testing.assert_allclose(quaternion_to_rotation(frame["ego2global_rotation"]), frame["ego2global"][:3, :3],
+                                   atol=1e-12)
     assert max(diffs) > 1e-6
     pitch_roll = np.abs(truth.pitch_roll)
     assert pitch_roll.max() < 0.05 and pitch_roll.max() > 1e-3
@@ -147,7 +149,8 @@ def test_raw_frames_carry_navsim_keys(demo_dataset):
         assert keys <= set(frame)
         assert set(frame["cams"]) == set(ALL_CAMERAS)
         for cam in frame["cams"].values():
-            assert set(cam) == {"data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic", "distortion"}
+            assert set(cam) == {"data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic",
+                                "distortion"}
         assert len(frame["token"]) == 16 and int(frame["token"], 16) >= 0
         assert frame["log_name"] == demo_dataset.train_logs[0]
         assert isinstance(frame["timestamp"], int)
@@ -302,8 +305,9 @@ def test_images_load_as_rgb_and_bad_images_are_named(demo_dataset, tmp_path):
 
 def test_error_types_are_distinguishable():
     kinds = [DataRootError, SplitError, LogReadError, FrameError, ImageError]
-    for kind in kinds:
-        assert issubclass(kind, PipelineError) and issubclass(kind, ValueError)
+    for kind in kinds:  # the NAVSIM input's errors and the pipeline's own, each under its root
+        assert (issubclass(kind, PipelineError if kind is SplitError else NavsimInputError)
+                and issubclass(kind, ValueError))
     for a in kinds:
         for b in kinds:
             assert (a is b) == issubclass(a, b)

@@ -21,7 +21,7 @@ from click.testing import CliRunner
 
 from cache import sample as contract
 from pipeline.cli import main
-from pipeline.demo_world import DemoDataset, navtrain_style_frames, write_demo_dataset
+from demoworld.dataset import DemoDataset, navtrain_style_frames, write_demo_dataset
 from pipeline.splits import SPLIT_CONFIG_DIR
 
 
@@ -155,7 +155,7 @@ def test_navtrain_style_world_misses_exactly_the_images_it_did_not_write(tmp_pat
     for log in params["train_logs"] + params["test_logs"]:
         frames = pickle.loads((root / "navsim_logs" / "demo" / f"{log}.pkl").read_bytes())
         for i, frame in enumerate(frames):
-            for cam, entry in frame["cams"].items():
+            for entry in frame["cams"].values():
                 path = f"demo/{entry['data_path']}"
                 has_image = log in params["test_logs"] or i in history
                 assert (root / "sensor_blobs" / path).is_file() == has_image, path

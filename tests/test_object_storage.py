@@ -21,17 +21,16 @@ from click.testing import CliRunner
 pytest.importorskip("s3fs", reason="object-storage caches need the s3 extra (pip install -e '.[test]')")
 pytest.importorskip("moto", reason="the S3 test server is moto[server] (pip install -e '.[test]')")
 
-from cache import schema  # noqa: E402
-from cache.create import check_output_writable, create_store  # noqa: E402
-from cache.errors import CachePlanMismatchError, CacheWriteError  # noqa: E402
-from cache.location import CacheLocation  # noqa: E402
-from cache.reader import CacheReader, contiguous_runs  # noqa: E402
-from pipeline.build import run_build  # noqa: E402
-from pipeline.build_config import BuildConfig  # noqa: E402
-from pipeline.cli import main  # noqa: E402
+from cache import schema
+from cache.create import check_output_writable, create_store
+from cache.errors import CachePlanMismatchError, CacheWriteError
+from cache.location import CacheLocation
+from cache.reader import CacheReader, contiguous_runs
+from pipeline.build import run_build
+from pipeline.build_config import BuildConfig
+from pipeline.cli import main
 
-from _s3server import s3  # noqa: E402,F401 (s3 is a fixture)
-from test_cache_format import ReaderDataset, make_world  # noqa: E402
+from test_cache_format import ReaderDataset, make_world
 
 FPS = 3  # one log: 18 frames -> 6 shards
 
@@ -193,7 +192,7 @@ def test_creators_on_s3_agree_and_other_plans_or_foreign_data_are_refused(s3, tm
     def create():
         try:
             results.append(create_store(CacheLocation("s3://wam/race.zarr", opts), plan))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             errors.append(exc)
 
     threads = [threading.Thread(target=create) for _ in range(4)]
@@ -209,7 +208,8 @@ def test_creators_on_s3_agree_and_other_plans_or_foreign_data_are_refused(s3, tm
         create_store(CacheLocation("s3://wam/race.zarr", opts), other)
     # A creation in progress from another plan is refused before anything is written.
     busy = CacheLocation("s3://wam/busy.zarr", opts)
-    assert busy.create_bytes(schema.CREATE_CLAIM, json.dumps({"plan_sha256": other.fingerprint(), "host": "n7"}).encode())
+    assert busy.create_bytes(schema.CREATE_CLAIM,
+                             json.dumps({"plan_sha256": other.fingerprint(), "host": "n7"}).encode())
     with pytest.raises(CachePlanMismatchError, match="another process.*n7.*different plan"):
         create_store(busy, plan)
     assert busy.list_files() == {schema.CREATE_CLAIM: len(busy.read_bytes(schema.CREATE_CLAIM))}
@@ -222,4 +222,4 @@ def test_creators_on_s3_agree_and_other_plans_or_foreign_data_are_refused(s3, tm
     # A build into a bucket that is not there stops before planning.
     cfg = BuildConfig(out="s3://nosuch/c.zarr", split="x", storage_options=opts)
     with pytest.raises(CacheWriteError, match="nosuch"):
-        run_build(cfg, log=lambda s: None)
+        run_build(cfg)

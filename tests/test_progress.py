@@ -140,7 +140,8 @@ def test_resumed_run_counts_only_this_runs_work():
         assert "ETA 00:04" in out.getvalue()
         clock.advance(4.0)
         p.update(20)
-    assert out.getvalue().splitlines()[-1] == "train: 100/100 steps (100.0%) done: 40 steps this run in 00:08, 5.00 steps/s"
+    assert out.getvalue().splitlines()[-1] == ("train: 100/100 steps (100.0%) done: 40 steps this run in 00:08, "
+                                               "5.00 steps/s")
 
 
 def test_interrupted_run_keeps_its_last_state_and_eta():
@@ -165,7 +166,8 @@ def test_terminal_redraws_one_line():
     text = out.getvalue()
     assert text.count("\n") == 1 and text.endswith("\n")  # one line, ended when the bar closes
     assert text.count("\r") >= 3  # each state redrawn over the previous one
-    assert text.rstrip().split("\r")[-1].rstrip() == "eval: 3/3 samples (100.0%) done: 3 samples in 00:03, 1.00 samples/s"
+    assert text.rstrip().split("\r")[-1].rstrip() == ("eval: 3/3 samples (100.0%) done: 3 samples in 00:03, "
+                                                      "1.00 samples/s")
 
 
 def test_disabled_reporter_counts_silently():

@@ -18,18 +18,17 @@ from click.testing import CliRunner
 
 ray = pytest.importorskip("ray", reason="the Ray executor needs the ray extra (pip install -e '.[test]')")
 
-from cache import schema  # noqa: E402
-from cache.errors import CacheIncompleteError  # noqa: E402
-from cache.location import CacheLocation  # noqa: E402
-from cache.reader import CacheReader  # noqa: E402
-from cache.summary import describe  # noqa: E402
-from cache.verify import verify_cache  # noqa: E402
-from cache.shard_writer import CacheWriter  # noqa: E402
-from pipeline.build import run_build  # noqa: E402
-from pipeline.build_config import BuildConfig  # noqa: E402
-from pipeline.cli import main  # noqa: E402
+from cache import schema
+from cache.errors import CacheIncompleteError
+from cache.location import CacheLocation
+from cache.reader import CacheReader
+from cache.summary import describe
+from cache.verify import verify_cache
+from cache.shard_writer import CacheWriter
+from pipeline.build import run_build
+from pipeline.build_config import BuildConfig
+from pipeline.cli import main
 
-from _s3server import s3  # noqa: E402,F401 (s3 is a fixture)
 
 FPS = 3  # frames per shard: the 36 frames of the train logs -> 12 shards
 

@@ -11,9 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.errors import DataRootError, SampleError, SplitError
-from cache.sample import wrap_angle
-from pipeline.navsim_logs import read_log
+from navsim_io.errors import DataRootError
+from navsim_io.logs import read_log
+from pipeline.errors import SampleError, SplitError
+from wamcore.rigid import wrap_angle
 from pipeline.splits import (
     SampleConfig,
     SceneFilter,
@@ -99,7 +100,8 @@ def test_windowing_known_counts(window_logs):
     # Default frame_interval (None -> num_frames = 14): non-overlapping windows at 0, 14, 28, ... ; log_a's
     # windows 0 and 14 have current frames 3 and 17 without a route, log_f's window 0 current frame 3.
     scenes = filter_scenes(folder, SceneFilter())
-    assert [(s.log_name, s.frame_indices[0]) for s in scenes] == [("log_c", 0), ("log_e", 0), ("log_e", 14), ("log_e", 28)]
+    assert [(s.log_name, s.frame_indices[0]) for s in scenes] == [("log_c", 0), ("log_e", 0), ("log_e", 14),
+                                                                  ("log_e", 28)]
     assert scenes[1].token == "log_e-003" and scenes[1].frame_indices == tuple(range(14))
 
 
@@ -155,7 +157,7 @@ def test_filter_scenes_errors(tmp_path):
     folder = tmp_path / "logs"
     folder.mkdir()
     (folder / "broken.pkl").write_bytes(pickle.dumps([{"token": "a", "roadblock_ids": ["x"]}] * 20)[:30])
-    from pipeline.errors import LogReadError
+    from navsim_io.errors import LogReadError
 
     with pytest.raises(LogReadError, match="broken.pkl"):
         filter_scenes(folder, SceneFilter())
@@ -269,7 +271,8 @@ def test_split_names_its_scene_filter(tmp_path):
     (split_dir / "mini.yaml").write_text("defaults:\n  - scene_filter: all_scenes\n\ndata_split: mini\n")
     (split_dir / "scene_filter" / "all_scenes.yaml").write_text(
         "_target_: navsim.common.dataclasses.SceneFilter\n_convert_: 'all'\nnum_history_frames: 4\n"
-        "num_future_frames: 10\nframe_interval: null\nhas_route: true\nmax_scenes: null\nlog_names: null\ntokens: null\n"
+        "num_future_frames: 10\nframe_interval: null\nhas_route: true\nmax_scenes: null\n"
+        "log_names: null\ntokens: null\n"
     )
     (split_dir / "broken.yaml").write_text("data_split: mini\n")
     (split_dir / "dangling.yaml").write_text("defaults:\n- scene_filter: gone\ndata_split: mini\n")

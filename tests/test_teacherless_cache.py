@@ -18,7 +18,7 @@ import pytest
 import zarr
 from click.testing import CliRunner
 
-from _trainer_cache import FAST, FEATURE_DIM, ensure_trainer_cache
+from _trainer_cache import FAST, FEATURE_DIM
 from cache.errors import CacheNoFeaturesError
 from cache.reader import CacheReader
 from latentwam.cli import main as train_cli
@@ -72,22 +72,11 @@ def caches(demo_dataset, tmp_path_factory) -> tuple[Path, Path]:
     return full, none
 
 
-@pytest.fixture(scope="module")
-def trained(demo_dataset, tmp_path_factory) -> Path:
-    """Two steps of the demo config (geometry distillation on) on the shared trainer cache."""
-    path, _, test_logs = ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
-    out = tmp_path_factory.mktemp("teacherless_run") / "run"
-    r = _train("run", "--config", DEMO, "--cache", path, "--out", out, "--quiet",
-               *_sets(*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=2"))
-    assert r.exit_code == 0, r.stderr
-    return out
-
-
-def test_eval_predict_and_visualize_give_exactly_what_the_cache_with_a_teacher_gives(caches, trained, tmp_path):
+def test_eval_predict_and_visualize_give_exactly_what_the_cache_with_a_teacher_gives(caches, trained_run, tmp_path):
     full, none = caches
     reports = {}
     for c in (full, none):
-        r = _train("eval", "--checkpoint", trained, "--cache", c, "--json")  # vision check and ego MLP on
+        r = _train("eval", "--checkpoint", trained_run, "--cache", c, "--json")  # vision check and ego MLP on
         assert r.exit_code == 0, r.stderr
         reports[c] = json.loads(r.stdout)
         assert reports[c].pop("cache") == str(c)
@@ -101,7 +90,7 @@ def test_eval_predict_and_visualize_give_exactly_what_the_cache_with_a_teacher_g
         files = []
         for c in (full, none):
             out = tmp_path / f"{c.stem}{suffix}"
-            r = _train(command, "--checkpoint", trained, "--cache", c, "--out", out, "--device", "cpu")
+            r = _train(command, "--checkpoint", trained_run, "--cache", c, "--out", out, "--device", "cpu")
             assert r.exit_code == 0, r.stderr
             files.append(out.read_bytes())
         return files

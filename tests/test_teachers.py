@@ -101,7 +101,8 @@ def test_tiny_teacher_is_bit_identical_across_processes_and_rejects_weights():
         out = t(*_frame_inputs(b=2, seed=3))
         sd = t.model.state_dict()
         w = torch.cat([sd[k].flatten() for k in sorted(sd)])
-        sys.stdout.write(out.numpy().tobytes().hex()[:4000] + " " + str(out.double().sum().item()) + " " + w.numpy().tobytes().hex()[-4000:])
+        sys.stdout.write(out.numpy().tobytes().hex()[:4000] + " " + str(out.double().sum().item()) """
+        """+ " " + w.numpy().tobytes().hex()[-4000:])
         """
     )
 
@@ -175,7 +176,8 @@ def test_quaternion_is_xyzw_scalar_last_and_round_trips(axis, angle):
     rot = _rotation(axis_t, angle)
     q = rotation_to_quaternion_xyzw(rot)  # (4,) x, y, z, w
     assert q[3] >= 0 and abs(q.norm().item() - 1) < 1e-9
-    expect = torch.cat([axis_t / axis_t.norm() * np.sin(angle / 2), torch.tensor([np.cos(angle / 2)], dtype=torch.float64)])
+    expect = torch.cat([axis_t / axis_t.norm() * np.sin(angle / 2),
+                        torch.tensor([np.cos(angle / 2)], dtype=torch.float64)])
     expect = -expect if expect[3] < 0 else expect
     assert torch.allclose(q, expect, atol=1e-7) or (abs(expect[3]) < 1e-7 and torch.allclose(q, -expect, atol=1e-7))
 
@@ -259,7 +261,8 @@ def test_worldmirror_loads_through_the_real_path_and_matches(tmp_path):
     assert info.config["head_tensors_skipped"] == 3 and info.license_name.startswith("Tencent HunyuanWorld-Mirror")
     assert info.weights_sha256 == sha256_file(folder / "model.safetensors")
     # The priors reach the tokens: flags [0, 0, 0] give other features; the file alone works too.
-    no_prior = build_teacher("worldmirror", weights=folder / "model.safetensors", cond_flags=(0, 0, 0), compute_sha256=False)
+    no_prior = build_teacher("worldmirror", weights=folder / "model.safetensors", cond_flags=(0, 0, 0),
+                             compute_sha256=False)
     assert (no_prior(images, k, c2w) - got).abs().max() > 1e-4
     # Global attention mixes the views: another view's pixels change view 0's features.
     other = images.clone()
@@ -275,7 +278,7 @@ def _assert_same_mlp_embedding(got: torch.Tensor, embed: torch.nn.Sequential, x:
     computed in different orders differ by at most twice each one's bound, propagated through the second layer.
     """
     lin1, lin2 = embed[0], embed[2]
-    gamma = lambda k: k * 2.0**-24 / (1 - k * 2.0**-24)  # noqa: E731
+    gamma = lambda k: k * 2.0**-24 / (1 - k * 2.0**-24)
     w1, b1, w2, b2 = (t.detach().double() for t in (lin1.weight, lin1.bias, lin2.weight, lin2.bias))
     mag1 = w1.abs() @ x.double().abs() + b1.abs()  # (C,) magnitude of the first layer's terms
     mag2 = w2.abs() @ (1.1 * mag1) + b2.abs()  # (C,) magnitude of the second layer's terms
@@ -379,9 +382,11 @@ def test_full_configuration_matches_the_released_parameter_counts():
     assert wm.patch_start_idx == 7 and vg.patch_start_idx == 5
     # Tensor names of the released checkpoint (after the visual_geometry_transformer. prefix).
     names = set(wm.state_dict())
-    for name in ("cam_token", "reg_token", "patch_embed.cls_token", "patch_embed.register_tokens", "patch_embed.mask_token",
+    for name in ("cam_token", "reg_token", "patch_embed.cls_token", "patch_embed.register_tokens",
+                 "patch_embed.mask_token",
                  "patch_embed.patch_embed.proj.weight", "patch_embed.blocks.23.ls2.gamma", "patch_embed.norm.weight",
-                 "frame_blocks.23.attn.q_norm.weight", "global_blocks.0.attn.k_norm.bias", "global_blocks.23.mlp.fc2.weight",
+                 "frame_blocks.23.attn.q_norm.weight", "global_blocks.0.attn.k_norm.bias",
+                 "global_blocks.23.mlp.fc2.weight",
                  "pose_embed.0.weight", "pose_embed.2.bias", "ray_embed.2.weight", "depth_embed.proj.2.fc1.weight"):
         assert name in names, name
     assert tuple(wm.state_dict()["patch_embed.pos_embed"].shape) == (1, 1370, 1024)

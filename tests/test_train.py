@@ -4,6 +4,7 @@ bit-exact resume, two gloo ranks under torchrun, and the eval / predict / visual
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import signal
@@ -17,24 +18,19 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from _trainer_cache import FAST, ensure_trainer_cache
+from _trainer_cache import FAST
 from cache.reader import CacheReader
 from latentwam.checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
 from latentwam.cli import main as cli
-from latentwam.compat import CacheMismatchError
+from latentwam.cache_fit import CacheMismatchError
 from latentwam.config import TrainConfig, load_experiment
-from latentwam.evaluate import constant_velocity_trajectory, trajectory_metrics
+from latentwam.evaluate import constant_velocity_trajectory, evaluate, trajectory_metrics
 from latentwam.submission import pickle_globals
 from latentwam.train import lr_at, run
 from wamcore import faults
 from wamcore.config import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def cache(demo_dataset, tmp_path_factory):
-    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
 
 
 def _experiment(test_logs, *extra):
@@ -66,8 +62,8 @@ def test_global_batch_split_names_the_field_and_fix():
         TrainConfig(global_batch_size=512, micro_batch_size=48)
 
 
-def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
-    path, _, test_logs = cache
+def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path):
+    path, _, test_logs = trainer_cache
     # 14 training samples / 4 per step = 3 steps per epoch: stopping at step 2 is mid-epoch, 5 crosses an epoch.
     whole = run(_experiment(test_logs), path, tmp_path / "whole", progress=False)
     assert whole.finished and whole.step == 5
@@ -77,7 +73,7 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
     for r in steps:  # the share of the batch each loss term was computed on
         fracs = [r[f"valid_frac_{t}"] for t in ("traj", "align", "wm", "ego")]
         assert all(0.0 <= f <= 1.0 for f in fracs), r
-    part = run(_experiment(test_logs, "train.stop_at_step=2"), path, tmp_path / "part", progress=False)
+    part = run(_experiment(test_logs, "train.pause_after_step=2"), path, tmp_path / "part", progress=False)
     assert not part.finished and part.step == 2
     assert [s for s, _ in list_checkpoints(tmp_path / "part" / "checkpoints")] == [2]
     resumed = run(_experiment(test_logs), path, tmp_path / "part", resume=True, progress=False)
@@ -90,7 +86,7 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
         assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert a["sampler"] == b["sampler"]
     # The metrics log of the resumed run has each step once, with the same losses as the whole run.
-    steps = lambda p: [r for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines()) if "loss" in r]  # noqa: E731
+    steps = lambda p: [r for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines()) if "loss" in r]
     ra, rb = steps(tmp_path / "whole"), steps(tmp_path / "part")
     assert [r["step"] for r in rb] == [1, 2, 3, 4, 5]
     assert [r["loss"] for r in ra] == [r["loss"] for r in rb]
@@ -112,7 +108,22 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(cache, tmp_path):
     assert whole.val["val/num_samples"] == 7 and whole.val["val/l2_4s"] > 0
 
 
-def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_path, capsys, monkeypatch):
+def test_validation_reports_the_metrics_evaluation_reports_on_the_same_samples(trainer_cache, tmp_path):
+    """val/l2_{t}s during training is latentwam.evaluate.trajectory_metrics over the held-out samples, the
+    function `wam-train eval --subset val` reports: a user reads one metric, not two definitions of it."""
+    path, _, test_logs = trainer_cache
+    result = run(_experiment(test_logs, "train.max_steps=2"), path, tmp_path / "r", progress=False)
+    assert result.val is not None and result.checkpoint is not None
+    ev = evaluate(result.checkpoint, str(path), subset="val", vision_check=False, fit_ego_baseline=False,
+                  ego_status=False)
+    assert result.val["val/num_samples"] == ev["num_samples"] == 7
+    # The same weights on the same samples; float32 forward passes over batches of other sizes (4 here, 8 in
+    # eval) may round differently in the last bits: relative 1e-5 of metres-sized values.
+    for key in ("l2_1s", "l2_2s", "l2_3s", "l2_4s", "l2_avg_4s", "ade", "fde", "heading_error"):
+        assert result.val[f"val/{key}"] == pytest.approx(ev["model"][key], rel=1e-5, abs=1e-6), key
+
+
+def test_workers_with_shared_slots_train_exactly_as_the_main_process(trainer_cache, tmp_path, caplog, monkeypatch):
     """The training loop on a forkserver worker filling shared batch slots (validation too) sees the same
     batches as reading in the main process: identical losses and weights after 4 steps across an epoch. So
     does a run whose /dev/shm budget holds no slots: it trains on the DataLoader's own transfer and says so in
@@ -121,18 +132,19 @@ def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_
 
     monkeypatch.setattr(shared_slots, "_WARNED", set())
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
-    path, _, test_logs = cache
+    path, _, test_logs = trainer_cache
     ref = run(_experiment(test_logs, "train.max_steps=4"), path, tmp_path / "main", progress=False)
     workers = ("train.max_steps=4", "data.num_workers=1", "data.shared_batches=true", "data.prefetch_factor=1")
     got = run(_experiment(test_logs, *workers), path, tmp_path / "workers", progress=False)
-    assert "warning" not in capsys.readouterr().err
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     small = run(_experiment(test_logs, *workers, "data.shm_budget_gb=0.000001"), path, tmp_path / "small",
                 progress=False)
-    warnings = [x for x in capsys.readouterr().err.splitlines() if "warning" in x]
-    assert len(warnings) == 1 and warnings[0].startswith("warning: data.shared_batches is off for this run"), warnings
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1 and warnings[0].startswith("data.shared_batches is off for this run"), warnings
     assert "data.shm_budget_gb 1e-06 GiB" in warnings[0] and "--shm-size" in warnings[0]
     a = load_checkpoint(ref.checkpoint)
-    losses = lambda p: [r["loss"] for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines()) if "loss" in r]  # noqa: E731
+    losses = lambda p: [r["loss"] for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines())
+                        if "loss" in r]
     for name, res in (("workers", got), ("small", small)):
         b = load_checkpoint(res.checkpoint)
         for k in a["model"]:
@@ -141,11 +153,11 @@ def test_workers_with_shared_slots_train_exactly_as_the_main_process(cache, tmp_
         assert ref.val == res.val
 
 
-def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(cache, tmp_path):
+def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(trainer_cache, tmp_path):
     """SIGKILL (wamcore.faults) between writing the step-2 checkpoint's temp file and its rename, i.e. the
     newest checkpoint is lost at the worst moment: the resume starts from the checkpoint before it (step 1),
     ends with the uninterrupted run's weights, bit for bit, and leaves no temp file."""
-    path, _, test_logs = cache
+    path, _, test_logs = trainer_cache
     train_bin = str(Path(sys.executable).with_name("wam-train"))
     sets = [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3", "train.checkpoint_every=1",
             "train.keep_checkpoints=3"]
@@ -174,16 +186,16 @@ def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(cache, tmp_path
         assert torch.equal(a["model"][k], b["model"][k]), k
 
 
-def test_resume_refuses_a_changed_config_naming_the_field(cache, tmp_path):
-    path, _, test_logs = cache
-    run(_experiment(test_logs, "train.stop_at_step=1", "train.max_steps=2"), path, tmp_path / "r", progress=False)
+def test_resume_refuses_a_changed_config_naming_the_field(trainer_cache, tmp_path):
+    path, _, test_logs = trainer_cache
+    run(_experiment(test_logs, "train.pause_after_step=1", "train.max_steps=2"), path, tmp_path / "r", progress=False)
     with pytest.raises(RuntimeError, match=r"train\.lr"):
         run(_experiment(test_logs, "train.max_steps=2", "train.lr=0.5"), path, tmp_path / "r", resume=True,
             progress=False)
 
 
-def test_trainer_refuses_a_mismatching_cache_naming_the_field(cache, tmp_path):
-    path, _, test_logs = cache
+def test_trainer_refuses_a_mismatching_cache_naming_the_field(trainer_cache, tmp_path):
+    path, _, test_logs = trainer_cache
     with pytest.raises(CacheMismatchError, match=r"model\.geometry\.teacher_feature_dim: model 2048, cache 64"):
         run(_experiment(test_logs, "model.geometry.teacher_feature_dim=2048"), path, tmp_path / "x", progress=False)
     assert not (tmp_path / "x" / "checkpoints").exists()  # refused before anything was written
@@ -202,7 +214,7 @@ def _build_variant(demo_dataset, base: Path, name: str, **build) -> Path:
     return out
 
 
-def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_preprocessing(cache, demo_dataset,
+def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_preprocessing(trainer_cache, demo_dataset,
                                                                                           tmp_path):
     """The model config records only the camera count and crop size; the checkpoint records the training
     cache's camera order and preprocessing, so a cache with the same shapes but swapped views (the planner
@@ -211,15 +223,16 @@ def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_prepro
     from latentwam.visualize import render_attention
     from pipeline.splits import SampleConfig
 
-    path, _, test_logs = cache
-    run(_experiment(test_logs, "train.max_steps=2", "train.stop_at_step=1"), path, tmp_path / "r", progress=False)
+    path, _, test_logs = trainer_cache
+    run(_experiment(test_logs, "train.max_steps=2", "train.pause_after_step=1"), path, tmp_path / "r", progress=False)
     same = _build_variant(demo_dataset, tmp_path, "same", preprocess=demo_dataset.preprocess_config())
     assert evaluate(str(tmp_path / "r"), str(same))["model"]["num_samples"] > 0  # same contract: accepted
     swapped = _build_variant(demo_dataset, tmp_path, "swapped", preprocess=demo_dataset.preprocess_config(),
                              sample=SampleConfig(cameras=("CAM_R0", "CAM_F0", "CAM_L0")))
     linear = _build_variant(demo_dataset, tmp_path, "linear",
                             preprocess=demo_dataset.preprocess_config(interpolation="linear"))
-    views = r"cameras of the training cache: model \['CAM_L0', 'CAM_F0', 'CAM_R0'\], cache \['CAM_R0', 'CAM_F0', 'CAM_L0'\]"
+    views = (r"cameras of the training cache: model \['CAM_L0', 'CAM_F0', 'CAM_R0'\], "
+             r"cache \['CAM_R0', 'CAM_F0', 'CAM_L0'\]")
     for call in (lambda c: evaluate(str(tmp_path / "r"), str(c)), lambda c: predict(str(tmp_path / "r"), str(c)),
                  lambda c: render_attention(tmp_path / "r", c, tmp_path / "a.png")):
         with pytest.raises(CacheMismatchError, match=views):
@@ -231,8 +244,8 @@ def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_prepro
         run(_experiment(test_logs, "train.max_steps=2"), swapped, tmp_path / "r", resume=True, progress=False)
 
 
-def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(cache, tmp_path):
-    path, _, test_logs = cache
+def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(trainer_cache, tmp_path):
+    path, _, test_logs = trainer_cache
     out = tmp_path / "ddp"
     args = ["run", "--config", str(REPO / "configs/demo.yaml"), "--cache", str(path), "--out", str(out), "--quiet"]
     for s in [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3", "train.trace_samples=true"]:
@@ -261,17 +274,9 @@ def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(cache, tmp_path):
     assert start["world_size"] == 2 and start["grad_accum_steps"] == 1
 
 
-@pytest.fixture(scope="module")
-def trained(cache, tmp_path_factory):
-    path, _, test_logs = cache
-    out = tmp_path_factory.mktemp("trained")
-    run(_experiment(test_logs, "train.max_steps=2"), path, out, progress=False)
-    return out
-
-
-def test_eval_json_reports_model_and_constant_velocity_on_the_same_samples(cache, trained):
-    path, _, test_logs = cache
-    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val",
+def test_eval_json_reports_model_and_constant_velocity_on_the_same_samples(trainer_cache, trained_run):
+    path, _, test_logs = trainer_cache
+    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), "--cache", str(path), "--subset", "val",
                                    "--json"])
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
@@ -290,14 +295,14 @@ def test_eval_json_reports_model_and_constant_velocity_on_the_same_samples(cache
     expect = trajectory_metrics(constant_velocity_trajectory(status_now), b["trajectory"])
     for key in ("l2_1s", "l2_4s", "ade", "fde"):
         assert r["constant_velocity"][key] == pytest.approx(expect[key], rel=1e-9)
-    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val"])
+    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), "--cache", str(path), "--subset", "val"])
     assert text.exit_code == 0 and "constant velocity" in text.stdout and "L2@4s" in text.stdout
 
 
-def test_predict_writes_a_submission_for_every_token(cache, trained, tmp_path):
-    path, _, _ = cache
+def test_predict_writes_a_submission_for_every_token(trainer_cache, trained_run, tmp_path):
+    path, _, _ = trainer_cache
     out = tmp_path / "submission.pkl"
-    res = CliRunner().invoke(cli, ["predict", "--checkpoint", str(trained), "--cache", str(path), "--out", str(out),
+    res = CliRunner().invoke(cli, ["predict", "--checkpoint", str(trained_run), "--cache", str(path), "--out", str(out),
                                    "--team-name", "t", "--country", "Germany"])
     assert res.exit_code == 0, res.output
     data = out.read_bytes()
@@ -308,10 +313,11 @@ def test_predict_writes_a_submission_for_every_token(cache, trained, tmp_path):
         assert t.encode() in data
 
 
-def test_visualize_and_plot_write_pictures(cache, trained, tmp_path):
-    path, _, _ = cache
+def test_visualize_and_plot_write_pictures(trainer_cache, trained_run, tmp_path):
+    path, _, _ = trainer_cache
     att = tmp_path / "attention.png"
-    res = CliRunner().invoke(cli, ["visualize", "--checkpoint", str(trained), "--cache", str(path), "--out", str(att)])
+    res = CliRunner().invoke(cli, ["visualize", "--checkpoint", str(trained_run), "--cache", str(path),
+                                   "--out", str(att)])
     assert res.exit_code == 0, res.output
     img = cv2.imread(str(att))
     from cache.index import read_samples_table
@@ -320,7 +326,7 @@ def test_visualize_and_plot_write_pictures(cache, trained, tmp_path):
     assert img.shape == (rows * (26 + 224), 3 * 448, 3)  # label band + the 3 views side by side per row
     assert img[26:250].std() > 10  # real crops under a heat map, not a blank canvas
     curve = tmp_path / "loss.png"
-    res = CliRunner().invoke(cli, ["plot", str(trained), "--out", str(curve)])
+    res = CliRunner().invoke(cli, ["plot", str(trained_run), "--out", str(curve)])
     assert res.exit_code == 0, res.output
     plot = cv2.imread(str(curve))
     blue = np.all(plot == np.array([180, 119, 31], np.uint8), axis=-1)  # the first series' colour
@@ -329,46 +335,49 @@ def test_visualize_and_plot_write_pictures(cache, trained, tmp_path):
     assert bad.exit_code == 2 and "cannot read metrics log" in bad.output
 
 
-def test_cli_run_refuses_to_overwrite_and_resumes_from_the_recorded_config(cache, trained):
-    path, _, _ = cache
+def test_cli_run_refuses_to_overwrite_and_resumes_from_the_recorded_config(trainer_cache, trained_run):
+    path, _, _ = trainer_cache
     again = CliRunner().invoke(cli, ["run", "--config", str(REPO / "configs/demo.yaml"), "--cache", str(path),
-                                     "--out", str(trained), "--quiet"])
+                                     "--out", str(trained_run), "--quiet"])
     assert again.exit_code == 2 and "already holds checkpoints" in again.output and "--resume" in again.output
     # --resume with no --config continues from the checkpoint's own config; a finished run stays finished.
-    res = CliRunner().invoke(cli, ["run", "--cache", str(path), "--out", str(trained), "--resume", "--quiet"])
+    res = CliRunner().invoke(cli, ["run", "--cache", str(path), "--out", str(trained_run), "--resume", "--quiet"])
     assert res.exit_code == 0, res.output
     assert "finished: 2/2 steps" in res.output
 
 
 def _old_form(config: dict) -> dict:
     """``config`` as checkpoints recorded it before the trainer read the preprocessing from the cache: the
-    data section re-declaring cameras, resize, crop and filter, the encoder's crop named image_size_hw."""
+    data section re-declaring cameras, resize, crop and filter, the encoder's crop named image_size_hw, and
+    the keys renamed since (model.encoder.compression, train.stop_at_step)."""
     old = json.loads(json.dumps(config))
+    old["model"]["encoder"]["compression"] = old["model"]["encoder"].pop("use_scene_queries")
+    old["train"]["stop_at_step"] = old["train"].pop("pause_after_step")
     old["data"] = {"cameras": ["CAM_L0", "CAM_F0", "CAM_R0"], "resize_hw": [256, 455], "crop_hw": [224, 448],
                    "interpolation": "area", **old["data"]}
     old["model"]["encoder"]["image_size_hw"] = old["model"]["encoder"].pop("crop_hw")
     return old
 
 
-def test_checkpoint_with_a_config_of_the_old_form_still_evaluates_and_resumes(cache, trained, tmp_path):
-    """A checkpoint whose recorded config has the retired data.* keys and model.encoder.image_size_hw loads in
+def test_checkpoint_with_a_config_of_the_old_form_still_evaluates_and_resumes(trainer_cache, trained_run, tmp_path):
+    """A checkpoint whose recorded config has the retired data.* keys and the old names of renamed keys loads in
     the current form: eval gives the same metrics as the checkpoint it was made from, and --resume without a
     config continues it."""
-    path, _, _ = cache
-    state = load_checkpoint(trained)
+    path, _, _ = trainer_cache
+    state = load_checkpoint(trained_run)
     old = _old_form(state["config"])
-    assert "image_size_hw" in old["model"]["encoder"] and "cameras" in old["data"]
+    assert "image_size_hw" in old["model"]["encoder"] and "cameras" in old["data"] and "stop_at_step" in old["train"]
     out = tmp_path / "old"
     state = torch.load(state["path"], weights_only=False)
     state["config"] = old
-    save_checkpoint(out / "checkpoints" / Path(load_checkpoint(trained)["path"]).name, state)
+    save_checkpoint(out / "checkpoints" / Path(load_checkpoint(trained_run)["path"]).name, state)
     loaded = load_checkpoint(out)
-    assert loaded["config"] == load_checkpoint(trained)["config"]  # migrated to the current form
+    assert loaded["config"] == load_checkpoint(trained_run)["config"]  # migrated to the current form
     args = ["--cache", str(path), "--subset", "val", "--json"]
-    new = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), *args])
+    new = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), *args])
     got = CliRunner().invoke(cli, ["eval", "--checkpoint", str(out), *args])
     assert new.exit_code == 0 and got.exit_code == 0, got.output
-    drop = lambda r: {k: v for k, v in json.loads(r.stdout).items() if k != "checkpoint"}  # noqa: E731
+    drop = lambda r: {k: v for k, v in json.loads(r.stdout).items() if k != "checkpoint"}
     assert drop(got) == drop(new)
     res = CliRunner().invoke(cli, ["run", "--cache", str(path), "--out", str(out), "--resume", "--quiet"])
     assert res.exit_code == 0 and "finished: 2/2 steps" in res.output, res.output

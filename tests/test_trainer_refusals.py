@@ -15,18 +15,13 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from _trainer_cache import FAST, ensure_trainer_cache
+from _trainer_cache import FAST
 from latentwam.checkpoint import list_checkpoints, load_checkpoint
 from latentwam.cli import main as train_cli
 from pipeline.cli import main as cache_cli
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = str(REPO / "configs/demo.yaml")
-
-
-@pytest.fixture(scope="module")
-def cache(demo_dataset, tmp_path_factory):
-    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
 
 
 def _sets(*settings: str) -> list[str]:
@@ -45,9 +40,9 @@ def _one_error_line(result) -> str:
 
 
 @pytest.fixture(scope="module")
-def trained(cache, tmp_path_factory):
+def trained(trainer_cache, tmp_path_factory):
     """A two-step run on the trainer cache with a checkpoint at each step."""
-    path, _, test_logs = cache
+    path, _, test_logs = trainer_cache
     out = tmp_path_factory.mktemp("refusals") / "run"
     r = _train("run", "--config", DEMO, "--cache", path, "--out", out, "--quiet",
                *_sets(*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=2", "train.checkpoint_every=1",
@@ -74,8 +69,8 @@ def trained(cache, tmp_path_factory):
     ("train.max_steps=2.5", "train.max_steps: expected an integer, got 2.5"),
     ("model.encoder.depth=2.0", "model.encoder.depth: expected an integer, got 2.0 (write 2)"),
 ])
-def test_config_counts_and_integers_are_checked_naming_the_key(cache, tmp_path, setting, message):
-    path, _, _ = cache
+def test_config_counts_and_integers_are_checked_naming_the_key(trainer_cache, tmp_path, setting, message):
+    path, _, _ = trainer_cache
     out = tmp_path / "run"
     line = _one_error_line(_train("run", "--config", DEMO, "--cache", path, "--out", out, "--quiet",
                                   *_sets(*FAST, setting)))
@@ -86,13 +81,13 @@ def test_config_counts_and_integers_are_checked_naming_the_key(cache, tmp_path, 
 # ---- an unreadable latest checkpoint ------------------------------------------------------------------------
 
 
-def test_a_truncated_latest_checkpoint_gives_way_to_the_previous_one(cache, trained, tmp_path):
-    path, _, test_logs = cache
+def test_a_truncated_latest_checkpoint_gives_way_to_the_previous_one(trainer_cache, trained, tmp_path):
+    path, _, test_logs = trainer_cache
     run = tmp_path / "run"
     shutil.copytree(trained, run)
     first, latest = (p for _, p in list_checkpoints(run / "checkpoints"))
     latest.write_bytes(latest.read_bytes()[: latest.stat().st_size // 2])  # a copy cut short
-    note = (f"wam-train: note: the latest checkpoint {latest} cannot be read (")
+    note = (f"wam-train: warning: the latest checkpoint {latest} cannot be read (")
     used = f"); using the previous one, {first}"
 
     r = _train("eval", "--checkpoint", run, "--cache", path, "--subset", "val", "--json", "--no-vision-check")
@@ -128,8 +123,9 @@ def _build_test_logs(demo_dataset, out: Path, *teacher_options: str) -> Path:
     return out
 
 
-def test_a_cache_from_another_teacher_of_the_same_feature_size_is_refused(cache, trained, demo_dataset, tmp_path):
-    path, _, _ = cache
+def test_a_cache_from_another_teacher_of_the_same_feature_size_is_refused(trainer_cache, trained, demo_dataset,
+                                                                          tmp_path):
+    path, _, _ = trainer_cache
     same = _build_test_logs(demo_dataset, tmp_path / "same.zarr")
     other = _build_test_logs(demo_dataset, tmp_path / "seed1.zarr", "seed=1")
     r = _train("eval", "--checkpoint", trained, "--cache", same, "--no-vision-check")

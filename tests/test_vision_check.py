@@ -12,7 +12,6 @@ import torch
 from click.testing import CliRunner
 
 import latentwam.dataset as dataset_module
-from _trainer_cache import ensure_trained_checkpoint, ensure_trainer_cache
 from cache.reader import CacheReader
 from latentwam import ego_baseline
 from latentwam.cli import main as cli
@@ -22,18 +21,8 @@ from latentwam.evaluate import (GREY, constant_velocity_trajectory, evaluate, fo
 VARIANTS = ("images_grey", "images_shuffled")
 
 
-@pytest.fixture(scope="module")
-def cache(demo_dataset, tmp_path_factory):
-    return ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture(scope="module")
-def trained(cache, tmp_path_factory):
-    return ensure_trained_checkpoint(cache, tmp_path_factory.getbasetemp())
-
-
-def _eval_json(trained, path, *extra):
-    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--device", "cpu",
+def _eval_json(trained_run, path, *extra):
+    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), "--cache", str(path), "--device", "cpu",
                                    "--batch-size", "3", "--json", *extra])
     assert res.exit_code == 0, res.output
     return json.loads(res.stdout)
@@ -125,9 +114,9 @@ def test_report_says_in_words_how_much_worse_the_planner_gets_without_its_camera
 # --------------------------------------------------------------------------------------- the eval command
 
 
-def test_eval_json_reports_the_vision_check_with_the_models_keys(cache, trained):
-    path, _, _ = cache
-    r = _eval_json(trained, path, "--subset", "val")
+def test_eval_json_reports_the_vision_check_with_the_models_keys(trainer_cache, trained_run):
+    path, _, _ = trainer_cache
+    r = _eval_json(trained_run, path, "--subset", "val")
     for side in VARIANTS:
         assert set(r[side]) == set(r["model"]), side
         assert r[side]["num_samples"] == r["model"]["num_samples"] == r["num_samples"] > 0
@@ -137,21 +126,21 @@ def test_eval_json_reports_the_vision_check_with_the_models_keys(cache, trained)
     # Without --fit-ego-baseline the MLP is fitted on the checkpoint's own training cache (it is here).
     assert set(r["ego_mlp"]) == set(r["model"]) and r["ego_mlp_fit"]["cache"] == str(path)
     assert r["vision_check"] == {"seed": 0, "batch_size": 3}
-    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--subset", "val",
+    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), "--cache", str(path), "--subset", "val",
                                     "--device", "cpu", "--batch-size", "3", "--no-ego-baseline"])  # same derangement
     assert text.exit_code == 0, text.output
     assert "without its cameras (crops of other samples) the planner's L2@4s is" in text.stdout
     assert f"(vision_reliance {r['vision_reliance']:.2f})" in text.stdout
     assert "--fit-ego-baseline TRAIN_CACHE" in text.stdout
-    assert _eval_json(trained, path, "--subset", "val", "--no-ego-baseline", "--no-vision-check")["ego_mlp"] is None
+    assert _eval_json(trained_run, path, "--subset", "val", "--no-ego-baseline", "--no-vision-check")["ego_mlp"] is None
 
 
-def test_the_vision_check_changes_the_planners_input_not_the_model_row(cache, trained):
+def test_the_vision_check_changes_the_planners_input_not_the_model_row(trainer_cache, trained_run):
     """Grey and shuffled crops really reach the planner (its L2 changes), while the model row, the baseline
     and the samples stay those of an evaluation without the check."""
-    path, _, _ = cache
-    on = _eval_json(trained, path)
-    off = _eval_json(trained, path, "--no-vision-check")
+    path, _, _ = trainer_cache
+    on = _eval_json(trained_run, path)
+    off = _eval_json(trained_run, path, "--no-vision-check")
     for key in ("images_grey", "images_shuffled", "vision_reliance", "vision_check"):
         assert key not in off
     assert off["num_samples"] == on["num_samples"]
@@ -162,12 +151,12 @@ def test_the_vision_check_changes_the_planners_input_not_the_model_row(cache, tr
     assert on["images_shuffled"]["l2_4s"] != pytest.approx(on["model"]["l2_4s"], rel=1e-6)
 
 
-def test_the_vision_check_is_the_same_through_loader_workers(cache, trained):
+def test_the_vision_check_is_the_same_through_loader_workers(trainer_cache, trained_run):
     """7 held-out samples in batches of 3: the last batch is one sample, which takes a kept copy of the
     previous batch's first crops; read by a worker into shared batch slots, the numbers are the same."""
-    path, _, _ = cache
-    main = _eval_json(trained, path, "--subset", "val")
-    workers = _eval_json(trained, path, "--subset", "val", "--workers", "1")
+    path, _, _ = trainer_cache
+    main = _eval_json(trained_run, path, "--subset", "val")
+    workers = _eval_json(trained_run, path, "--subset", "val", "--workers", "1")
     assert main["num_samples"] % 3 == 1  # the single-sample last batch is exercised
     for side in ("model", *VARIANTS):
         for key in ("l2_1s", "l2_4s", "ade", "heading_error"):
@@ -185,21 +174,21 @@ class CountingReader(CacheReader):
         return super().get_batch(indices, out=out)
 
 
-def test_the_vision_check_reads_each_sample_once(cache, trained, monkeypatch):
-    path, _, _ = cache
+def test_the_vision_check_reads_each_sample_once(trainer_cache, trained_run, monkeypatch):
+    path, _, _ = trainer_cache
     monkeypatch.setattr(dataset_module, "CacheReader", CountingReader)
     counts = {}
     for check in (True, False):
         CountingReader.samples_read = []
-        r = evaluate(str(trained), str(path), batch_size=4, vision_check=check, ego_status=False)
+        r = evaluate(str(trained_run), str(path), batch_size=4, vision_check=check, ego_status=False)
         counts[check] = sorted(CountingReader.samples_read)
         assert len(counts[check]) == len(set(counts[check])) == r["num_samples"] + r["skipped_without_target"]
     assert counts[True] == counts[False]  # zero extra reads for the two variants
 
 
-def test_eval_with_the_ego_baseline_reports_ego_mlp(cache, trained):
-    path, _, _ = cache
-    r = _eval_json(trained, path, "--subset", "val", "--fit-ego-baseline", str(path), "--no-vision-check")
+def test_eval_with_the_ego_baseline_reports_ego_mlp(trainer_cache, trained_run):
+    path, _, _ = trainer_cache
+    r = _eval_json(trained_run, path, "--subset", "val", "--fit-ego-baseline", str(path), "--no-vision-check")
     assert set(r["ego_mlp"]) == set(r["model"]) and r["ego_mlp"]["num_samples"] == r["num_samples"]
     assert r["ego_mlp_fit"]["num_samples"] > r["num_samples"]  # fitted on every sample of the training cache
     # The same prediction recomputed here from the cache's arrays: fit on all, predict the val samples.
@@ -207,17 +196,17 @@ def test_eval_with_the_ego_baseline_reports_ego_mlp(cache, trained):
     from cache.index import read_samples_table
 
     logs = read_samples_table(path).log
-    idx = [i for i, log in enumerate(logs) if log in cache[2]]
+    idx = [i for i, log in enumerate(logs) if log in trainer_cache[2]]
     b = CacheReader(path, images=False, features=False).get_batch(idx)
     status = b["ego_status"][np.arange(len(idx)), b["current_index"]]
     v = b["trajectory_valid"]
     expect = trajectory_metrics(ego_baseline.predict(model, status[v], b["command"][v]), b["trajectory"][v])
     assert r["ego_mlp"]["l2_4s"] == pytest.approx(expect["l2_4s"], rel=1e-5)
-    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--device", "cpu",
+    text = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), "--cache", str(path), "--device", "cpu",
                                     "--subset", "val", "--fit-ego-baseline", str(path), "--no-vision-check"])
     assert "ego-status MLP" in text.stdout and "fitted on this cache itself: optimistic" in text.stdout
     assert "without its cameras" not in text.stdout
-    bad = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained), "--cache", str(path), "--device", "cpu",
+    bad = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), "--cache", str(path), "--device", "cpu",
                                    "--fit-ego-baseline", str(path.parent / "no_such.zarr")])
     assert bad.exit_code == 2 and "Traceback" not in bad.output
 

@@ -175,11 +175,11 @@ SAME = 1e-4  # metres / radians: image-blind predictions are equal up to float r
 
 
 @pytest.mark.parametrize("sabotage", list(SABOTAGE))
-@pytest.mark.parametrize("compression", [True, False], ids=["scene_queries", "patch_tokens"])
-def test_planner_fits_a_world_only_the_images_explain(compression, sabotage, monkeypatch):
+@pytest.mark.parametrize("use_scene_queries", [True, False], ids=["scene_queries", "patch_tokens"])
+def test_planner_fits_a_world_only_the_images_explain(use_scene_queries, sabotage, monkeypatch):
     # World model off: the plan reads only the current frame, so one frame per sample is all it needs.
     cfg = tiny_model_config("model.world_model.enabled=false", "model.world_model.frame_offsets=[0]",
-                            f"model.encoder.compression={str(compression).lower()}")
+                            f"model.encoder.use_scene_queries={str(use_scene_queries).lower()}")
     batch = make_batch(cfg, frame_shifts=(0,))
     targets = batch["trajectory"]
     floor = image_blind_l1(targets)

@@ -21,7 +21,8 @@ def experiment_root() -> Path:
     return Path(env).expanduser() if env else Path()
 
 
-def default_cache_path(teacher: str, *, split: str | None = None, split_file: str | os.PathLike[str] | None = None) -> str:
+def default_cache_path(teacher: str, *, split: str | None = None,
+                       split_file: str | os.PathLike[str] | None = None) -> str:
     """Where ``wam-cache build`` writes without ``--out``: named after ``--split`` or the stem of
     ``--split-file`` (``split`` when neither is given) and the teacher."""
     name = split or Path(split_file or "split").stem

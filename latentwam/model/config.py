@@ -38,8 +38,9 @@ class EncoderConfig:
     crop_hw: tuple[int, ...] = CROP_HW
     """(height, width) of the camera crops the encoder sees; must equal the cache's crop (App. B.1: 224 x 448,
     16 x 32 patches at /14)."""
-    compression: bool = True
-    """Scene queries on (Table 3 'Compression'); off = the projected patch tokens go straight to the decoder."""
+    use_scene_queries: bool = True
+    """Compress each camera's patch tokens into its scene queries (Table 3 'Compression'); off = the projected
+    patch tokens go straight to the decoder."""
     num_scene_queries: int = 16
     """N learnable queries per camera (§4.1), not shared between cameras, shared over time."""
     projection_hidden_dim: int = 256
@@ -60,8 +61,8 @@ class EncoderConfig:
         if h % 14 or w % 14:
             raise ConfigError(f"crop_hw {self.crop_hw} must be multiples of the patch size 14",
                               key="model.encoder.crop_hw")
-        if self.compression and self.num_scene_queries < 1:
-            raise ConfigError("num_scene_queries must be >= 1 (or set compression: false)",
+        if self.use_scene_queries and self.num_scene_queries < 1:
+            raise ConfigError("num_scene_queries must be >= 1 (or set use_scene_queries: false)",
                               key="model.encoder.num_scene_queries")
         if self.lora_rank < 0:
             raise ConfigError(f"lora_rank must be >= 0, got {self.lora_rank}", key="model.encoder.lora_rank")
@@ -227,9 +228,9 @@ class ModelConfig:
         if wm.enabled and len(offsets) < 2:
             raise ConfigError("the world model needs at least 2 frames; add offsets or set "
                               "model.world_model.enabled=false", key="model.world_model.frame_offsets")
-        if wm.enabled and not self.encoder.compression:
+        if wm.enabled and not self.encoder.use_scene_queries:
             raise ConfigError("the world model predicts compressed scene tokens (paper §3.3); set "
-                              "model.world_model.enabled=false or model.encoder.compression=true",
+                              "model.world_model.enabled=false or model.encoder.use_scene_queries=true",
                               key="model.world_model.enabled")
         if self.ego.supervision and not wm.enabled:
             raise ConfigError("ego supervision decodes the world model's predicted ego tokens; set "
@@ -262,7 +263,7 @@ class ModelConfig:
     def tokens_per_frame(self) -> int:
         """World status length: M x N scene tokens + 1 ego token (§3.3), or M x S patches + 1 uncompressed."""
         h, w = self.encoder.grid_hw
-        per_cam = self.encoder.num_scene_queries if self.encoder.compression else h * w
+        per_cam = self.encoder.num_scene_queries if self.encoder.use_scene_queries else h * w
         return self.num_cameras * per_cam + 1
 
     def rope_dims(self) -> tuple[int, int, int]:

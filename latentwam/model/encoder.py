@@ -71,16 +71,16 @@ class SceneEncoder(nn.Module):
             # Handles the original .pth and the HF safetensors.
             load_dinov2_weights(self.backbone, config.pretrained_weights)
         d_e = self.backbone.embed_dim
-        if config.compression:
+        if config.use_scene_queries:
             # (M, N, D_e): one set per camera, shared over time (§3.2); no position embedding.
             self.scene_queries = nn.Parameter(torch.empty(num_cameras, config.num_scene_queries, d_e))
             nn.init.trunc_normal_(self.scene_queries, std=0.02)
         else:
             self.scene_queries = None
         self.projection = MLP(d_e, config.projection_hidden_dim, latent_dim, depth=2)
-        # A separate patch MLP only where patch outputs are used (L_align, or no compression): a module that
+        # A separate patch MLP only where patch outputs are used (L_align, or no scene queries): a module that
         # never gets a gradient would break DistributedDataParallel.
-        separate = not config.shared_projection and (patch_outputs or not config.compression)
+        separate = not config.shared_projection and (patch_outputs or not config.use_scene_queries)
         self.patch_projection = MLP(d_e, config.projection_hidden_dim, latent_dim, depth=2) if separate else None
         if config.lora_rank:
             self._apply_lora(config.lora_rank, config.lora_alpha, config.lora_targets)
@@ -114,11 +114,11 @@ class SceneEncoder(nn.Module):
             images: uint8 (F, M, H, W, 3), cameras in the cache's order.
             attention_layers: k > 0 also returns scene-query -> patch attention of the last k blocks
                 (computed explicitly, for visualisation only; the tokens are the same as without it).
-            return_patches: project the patch outputs too (needed for L_align or without compression).
+            return_patches: project the patch outputs too (needed for L_align or without scene queries).
 
         Returns:
-            ``patch_tokens`` (F, M, S, D_l) when asked or compression is off; ``scene_tokens`` (F, M, N, D_l)
-            when compression is on;
+            ``patch_tokens`` (F, M, S, D_l) when asked or scene queries are off; ``scene_tokens`` (F, M, N, D_l)
+            with scene queries;
             ``attention`` (F, M, k, heads, N, h, w) when requested.
         """
         if images.dtype != torch.uint8 or images.ndim != 5:
@@ -133,10 +133,11 @@ class SceneEncoder(nn.Module):
         x = self.normalize(images.reshape(f * m, h, w, c))  # (F*M, 3, H, W)
         extra = None
         if self.scene_queries is not None:
-            extra = self.scene_queries.unsqueeze(0).expand(f, -1, -1, -1).reshape(f * m, -1, self.scene_queries.shape[-1])
+            extra = (self.scene_queries.unsqueeze(0).expand(f, -1, -1, -1)
+                     .reshape(f * m, -1, self.scene_queries.shape[-1]))
         if attention_layers:
             if self.scene_queries is None:
-                raise ValueError("attention maps need scene queries; model.encoder.compression is false")
+                raise ValueError("attention maps need scene queries; model.encoder.use_scene_queries is false")
             tokens, attn = self.backbone.forward_tokens(x, extra, return_attention_layers=attention_layers)
         else:
             tokens = self.backbone.forward_tokens(x, extra)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from latentwam.errors import LatentWAMError
 
-class ModelInputError(ValueError):
+
+class ModelInputError(LatentWAMError):
     """A batch does not fit the model: names the batch key, what was expected, what was given and the fix."""
 
     def __init__(self, key: str, expected: str, actual: str, fix: str | None = None):

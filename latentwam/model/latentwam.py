@@ -67,7 +67,8 @@ class LatentWAM(nn.Module):
     # ------------------------------------------------------------------------------------------------ input
 
     def check_batch(self, batch: dict, *, training: bool = True) -> None:
-        """The whole input contract of ``forward`` (``training``) or ``plan``, including the values of ``current_index`` (a
+        """The whole input contract of ``forward`` (``training``) or ``plan``, including the values of
+        ``current_index`` (a
         host read): call it on the CPU batch (as the evaluation does), not inside a step on the device. The
         trainer checks the cache's frame offsets once at setup instead (``check_cache_compatible``), which fixes
         every sample's current index."""
@@ -87,7 +88,8 @@ class LatentWAM(nn.Module):
             raise ModelInputError("images", "(B, T, M, H, W, 3)", str(tuple(images.shape)))
         b, t = images.shape[:2]
         if t != cfg.num_frames:
-            raise ModelInputError("images", f"T = {cfg.num_frames} frames (offsets {list(cfg.world_model.frame_offsets)})",
+            raise ModelInputError("images",
+                                  f"T = {cfg.num_frames} frames (offsets {list(cfg.world_model.frame_offsets)})",
                                   f"T = {t}", "set model.world_model.frame_offsets to the cache's offsets")
         if tuple(batch["ego_status"].shape) != (b, t, cfg.ego.status_dim):
             raise ModelInputError("ego_status", str((b, t, cfg.ego.status_dim)), str(tuple(batch["ego_status"].shape)))
@@ -178,7 +180,8 @@ class LatentWAM(nn.Module):
         return self._plan_frame(batch["images"][:, cur], batch["ego_status"][:, cur], batch["command"], batch,
                                 attention_layers=attention_layers)
 
-    def plan_current(self, images: torch.Tensor, ego_status: torch.Tensor, command: torch.Tensor) -> dict[str, torch.Tensor]:
+    def plan_current(self, images: torch.Tensor, ego_status: torch.Tensor,
+                     command: torch.Tensor) -> dict[str, torch.Tensor]:
         """``plan`` from the current frame alone, for an agent that has no other frames: ``images`` uint8
         (B, M, H, W, 3) in the model's camera order, ``ego_status`` (B, 8) in the sample contract's layout,
         ``command`` long (B,). Not for 'concat' geometry (it needs the teacher's features of the frame)."""
@@ -280,7 +283,8 @@ def check_current_index(batch: dict, config: ModelConfig) -> None:
     batch's values, so callers do it on the CPU batch, before it goes to the device."""
     ci = batch["current_index"]
     if not bool((ci == config.current_index).all()):
-        raise ModelInputError("current_index", f"{config.current_index} (offset 0 in {list(config.world_model.frame_offsets)})",
+        raise ModelInputError("current_index",
+                              f"{config.current_index} (offset 0 in {list(config.world_model.frame_offsets)})",
                               str(ci.tolist()), "set model.world_model.frame_offsets to the cache's offsets")
 
 
@@ -296,7 +300,8 @@ def ema_momentum(step: int, total_steps: int, config: EmaConfig) -> float:
     return m1 - (m1 - m0) * (math.cos(math.pi * frac) + 1.0) / 2.0
 
 
-def build_model(config: ModelConfig, *, device: str | torch.device | None = None, load_weights: bool = True) -> LatentWAM:
+def build_model(config: ModelConfig, *, device: str | torch.device | None = None,
+                load_weights: bool = True) -> LatentWAM:
     """Build the model on ``device`` ("meta" builds instantly without memory or weights, for summaries)."""
     if device is not None and torch.device(device).type == "meta":
         load_weights = False

@@ -29,11 +29,13 @@ from typing import Any, Callable, Mapping, Protocol
 
 import torch
 
+from pipeline.errors import PipelineError
 from pipeline.teachers import NO_TEACHER
 
 
-class TeacherError(ValueError):
-    """A teacher cannot be built or its weights cannot be loaded; names the teacher/file and the problem."""
+class TeacherError(PipelineError):
+    """A teacher cannot be built or its weights cannot be loaded; names the teacher/file and the problem (a
+    PipelineError, so a ValueError)."""
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from wamcore.nn.dinov2_weights import diff_state_dict
+from wamcore.pickle_scan import weights_only_refusal
 
 from .base import TeacherError, TeacherInfo, sha256_file
 
@@ -81,6 +82,9 @@ class _TensorSource:
                     raise TypeError(f"expected a state dict, got {type(obj).__name__}")
                 self._sd = obj
         except Exception as exc:  # corrupt header, truncated file, pickle with non-tensor objects
+            refused = weights_only_refusal(path, exc)  # a crafted file: one line, no advice to load it unsafely
+            if refused is not None:
+                raise TeacherError(f"teacher {teacher!r}: refused weights {path}: {refused}") from None
             raise TeacherError(f"teacher {teacher!r}: cannot read weights {path}: {exc}") from exc
 
     def keys(self) -> list[str]:

@@ -61,7 +61,8 @@ class GeometryTeacher:
             raise TeacherError(f"teacher {name!r}: images must be uint8, got {images.dtype}")
         b, m, h, w, _ = images.shape
         if h % self.patch_size or w % self.patch_size:
-            raise TeacherError(f"teacher {name!r}: image size {h}x{w} is not a multiple of the patch size {self.patch_size}")
+            raise TeacherError(f"teacher {name!r}: image size {h}x{w} is not a multiple of the patch size "
+                               f"{self.patch_size}")
         if tuple(intrinsics.shape) != (b, m, 3, 3):
             raise TeacherError(f"teacher {name!r}: intrinsics must be {(b, m, 3, 3)}, got {tuple(intrinsics.shape)}")
         if tuple(cam2world.shape) != (b, m, 4, 4):
@@ -69,7 +70,8 @@ class GeometryTeacher:
         for label, t in (("intrinsics", intrinsics), ("cam2world", cam2world)):
             bad = ~torch.isfinite(t).reshape(b, -1).all(dim=1)
             if bool(bad.any()):
-                raise TeacherError(f"teacher {name!r}: non-finite {label} in frame(s) {bad.nonzero().flatten().tolist()} of the batch")
+                raise TeacherError(f"teacher {name!r}: non-finite {label} in frame(s) "
+                                   f"{bad.nonzero().flatten().tolist()} of the batch")
 
     supports_out = True  # __call__ takes ``out=`` (base.Teacher)
 

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from wamcore.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoV2Spec, DinoVisionTransformer
+from wamcore.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoV2Spec, DinoVisionTransformer, Mlp
 from wamcore.nn.rope import Rope2D, grid_positions
 
 from .priors import normalize_depth
@@ -104,22 +104,11 @@ class MlpPatchEmbed(nn.Module):
     def __init__(self, patch_size: int, in_chans: int, embed_dim: int):
         super().__init__()
         self.patch_size = patch_size
-        self.proj = nn.ModuleDict({"2": _Mlp(in_chans * patch_size**2, 4 * embed_dim, embed_dim)})
+        self.proj = nn.ModuleDict({"2": Mlp(in_chans * patch_size**2, 4 * embed_dim, embed_dim)})
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (N, C_in, H, W) -> (N, h*w, C)
         x = F.pixel_unshuffle(x, self.patch_size)  # (N, C_in*p*p, h, w)
         return self.proj["2"](x.permute(0, 2, 3, 1)).flatten(1, 2)
-
-
-class _Mlp(nn.Module):
-    def __init__(self, in_dim: int, hidden: int, out_dim: int):
-        super().__init__()
-        self.fc1 = nn.Linear(in_dim, hidden)
-        self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden, out_dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.act(self.fc1(x)))
 
 
 def _mlp_token_embed(in_dim: int, dim: int) -> nn.Sequential:
@@ -250,7 +239,8 @@ class VisualGeometryTransformer(nn.Module):
                 if depth is None:
                     raise ValueError("cond_flags[1] (depth) is 1 but no depth map was given")
                 if depth.shape[-2:] != (hh, ww):
-                    depth = F.interpolate(depth.reshape(n, 1, *depth.shape[-2:]).float(), size=(hh, ww), mode="bilinear")
+                    depth = F.interpolate(depth.reshape(n, 1, *depth.shape[-2:]).float(), size=(hh, ww),
+                                          mode="bilinear")
                 d = normalize_depth(depth.reshape(n, hh, ww)).unsqueeze(1)
                 patches = patches + self.depth_embed(d)
         return torch.cat([cam, reg, pose_tok.to(patches.dtype), ray_tok.to(patches.dtype), patches], dim=1)

@@ -26,7 +26,8 @@ HEAD_PREFIXES = ("camera_head.", "point_head.", "depth_head.", "track_head.")
 RENAME = {"camera_token": "cam_token", "register_token": "reg_token"}  # file name -> our name
 CONSTANT_BUFFERS = ("_resnet_mean", "_resnet_std")  # ImageNet constants, present in some exports
 LICENSE_NAME = "VGGT License (facebook/VGGT-1B weights: non-commercial; VGGT-1B-Commercial: commercial use allowed)"
-LICENSE_NOTICE = "the facebook/VGGT-1B checkpoint is for non-commercial use; check which checkpoint you hold and its terms"
+LICENSE_NOTICE = ("the facebook/VGGT-1B checkpoint is for non-commercial use; "
+                  "check which checkpoint you hold and its terms")
 _IGNORED_VGGT_KEYS = {"enable_camera", "enable_point", "enable_depth", "enable_track"}
 
 

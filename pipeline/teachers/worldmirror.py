@@ -55,7 +55,8 @@ def geometry_config_from_json(
     """Map a checkpoint's config.json onto ``GeometryTransformerConfig``; unknown keys are errors."""
     ours = GeometryTransformerConfig.field_names()
     shared = {"img_size", "patch_size", "embed_dim", "enable_cond", "patch_embed"}
-    unknown = sorted(k for k in cfg if k not in ours | shared | ignored | {"condition_strategy", "enable_interpolation"})
+    unknown = sorted(k for k in cfg
+                     if k not in ours | shared | ignored | {"condition_strategy", "enable_interpolation"})
     if unknown:
         raise TeacherError(f"teacher {teacher!r}: {source} has keys this loader does not know: {unknown}")
     if cfg.get("enable_interpolation"):
@@ -113,7 +114,8 @@ def build(
     """WorldMirror from its checkpoint folder (``model.safetensors`` + ``config.json``) or weights file."""
     flags = tuple(int(f) for f in cond_flags)
     if len(flags) != 3 or any(f not in (0, 1) for f in flags):
-        raise TeacherError(f"teacher {NAME!r}: cond_flags must be three 0/1 values [pose, depth, intrinsics], got {list(cond_flags)}")
+        raise TeacherError(f"teacher {NAME!r}: cond_flags must be three 0/1 values [pose, depth, intrinsics], "
+                           f"got {list(cond_flags)}")
     if flags[1]:
         raise TeacherError(
             f"teacher {NAME!r}: cond_flags {list(flags)} ask for a depth prior, which the cache pipeline does not "
@@ -123,7 +125,8 @@ def build(
     raw_cfg = read_config_json(NAME, files.config)
     cfg = wm_config_from_json(raw_cfg, str(files.config or "default config"))
     if any(flags) and not cfg.enable_cond:
-        raise TeacherError(f"teacher {NAME!r}: config has enable_cond=false, so cond_flags {list(flags)} cannot be used")
+        raise TeacherError(f"teacher {NAME!r}: config has enable_cond=false, so cond_flags {list(flags)} "
+                           "cannot be used")
     with torch.device("meta"):  # allocated by the loader once the file is known to fit
         model = VisualGeometryTransformer(cfg)
     report = load_prefixed_weights(NAME, model, files.weights, prefix=PREFIX, skip_prefixes=HEAD_PREFIXES)

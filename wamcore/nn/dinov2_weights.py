@@ -33,6 +33,8 @@ from typing import Literal, Mapping, TypedDict
 
 import torch
 
+from wamcore.pickle_scan import weights_only_refusal
+
 from .dinov2 import DINOV2_SPECS, DinoV2Spec, DinoVisionTransformer
 
 FB_FORMAT = "facebookresearch"
@@ -45,7 +47,8 @@ class StateDictMismatch:
 
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
-    shape_mismatch: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)  # name, expected, got
+    # name, expected, got
+    shape_mismatch: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
 
     def __bool__(self) -> bool:
         return bool(self.missing or self.unexpected or self.shape_mismatch)
@@ -131,6 +134,9 @@ def _read_raw(path: Path) -> dict[str, torch.Tensor]:
     try:
         obj = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as exc:
+        refused = weights_only_refusal(path, exc)  # a crafted file: one line, no advice to load it unsafely
+        if refused is not None:
+            raise DinoV2WeightsError(path, f"refused: {refused}") from None
         raise DinoV2WeightsError(path, f"not a readable torch checkpoint ({exc})") from exc
     # Training checkpoints wrap the weights (dinov2's own: {"teacher": {"backbone.<name>": ...}, ...});
     # the hub .pth files are the plain state dict.
@@ -237,7 +243,8 @@ def read_dinov2_checkpoint(path: str | Path) -> DinoV2Checkpoint:
         return DinoV2Checkpoint(str(path), HF_FORMAT, _from_huggingface(path, raw))
     if any(k.endswith("patch_embed.proj.weight") for k in raw):
         if any(k.endswith("reg_token") for k in raw) and not any(k.endswith("mask_token") for k in raw):
-            raise DinoV2WeightsError(path, "looks like a timm-format DINOv2 (reg_token, no mask_token); use the original .pth or the transformers file")
+            raise DinoV2WeightsError(path, "looks like a timm-format DINOv2 (reg_token, no mask_token); "
+                                     "use the original .pth or the transformers file")
         return DinoV2Checkpoint(str(path), FB_FORMAT, _from_facebookresearch(raw))
     raise DinoV2WeightsError(
         path, "not a DINOv2 checkpoint: neither 'patch_embed.proj.weight' (facebookresearch) nor "
@@ -264,7 +271,8 @@ def load_dinov2_weights(
         sd["mask_token"] = torch.zeros_like(expected["mask_token"])  # unused at inference; some exports drop it
     mismatch = diff_state_dict(expected, sd)
     if mismatch:
-        raise DinoV2WeightsError(path, f"{ckpt.source_format} DINOv2 weights do not fit {_describe_spec(model.spec)}: {mismatch.describe()}", mismatch)
+        raise DinoV2WeightsError(path, f"{ckpt.source_format} DINOv2 weights do not fit "
+                                 f"{_describe_spec(model.spec)}: {mismatch.describe()}", mismatch)
     model.load_state_dict(sd, strict=True)
     if interpolation == "source":
         model.spec = dataclasses.replace(model.spec, **ckpt.source_interpolation())

@@ -1,16 +1,20 @@
-"""Coalesced range reads of frame-sharded arrays on object storage.
+"""Reading frames of the frame-sharded arrays (images, features) straight from their shard objects: the
+readers behind ``CacheReader`` (cache.reader) for the layout cache.shard_format describes.
 
-zarr-python 3.1's sharding codec reads a partial shard with one request for the shard index and then one
-request per inner chunk, awaited one after another: a sample's 4 frames from S3 cost 5 sequential round
-trips per array. In this format a frame is one inner chunk and zarr stores a shard's chunks in frame order,
-so a contiguous run of frames is one contiguous byte range of its shard object (docs/design.md "Shards").
-``FrameRangeReader`` reads each run (split at shard boundaries) with **one** ranged GET, issues all of a
-batch's GETs concurrently (fsspec ``cat_ranges``), and keeps the decoded shard indexes (16 bytes per frame)
-for the life of the reader: a finished store never changes.
+``LocalFrameReader`` (a local store) reads a batch's runs of frames with ``os.preadv`` straight into the
+caller's batch array, at byte ranges taken from the shard index (page cache first, the rest announced to the
+kernel before it is read).
 
-It handles exactly the codecs this format writes (``sharding_indexed`` with chunks of one frame, index at
-the end as little-endian uint64 (offset, nbytes) pairs + CRC-32C; inner ``bytes`` [+ ``zstd``] [+ ``crc32c``]);
-for any other array metadata ``FrameRangeReader.supports`` is False and the reader slices through zarr instead.
+``FrameRangeReader`` (object storage): zarr-python 3.1's sharding codec reads a partial shard with one request
+for the shard index and then one request per inner chunk, awaited one after another: a sample's 4 frames from
+S3 cost 5 sequential round trips per array. In this format a frame is one inner chunk and zarr stores a
+shard's chunks in frame order, so a contiguous run of frames is one contiguous byte range of its shard object
+(docs/design.md "Shards"). ``FrameRangeReader`` reads each run (split at shard boundaries) with **one** ranged
+GET, issues all of a batch's GETs concurrently (fsspec ``cat_ranges``), and keeps the decoded shard indexes
+(16 bytes per frame) for the life of the reader: a finished store never changes.
+
+Both handle exactly the codecs this format writes (cache.shard_format.frame_codec); for any other array
+metadata ``supports`` is False and CacheReader slices through zarr instead.
 
 With the inner ``crc32c`` codec (schema version 2) every frame's chunk ends with the CRC-32C of its stored
 bytes; both readers check it for each chunk they read (``cache.checksum``: the CPU's CRC instruction) and raise
@@ -29,16 +33,9 @@ import numpy as np
 
 from cache._io import IOV_MAX
 from cache.checksum import crc32c
-from cache.errors import CacheDamagedError, CacheError
+from cache.errors import CacheDamagedError, CacheStorageError
 from cache.location import CacheLocation
-
-_EMPTY = np.uint64(2**64 - 1)  # index entry of a chunk that is not stored
-CRC_NBYTES = 4  # the crc32c codec's trailer: little-endian uint32
-
-
-def crc32c_trailer(data: memoryview | bytes) -> bytes:
-    """The 4 bytes zarr's ``crc32c`` codec appends to ``data``."""
-    return crc32c(data).to_bytes(CRC_NBYTES, "little")
+from cache.shard_format import CRC_NBYTES, EMPTY_ENTRY, FrameCodec, frame_codec, parse_shard_index, shard_index_nbytes
 
 
 def check_chunk_crc(body: memoryview | bytes, trailer: memoryview | bytes, *, store: str, array: str,
@@ -60,93 +57,6 @@ def missing_shard(store: str, array: str, shard: int, key: str, frames: list[int
 def missing_chunk(store: str, array: str, shard: int, key: str, frame: int) -> CacheDamagedError:
     return CacheDamagedError("the shard index has no chunk for this frame", path=store, array=array, shard=shard,
                              frame=frame, file=key)
-
-
-def _codec_plan(metadata: dict[str, Any], frames_per_shard: int) -> dict[str, Any] | None:
-    """What the reader needs from an array's zarr.json, or None if it is not the layout it handles."""
-    codecs = metadata.get("codecs") or []
-    if len(codecs) != 1 or codecs[0].get("name") != "sharding_indexed":
-        return None
-    cfg = codecs[0].get("configuration", {})
-    chunk = list(cfg.get("chunk_shape", []))
-    shard = list(metadata.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape", []))
-    if not chunk or chunk[0] != 1 or chunk[1:] != shard[1:] or shard[0] != frames_per_shard:
-        return None
-    if cfg.get("index_location", "end") != "end":
-        return None
-    cke = metadata.get("chunk_key_encoding", {"name": "default"})
-    if cke.get("name") != "default" or cke.get("configuration", {}).get("separator", "/") != "/":
-        return None
-    idx = cfg.get("index_codecs", [])
-    if [c.get("name") for c in idx] != ["bytes", "crc32c"] or \
-            idx[0].get("configuration", {}).get("endian", "little") != "little":
-        return None
-    inner = cfg.get("codecs", [])
-    names = [c.get("name") for c in inner]
-    crc = names[-1:] == ["crc32c"]
-    if (names[:-1] if crc else names) not in (["bytes"], ["bytes", "zstd"]):
-        return None
-    endian = inner[0].get("configuration", {}).get("endian", "little")
-    dtype = np.dtype(metadata["data_type"]).newbyteorder("<" if endian == "little" else ">")
-    fill = metadata.get("fill_value")
-    return {"chunk_shape": tuple(chunk[1:]), "dtype": dtype, "zstd": "zstd" in names, "crc": crc,
-            "zstd_config": next((c.get("configuration", {}) for c in inner if c.get("name") == "zstd"), {}),
-            "fill": np.nan if fill in ("NaN", None) and dtype.kind == "f" else (fill or 0)}
-
-
-def shard_index_nbytes(frames_per_shard: int) -> int:
-    """Size of the index at the end of a shard object: (offset, nbytes) uint64 pairs + CRC-32C."""
-    return frames_per_shard * 16 + 4
-
-
-def parse_shard_index(data: bytes, frames_per_shard: int, shard: int, where: str) -> np.ndarray:
-    """The (P, 2) uint64 (offset, nbytes) table of a shard from its index bytes, checksum checked."""
-    if len(data) != shard_index_nbytes(frames_per_shard):
-        raise CacheDamagedError("the shard object is shorter than its index", path=where, shard=shard)
-    body, crc = data[:-4], int.from_bytes(data[-4:], "little")
-    if crc32c(body) != crc:
-        raise CacheDamagedError("shard index checksum mismatch (corrupted object)", path=where, shard=shard)
-    return np.frombuffer(body, "<u8").reshape(frames_per_shard, 2)
-
-
-def encode_shard_index(entries: np.ndarray) -> bytes:
-    """The index bytes of a shard object from its (P, 2) (offset, nbytes) table: little-endian uint64 pairs
-    followed by their CRC-32C (the ``bytes`` + ``crc32c`` index codecs)."""
-    body = np.ascontiguousarray(entries, "<u8").tobytes()
-    return body + crc32c(body).to_bytes(4, "little")
-
-
-def frame_shard_buffers(metadata: dict[str, Any], frames_per_shard: int, frames: np.ndarray) -> list[memoryview] | None:
-    """The stored object of one shard of a frame-sharded array as a list of buffers to write back to back:
-    one per frame (``frames[j]``'s bytes, zstd-compressed when the array's codecs say so, followed by their
-    CRC-32C when they end with ``crc32c``) then the index.
-
-    ``frames`` (n, *chunk_shape), n <= P, holds the shard's frames that lie inside the array (a last shard
-    may be partial: its missing frames get empty index entries). The bytes are the ones zarr-python writes
-    for one whole-shard assignment with ``write_empty_chunks`` (frames in order, index at the end; a test
-    holds the two equal), but uncompressed frames are not copied: each buffer is a view of ``frames``.
-    None if the array's metadata is not the layout this handles (the caller then encodes with zarr)."""
-    plan = _codec_plan(metadata, frames_per_shard)
-    if plan is None or frames.shape[1:] != plan["chunk_shape"] or len(frames) > frames_per_shard:
-        return None
-    frames = np.ascontiguousarray(frames, plan["dtype"])
-    if plan["zstd"]:
-        from numcodecs import Zstd
-
-        zcfg = plan["zstd_config"]
-        codec = Zstd(level=int(zcfg.get("level", 0)), checksum=bool(zcfg.get("checksum", False)))
-        chunks = [memoryview(codec.encode(f)) for f in frames]
-    else:
-        chunks = [memoryview(f).cast("B") for f in frames]
-    entries = np.full((frames_per_shard, 2), _EMPTY, np.uint64)
-    offset = 0
-    bufs: list[memoryview] = []
-    for j, b in enumerate(chunks):
-        stored = b.nbytes + (CRC_NBYTES if plan["crc"] else 0)
-        entries[j] = offset, stored
-        offset += stored
-        bufs += [b, memoryview(crc32c_trailer(b))] if plan["crc"] else [b]
-    return bufs + [memoryview(encode_shard_index(entries))]
 
 
 def zstd_content_size(frame: memoryview | bytes) -> int | None:
@@ -176,11 +86,11 @@ def shard_segments(runs: list[tuple[int, int]], frames_per_shard: int):
             s = e
 
 
-def _supported(plan: dict[str, Any] | None, name: str) -> dict[str, Any]:
-    """``plan`` of a reader whose ``supports`` is true; reading through one that is not is a caller's bug."""
-    if plan is None:
+def _supported(codec: FrameCodec | None, name: str) -> FrameCodec:
+    """``codec`` of a reader whose ``supports`` is true; reading through one that is not is a caller's bug."""
+    if codec is None:
         raise AssertionError(f"{name}: not a layout this reader handles (check .supports first)")
-    return plan
+    return codec
 
 
 class FrameRangeReader:
@@ -190,16 +100,16 @@ class FrameRangeReader:
                  frames_per_shard: int):
         self.location, self.name = location, name
         self.F, self.P = num_frames, frames_per_shard
-        self.plan = _codec_plan(metadata, frames_per_shard)
+        self.codec = frame_codec(metadata, frames_per_shard)
         self.index: dict[int, np.ndarray | None] = {}  # shard -> (P, 2) uint64 (offset, nbytes); None: absent
         self.requests = 0  # ranged GETs issued (index + data), for tests and benchmarks
 
     @property
     def supports(self) -> bool:
-        return self.plan is not None
+        return self.codec is not None
 
     def _relkey(self, shard: int) -> str:
-        tail = "/".join(["0"] * len(_supported(self.plan, self.name)["chunk_shape"]))
+        tail = "/".join(["0"] * len(_supported(self.codec, self.name).chunk_shape))
         return f"{self.name}/c/{shard}/{tail}"
 
     def _key(self, shard: int) -> str:
@@ -215,7 +125,8 @@ class FrameRangeReader:
             if isinstance(g, FileNotFoundError):
                 out.append(None)
             elif isinstance(g, BaseException):
-                raise CacheError(f"cannot read ({type(g).__name__}: {g})", path=f"{self.location.protocol}://{key}")
+                raise CacheStorageError(f"cannot read ({type(g).__name__}: {g})",
+                                        path=f"{self.location.protocol}://{key}")
             else:
                 out.append(g)
         return out
@@ -229,20 +140,20 @@ class FrameRangeReader:
 
     def read(self, runs: list[tuple[int, int]]) -> list[np.ndarray]:
         """One array ``(b - a, *chunk_shape)`` per run ``(a, b)``."""
-        plan = _supported(self.plan, self.name)
+        codec = _supported(self.codec, self.name)
         segments = [(r, k, a, b) for r, run in enumerate(runs) for k, a, b in shard_segments([run], self.P)]
         self._load_indexes([k for _, k, _, _ in segments])
         keys: list[str] = []
         starts: list[int] = []
         ends: list[int | None] = []
         spans: list[tuple[int, int] | None] = []  # per segment: (index in keys, first byte offset), or None
-        for r, k, a, b in segments:
+        for _run, k, a, b in segments:
             idx = self.index[k]
             if idx is None:
                 spans.append(None)
                 continue
             ent = idx[a - k * self.P : b - k * self.P]  # (n, 2)
-            present = ent[:, 0] != _EMPTY
+            present = ent[:, 0] != EMPTY_ENTRY
             if not present.any():
                 spans.append(None)
                 continue
@@ -253,8 +164,8 @@ class FrameRangeReader:
             ends.append(hi)
             spans.append((len(keys) - 1, lo))
         blobs = self._fetch(keys, starts, ends)
-        out = [np.empty((b - a, *plan["chunk_shape"]), plan["dtype"].newbyteorder("=")) for a, b in runs]
-        if plan["zstd"]:
+        out = [np.empty((b - a, *codec.chunk_shape), codec.dtype.newbyteorder("=")) for a, b in runs]
+        if codec.zstd:
             from numcodecs import Zstd
 
             zstd = Zstd()
@@ -266,19 +177,19 @@ class FrameRangeReader:
             if idx is None or (span is not None and blob is None):  # gone from a finished store: damage
                 raise missing_shard(store, self.name, k, self._relkey(k), list(range(a, b)))
             ent = idx[a - k * self.P : b - k * self.P]
-            if span is None or blob is None or (ent[:, 0] == _EMPTY).any():
+            if span is None or blob is None or (ent[:, 0] == EMPTY_ENTRY).any():
                 raise missing_chunk(store, self.name, k, self._relkey(k),
-                                    a + int(np.flatnonzero(ent[:, 0] == _EMPTY)[0]))
+                                    a + int(np.flatnonzero(ent[:, 0] == EMPTY_ENTRY)[0]))
             lo = span[1]
             for j, (off, nbytes) in enumerate(ent):
                 raw = memoryview(blob)[int(off) - lo : int(off) - lo + int(nbytes)]
-                if plan["crc"]:
+                if codec.crc:
                     check_chunk_crc(raw[:-CRC_NBYTES], raw[-CRC_NBYTES:], store=store, array=self.name, shard=k,
                                     frame=a + j, key=self._relkey(k))
                     raw = raw[:-CRC_NBYTES]
-                if plan["zstd"]:
+                if codec.zstd:
                     raw = zstd.decode(raw)
-                dst[j] = np.frombuffer(raw, plan["dtype"]).reshape(plan["chunk_shape"])
+                dst[j] = np.frombuffer(raw, codec.dtype).reshape(codec.chunk_shape)
         return out
 
 
@@ -301,16 +212,16 @@ class LocalFrameReader:
 
         self.root, self.name = Path(root), name
         self.F, self.P = num_frames, frames_per_shard
-        self.plan = _codec_plan(metadata, frames_per_shard)
-        if self.plan is not None:
-            dt = self.plan["dtype"]
+        self.codec = frame_codec(metadata, frames_per_shard)
+        if self.codec is not None:
+            dt = self.codec.dtype
             if (not dt.isnative and dt.itemsize > 1) or not hasattr(os, "preadv"):
-                self.plan = None  # other byte order (zarr's path swaps it) or no preadv (Windows): zarr
-        if self.plan is not None:
-            self.frame_nbytes = int(np.prod(self.plan["chunk_shape"])) * self.plan["dtype"].itemsize
-            self.crc = bool(self.plan["crc"])
+                self.codec = None  # other byte order (zarr's path swaps it) or no preadv (Windows): zarr
+        if self.codec is not None:
+            self.frame_nbytes = self.codec.frame_nbytes
+            self.crc = self.codec.crc
             # Plain strings: joining pathlib parts per read cost ~1.4 ms per batch (~30 shard reads).
-            tail = "/".join(["0"] * len(self.plan["chunk_shape"]))
+            tail = "/".join(["0"] * len(self.codec.chunk_shape))
             self._path_parts = (os.path.join(str(self.root), name, "c", ""), os.sep + tail)
             self._key_tail = "/" + tail
         self.index: dict[int, np.ndarray | None] = {}  # shard -> (P, 2) uint64; None: no shard object
@@ -324,12 +235,12 @@ class LocalFrameReader:
 
     @property
     def supports(self) -> bool:
-        return self.plan is not None
+        return self.codec is not None
 
     def accepts(self, out: np.ndarray) -> bool:
         """Whether ``out`` (B, T, *chunk_shape) can be filled in place."""
-        return (self.plan is not None and out.flags.c_contiguous and out.dtype == self.plan["dtype"]
-                and tuple(out.shape[2:]) == self.plan["chunk_shape"])
+        return (self.codec is not None and out.flags.c_contiguous and out.dtype == self.codec.dtype
+                and tuple(out.shape[2:]) == self.codec.chunk_shape)
 
     def _path(self, shard: int) -> str:
         head, tail = self._path_parts
@@ -358,8 +269,8 @@ class LocalFrameReader:
         cache holds it (``RWF_NOWAIT``: no cost when the store is warm); then the byte ranges of the groups
         that were not are announced together (``POSIX_FADV_WILLNEED``), so the kernel fetches them all at once
         instead of one blocking read after another, and read."""
-        plan = _supported(self.plan, self.name)
-        flat = out.reshape(-1, *plan["chunk_shape"])  # (B*T, ...) view of out
+        codec = _supported(self.codec, self.name)
+        flat = out.reshape(-1, *codec.chunk_shape)  # (B*T, ...) view of out
         slots = fr.reshape(-1)
         used = np.flatnonzero(slots >= 0)
         frames, first = np.unique(slots[used], return_index=True)
@@ -393,7 +304,7 @@ class LocalFrameReader:
         """Frames [a, b) of shard k (only those in ``first_slot``): fills the slots of frames with no stored
         chunk, and returns ``(fd, path, group)`` for each run of chunks that lie back to back in the shard
         file, ``group`` = [(frame, offset, nbytes), ...]; the opened file is appended to ``fds``."""
-        plan = _supported(self.plan, self.name)
+        _supported(self.codec, self.name)
         wanted = [f for f in range(a, b) if f in first_slot]
         if not wanted:
             return []
@@ -408,7 +319,7 @@ class LocalFrameReader:
         groups: list[list[tuple[int, int, int]]] = []
         for f in wanted:
             off, nbytes = (int(v) for v in idx[f - k * self.P])
-            if off == int(_EMPTY):
+            if off == int(EMPTY_ENTRY):
                 raise missing_chunk(str(self.root), self.name, k, self._key(k), f)
             if groups and off == groups[-1][-1][1] + groups[-1][-1][2]:
                 groups[-1].append((f, off, nbytes))
@@ -446,10 +357,10 @@ class LocalFrameReader:
     def _read_group(self, fd: int, path: str, group: list[tuple[int, int, int]], first_slot: dict[int, int],
                     flat: np.ndarray, *, nowait: bool) -> bool:
         """Read one group into its slots (False: ``nowait`` and not all of it was cached; nothing decoded)."""
-        plan = _supported(self.plan, self.name)
+        codec = _supported(self.codec, self.name)
         start = group[0][1]
         total = group[-1][1] + group[-1][2] - start
-        if not plan["zstd"]:
+        if not codec.zstd:
             return self._read_raw_group(fd, path, group, first_slot, flat, nowait=nowait)
         from numcodecs import Zstd
 
@@ -473,7 +384,7 @@ class LocalFrameReader:
                 raise CacheDamagedError("chunk decodes to the wrong size", path=str(self.root), array=self.name,
                                         shard=f // self.P, frame=f, file=self._key(f // self.P),
                                         expected=self.frame_nbytes, actual=len(raw))
-            flat[first_slot[f]] = np.frombuffer(raw, plan["dtype"]).reshape(plan["chunk_shape"])
+            flat[first_slot[f]] = np.frombuffer(raw, codec.dtype).reshape(codec.chunk_shape)
         return True
 
     def _check(self, body: memoryview, trailer: memoryview, frame: int) -> None:

@@ -2,10 +2,10 @@
 
 A log pickle is a plain list of per-frame dicts at 2 Hz in temporal order (OpenScene's format).
 :func:`load_log` returns those raw dicts; :func:`parse_frame` validates one and turns it into a typed
-:class:`FrameRecord` holding what the pipeline uses: the global pose (x, y, pyquaternion yaw), the ego
-dynamics in the frame's own ego frame, the driving command, the route and, per configured camera, the
-image path and calibration. Every problem raises a typed error from :mod:`pipeline.errors` naming the
-file, the token and (for calibration) the camera.
+:class:`FrameRecord` holding what the cache build and the NAVSIM agent use: the global pose (x, y, pyquaternion
+yaw), the ego dynamics in the frame's own ego frame, the driving command, the route and, per configured camera,
+the image path and calibration. Every problem raises a typed error from :mod:`navsim_io.errors` naming the
+file, the token and (for calibration) the camera. The images themselves are :mod:`navsim_io.images`'s.
 
 Like NAVSIM, this unpickles the log files: only read logs from sources you trust.
 """
@@ -18,14 +18,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-import cv2
 import numpy as np
-import simplejpeg
 
 from cache import sample as contract
+from wamcore.rigid import quaternion_yaw
 
-from .errors import DataRootError, FrameError, ImageError, ImagePathError, LogReadError, MissingCameraError
-from .geometry import quaternion_yaw
+from .errors import DataRootError, FrameError, ImagePathError, LogReadError, MissingCameraError
+from .images import image_path_problem
 
 #: The 8 OpenScene camera channels, in the order OpenScene writes them.
 ALL_CAMERAS: tuple[str, ...] = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
@@ -96,7 +95,7 @@ def load_log(pkl_path: str | Path) -> list[dict[str, Any]]:
         raise LogReadError(f"cannot read log pickle: {exc.strerror or exc}", path=pkl_path) from exc
     except EOFError as exc:
         raise LogReadError("log pickle is truncated (unexpected end of file)", path=pkl_path) from exc
-    except Exception as exc:  # noqa: BLE001 - unpickling can raise almost anything on a corrupt file
+    except Exception as exc:
         raise LogReadError(
             f"log pickle is corrupt or not a NAVSIM log ({type(exc).__name__}: {exc})", path=pkl_path
         ) from exc
@@ -381,75 +380,3 @@ def read_log(pkl_path: str | Path, *, cameras: Sequence[str] = contract.CAMERAS)
     """:func:`load_log` + :func:`parse_frame` for every frame: the typed frames of one log."""
     raw_frames = load_log(pkl_path)
     return [parse_frame(raw, log_path=pkl_path, cameras=cameras, index=i) for i, raw in enumerate(raw_frames)]
-
-
-# ---------------------------------------------------------------------------------------------------
-# Images
-
-_JPEG_SOI = b"\xff\xd8"
-_JPEG_EOI = b"\xff\xd9"
-
-
-def image_path_problem(data_path: str) -> str | None:
-    """Why ``data_path`` may not be read as an image of the sensor root, or None when it may.
-
-    Camera paths in a log are relative to the sensor root: an absolute one, or one whose ``..`` climb out of
-    it, would read any file of the machine. Checked on the path as written (no symlink is followed), so a
-    sensor folder that is itself a symlink onto another disk keeps working."""
-    if os.path.isabs(data_path) or Path(data_path).drive:
-        return f"image path {data_path!r} is absolute; camera paths must be relative to the sensor root"
-    if os.path.normpath(data_path).split(os.sep)[0] == os.pardir:
-        return f"image path {data_path!r} climbs out of the sensor root with '..'"
-    return None
-
-
-def load_image(
-    sensor_root: str | Path,
-    data_path: str,
-    *,
-    token: str | None = None,
-    expected_hw: tuple[int, int] | None = None,
-) -> np.ndarray:
-    """Decode ``sensor_root / data_path`` to a (H, W, 3) uint8 RGB array (as NAVSIM's PIL load).
-
-    Raises ImageError (naming the path and token) when the path leaves the sensor root (the file is not
-    opened), the file is missing, truncated (a JPEG without its end marker: decoders would silently fill the
-    rest with grey), corrupt (libjpeg's "Corrupt JPEG data" warnings: a decoder would return wrong pixels),
-    undecodable, or not of ``expected_hw`` (height, width) when that is given.
-    """
-    path = Path(sensor_root) / data_path
-    outside = image_path_problem(data_path)
-    if outside:
-        raise ImageError(outside, path=path, token=token)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError as exc:
-        raise ImageError("image not found", path=path, token=token) from exc
-    except OSError as exc:
-        raise ImageError(f"cannot read image: {exc.strerror or exc}", path=path, token=token) from exc
-    if data[:2] == _JPEG_SOI:
-        rgb = _decode_jpeg(data, path, token)
-    else:
-        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
-        if bgr is None:
-            raise ImageError(f"cannot decode image ({len(data)} bytes)", path=path, token=token)
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    if expected_hw is not None and rgb.shape[:2] != tuple(expected_hw):
-        raise ImageError(  # sizes read WxH here, as image tools and --source-size write them
-            f"expected a {expected_hw[1]}x{expected_hw[0]} image, got {rgb.shape[1]}x{rgb.shape[0]}",
-            path=path, token=token,
-        )
-    return rgb
-
-
-def _decode_jpeg(data: bytes, path: Path, token: str | None) -> np.ndarray:
-    """A JPEG decoded to RGB by libjpeg-turbo with its warnings as errors (simplejpeg's ``strict``): damaged
-    entropy-coded data makes libjpeg warn ("Corrupt JPEG data: ...") and return wrong pixels, which a
-    decoder that only prints the warning (OpenCV) hands on as a good image. Same pixels as OpenCV's decode
-    (both libjpeg-turbo, accurate integer DCT, fancy upsampling)."""
-    if _JPEG_EOI not in data[-64:]:
-        raise ImageError(f"JPEG is truncated (no end-of-image marker; {len(data)} bytes)", path=path, token=token)
-    try:
-        return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
-    except ValueError as exc:
-        raise ImageError(f"corrupt JPEG data ({exc}; {len(data)} bytes)", path=path, token=token) from None

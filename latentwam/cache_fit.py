@@ -9,10 +9,11 @@ from typing import Any
 
 from cache.schema import CacheLayout
 
+from latentwam.errors import LatentWAMError
 from latentwam.model.config import ModelConfig
 
 
-class CacheMismatchError(ValueError):
+class CacheMismatchError(LatentWAMError):
     """The cache was built for another model/config; ``fields`` lists (config field, config value, cache value)."""
 
     def __init__(self, path: str, fields: list[tuple[str, Any, Any]]):
@@ -24,7 +25,7 @@ class CacheMismatchError(ValueError):
             f"(or, for model.* fields before training, set them to the cache's values)")
 
 
-class NoTeacherFeaturesError(ValueError):
+class NoTeacherFeaturesError(LatentWAMError):
     """A cache built without a teacher (``wam-cache build --teacher none``) was given to a run that reads
     teacher features (geometry distillation, or the 'concat' ablation); the message names the cache, the reason
     and the fix."""
@@ -74,7 +75,8 @@ def _teacher_difference(trained: dict[str, Any], here: dict[str, Any]) -> tuple[
         return None
 
     def describe(t: dict[str, Any]) -> str:
-        return f"{t.get('teacher.name')} (" + ", ".join(f"{k.removeprefix('teacher.')}={t.get(k)!r}" for k in differ) + ")"
+        return (f"{t.get('teacher.name')} ("
+                + ", ".join(f"{k.removeprefix('teacher.')}={t.get(k)!r}" for k in differ) + ")")
 
     return describe(a), describe(b)
 

@@ -9,7 +9,8 @@ The events world is built so that the next 4 s of the ego's motion depend on wha
   the stop line; after a short wait the gate opens (panel green, door gone) and the ego accelerates back to its
   cruise speed. A green gate is driven through at cruise speed. Braking starts 2-4 s after a red gate is
   10-60 m ahead and clearly visible, so at that moment the ego status is still pure cruise.
-* **Obstacles**: a bright orange trailer standing in the ego lane behind a taper of orange boards. The ego changes to the left lane in good
+* **Obstacles**: a bright orange trailer standing in the ego lane behind a taper of orange boards. The ego
+  changes to the left lane in good
   time, passes it and changes back; the lateral offset is a minimum-jerk step, so its onset is invisible in
   the current lateral acceleration.
 * **Curves** (from the road itself): curvature changes within the planning horizon.
@@ -105,7 +106,8 @@ def plan_events(rng: np.random.Generator, s_start: float, s_end: float, cruise_s
         event_id = 100 + len(events.gates) + len(events.obstacles)
         if rng.random() < GATE_SHARE:
             red = bool(rng.random() < RED_SHARE)
-            decel, accel, wait = rng.uniform(*PEAK_DECEL_RANGE), rng.uniform(*PEAK_ACCEL_RANGE), rng.uniform(*WAIT_RANGE_S)
+            decel, accel, wait = (rng.uniform(*PEAK_DECEL_RANGE), rng.uniform(*PEAK_ACCEL_RANGE),
+                                  rng.uniform(*WAIT_RANGE_S))
             s_line = s + braking_distance(cruise_speed, decel) + STOP_BACK_M
             zone_end = s_line + (acceleration_distance(cruise_speed, accel) if red else GREEN_RUNOUT_M)
             if zone_end > s_end:
