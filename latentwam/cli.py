@@ -194,4 +194,4 @@ def plot_cmd(metrics, out, keys) -> None:
 
 
 if __name__ == "__main__":  # `python -m latentwam.cli` / `torchrun -m latentwam.cli` (keep this block last)
-    main()
+    main(prog_name="wam-train")  # its lines read as those of `wam-train`, under torchrun too

@@ -311,3 +311,7 @@ def demo_data(out: Path, num_logs: int, frames_per_log: int, seed: int, image_si
                f"data split {ds.data_split!r}")
     click.echo(f"use it with: export OPENSCENE_DATA_ROOT={ds.root.resolve()} "
                f"NAVSIM_DEVKIT_ROOT={ds.devkit_root.resolve()}")
+
+
+if __name__ == "__main__":  # `python -m pipeline.cli` (keep this block last)
+    main(prog_name="wam-cache")
