@@ -79,7 +79,7 @@ def build_demo_cache(work: Path, logs: int, frames_per_log: int, feature_dim: in
     run_build(BuildConfig(out=str(out), split_file=str(split), data_split=ds.data_split, data_root=str(ds.root),
                           teacher="tiny", teacher_options={"feature_dim": feature_dim}, workers=1,
                           image_codec=image_codec, feature_dtype=feature_dtype,
-                          preprocess=ds.preprocess_config(), progress=False), log=lambda s: None)
+                          preprocess=ds.preprocess_config(), progress=False))
     return out
 
 

@@ -43,7 +43,7 @@ def ensure_trainer_cache(demo_dataset, base: Path) -> tuple[Path, list[str], lis
             out=str(out), split_file=str(split_file), data_split=demo_dataset.data_split,
             data_root=str(demo_dataset.root), teacher="tiny", teacher_options={"feature_dim": FEATURE_DIM},
             workers=0, preprocess=demo_dataset.preprocess_config(), progress=False,
-        ), log=lambda s: None)
+        ))
     return out, sorted(demo_dataset.train_logs), sorted(demo_dataset.test_logs)
 
 

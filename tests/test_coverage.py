@@ -4,6 +4,7 @@ cache, and is shown by `wam-cache inspect`, the build's report and last lines, a
 
 from __future__ import annotations
 
+import logging
 import json
 from pathlib import Path
 
@@ -38,8 +39,18 @@ def navtrain_like(demo_dataset, tmp_path_factory):
     """(cache, build log lines): every log, a sample at every frame 3..9 of each 20-frame log at offsets
     -3/0/+4/+8; the future-only frames (10..17) have no images, and two needed frames miss a camera."""
     lines: list[str] = []
-    out = build_without_future_images(demo_dataset, tmp_path_factory.mktemp("coverage"), "navtrain_like",
-                                      log=lines.append, break_frames=BROKEN)
+    collect = logging.Handler()
+    collect.emit = lambda record: lines.append(record.getMessage())  # type: ignore[method-assign]
+    logger = logging.getLogger("pipeline")
+    level = logger.level
+    logger.addHandler(collect)
+    logger.setLevel(logging.INFO)
+    try:
+        out = build_without_future_images(demo_dataset, tmp_path_factory.mktemp("coverage"), "navtrain_like",
+                                          break_frames=BROKEN)
+    finally:
+        logger.removeHandler(collect)
+        logger.setLevel(level)
     return out, lines
 
 
@@ -145,7 +156,7 @@ def no_future_images(demo_dataset, tmp_path_factory):
                                        frame_interval=9)
 
 
-TRAIN_ARGS = ["--config", str(REPO / "configs/demo.yaml"), "--quiet", *[a for s in FAST for a in ("--set", s)],
+TRAIN_ARGS = ["--config", str(REPO / "configs/demo.yaml"), *[a for s in FAST for a in ("--set", s)],
               "--set", "model.world_model.frame_offsets=[0,4,8]", "--set", "train.max_steps=2"]
 
 

@@ -70,7 +70,7 @@ def local_build(demo_dataset, tmp_path_factory):
         result = run_build(BuildConfig(
             out=str(out), split=ds.train_split, data_root=str(ds.root), devkit_root=str(ds.devkit_root),
             teacher="tiny", teacher_options={"feature_dim": 32}, frames_per_shard=FPS, batch_size=4, workers=0,
-            preprocess=ds.preprocess_config(), progress=False), log=lambda s: None)
+            preprocess=ds.preprocess_config(), progress=False))
     finally:
         torch.set_num_threads(threads)
     assert result.finalized and result.shards_total == 12

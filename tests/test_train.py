@@ -209,8 +209,7 @@ def _build_variant(demo_dataset, base: Path, name: str, **build) -> Path:
     out = base / f"{name}.zarr"
     run_build(BuildConfig(out=str(out), split=demo_dataset.test_split, data_root=str(demo_dataset.root),
                           devkit_root=str(demo_dataset.devkit_root), teacher="tiny",
-                          teacher_options={"feature_dim": 64}, workers=0, progress=False, **build),
-              log=lambda s: None)
+                          teacher_options={"feature_dim": 64}, workers=0, progress=False, **build))
     return out
 
 
