@@ -62,3 +62,17 @@ def _library_logging_as_without_a_cli():
     logger, where caplog captures them) whatever ran before it."""
     yield
     reset_logging()
+
+
+# Every test's time (setup + call + teardown) of the last run, kept in pytest's cache
+# (.pytest_cache/v/wam/durations): what the fast lane's `slow` markers are chosen from.
+_DURATIONS: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report):
+    _DURATIONS[report.nodeid] = _DURATIONS.get(report.nodeid, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session):
+    if getattr(session.config, "cache", None) is not None and _DURATIONS:
+        session.config.cache.set("wam/durations", dict(sorted(_DURATIONS.items())))

@@ -8,6 +8,7 @@ zarr), within the layering; only the cache CLI's demo-data command reaches the s
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,6 +28,7 @@ ALLOWED = {"wamcore": set(), "cache": {"wamcore"}, "navsim_io": {"cache", "wamco
 LAZY_EXTRA = {"pipeline.cli": {"demoworld"}, "latentwam.cli": set()}
 
 
+@functools.cache  # parsed once per run: the tests below only read it
 def _modules() -> dict[str, ast.Module]:
     mods = {}
     for pkg in PACKAGES:
@@ -50,6 +52,7 @@ def _targets(node: ast.Import | ast.ImportFrom, module: str, is_package: bool, k
     return [f"{base}.{a.name}" if f"{base}.{a.name}" in known else base for a in node.names]
 
 
+@functools.cache
 def _graph() -> tuple[dict[str, set[str]], list[tuple[str, int, str]], list[tuple[str, int, str]]]:
     """(module -> project modules it imports at module level, function-local project imports of library
     modules, function-local project imports of the CLI modules), the last two as (module, line, target)."""

@@ -21,6 +21,7 @@ BENCHMARKS = sorted(p for p in (REPO / "benchmarks").glob("*.py") if not p.name.
 PACKAGES = ("cache", "wamcore", "pipeline", "latentwam", "navsim_agent", "demoworld", "navsim_io")
 
 
+@pytest.mark.slow
 def test_every_benchmark_script_has_help_a_docstring_with_its_command_and_json_output():
     """All in one interpreter (torch is imported once): each script answers --help with exit 0 and lists
     ``--json``; its docstring says what it measures and shows the command that runs it."""
@@ -80,6 +81,7 @@ def test_model_only_run_of_the_train_benchmark_times_the_models_step_on_cpu(tmp_
     assert "model_only: eager, model only:" in r.stdout
 
 
+@pytest.mark.slow
 def test_gpu_checks_script_refuses_a_machine_without_cuda(tmp_path):
     """Without a GPU (as in CI) the script stops before running anything and writes no results."""
     env = dict(os.environ, OUT=str(tmp_path / "out"), PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
@@ -107,6 +109,7 @@ def test_slots_benchmark_times_every_slot_count_and_the_fallback(tmp_path):
     assert "| DataLoader's own transfer, prefetch 2 | (per batch) |" in r.stdout
 
 
+@pytest.mark.slow
 def test_feature_benchmark_counts_stored_bytes_and_shows_what_channel_scales_keep(tmp_path):
     """A small run of benchmarks/bench_features.py: the byte counts are the stored arrays' (int8 codes, float32
     scales per token and per camera-channel) at the paper's sizes, and on features with 100x channels the

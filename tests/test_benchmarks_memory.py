@@ -9,6 +9,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 from latentwam.config import load_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,6 +27,7 @@ def load_bench():
     return module
 
 
+@pytest.mark.slow
 def test_memory_benchmark_reports_a_peak_above_the_parameters_and_saved_bytes_that_grow_with_the_batch(
         tmp_path, capsys):
     bench = load_bench()

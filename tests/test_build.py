@@ -80,6 +80,7 @@ def clean_build(demo_dataset, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_build_stores_teacher_features_of_the_stored_crops(demo_dataset, tmp_path):
     from pipeline.teachers.base import build_teacher
 
@@ -135,6 +136,7 @@ def test_build_stores_teacher_features_of_the_stored_crops(demo_dataset, tmp_pat
     assert not np.array_equal(feats[0], feats[1])
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_bit_identical(demo_dataset, clean_build, tmp_path):
     out = tmp_path / "killed.zarr"
     proc = subprocess.Popen(cli_args(demo_dataset, out), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -180,6 +182,7 @@ def _store_files(store: Path) -> set[str]:
     return {p.relative_to(store).as_posix() for p in store.rglob("*") if p.is_file()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", KILL_POINTS)
 def test_kill_at_a_named_point_then_resume_is_bit_identical(demo_dataset, clean_build, tmp_path, point):
     """SIGKILL at each named write/rename point, then resume: the store is the clean build's, byte for byte,
@@ -224,6 +227,7 @@ def test_a_killed_decode_worker_stops_the_build_naming_it_and_a_rerun_resumes(de
     assert verify_cache(out).ok
 
 
+@pytest.mark.slow
 def test_rerun_over_a_finished_cache_says_nothing_to_do(demo_dataset, clean_build, tmp_path):
     out = tmp_path / "again.zarr"
     shutil.copytree(clean_build, out)
@@ -234,6 +238,7 @@ def test_rerun_over_a_finished_cache_says_nothing_to_do(demo_dataset, clean_buil
     assert shard_files(out) == shard_files(clean_build)
 
 
+@pytest.mark.slow
 def test_parallel_shard_writers_give_the_same_bytes(demo_dataset, clean_build, tmp_path):
     out = tmp_path / "par.zarr"
     procs = [subprocess.Popen(cli_args(demo_dataset, out, "--num-shards", "3", "--shard-index", str(k)), env=ENV,
@@ -272,6 +277,7 @@ def _bad_copy(ds, tmp_path):
     return bad, log, truth, jpg, pkl
 
 
+@pytest.mark.slow
 def test_bad_input_is_recorded_and_strict_fails_naming_it(demo_dataset, tmp_path, caplog):
     ds, log, truth, jpg, pkl = _bad_copy(demo_dataset, tmp_path)
     out = tmp_path / "bad.zarr"

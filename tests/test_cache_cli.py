@@ -41,6 +41,7 @@ def store(demo_dataset, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_inspect_json_and_summary(store, demo_dataset):
     r = run("inspect", store, "--json")
     assert r.exit_code == 0, r.output
@@ -67,6 +68,7 @@ def test_inspect_json_and_summary(store, demo_dataset):
         assert needle in text, needle
 
 
+@pytest.mark.slow
 def test_zstd_image_codec_stores_the_same_pixels_in_fewer_bytes(store, demo_dataset, tmp_path):
     out = tmp_path / "z.zarr"
     r = run(*build_args(demo_dataset, out, "--image-codec", "zstd"))

@@ -193,6 +193,7 @@ class ReaderDataset:
         return self.reader[i]
 
 
+@pytest.mark.slow
 def test_reader_in_spawn_dataloader_workers(built):
     import torch
     from torch.utils.data import DataLoader
@@ -210,6 +211,7 @@ def test_reader_in_spawn_dataloader_workers(built):
     assert torch.equal(got[0]["images"], torch.from_numpy(direct["images"]))
 
 
+@pytest.mark.slow
 def test_plain_zarr_reads_a_frame_without_project_code(built, tmp_path):
     path, plan, images, feats, _ = built
     script = f"""
@@ -342,6 +344,7 @@ def test_verify_passes_clean_and_finds_corruption_and_bad_index(built):
     assert not report.ok and any("another log" in p.message for p in report.problems)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("image_codec", schema.IMAGE_CODECS)
 def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path, image_codec):
     # F = 43 frames in shards of 5: the last shard is partial (3 frames; its index marks 2 chunks empty).
@@ -407,6 +410,7 @@ def test_local_fast_path_matches_plain_zarr_and_bypasses_it(tmp_path, image_code
     assert fast._open().frames[schema.FEATURES].direct.reads >= runs_total
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("feature_dtype, image_codec", [("float16", "none"), ("float32", "none"), ("float16", "zstd")])
 def test_writer_lays_out_shards_byte_identical_to_zarr(tmp_path, feature_dtype, image_codec):
     """The writer lays out image and feature shard objects itself (features written straight from the

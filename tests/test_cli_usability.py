@@ -63,6 +63,7 @@ def _near_miss(token: str) -> str:
 # ---- samples that are not in the cache ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_render_names_the_valid_range_or_the_closest_tokens(cache, tmp_path):
     path, _ = cache
     reader = CacheReader(path, features=False)
@@ -84,6 +85,7 @@ def test_render_names_the_valid_range_or_the_closest_tokens(cache, tmp_path):
     assert ok.returncode == 0 and f"rendered sample 5 ({reader.tokens[5]})" in ok.stderr, ok.stderr
 
 
+@pytest.mark.slow
 def test_visualize_names_the_valid_range_or_the_closest_tokens(cache, trained_run, tmp_path):
     path, _ = cache
     reader = CacheReader(path, features=False)
@@ -100,6 +102,7 @@ def test_visualize_names_the_valid_range_or_the_closest_tokens(cache, trained_ru
     assert not png.exists()
 
 
+@pytest.mark.slow
 def test_every_sample_and_layer_a_user_can_name_is_one_line_or_works(cache, trained_run, tmp_path):
     path, _ = cache
     n = len(CacheReader(path, features=False))
@@ -152,6 +155,7 @@ def test_key_errors_print_their_message_without_quotes():
 # ---- help and version ---------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("program, prog, command", [(CACHE_CLI, "wam-cache", "build"),
                                                     (TRAIN_CLI, "wam-train", "run")])
 def test_dash_h_is_help_on_the_group_and_its_commands(program, prog, command):
@@ -228,6 +232,7 @@ def _interrupt(proc: subprocess.Popen) -> tuple[int, str]:
     return proc.returncode, lines[0]
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_build_keeps_the_done_shards_and_the_rerun_resumes(demo_dataset, tmp_path):
     ds = demo_dataset
     out = tmp_path / "c.zarr"
@@ -251,6 +256,7 @@ def test_ctrl_c_during_build_keeps_the_done_shards_and_the_rerun_resumes(demo_da
     assert cli(CACHE_CLI, "verify", out).returncode == 0
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_training_names_the_checkpoint_and_resume_continues(cache, tmp_path):
     path, test_logs = cache
     out = tmp_path / "run"

@@ -73,6 +73,7 @@ def _masks_over_cache(path: Path, overrides: list[str]) -> dict[str, np.ndarray]
     return {k: np.concatenate(v) for k, v in got.items() if v}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("overrides,world_model,keep", [
     ([], True, False),
     (["loss.traj_missing_camera=keep"], True, True),
@@ -160,6 +161,7 @@ TRAIN_ARGS = ["--config", str(REPO / "configs/demo.yaml"), *[a for s in FAST for
               "--set", "model.world_model.frame_offsets=[0,4,8]", "--set", "train.max_steps=2"]
 
 
+@pytest.mark.slow
 def test_trainer_refuses_a_weighted_term_without_coverage(no_future_images, tmp_path):
     cov = supervision_coverage(read_coverage_arrays(no_future_images))
     assert cov["wm"] == 0.0 and cov["traj"] == 1.0
@@ -174,6 +176,7 @@ def test_trainer_refuses_a_weighted_term_without_coverage(no_future_images, tmp_
     assert not (tmp_path / "run" / "metrics.jsonl").exists()
 
 
+@pytest.mark.slow
 def test_trainer_trains_without_coverage_when_allowed(no_future_images, tmp_path):
     experiment = load_experiment(REPO / "configs/demo.yaml", [*FAST, "model.world_model.frame_offsets=[0,4,8]",
                                                             "train.max_steps=2",

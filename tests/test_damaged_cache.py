@@ -102,6 +102,7 @@ def test_flipped_bytes_in_one_frames_images_are_refused(store):
     assert (info.value.array, info.value.shard, info.value.frame) == (schema.IMAGES, 1, frame)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [schema.IMAGES, schema.FEATURES])
 def test_a_deleted_shard_object_is_an_error_naming_the_shard_not_fill_values(store, name):
     path, plan = store
@@ -126,6 +127,7 @@ def test_a_damaged_small_array_chunk_fails_its_checksum(store):
         CacheReader(path).get_batch([0])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("array", [schema.SAMPLE_TRAJECTORY, schema.EGO_STATUS, schema.FRAME_VALID])
 def test_inspect_names_the_store_array_and_chunk_of_a_damaged_small_array(store, array):
     """`wam-cache inspect` reads the small arrays whole (coverage): a chunk failing its checksum is one line
@@ -186,6 +188,7 @@ def _run(cache, out, test_logs, *sets):
 
 # In the trainer's process, in a DataLoader worker with shared batch slots, and in one without them (the
 # DataLoader's own transfer): the same one line, naming the shard (a worker's error is sent as the batch).
+@pytest.mark.slow
 @pytest.mark.parametrize("name, sets", [
     (schema.FEATURES, ()), (schema.IMAGES, ()),
     (schema.FEATURES, ("data.num_workers=1", "data.shared_batches=true")),
@@ -206,6 +209,7 @@ def test_training_on_a_cache_with_a_deleted_shard_stops_naming_it(trainer_cache,
     assert "non-finite" not in line and line.count("damaged cache") == 1, line
 
 
+@pytest.mark.slow
 def test_training_on_an_unchecked_cache_says_so(trainer_cache, tmp_path):
     src, _, test_logs = trainer_cache
     old = tmp_path / "old.zarr"

@@ -71,6 +71,7 @@ def test_batch_read_equals_per_sample_reads_with_few_storage_calls(trainer_cache
     assert batch["images"].shape[:3] == (4, 4, 3) and batch["features"].shape[-1] == 64
 
 
+@pytest.mark.slow
 def test_spawn_worker_loader_matches_main_process(trainer_cache):
     path, _, _ = trainer_cache
     cfg = DataConfig(num_workers=1, start_method="spawn", prefetch_factor=2, persistent_workers=True)
@@ -87,6 +88,7 @@ def test_spawn_worker_loader_matches_main_process(trainer_cache):
         np.testing.assert_array_equal(b["features"].numpy(), direct["features"][rows])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers,prefetch", [(1, 1), (2, 2)])
 def test_shared_slot_loader_gives_the_plain_loaders_batches_for_every_epoch(trainer_cache, workers, prefetch):
     """Workers read into shared slots and send slot numbers; the batches are those of the DataLoader's own
@@ -173,6 +175,7 @@ def fresh_slot_accounting(monkeypatch):
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
 
 
+@pytest.mark.slow
 def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_one_line_and_same_batches(
         trainer_cache, caplog, monkeypatch, fresh_slot_accounting):
     """Through the real loader: a budget of 1 KiB falls back to the DataLoader's own transfer and says so in
@@ -237,6 +240,7 @@ def test_budgets_too_small_for_the_slots_lower_the_prefetch_or_fall_back_with_on
                     assert torch.equal(a[k], b[k]), (name, epoch, k)
 
 
+@pytest.mark.slow
 def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(trainer_cache, fresh_slot_accounting):
     """The fewest slots the loader takes (slots_needed) still leave the previous batch unchanged while the
     caller works on the next one, with the workers given time to fill every slot they may."""
@@ -263,6 +267,7 @@ def test_a_slot_batch_stays_intact_while_the_caller_holds_the_next(trainer_cache
         del loader, prev, b
 
 
+@pytest.mark.slow
 def test_keeping_slot_batches_is_refused_not_silently_overwritten(trainer_cache):
     from latentwam.shared_slots import SharedBatchRetainedError
 

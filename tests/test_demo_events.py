@@ -27,6 +27,7 @@ def events_world(tmp_path_factory):
                               image_cameras=("CAM_F0",), workers=2)
 
 
+@pytest.mark.slow
 def test_world_is_recorded_and_the_cruise_world_stays_available(events_world, tmp_path):
     params = json.loads((events_world.root / "demo_world.json").read_text())
     assert params["world"] == "events" and params["events"] == demo_events.event_parameters()
@@ -115,6 +116,7 @@ def _pixel(ds, log, i: int, point_global: np.ndarray) -> np.ndarray | None:
     return img[int(v) - 1:int(v) + 2, int(u) - 1:int(u) + 2].reshape(-1, 3).mean(axis=0)  # 3x3 mean, RGB
 
 
+@pytest.mark.slow
 def test_the_front_camera_shows_the_gate_state_and_the_obstacles(events_world):
     """Project each gate's signal panel and each obstacle into CAM_F0 while it is 12-45 m ahead: the pixels
     there are red while the gate is red, green once it is green, orange on an obstacle. So the information

@@ -101,6 +101,7 @@ def test_future_trajectory_is_visible_on_the_road(demo_dataset):
     assert checked > 40
 
 
+@pytest.mark.slow
 def test_deterministic_and_independent_of_workers(tmp_path):
     kw = dict(num_logs=2, frames_per_log=14, seed=3, image_size=(160, 90), image_cameras=("CAM_F0", "CAM_B0"))
     a = write_demo_dataset(tmp_path / "a", workers=1, **kw)
@@ -130,6 +131,7 @@ def test_bad_arguments(tmp_path):
         write_demo_dataset(tmp_path / "x", image_cameras=["CAM_Z9"])
 
 
+@pytest.mark.slow
 def test_demo_data_command(tmp_path):
     out = tmp_path / "demo"
     runner = CliRunner()

@@ -110,6 +110,7 @@ def _assert_one_error_line(res: subprocess.CompletedProcess, prog: str, option: 
     _assert_names_the_fix(lines[0], option)
 
 
+@pytest.mark.slow
 def test_wam_cache_build_device_cuda_is_one_line(demo_env, tmp_path):
     out = tmp_path / "c.zarr"
     res = _no_gpu("wam-cache", "pipeline.cli", "build", "--split", demo_env.train_split, "--out", out,
@@ -118,6 +119,7 @@ def test_wam_cache_build_device_cuda_is_one_line(demo_env, tmp_path):
     assert not out.exists()  # refused before anything was read or written
 
 
+@pytest.mark.slow
 def test_wam_train_commands_device_cuda_is_one_line(trained, tmp_path):
     cache, ckpt = trained
     commands = {

@@ -49,6 +49,7 @@ def _hf_model(registers: int = 0):
     return model.eval()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("registers", [0, 4])
 def test_huggingface_safetensors_matches_transformers(tmp_path, registers):
     hf = _hf_model(registers)

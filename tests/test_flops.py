@@ -97,6 +97,7 @@ def demo_counts(demo):
     return {b: (count_training(demo.model, demo.loss, batch=b), count_planning(demo.model, batch=b)) for b in (1, 3)}
 
 
+@pytest.mark.slow
 def test_encoder_flops_of_the_tiny_model_equal_the_analytic_vit_count(demo, demo_counts):
     """Attention is half the tiny ViT's FLOPs (517 tokens at width 64), so a counter that missed
     scaled_dot_product_attention on the meta device would be ~50% off, not within 1%."""
@@ -109,6 +110,7 @@ def test_encoder_flops_of_the_tiny_model_equal_the_analytic_vit_count(demo, demo
     assert plan_total < train_total
 
 
+@pytest.mark.slow
 def test_flops_per_sample_do_not_depend_on_the_batch(demo, demo_counts):
     for kind in (0, 1):  # training, planning
         (one_total, one), (three_total, three) = demo_counts[1][kind], demo_counts[3][kind]
@@ -126,6 +128,7 @@ def paper_cli():
     return json.loads(r.stdout)
 
 
+@pytest.mark.slow
 def test_paper_training_flops_lie_in_the_analytic_range(paper_cli):
     """Range: the analytic count of the two SCWEs, phi and both decoders (4.867 TFLOP) up to 1% more for the
     parts it leaves out (ego encoder and decoders, heads: < 0.01%)."""
@@ -141,6 +144,7 @@ def test_paper_training_flops_lie_in_the_analytic_range(paper_cli):
     assert flops["planning_per_sample"] < flops["training_per_sample"] / 10
 
 
+@pytest.mark.slow
 def test_model_summary_cli_reports_flops_by_module_that_sum_to_the_total(paper_cli):
     assert paper_cli["encoder"] > 80_000_000  # the parameter counts are still there
     flops = paper_cli["flops"]
@@ -153,6 +157,7 @@ def test_model_summary_cli_reports_flops_by_module_that_sum_to_the_total(paper_c
     assert 0.70 < shares["encoder"] < 0.80 and 0.15 < shares["target_encoder"] < 0.22
 
 
+@pytest.mark.slow
 def test_model_summary_prints_the_flop_table_after_the_parameters():
     r = CliRunner().invoke(cli, ["model-summary", "--config", str(DEMO), "--flops"])
     assert r.exit_code == 0, r.output

@@ -82,6 +82,7 @@ def test_the_wheels_and_the_image_cover_the_declared_dependencies_and_theirs():
                 assert gpu_image.normalize(req.name) in image | set(wheels), f"{name} requires {req.name}"
 
 
+@pytest.mark.slow
 def test_every_module_a_gpu_step_imports_is_on_the_image_or_carried(tmp_path):
     benchmarks = [Path(cmd[1]).stem for cmd in step_commands().values()]
     assert {"bench_train", "bench_plan", "bench_build"} <= set(benchmarks)
@@ -91,6 +92,7 @@ def test_every_module_a_gpu_step_imports_is_on_the_image_or_carried(tmp_path):
     assert "REFUSED No module named 'ray' on the GPU image (distribution ray" in r.stdout
 
 
+@pytest.mark.slow
 def test_the_import_check_fails_when_a_needed_wheel_is_not_carried(tmp_path):
     """Sabotage: without simplejpeg among the allowed distributions the cache build cannot be imported."""
     r = import_in_image(tmp_path, ("pipeline.build",), drop="simplejpeg")
@@ -117,6 +119,7 @@ print("HELP " + json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_every_step_runs_a_benchmark_with_options_it_has(tmp_path):
     """Each step's benchmark, run as a script under the GPU-image hook, answers --help (exit 0) and lists every
     option the script passes it; the steps' limits and the 30 s of setup fit the 540 s the script is sized

@@ -67,6 +67,7 @@ def _reads_per_step(trainer_cache, out: Path, *extra: str) -> list[list[str]]:
     return reads
 
 
+@pytest.mark.slow
 def test_a_training_step_reads_nothing_on_the_host_but_the_non_finite_check(trainer_cache, tmp_path):
     """Non-logging optimiser steps of the real train_step with gradient accumulation (2 micro-steps): the
     foreach AdamW of the CPU needs one read (is the gradient norm finite?), the fused AdamW none (it skips a
@@ -77,6 +78,7 @@ def test_a_training_step_reads_nothing_on_the_host_but_the_non_finite_check(trai
     assert fused == [[]] * 2, fused
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fused", ["off", "on"])
 def test_a_non_finite_gradient_stops_the_run_before_a_checkpoint_holds_it(trainer_cache, tmp_path, fused):
     """An L_traj weight of 1e38 overflows float32: the first step's gradient norm is not finite. The run stops
@@ -121,6 +123,7 @@ class LateCopier:
         return 0.0
 
 
+@pytest.mark.slow
 def test_prefetching_never_lets_a_slot_be_refilled_before_its_copy_has_ended(trainer_cache):
     """One DataLoader worker with shared slots (the fewest slots that work: a slot is refilled once the batch
     after the next is requested) behind the prefetcher, copies ending as late as allowed: every batch arrives
@@ -161,6 +164,7 @@ def _demo_batch(cfg, b: int = 2) -> dict[str, torch.Tensor]:
     return make_batch(cfg, b)
 
 
+@pytest.mark.slow
 def test_the_forward_and_the_losses_trace_as_one_graph_and_match_eager():
     """torch.compile(fullgraph=True) of the training forward + compute_losses (aot_eager: the same graph the
     inductor backend would get, without code generation) has no graph break and gives eager's losses and
@@ -186,6 +190,7 @@ def test_the_forward_and_the_losses_trace_as_one_graph_and_match_eager():
         torch.testing.assert_close(dict(model.named_parameters())[name].grad, grad, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_under_bf16_autocast_the_encoder_residual_stream_stays_bf16():
     """Each block of the student encoder (online and EMA) returns bf16 under autocast, so the residual stream
     is bf16 end to end; the geometry teacher's ViT keeps its fp32 residual (its reference implementation's)."""

@@ -88,6 +88,7 @@ def _corrupt_payload(jpg: Path, n: int = 200, seed: int = 0) -> bytes:
     return bytes(data)
 
 
+@pytest.mark.slow
 def test_corrupt_jpeg_payload_is_recorded_as_corrupt_image(demo_dataset, tmp_path):
     ds = _copy(demo_dataset, tmp_path)
     log = sorted(ds.train_logs)[0]
@@ -150,6 +151,7 @@ def test_duplicate_token_in_a_log_or_across_logs_is_an_error_naming_both_entries
 # Timestamp steps
 
 
+@pytest.mark.slow
 def test_timestamp_gaps_and_swaps_exclude_the_windows_they_fall_in(demo_dataset, tmp_path, caplog):
     ds = _copy(demo_dataset, tmp_path)
     a, b = sorted(ds.train_logs)
@@ -217,6 +219,7 @@ def test_scene_filter_naming_neither_logs_nor_tokens_is_an_error(demo_dataset, t
 # Image paths confined to the sensor root
 
 
+@pytest.mark.slow
 def test_image_paths_outside_the_sensor_root_are_recorded_and_never_read(demo_dataset, tmp_path):
     ds = _copy(demo_dataset, tmp_path)
     log = sorted(ds.train_logs)[0]
@@ -255,6 +258,7 @@ def test_image_paths_outside_the_sensor_root_are_recorded_and_never_read(demo_da
 # A bad field invalidates only what depends on it
 
 
+@pytest.mark.slow
 def test_a_bad_field_invalidates_only_what_depends_on_it(demo_dataset, tmp_path):
     ds = _copy(demo_dataset, tmp_path)
     log = sorted(ds.train_logs)[0]
@@ -295,6 +299,7 @@ def test_a_bad_field_invalidates_only_what_depends_on_it(demo_dataset, tmp_path)
     assert verify_cache(out).ok
 
 
+@pytest.mark.slow
 def test_the_build_summary_counts_the_frames_that_got_a_recorded_problem(demo_dataset, tmp_path):
     """A frame whose ego dynamics are non-finite keeps reason ``ok`` (its images are fine) and was listed only
     in build_report.json while the console said ``frames: ok ...``: the summary counts every frame with a

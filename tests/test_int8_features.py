@@ -53,6 +53,7 @@ def caches(demo_dataset, tmp_path_factory):
     return fp16, out, test_logs
 
 
+@pytest.mark.slow
 def test_int8_store_verifies_and_inspect_shows_its_bytes(caches):
     fp16, int8, _ = caches
     layout = CacheReader(int8).layout
@@ -109,6 +110,7 @@ def layout_arrays(reader: CacheReader) -> tuple[str, ...]:
     return reader.layout.feature_arrays
 
 
+@pytest.mark.slow
 def test_training_runs_on_an_int8_cache_through_shared_slots(caches, tmp_path):
     _, int8, test_logs = caches
     sets = [*FAST, "data.num_workers=1", "data.shared_batches=true", f"data.val_logs={json.dumps(test_logs)}",

@@ -104,6 +104,7 @@ def _kill_and_check_nothing_survives(proc: subprocess.Popen, ready, what: str, m
     assert not left, f"{len(left)} of the {len(kids)} processes of {what} outlived it by 10 s: {left}"
 
 
+@pytest.mark.slow
 @linux_only
 def test_sigkill_of_a_build_leaves_no_decode_worker_or_forkserver(demo_dataset, tmp_path):
     ds = demo_dataset
@@ -123,6 +124,7 @@ def test_sigkill_of_a_build_leaves_no_decode_worker_or_forkserver(demo_dataset, 
                                      "wam-cache build", min_children=3)
 
 
+@pytest.mark.slow
 @linux_only
 def test_sigkill_of_training_leaves_no_dataloader_worker_or_forkserver(demo_dataset, tmp_path_factory, tmp_path):
     path, _, test_logs = ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
@@ -177,6 +179,7 @@ def built(demo_dataset, tmp_path_factory):
     return out, args
 
 
+@pytest.mark.slow
 def test_a_resume_removes_the_temp_files_of_killed_writers_and_keeps_live_ones(built):
     out, args = built
     stale = _plant_every_kind(out, _dead_pid())
@@ -213,6 +216,7 @@ def test_finalize_removes_the_temp_files_of_killed_writers(built):
     unknown_new.unlink()
 
 
+@pytest.mark.slow
 def test_checkpoint_rotation_removes_temp_files_of_killed_saves(demo_dataset, tmp_path_factory, tmp_path):
     path, _, test_logs = ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
     out = tmp_path / "run"

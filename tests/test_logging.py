@@ -22,6 +22,7 @@ def _build(demo_dataset, out, before: tuple[str, ...] = (), after: tuple[str, ..
     return CliRunner().invoke(cache_cli, list(map(str, args)), prog_name="wam-cache")
 
 
+@pytest.mark.slow
 def test_the_build_logs_info_lines_in_the_cli_voice_and_quiet_leaves_them_out(demo_dataset, tmp_path):
     loud = _build(demo_dataset, tmp_path / "a.zarr")
     assert loud.exit_code == 0, loud.output

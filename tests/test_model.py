@@ -121,6 +121,7 @@ def test_forward_shapes_and_losses(demo_cfg, demo_model):
     assert all(torch.isfinite(v) for v in losses.values())
 
 
+@pytest.mark.slow
 def test_world_model_is_causal(demo_cfg, demo_model):
     cfg = demo_cfg.model
     batch = make_batch(cfg, 2, seed=1)
@@ -207,6 +208,7 @@ def test_attention_maps(demo_cfg, demo_model):
     torch.testing.assert_close(every[:, cfg.current_index, :, 0], att[:, :, 1], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_bf16_autocast_forward_backward(demo_cfg):
     torch.manual_seed(0)
     model = LatentWAM(demo_cfg.model).train()
@@ -328,6 +330,7 @@ def test_ema_momentum_schedule():
 # ---------------------------------------------------------------------------------------------- ablations
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "sections",
     [

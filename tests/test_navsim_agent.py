@@ -46,6 +46,7 @@ def _plans(agent, inputs):
     return {t: agent.compute_trajectory(ai) for t, ai in inputs.items()}
 
 
+@pytest.mark.slow
 def test_agent_trajectories_equal_predict_on_the_cache_for_every_token(demo_dataset, trainer_cache, trained_run, agent):
     path = trainer_cache[0]
     expected = predict(str(trained_run), str(path))  # token -> (8, 3), batches of 8 from the cache's crops

@@ -59,6 +59,7 @@ def trainer_cache(demo_dataset, tmp_path_factory):
 # $NAVSIM_EXP_ROOT
 
 
+@pytest.mark.slow
 def test_navsim_exp_root_is_the_default_parent_of_caches_and_runs(demo_env, tmp_path, monkeypatch):
     exp, work = tmp_path / "exp", tmp_path / "work"
     work.mkdir()
@@ -81,6 +82,7 @@ def test_navsim_exp_root_is_the_default_parent_of_caches_and_runs(demo_env, tmp_
     assert sorted(p.name for p in work.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_without_navsim_exp_root_outputs_go_below_the_working_directory(demo_env, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("NAVSIM_EXP_ROOT", raising=False)
@@ -196,6 +198,7 @@ def test_val_filter_errors_name_the_field_the_file_and_the_problem(demo_env, tra
         split(val_split="demo_test")
 
 
+@pytest.mark.slow
 def test_training_and_eval_hold_out_the_val_split(demo_env, trainer_cache, tmp_path):
     path, _, test_logs = trainer_cache
     logs, _ = _samples(path)

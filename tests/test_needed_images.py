@@ -140,6 +140,7 @@ def test_out_list_extracts_the_missing_images_from_an_openscene_style_archive(de
     assert code == 0 and stdout == "" and " 0 missing" in stderr
 
 
+@pytest.mark.slow
 def test_navtrain_style_world_misses_exactly_the_images_it_did_not_write(tmp_path):
     root = tmp_path / "navtrain_style"
     code, stdout, stderr = _cli("demo-data", str(root), "--logs", "3", "--frames-per-log", "20",
@@ -175,6 +176,7 @@ def test_navtrain_style_world_misses_exactly_the_images_it_did_not_write(tmp_pat
     assert code == 2 and "navtrain-style" in stderr
 
 
+@pytest.mark.slow
 def test_navtrain_style_keeps_the_logs_and_default_world_keeps_its_record(tmp_path):
     """The option changes only which image files exist: the log pickles are the same bytes, and a default
     world's demo_world.json has no trace of the option."""
@@ -187,6 +189,7 @@ def test_navtrain_style_keeps_the_logs_and_default_world_keeps_its_record(tmp_pa
     assert part.num_images == (4 * 1 + 14 * 1) * 8 and full.num_images == 14 * 2 * 8
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, message", [
     (["--split", "no_such_split"], "no_such_split"),
     (["--split", "demo_train", "--data-split", "trainval"], "--data-split"),
@@ -214,6 +217,7 @@ def test_without_any_sensor_folder_every_image_is_missing(demo_dataset, tmp_path
     assert f"{len(expected)} images needed" in stderr and f"{len(expected)} missing" in stderr
 
 
+@pytest.mark.slow
 def test_cache_of_a_navtrain_style_world_reports_the_coverage_its_windows_give(tmp_path):
     """What a user who downloads only navtrain's sensor data gets: the cache built from such a world reports,
     per frame offset, the share of samples whose frame exists and has images; counted here independently

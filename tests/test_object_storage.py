@@ -88,6 +88,7 @@ def aws_env(s3, monkeypatch):
     return s3
 
 
+@pytest.mark.slow
 def test_cache_on_s3_is_whole_identical_verifies_and_inspects(s3, s3_cache, local_cache):
     fs = s3.filesystem()
     remote = {p[len("wam/caches/demo.zarr/"):]: p for p in fs.find("wam/caches/demo.zarr")}
@@ -117,6 +118,7 @@ def test_cache_on_s3_is_whole_identical_verifies_and_inspects(s3, s3_cache, loca
     assert r.exit_code == 2 and "EndpointConnectionError" in r.stderr and "check the endpoint" in r.stderr
 
 
+@pytest.mark.slow
 def test_reads_from_s3_equal_local_with_one_ranged_get_per_run_and_shard(aws_env, s3_cache, local_cache):
     remote, local = CacheReader(s3_cache), CacheReader(local_cache)  # endpoint from AWS_ENDPOINT_URL
     assert len(remote) == len(local) == 7 and remote.tokens == local.tokens and remote.attrs == local.attrs
@@ -143,6 +145,7 @@ def test_reads_from_s3_equal_local_with_one_ranged_get_per_run_and_shard(aws_env
     np.testing.assert_array_equal(one["images"], local[5]["images"])
 
 
+@pytest.mark.slow
 def test_spawn_dataloader_workers_open_the_s3_cache_lazily(aws_env, s3_cache, local_cache):
     import pickle
 
@@ -160,6 +163,7 @@ def test_spawn_dataloader_workers_open_the_s3_cache_lazily(aws_env, s3_cache, lo
     assert torch.equal(torch.cat([g["images"] for g in got]), torch.from_numpy(want["images"]))
 
 
+@pytest.mark.slow
 def test_slurm_style_split_build_on_s3_then_finalize_and_detect_corruption(demo_dataset, one_log_split, s3,
                                                                            local_cache):
     url = "s3://wam/caches/array.zarr"
@@ -184,6 +188,7 @@ def test_slurm_style_split_build_on_s3_then_finalize_and_detect_corruption(demo_
     assert r.exit_code == 1 and "shard 4: features object features/c/4/0/0/0 checksum mismatch" in r.stdout
 
 
+@pytest.mark.slow
 def test_creators_on_s3_agree_and_other_plans_or_foreign_data_are_refused(s3, tmp_path):
     opts = s3.storage_options
     plan, *_ = make_world()

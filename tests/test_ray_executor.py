@@ -77,6 +77,7 @@ def local_build(demo_dataset, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_ray_build_into_s3_is_bit_identical_to_the_local_executor(ray_session, s3, demo_dataset, local_build):
     url = "s3://wam/caches/ray.zarr"
     r = run_cli(*build_args(demo_dataset, url, "--executor", "ray", "--shards-per-task", "2", *s3.cli_options()))
@@ -108,6 +109,7 @@ def _unfinish(src: Path, dst: Path, shards: list[int]) -> None:
             p.unlink()
 
 
+@pytest.mark.slow
 def test_a_shard_that_keeps_failing_is_retried_reported_and_the_rest_completes(ray_session, demo_dataset,
                                                                                 local_build, tmp_path):
     out = tmp_path / "flaky.zarr"

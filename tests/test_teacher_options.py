@@ -36,6 +36,7 @@ def _one_error_line(result) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_a_non_integer_feature_dim_is_one_line_from_the_real_process(demo_dataset, tmp_path):
     out = tmp_path / "c.zarr"
     proc = subprocess.run([sys.executable, "-c", "from pipeline.cli import main; main(prog_name='wam-cache')",
@@ -81,6 +82,7 @@ def test_bad_teacher_options_name_the_option_the_type_and_the_value(demo_dataset
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_good_teacher_options_reach_the_cache_typed(demo_dataset, tmp_path):
     out = tmp_path / "c.zarr"
     result = CliRunner().invoke(main, _build_args(demo_dataset, out, "tiny", "feature_dim=16", "seed=3",

@@ -72,6 +72,7 @@ def caches(demo_dataset, tmp_path_factory) -> tuple[Path, Path]:
     return full, none
 
 
+@pytest.mark.slow
 def test_eval_predict_and_visualize_give_exactly_what_the_cache_with_a_teacher_gives(caches, trained_run, tmp_path):
     full, none = caches
     reports = {}
@@ -141,6 +142,7 @@ def test_reading_features_from_it_is_a_typed_error_and_the_rest_reads_as_with_a_
         assert np.array_equal(got[key], want[key]), key
 
 
+@pytest.mark.slow
 def test_training_with_geometry_distillation_is_refused_and_without_it_trains(caches, tmp_path):
     _, none = caches
     out = tmp_path / "run"

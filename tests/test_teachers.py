@@ -73,6 +73,7 @@ def test_tiny_teacher_uses_priors_view_order_and_pixels():
     assert int(diff[1].argmax()) == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("max_frames_per_call", [None, 2])
 def test_teacher_writes_into_out_the_cast_of_its_output(max_frames_per_call):
     """``out=`` (the build's shard buffer) receives exactly the float32 output rounded to out's dtype, as
@@ -89,6 +90,7 @@ def test_teacher_writes_into_out_the_cast_of_its_output(max_frames_per_call):
         teacher(*inputs, out=torch.empty(2, *ref.shape[1:]))
 
 
+@pytest.mark.slow
 def test_tiny_teacher_is_bit_identical_across_processes_and_rejects_weights():
     script = textwrap.dedent(
         """
@@ -245,6 +247,7 @@ def _wm_tensors(model: VisualGeometryTransformer) -> dict:
     return sd
 
 
+@pytest.mark.slow
 def test_worldmirror_loads_through_the_real_path_and_matches(tmp_path):
     model = _random_model(enable_cond=True)
     folder = _save_checkpoint(tmp_path / "HunyuanWorld-Mirror", _wm_tensors(model), WM_CONFIG_JSON)
@@ -369,6 +372,7 @@ def test_vggt_loads_aggregator_names_and_matches(tmp_path, fmt):
         build_teacher("vggt", weights=tmp_path / "broken" / "model.pt", compute_sha256=False)
 
 
+@pytest.mark.slow
 def test_full_configuration_matches_the_released_parameter_counts():
     # Parameter counts of the released models' aggregators, counted from the official code: 916,227,072 and
     # 909,112,320.

@@ -62,6 +62,7 @@ def test_global_batch_split_names_the_field_and_fix():
         TrainConfig(global_batch_size=512, micro_batch_size=48)
 
 
+@pytest.mark.slow
 def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path):
     path, _, test_logs = trainer_cache
     # 14 training samples / 4 per step = 3 steps per epoch: stopping at step 2 is mid-epoch, 5 crosses an epoch.
@@ -108,6 +109,7 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path
     assert whole.val["val/num_samples"] == 7 and whole.val["val/l2_4s"] > 0
 
 
+@pytest.mark.slow
 def test_validation_reports_the_metrics_evaluation_reports_on_the_same_samples(trainer_cache, tmp_path):
     """val/l2_{t}s during training is latentwam.evaluate.trajectory_metrics over the held-out samples, the
     function `wam-train eval --subset val` reports: a user reads one metric, not two definitions of it."""
@@ -123,6 +125,7 @@ def test_validation_reports_the_metrics_evaluation_reports_on_the_same_samples(t
         assert result.val[f"val/{key}"] == pytest.approx(ev["model"][key], rel=1e-5, abs=1e-6), key
 
 
+@pytest.mark.slow
 def test_workers_with_shared_slots_train_exactly_as_the_main_process(trainer_cache, tmp_path, caplog, monkeypatch):
     """The training loop on a forkserver worker filling shared batch slots (validation too) sees the same
     batches as reading in the main process: identical losses and weights after 4 steps across an epoch. So
@@ -153,6 +156,7 @@ def test_workers_with_shared_slots_train_exactly_as_the_main_process(trainer_cac
         assert ref.val == res.val
 
 
+@pytest.mark.slow
 def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(trainer_cache, tmp_path):
     """SIGKILL (wamcore.faults) between writing the step-2 checkpoint's temp file and its rename, i.e. the
     newest checkpoint is lost at the worst moment: the resume starts from the checkpoint before it (step 1),
@@ -186,6 +190,7 @@ def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(trainer_cache, 
         assert torch.equal(a["model"][k], b["model"][k]), k
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_changed_config_naming_the_field(trainer_cache, tmp_path):
     path, _, test_logs = trainer_cache
     run(_experiment(test_logs, "train.pause_after_step=1", "train.max_steps=2"), path, tmp_path / "r", progress=False)
@@ -213,6 +218,7 @@ def _build_variant(demo_dataset, base: Path, name: str, **build) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_preprocessing(trainer_cache, demo_dataset,
                                                                                           tmp_path):
     """The model config records only the camera count and crop size; the checkpoint records the training
@@ -243,6 +249,7 @@ def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_prepro
         run(_experiment(test_logs, "train.max_steps=2"), swapped, tmp_path / "r", resume=True, progress=False)
 
 
+@pytest.mark.slow
 def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(trainer_cache, tmp_path):
     path, _, test_logs = trainer_cache
     out = tmp_path / "ddp"
@@ -273,6 +280,7 @@ def test_two_gloo_ranks_see_disjoint_samples_and_end_identical(trainer_cache, tm
     assert start["world_size"] == 2 and start["grad_accum_steps"] == 1
 
 
+@pytest.mark.slow
 def test_eval_json_reports_model_and_constant_velocity_on_the_same_samples(trainer_cache, trained_run):
     path, _, test_logs = trainer_cache
     res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(trained_run), "--cache", str(path), "--subset", "val",
@@ -358,6 +366,7 @@ def _old_form(config: dict) -> dict:
     return old
 
 
+@pytest.mark.slow
 def test_checkpoint_with_a_config_of_the_old_form_still_evaluates_and_resumes(trainer_cache, trained_run, tmp_path):
     """A checkpoint whose recorded config has the retired data.* keys and the old names of renamed keys loads in
     the current form: eval gives the same metrics as the checkpoint it was made from, and --resume without a

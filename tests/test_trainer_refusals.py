@@ -81,6 +81,7 @@ def test_config_counts_and_integers_are_checked_naming_the_key(trainer_cache, tm
 # ---- an unreadable latest checkpoint ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_truncated_latest_checkpoint_gives_way_to_the_previous_one(trainer_cache, trained, tmp_path):
     path, _, test_logs = trainer_cache
     run = tmp_path / "run"
@@ -123,6 +124,7 @@ def _build_test_logs(demo_dataset, out: Path, *teacher_options: str) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_a_cache_from_another_teacher_of_the_same_feature_size_is_refused(trainer_cache, trained, demo_dataset,
                                                                           tmp_path):
     path, _, _ = trainer_cache

@@ -114,6 +114,7 @@ def test_report_says_in_words_how_much_worse_the_planner_gets_without_its_camera
 # --------------------------------------------------------------------------------------- the eval command
 
 
+@pytest.mark.slow
 def test_eval_json_reports_the_vision_check_with_the_models_keys(trainer_cache, trained_run):
     path, _, _ = trainer_cache
     r = _eval_json(trained_run, path, "--subset", "val")
@@ -135,6 +136,7 @@ def test_eval_json_reports_the_vision_check_with_the_models_keys(trainer_cache, 
     assert _eval_json(trained_run, path, "--subset", "val", "--no-ego-baseline", "--no-vision-check")["ego_mlp"] is None
 
 
+@pytest.mark.slow
 def test_the_vision_check_changes_the_planners_input_not_the_model_row(trainer_cache, trained_run):
     """Grey and shuffled crops really reach the planner (its L2 changes), while the model row, the baseline
     and the samples stay those of an evaluation without the check."""
@@ -151,6 +153,7 @@ def test_the_vision_check_changes_the_planners_input_not_the_model_row(trainer_c
     assert on["images_shuffled"]["l2_4s"] != pytest.approx(on["model"]["l2_4s"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_the_vision_check_is_the_same_through_loader_workers(trainer_cache, trained_run):
     """7 held-out samples in batches of 3: the last batch is one sample, which takes a kept copy of the
     previous batch's first crops; read by a worker into shared batch slots, the numbers are the same."""
@@ -174,6 +177,7 @@ class CountingReader(CacheReader):
         return super().get_batch(indices, out=out)
 
 
+@pytest.mark.slow
 def test_the_vision_check_reads_each_sample_once(trainer_cache, trained_run, monkeypatch):
     path, _, _ = trainer_cache
     monkeypatch.setattr(dataset_module, "CacheReader", CountingReader)
@@ -186,6 +190,7 @@ def test_the_vision_check_reads_each_sample_once(trainer_cache, trained_run, mon
     assert counts[True] == counts[False]  # zero extra reads for the two variants
 
 
+@pytest.mark.slow
 def test_eval_with_the_ego_baseline_reports_ego_mlp(trainer_cache, trained_run):
     path, _, _ = trainer_cache
     r = _eval_json(trained_run, path, "--subset", "val", "--fit-ego-baseline", str(path), "--no-vision-check")
@@ -235,6 +240,7 @@ def _l2_4s(model, status, cmd, traj):
     return trajectory_metrics(ego_baseline.predict(model, status, cmd), traj)["l2_4s"]
 
 
+@pytest.mark.slow
 def test_the_ego_mlp_learns_speed_and_command_far_better_than_constant_velocity():
     status, cmd, traj = _synthetic(1000, seed=0)
     test_status, test_cmd, test_traj = _synthetic(500, seed=1)
@@ -246,6 +252,7 @@ def test_the_ego_mlp_learns_speed_and_command_far_better_than_constant_velocity(
         assert torch.equal(p, q)
 
 
+@pytest.mark.slow
 def test_the_ego_mlp_claim_fails_when_its_input_is_zeroed():
     """Sabotage: without speed and command the same fit can only learn the mean trajectory, and the claim
     of the test above goes red."""

@@ -174,6 +174,7 @@ SEPARATION = 0.5  # every pair of predictions at least this fraction of the clos
 SAME = 1e-4  # metres / radians: image-blind predictions are equal up to float rounding
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sabotage", list(SABOTAGE))
 @pytest.mark.parametrize("use_scene_queries", [True, False], ids=["scene_queries", "patch_tokens"])
 def test_planner_fits_a_world_only_the_images_explain(use_scene_queries, sabotage, monkeypatch):
@@ -249,6 +250,7 @@ def world_model_runs():
     return runs
 
 
+@pytest.mark.slow
 def test_world_model_predicts_the_next_frame_from_the_images(world_model_runs):
     wm0, var0, wm1, var1 = world_model_runs["normal"]
     # The EMA targets still tell the samples apart: a collapsed (constant) encoder would make L_wm small
@@ -260,6 +262,7 @@ def test_world_model_predicts_the_next_frame_from_the_images(world_model_runs):
     assert wm1 < 0.5 * sab_wm1, (wm1, sab_wm1)
 
 
+@pytest.mark.slow
 def test_world_model_cannot_predict_without_the_current_images(world_model_runs):
     """The sabotaged run shows the ratio above is a real test: with the context frame grey it stays >= 1."""
     _wm0, var0, wm1, var1 = world_model_runs["grey_current"]
