@@ -96,6 +96,14 @@ def write_all(path, plan, images, feats, status, shards=None):
     return w
 
 
+def finished_store(path, fps: int = 4):
+    """(path, plan): ``make_world(fps=fps)`` written whole and finalized at ``path``."""
+    plan, images, feats, status = make_world(fps=fps)
+    write_all(path, plan, images, feats, status)
+    finalize(path)
+    return path, plan
+
+
 @pytest.fixture()
 def built(tmp_path):
     plan, images, feats, status = make_world(no_image_frames=(5,))

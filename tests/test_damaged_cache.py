@@ -27,17 +27,13 @@ from cache.summary import describe
 from cache.verify import verify_cache
 from latentwam.cli import main as train_cli
 from pipeline.cli import main as cache_cli
-from test_cache_format import make_world, write_all
+from test_cache_format import finished_store, make_world, write_all
 from test_trainer_refusals import DEMO, _sets
 
 
 @pytest.fixture()
 def store(tmp_path):
-    plan, images, feats, status = make_world(fps=4)
-    path = tmp_path / "c.zarr"
-    write_all(path, plan, images, feats, status)
-    finalize(path)
-    return path, plan
+    return finished_store(tmp_path / "c.zarr")
 
 
 def _frame_chunk(path, layout, name: str, frame: int):

@@ -15,7 +15,6 @@ from click.testing import CliRunner
 
 from cache.errors import (CacheDamagedError, CacheError, CacheNotFoundError, CacheStorageError, CacheValueError,
                           CacheWriteError, SampleNotFoundError)
-from cache.finalize import finalize
 from cache.reader import CacheReader
 from demoworld.errors import DemoDataError
 from latentwam.errors import LatentWAMError
@@ -24,7 +23,7 @@ from navsim_io.errors import NavsimInputError
 from pipeline.cli import main as cache_cli
 from pipeline.errors import PipelineError
 from pipeline.teachers.base import TeacherError
-from test_cache_format import make_world, write_all
+from test_cache_format import finished_store
 from wamcore.cli import ErrorReportingGroup
 
 REPO = Path(__file__).resolve().parents[1]
@@ -111,11 +110,7 @@ def test_a_package_root_that_is_no_builtin_is_one_line_and_exit_code_2():
 # ---- what a user names ----------------------------------------------------------------------------------------
 @pytest.fixture()
 def store(tmp_path):
-    plan, images, feats, status = make_world(fps=4)
-    path = tmp_path / "c.zarr"
-    write_all(path, plan, images, feats, status)
-    finalize(path)
-    return path
+    return finished_store(tmp_path / "c.zarr")[0]
 
 
 def test_render_refuses_a_negative_index_with_the_range_message(store, tmp_path):
