@@ -80,7 +80,10 @@ fi
 echo "setting up $VENV ($torch_spec${torch_index:+ from $torch_index}, project${EXTRAS:+ with [$EXTRAS]}): $reason;" \
      "log in $VENV/install.log" >&2
 log="$VENV/install.log"
+# --no-compile: pip would byte-compile every installed module (torch, ray and transformers are thousands of
+# files, ~40 s of a 2-minute install on a 2-core machine); Python compiles the few it imports on first use.
 pip=("$VENV/bin/python" -m pip)
+pip_install=("${pip[@]}" install -q --no-compile)
 install_torch() {
   # pip counts any installed torch as satisfying a plain `torch` (2.13.0+cpu included), so an explicitly
   # requested torch replaces the one there rather than being skipped.
@@ -89,12 +92,12 @@ install_torch() {
     rm -f "$torch_stamp" || return 1
     "${pip[@]}" uninstall -y -q torch || return 1
   fi
-  "${pip[@]}" install -q "$torch_spec" ${torch_index:+--index-url "$torch_index"} || return 1
+  "${pip_install[@]}" "$torch_spec" ${torch_index:+--index-url "$torch_index"} || return 1
   printf '%s\n' "$want_torch" >"$torch_stamp"
 }
 # pip's output goes to the log; it is shown only if the install fails.
 if ! { { [ -z "$(torch_reason)" ] || install_torch; } &&
-       "${pip[@]}" install -q -e ".${EXTRAS:+[$EXTRAS]}"; } >"$log" 2>&1; then
+       "${pip_install[@]}" -e ".${EXTRAS:+[$EXTRAS]}"; } >"$log" 2>&1; then
   cat "$log" >&2
   echo "set-up failed (see above)" >&2
   exit 1

@@ -65,7 +65,8 @@ def _library_logging_as_without_a_cli():
 
 
 # Every test's time (setup + call + teardown) of the last run, kept in pytest's cache
-# (.pytest_cache/v/wam/durations): what the fast lane's `slow` markers are chosen from.
+# (.pytest_cache/v/wam/durations): what the fast lane's `slow` markers are chosen from. Under pytest-xdist the
+# controller receives every worker's reports and writes the file alone (a worker has `workerinput`).
 _DURATIONS: dict[str, float] = {}
 
 
@@ -74,5 +75,6 @@ def pytest_runtest_logreport(report):
 
 
 def pytest_sessionfinish(session):
-    if getattr(session.config, "cache", None) is not None and _DURATIONS:
+    is_worker = hasattr(session.config, "workerinput")
+    if getattr(session.config, "cache", None) is not None and _DURATIONS and not is_worker:
         session.config.cache.set("wam/durations", dict(sorted(_DURATIONS.items())))
