@@ -102,6 +102,10 @@ class TrainConfig:
     """Cosine annealing end value (§4.1: 1e-6)."""
     warmup_fraction: float = 0.1
     """Linear warm-up over the first 10% of the steps (§4.1)."""
+    lr_schedule: Literal["paper", "release"] = "paper"
+    """paper: warm-up from lr / warmup_steps to lr over ceil(warmup_fraction x steps), then cosine to min_lr at
+    the last step (§4.1). release: the public Latent-WAM release's per-step schedule, warm-up from 0.01 x lr
+    over int(warmup_fraction x steps) (at least 1), then cosine with period steps - warm-up towards min_lr."""
     weight_decay: float = 0.05
     """AdamW weight decay (§4.1: 0.05)."""
     betas: tuple[float, float] = (0.9, 0.999)
@@ -157,6 +161,8 @@ class TrainConfig:
             raise ConfigError(
                 f"global_batch_size {self.global_batch_size} is not a multiple of micro_batch_size "
                 f"{self.micro_batch_size}; pick a micro_batch_size that divides it", key="train.micro_batch_size")
+        if self.lr_schedule not in ("paper", "release"):
+            raise ConfigError(f"must be paper or release, got {self.lr_schedule!r}", key="train.lr_schedule")
         if not 0.0 <= self.warmup_fraction < 1.0:
             raise ConfigError(f"must be in [0, 1), got {self.warmup_fraction}", key="train.warmup_fraction")
         # Written so that NaN fails each check too (every comparison with NaN is False).

@@ -10,6 +10,9 @@
 * L_ego   = CE(command) + MSE(velocity) + MSE(acceleration) on the predicted ego tokens of frames 1..T-1,
   targets from ``ego_status`` of those frames.
 
+The public Latent-WAM release's variants of two terms are named options of ``LossConfig``: winner-take-all
+L_traj (``traj_mode_selection``, ``traj_wrap_heading``) and its time-axis L_align (``align_cosine_axis``).
+
 Each term is averaged over exactly the units it has a target for; ``loss_masks`` is the one place that says
 which (docs/design.md "Loss masks"). All terms are computed in float32 (also under bf16 autocast). Terms whose
 head is absent (an ablation) are absent from the returned dict.
@@ -25,6 +28,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from cache.sample import ACCELERATION_SLICE, COMMAND_SLICE, VELOCITY_SLICE
+from cache.schema import FEATURE_CHANNEL_SCALE, FEATURE_SCALE, FEATURES
 from wamcore.config import ConfigError
 
 from latentwam.teacher_features import teacher_features
@@ -48,6 +52,18 @@ class LossConfig:
     """Weight of L_a inside L_ego (§3.5: 1)."""
     wm_target_layernorm: bool = False
     """Layer-norm the EMA targets before the MSE (I-JEPA does); paper silent, says plain MSE: off."""
+    traj_mode_selection: Literal["command", "winner_take_all"] = "command"
+    """Which candidate L_traj trains: ``command`` = the current command's (§3.4: the plan is that candidate);
+    ``winner_take_all`` = the candidate whose final (x, y) is nearest the expert's in L1, as the public
+    Latent-WAM release trains (it still plans with the command's candidate)."""
+    traj_wrap_heading: bool = True
+    """Wrap the heading difference to [-pi, pi] before the L1 (targets are wrapped, so +3.1 vs -3.1 is 0.08 rad
+    apart); the public release takes the plain difference (false)."""
+    align_cosine_axis: Literal["feature", "time"] = "feature"
+    """The axis of L_align's cosine. ``feature`` = the paper's: per patch token, across the D_g channels
+    (LayerNorm on both sides, 1 - cos). ``time`` = what the public release computes and its weights were
+    trained with: both sides L2-normalised over channels, then ``2 - 2 cos`` taken across the T frames of each
+    (view, patch, channel), torch's ``cosine_similarity`` default dim=1 on its (B, T, V, N, D) tensors."""
     traj_missing_camera: Literal["drop", "keep"] = "drop"
     """A sample whose current frame lacks a camera image (missing or corrupt: the build writes black crops)
     or its teacher features: ``drop`` leaves it out of L_traj, because imitating the expert from black views
@@ -59,6 +75,11 @@ class LossConfig:
                      "ego_velocity_weight", "ego_acceleration_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"must be >= 0, got {getattr(self, name)}", key=f"loss.{name}")
+        for name, allowed in (("traj_mode_selection", ("command", "winner_take_all")),
+                              ("align_cosine_axis", ("feature", "time"))):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"must be one of {', '.join(allowed)}, got {getattr(self, name)!r}",
+                                  key=f"loss.{name}")
         if self.traj_missing_camera not in ("drop", "keep"):
             raise ConfigError(f"must be drop or keep, got {self.traj_missing_camera!r}",
                               key="loss.traj_missing_camera")
@@ -134,11 +155,22 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return total / mask.sum().clamp(min=1)
 
 
-def trajectory_loss(outputs: dict, batch: dict, mask: torch.Tensor) -> torch.Tensor:
-    """L1 of the selected candidate to the expert poses, mean over poses and (x, y, heading) of the samples in
-    ``mask`` (B,); the heading difference is wrapped first."""
-    diff = outputs["trajectory"].float() - batch["trajectory"].float()  # (B, 8, 3)
-    diff = torch.cat([diff[..., :2], wrap_angle(diff[..., 2:])], dim=-1)
+def trajectory_loss(outputs: dict, batch: dict, mask: torch.Tensor, config: LossConfig) -> torch.Tensor:
+    """L1 of the trained candidate (``config.traj_mode_selection``) to the expert poses, mean over poses and
+    (x, y, heading) of the samples in ``mask`` (B,); the heading difference wrapped first unless
+    ``traj_wrap_heading`` is off."""
+    target = batch["trajectory"].float()  # (B, 8, 3)
+    if config.traj_mode_selection == "winner_take_all":
+        candidates = outputs["trajectory_candidates"].float()  # (B, K, 8, 3)
+        final = (candidates[:, :, -1, :2] - target[:, None, -1, :2]).abs().sum(-1)  # (B, K)
+        # A sample without a finite target picks candidate 0 (it is masked out below anyway).
+        best = torch.where(mask[:, None], final, torch.zeros((), device=final.device)).argmin(dim=1)  # (B,)
+        trained = candidates.gather(1, best[:, None, None, None].expand(-1, 1, *candidates.shape[2:]))[:, 0]
+    else:
+        trained = outputs["trajectory"].float()
+    diff = trained - target  # (B, 8, 3)
+    if config.traj_wrap_heading:
+        diff = torch.cat([diff[..., :2], wrap_angle(diff[..., 2:])], dim=-1)
     return _masked_mean(diff.abs(), mask)
 
 
@@ -159,6 +191,37 @@ def alignment_loss(outputs: dict, batch: dict, valid: torch.Tensor) -> torch.Ten
                    valid[:, i], use_reentrant=False)
         for i, frame_pred in enumerate(pred.unbind(1))], dim=1)  # (B, T', M, S)
     return _masked_mean(1.0 - cos, valid)
+
+
+def alignment_loss_time_axis(outputs: dict, batch: dict, valid: torch.Tensor) -> torch.Tensor:
+    """The public release's L_align: ``2 - 2 cos`` with the cosine across the T frames of each (view, patch,
+    channel) of L2-normalised features (``align_cosine_axis: time``), averaged over the samples whose frames in
+    ``valid`` (B, T') all have teacher features (the release has no missing frames). One view at a time under
+    activation checkpointing, for the memory reason of ``alignment_loss``."""
+    pred = outputs["geometry_pred"]  # (B, T', M, S, D_g)
+    some = pred.shape[1] != batch["features"].shape[1]
+    frames = outputs["geometry_frames"] if some else slice(None)
+    whole = valid.all(dim=1)  # (B,)
+    cos = torch.stack([
+        checkpoint(_view_time_cosine, pred[:, :, v], batch, frames, v, whole, use_reentrant=False)
+        for v in range(pred.shape[2])], dim=1)  # (B, M, S, D_g)
+    return 2.0 - 2.0 * _masked_mean(cos, whole)
+
+
+def _view_time_cosine(pred: torch.Tensor, batch: dict, frames: torch.Tensor | slice, view: int,
+                      whole: torch.Tensor) -> torch.Tensor:
+    """cos over the time axis of one view: pred (B, T', S, D_g) and the teacher's frames ``frames`` of camera
+    ``view``, both L2-normalised over channels -> (B, S, D_g) float32. Samples not ``whole`` (B,) are zeroed
+    first so that NaN there cannot reach the gradient."""
+    # Only this camera's codes and scales are dequantised (the (B, T, M, S, D_g) float32 copy is 805 MB at
+    # the paper's shapes).
+    one_view = {k: batch[k][:, :, view:view + 1] for k in (FEATURES, FEATURE_SCALE, FEATURE_CHANNEL_SCALE)
+                if k in batch}
+    teacher = teacher_features(one_view, frames)[:, :, 0]  # (B, T', S, D_g) float32
+    teacher = torch.where(whole[:, None, None, None], teacher, torch.zeros((), device=teacher.device))
+    a = F.normalize(pred.float(), p=2, dim=-1)
+    g = F.normalize(teacher, p=2, dim=-1)
+    return F.cosine_similarity(a, g, dim=1)
 
 
 def _frame_cosine(pred: torch.Tensor, batch: dict, frame: torch.Tensor | slice, valid: torch.Tensor) -> torch.Tensor:
@@ -212,10 +275,11 @@ def compute_losses(outputs: dict, batch: dict, config: LossConfig) -> dict[str, 
         ``ego_command``, ``ego_velocity``, ``ego_acceleration`` (ego supervision on), and ``total``.
     """
     masks = loss_masks(outputs, batch, config)
-    terms: dict[str, torch.Tensor] = {"traj": trajectory_loss(outputs, batch, masks.traj)}
+    terms: dict[str, torch.Tensor] = {"traj": trajectory_loss(outputs, batch, masks.traj, config)}
     total = config.traj_weight * terms["traj"]
     if masks.align is not None:
-        terms["align"] = alignment_loss(outputs, batch, masks.align)
+        align = alignment_loss_time_axis if config.align_cosine_axis == "time" else alignment_loss
+        terms["align"] = align(outputs, batch, masks.align)
         total = total + config.align_weight * terms["align"]
     if masks.wm is not None:
         terms["wm"] = world_model_loss(outputs, config, masks.wm)

@@ -65,7 +65,10 @@ __all__ = ["RunResult", "TrainState", "TrainingError", "TrainingInterrupted", "i
 
 def lr_at(step: int, total_steps: int, cfg: TrainConfig) -> float:
     """LR of optimiser step ``step`` (0-based): linear warm-up to ``lr`` over the first ``warmup_fraction`` of
-    the steps, then cosine annealing to ``min_lr`` at the last step (§4.1)."""
+    the steps, then cosine annealing to ``min_lr`` at the last step (§4.1); ``lr_schedule: release`` is the
+    public release's variant (``release_lr_at``)."""
+    if cfg.lr_schedule == "release":
+        return release_lr_at(step, total_steps, cfg)
     warmup = math.ceil(cfg.warmup_fraction * total_steps)
     if step < warmup:
         return cfg.lr * (step + 1) / warmup
@@ -74,6 +77,17 @@ def lr_at(step: int, total_steps: int, cfg: TrainConfig) -> float:
         return cfg.lr
     progress = min(1.0, (step - warmup) / decay_steps)
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
+
+
+def release_lr_at(step: int, total_steps: int, cfg: TrainConfig) -> float:
+    """The public Latent-WAM release's schedule, stepped per optimiser step: torch's LinearLR from 0.01 x lr
+    to lr over ``warmup = max(1, int(warmup_fraction x total_steps))`` steps, then CosineAnnealingLR with
+    T_max = max(1, total_steps - warmup) and eta_min = min_lr (chained by SequentialLR at ``warmup``)."""
+    warmup = max(1, int(cfg.warmup_fraction * total_steps))
+    if step < warmup:
+        return cfg.lr * (0.01 + 0.99 * step / warmup)
+    period = max(1, total_steps - warmup)
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * (step - warmup) / period))
 
 
 class TrainingInterrupted(KeyboardInterrupt):

@@ -260,3 +260,59 @@ def test_wm_target_layernorm_option():
     terms = compute_losses(out, batch, LossConfig(wm_target_layernorm=True))
     tgt = F.layer_norm(out["world_target"], (D,))
     torch.testing.assert_close(terms["wm"], (out["world_pred"] - tgt).pow(2).mean())
+
+
+def test_winner_take_all_trains_the_candidate_nearest_the_experts_final_pose():
+    """``traj_mode_selection: winner_take_all`` (the public release's L_traj): the candidate whose final (x, y)
+    is nearest in L1 gets the whole gradient, whatever the command; the plan itself stays the command's."""
+    out, batch = fake(11)
+    cands = out["trajectory_candidates"].detach().clone()
+    target = batch["trajectory"]
+    # Sample 0: candidate 2 ends on the expert's final pose (its other poses are far off); sample 1: candidate 3.
+    for b, k in ((0, 2), (1, 3)):
+        cands[b, k, -1, :2] = target[b, -1, :2] + 0.01
+        cands[b, k, :-1] += 50.0
+    out["trajectory_candidates"] = cands.requires_grad_(True)
+    cfg = LossConfig(traj_mode_selection="winner_take_all", traj_wrap_heading=False)
+    terms = compute_losses(out, batch, cfg)
+    picked = cands[torch.arange(B), torch.tensor([2, 3])]
+    torch.testing.assert_close(terms["traj"], (picked - target).abs().mean())
+    terms["traj"].backward()
+    grad = out["trajectory_candidates"].grad
+    for b, best in ((0, 2), (1, 3)):
+        assert [bool(grad[b, k].abs().sum() > 0) for k in range(4)] == [k == best for k in range(4)]
+    # Without the wrap the heading difference is the plain one: +3.1 vs -3.1 costs 6.2, not 0.08.
+    out, batch = fake(12)
+    cands = torch.zeros(B, 4, 8, 3)
+    batch["trajectory"] = torch.zeros(B, 8, 3)
+    cands[..., 2], batch["trajectory"][..., 2] = 3.1, -3.1
+    out["trajectory_candidates"] = cands
+    plain = compute_losses(out, batch, cfg)["traj"]
+    wrapped = compute_losses(out, batch, LossConfig(traj_mode_selection="winner_take_all"))["traj"]
+    assert plain.item() == pytest.approx(6.2 / 3, rel=1e-5)
+    assert wrapped.item() == pytest.approx((2 * torch.pi - 6.2) / 3, rel=1e-4)
+    with pytest.raises(ConfigError, match="loss.traj_mode_selection"):
+        LossConfig(traj_mode_selection="best")  # type: ignore[arg-type]
+
+
+def test_time_axis_alignment_is_the_releases_two_minus_two_cosine_across_frames():
+    """``align_cosine_axis: time``: both sides L2-normalised over channels, then 2 - 2 cos across the T frames
+    of every (view, patch, channel): torch's cosine_similarity at its default dim=1 on (B, T, V, N, D)."""
+    out, batch = fake(13)
+    cfg = LossConfig(align_cosine_axis="time")
+    pred, teacher = out["geometry_pred"], batch["features"].float()
+    ref = 2 - 2 * F.cosine_similarity(F.normalize(pred, dim=-1), F.normalize(teacher, dim=-1)).mean()
+    got = compute_losses(out, batch, cfg)["align"]
+    torch.testing.assert_close(got, ref)
+    assert not torch.allclose(got, compute_losses(out, batch, LossConfig())["align"])
+    same = dict(out, geometry_pred=teacher.clone().requires_grad_(True))
+    assert compute_losses(same, batch, cfg)["align"].item() == pytest.approx(0.0, abs=1e-5)
+    # A sample with a frame without teacher features is left out whole (the cosine spans its frames); NaN
+    # features there reach neither the loss nor the gradient.
+    batch["frame_mask"][1, 2] = False
+    batch["features"][1, 2] = float("nan")
+    only0 = 2 - 2 * F.cosine_similarity(F.normalize(pred[:1], dim=-1), F.normalize(teacher[:1], dim=-1)).mean()
+    masked = compute_losses(out, batch, cfg)["align"]
+    torch.testing.assert_close(masked, only0)
+    masked.backward()
+    assert torch.isfinite(pred.grad).all() and pred.grad[1].abs().sum() == 0

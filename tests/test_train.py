@@ -53,6 +53,26 @@ def test_lr_schedule_warmup_then_cosine_to_min():
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
 
 
+def test_release_lr_schedule_is_torchs_linear_lr_then_cosine_annealing():
+    """``train.lr_schedule: release`` gives, step for step, the LR torch's LinearLR(0.01) -> CosineAnnealingLR
+    chained by SequentialLR (the public release's scheduler, stepped once per optimiser step) gives."""
+    for total in (1, 7, 100, 1003):
+        cfg = TrainConfig(lr=2e-4, min_lr=1e-6, warmup_fraction=0.1, lr_schedule="release")
+        warmup = max(1, int(0.1 * total))
+        opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=cfg.lr)
+        sched = torch.optim.lr_scheduler.SequentialLR(opt, [
+            torch.optim.lr_scheduler.LinearLR(opt, start_factor=0.01, end_factor=1.0, total_iters=warmup),
+            torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, total - warmup), eta_min=cfg.min_lr),
+        ], milestones=[warmup])
+        for step in range(total):
+            assert lr_at(step, total, cfg) == pytest.approx(opt.param_groups[0]["lr"], rel=1e-9, abs=1e-15), (total, step)
+            opt.step()
+            sched.step()
+    assert lr_at(0, 100, TrainConfig(lr_schedule="release")) == pytest.approx(2e-6)  # 0.01 x lr, not lr / 10
+    with pytest.raises(ConfigError, match=r"train\.lr_schedule"):
+        TrainConfig(lr_schedule="onecycle")  # type: ignore[arg-type]
+
+
 def test_global_batch_split_names_the_field_and_fix():
     cfg = TrainConfig(global_batch_size=512, micro_batch_size=16)
     assert cfg.grad_accum_steps(32) == 1 and cfg.grad_accum_steps(8) == 4 and cfg.grad_accum_steps(1) == 32
