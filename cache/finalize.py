@@ -172,9 +172,11 @@ def remove_stale_temporaries(path: str | Path | CacheLocation, *, every_shard_do
     return removed
 
 
-def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
+def finalize(path: str | Path | CacheLocation, *, report_extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Check every shard is done, write the frame table and build report, consolidate metadata and write
-    ``manifest.json`` last. Idempotent; raises CacheIncompleteError naming the shards not done."""
+    ``manifest.json`` last. Idempotent; raises CacheIncompleteError naming the shards not done.
+    ``report_extra``: more top-level fields of the build report, written with it before the manifest (an
+    importer's own section, e.g. ``wam-cache import-release``'s ``import``); a build passes none."""
     w = CacheWriter(path)
     loc = w.location
     found = w.markers()
@@ -205,6 +207,7 @@ def finalize(path: str | Path | CacheLocation) -> dict[str, Any]:
     ego_status = np.asarray(open_array(w.group, schema.EGO_STATUS, loc.display())[...])
     report.update(_coverage_fields(frames, samples, valid, ego_status, w.layout))
     report.update(_input_fields(frames, ego_status, w.group.attrs.get(schema.ATTR_EXCLUDED_SAMPLES)))
+    report.update(report_extra or {})
     loc.write_bytes(schema.BUILD_REPORT, json_bytes(report))
     remove_stale_temporaries(loc, every_shard_done=True)
     with warnings.catch_warnings():

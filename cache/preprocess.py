@@ -22,8 +22,12 @@ import numpy as np
 from cache.errors import CachePreprocessError
 from cache.sample import CROP_HW, RESIZE_HW, SOURCE_HW
 from wamcore.config import ConfigError
+from wamcore.pil_bicubic import resize_uint8
 
 _INTERPOLATION = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
+# Pillow's bicubic, bit for bit (wamcore.nn.pil_resize): what the Hugging Face DINOv2 image processor of the
+# public Latent-WAM release does to a raw camera frame before its centre crop.
+PIL_BICUBIC = "pil_bicubic"
 
 
 @dataclass(frozen=True)
@@ -37,9 +41,12 @@ class PreprocessConfig:
     crop_hw: tuple[int, int] = CROP_HW
     """(H, W) of the centre crop (paper App. B.1); must fit inside resize_hw."""
     interpolation: str = "area"
-    """cv2 resize filter: "area" (default: an anti-aliased box filter, right for a 4.2x downscale;
-    it keeps blob centroids exact) or "linear" (samples 2x2 source pixels, aliases at this scale).
-    The paper does not say which it used."""
+    """Resize filter: cv2's "area" (default: an anti-aliased box filter, right for a 4.2x downscale; it keeps
+    blob centroids exact) or "linear" (samples 2x2 source pixels, aliases at this scale); the paper does not
+    say which it used. "pil_bicubic": Pillow's bicubic with its anti-aliasing support, as the public
+    Latent-WAM release's image processor resizes a raw frame (shorter side to 256, then the same centre crop):
+    the crops its released weights see (``model.variant: released``). All three map pixel areas onto pixel
+    areas, so K' below is exact for each."""
 
     def __post_init__(self) -> None:
         for name in ("source_hw", "resize_hw", "crop_hw"):
@@ -58,9 +65,10 @@ class PreprocessConfig:
                 "lower crop_hw or raise resize_hw",
                 key="crop_hw",
             )
-        if self.interpolation not in _INTERPOLATION:
+        if self.interpolation not in (*_INTERPOLATION, PIL_BICUBIC):
             raise ConfigError(
-                f"expected one of {sorted(_INTERPOLATION)}, got {self.interpolation!r}", key="interpolation"
+                f"expected one of {sorted([*_INTERPOLATION, PIL_BICUBIC])}, got {self.interpolation!r}",
+                key="interpolation",
             )
 
     @property
@@ -97,12 +105,21 @@ def preprocess_image(image: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
     rh, rw = cfg.resize_hw
     if (rh, rw) == (sh, sw):
         resized = image
+    elif cfg.interpolation == PIL_BICUBIC:
+        resized = _pil_bicubic(image, (rh, rw))
     else:
         # cv2 takes the destination size as (width, height)
         resized = cv2.resize(image, (rw, rh), interpolation=_INTERPOLATION[cfg.interpolation])  # (rh, rw, 3)
     ox, oy = crop_offsets(cfg)
     ch, cw = cfg.crop_hw
     return np.ascontiguousarray(resized[oy : oy + ch, ox : ox + cw])
+
+
+def _pil_bicubic(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Pillow's bicubic resize of a (H, W, 3) uint8 image to ``hw``, bit for bit (``wamcore.pil_bicubic``),
+    with the pass order of Pillow before version 13 (the release's pinned environment); for NAVSIM's
+    1920x1080 -> 455x256 every version resamples horizontally first."""
+    return resize_uint8(image, hw, order="horizontal_first")
 
 
 def adjust_intrinsics(intrinsics: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:

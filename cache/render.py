@@ -54,7 +54,10 @@ def render_sample(path: str | Path, sample: str | int, out: str | Path,
     panels = [cv2.cvtColor(s["images"][t, m], cv2.COLOR_RGB2BGR) for m in range(len(cams))]
 
     visible = 0
-    if bool(s["trajectory_valid"]):
+    # Unknown calibration (NaN in the store, zeros from the reader: a frame without cameras, or a cache imported
+    # from the Latent-WAM release, which stores none) cannot project anything: the crops are drawn alone.
+    calibrated = abs(float(np.linalg.det(np.asarray(s["cam2ego"][t, front], np.float64)))) > 0
+    if bool(s["trajectory_valid"]) and calibrated:
         uv, z = project_trajectory(s["trajectory"], s["intrinsics"][t, front], s["cam2ego"][t, front])
         keep = z > 1e-3
         pts = [tuple(int(round(v)) for v in p) for p in uv[keep]]

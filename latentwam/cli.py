@@ -193,5 +193,38 @@ def plot_cmd(metrics, out, keys) -> None:
     click.echo(f"wrote {plot_metrics(metrics, out, keys or None)}", err=True)
 
 
+# ---- the public Latent-WAM release's files (latentwam.released_checkpoint) -------------------------------------
+
+
+@main.command("import-released")
+@click.argument("weights", type=click.Path(dir_okay=False))
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="The release's config.json [default: the release's own values].")
+@click.option("--sha256", default=None, metavar="HEX", help="Expected SHA-256 of the weights file, checked before "
+              "anything is read from it.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="New run directory.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override on top of "
+              "configs/released.yaml and config.json, for what config.json cannot say (e.g. model.encoder.depth=2).")
+def import_released_cmd(weights, config_path, sha256, out, overrides) -> None:
+    """A run directory (checkpoint step 0, model.variant released) from the public release's model.safetensors,
+    strictly: every tensor by name, shape and dtype. Every command that takes --checkpoint loads it."""
+    from latentwam.released_checkpoint import import_released
+
+    done = import_released(weights, config_path, out, sha256=sha256, overrides=overrides)
+    click.echo(f"wrote {done.checkpoint}: {done.num_tensors} tensors of {weights} (sha256 {done.sha256})", err=True)
+
+
+@main.command("export-released")
+@click.argument("checkpoint", type=click.Path())
+@click.option("--out", required=True, type=click.Path(), help="model.safetensors to write (config.json beside it).")
+def export_released_cmd(checkpoint, out) -> None:
+    """The public release's model.safetensors and config.json of a released-variant checkpoint (a file, or a
+    run directory's latest)."""
+    from latentwam.released_checkpoint import export_released
+
+    weights, config = export_released(checkpoint, out)
+    click.echo(f"wrote {weights} and {config}", err=True)
+
+
 if __name__ == "__main__":  # `python -m latentwam.cli` / `torchrun -m latentwam.cli` (keep this block last)
     main(prog_name="wam-train")  # its lines read as those of `wam-train`, under torchrun too

@@ -11,7 +11,7 @@ import torch
 from latentwam.checkpoint import CheckpointManager, load_checkpoint, restore_rng_state
 from latentwam.distributed import RankContext
 from latentwam.errors import TrainingError
-from latentwam.model import LatentWAM
+from latentwam.model import LatentWAMModel
 
 
 # Fields that may differ between an interrupted run and its --resume (they do not change the maths).
@@ -47,6 +47,11 @@ def read_resume_checkpoint(manager: CheckpointManager, out: Path, cache: str, re
         raise TrainingError(f"--resume: no checkpoint in {manager.directory}; run without --resume to start")
     state = load_checkpoint(manager.directory)  # the latest, or the previous one when it cannot be read
     latest = Path(state["path"])
+    if "optimizer" not in state or "world_size" not in state:
+        kind = (state.get("source") or {}).get("kind", "another tool")
+        raise TrainingError(f"--resume: {latest} holds weights only (written by {kind}: no optimiser, schedule or "
+                            "data-order state), so there is no run to continue; evaluate, predict or export it, "
+                            "or train a new --out")
     diffs = [k for k in config_diff(state["config"], resolved) if k not in RUNTIME_FIELDS]
     if diffs:
         raise TrainingError(
@@ -58,7 +63,7 @@ def read_resume_checkpoint(manager: CheckpointManager, out: Path, cache: str, re
     return state
 
 
-def restore(model: LatentWAM, optimizer: torch.optim.Optimizer, state: dict[str, Any], rank: int
+def restore(model: LatentWAMModel, optimizer: torch.optim.Optimizer, state: dict[str, Any], rank: int
             ) -> tuple[int, int, int]:
     """Continue from a checkpoint: weights, optimiser and this rank's RNG streams; (step, epoch, position)."""
     model.load_state_dict(state["model"])

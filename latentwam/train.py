@@ -49,7 +49,7 @@ from latentwam.distributed import (RankContext, all_gather_objects, barrier, ini
 from latentwam.errors import TrainingError
 from latentwam.losses import compute_losses, loss_masks, valid_fractions
 from latentwam.metrics_log import MetricsLog, StepMeter
-from latentwam.model import LatentWAM, build_model, ema_momentum
+from latentwam.model import LatentWAMModel, build_model, ema_momentum
 from latentwam.model.flops import training_flops_per_sample
 from latentwam.precision import autocast
 from latentwam.prefetch import Copier, DevicePrefetcher, copier_for
@@ -138,8 +138,8 @@ class TrainState:
     cache: str
     resolved: dict[str, Any]  # the experiment as plain data, recorded in every checkpoint
     data: TrainData
-    model: LatentWAM
-    ddp_model: LatentWAM | DDP  # the model, wrapped in DDP when there are several ranks
+    model: LatentWAMModel
+    ddp_model: LatentWAMModel | DDP  # the model, wrapped in DDP when there are several ranks
     optimizer: torch.optim.Optimizer
     manager: CheckpointManager
     log: MetricsLog
@@ -191,7 +191,7 @@ def _train(experiment: ExperimentConfig, cache: str, out: Path, ranks: RankConte
 
 
 def build_model_and_optimizer(experiment: ExperimentConfig,
-                              ranks: RankContext) -> tuple[LatentWAM, torch.optim.Optimizer]:
+                              ranks: RankContext) -> tuple[LatentWAMModel, torch.optim.Optimizer]:
     """The model (identical init on every rank: seeded) on this rank's device and its AdamW optimiser (fused
     per ``train.fused_optimizer``)."""
     cfg = experiment.train
@@ -210,7 +210,7 @@ def _on(setting: str, device: torch.device) -> bool:
     return setting == "on" or (setting == "auto" and device.type == "cuda")
 
 
-def compiled_regions(model: LatentWAM, cfg: TrainConfig,
+def compiled_regions(model: LatentWAMModel, cfg: TrainConfig,
                      device: torch.device) -> Callable[..., dict[str, torch.Tensor]]:
     """With ``train.compile`` on: compile every ViT block of the model in place (one compiled graph serves all
     of them) and return the loss function compiled; otherwise ``compute_losses`` as it is."""
@@ -240,7 +240,7 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, ranks: RankContex
     step, epoch, position = restore(model, optimizer, state, ranks.rank) if state is not None else (0, 0, 0)
     del state
     data.sampler.set_state(epoch, position)
-    ddp_model: LatentWAM | DDP = model
+    ddp_model: LatentWAMModel | DDP = model
     if ranks.enabled:
         ddp_model = DDP(model, device_ids=[ranks.device.index] if ranks.device.type == "cuda" else None,
                         find_unused_parameters=cfg.find_unused_parameters,

@@ -14,13 +14,13 @@ from latentwam.config import TrainConfig
 from latentwam.distributed import RankContext, all_gather_objects, sum_over_ranks
 from latentwam.evaluate import trajectory_metrics
 from latentwam.losses import LossConfig, compute_losses
-from latentwam.model import LatentWAM
+from latentwam.model import LatentWAMModel
 from latentwam.precision import autocast
 from latentwam.prefetch import DevicePrefetcher, copier_for
 
 
 @torch.no_grad()
-def validate(model: LatentWAM, loader: Any, loss_cfg: LossConfig, cfg: TrainConfig, ranks: RankContext
+def validate(model: LatentWAMModel, loader: Any, loss_cfg: LossConfig, cfg: TrainConfig, ranks: RankContext
              ) -> dict[str, float]:
     """``val/loss``, ``val/loss/<term>`` (sample-weighted means), ``val/<metric>`` for every trajectory
     metric, and ``val/num_samples``, over the first ``train.val_batches`` batches of every rank (all when

@@ -238,7 +238,7 @@ def render_attention(checkpoint: str | Path, cache: str | Path, out: str | Path,
     check_cache_compatible(str(cache), reader.layout, experiment.model, info.get("trained_on"), reader.attrs)
     if not experiment.model.encoder.use_scene_queries:
         raise PlotError("attention maps need scene queries; the checkpoint's model.encoder.use_scene_queries is false")
-    depth = len(model.encoder.backbone.blocks)
+    depth = len(model.backbone.blocks)
     if not 1 <= num_layers <= depth:
         raise PlotError(f"--layers {num_layers}: the checkpoint's encoder has {depth} blocks; give 1..{depth}")
     batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in reader.get_batch(idx).items()}

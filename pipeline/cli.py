@@ -110,6 +110,10 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @click.option("--image-codec", default="none", show_default=True, type=click.Choice(["none", "zstd"]),
               help="How the crops are stored: none reads fastest; zstd is smaller when features are small.")
 @click.option("--source-size", default=None, help="WxH of the camera images (default 1920x1080).")
+@click.option("--resize-filter", default="area", show_default=True,
+              type=click.Choice(["area", "linear", "pil_bicubic"]),
+              help="How the images are resized before the crop: pil_bicubic is what the public Latent-WAM "
+                   "release's image processor does (a cache for model.variant released).")
 @click.option("--executor", default="local", show_default=True, type=click.Choice(["local", "ray"]),
               help="Who builds the shards: this process, or Ray tasks over a cluster (pip install 'latent-wam[ray]').")
 @click.option("--address", default=None, help="Ray cluster to join with --executor ray: auto (the cluster of "
@@ -126,9 +130,8 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @_storage_option
 def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teacher, teacher_weights, teacher_options,
               device, batch_size, workers, num_shards, shard_index, strict, frames_per_shard, feature_dtype,
-              feature_quant, image_codec, source_size, executor, address, max_retries, shards_per_task, ray_num_cpus,
-              ray_num_gpus,
-              storage_options) -> None:
+              feature_quant, image_codec, source_size, resize_filter, executor, address, max_retries,
+              shards_per_task, ray_num_cpus, ray_num_gpus, storage_options) -> None:
     """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done.
     --out may be a directory or an object-store URL (s3://bucket/prefix/name.zarr). Exit status 1 when shards
     kept failing (they are listed; re-run to retry them)."""
@@ -144,7 +147,8 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
         out = default_cache_path(teacher, split=split, split_file=split_file)
     if workers is None:
         workers = max(1, min(8, (os.cpu_count() or 2) - 1))
-    pp = PreprocessConfig() if source_size is None else PreprocessConfig(source_hw=_parse_wxh(source_size))
+    pp = PreprocessConfig(interpolation=resize_filter, **({} if source_size is None else
+                                                          {"source_hw": _parse_wxh(source_size)}))
     cfg = BuildConfig(
         out=out, split=split, split_file=split_file, data_split=data_split, data_root=data_root,
         devkit_root=devkit_root, teacher=teacher, teacher_weights=teacher_weights,
@@ -216,6 +220,48 @@ def verify_cmd(path, as_json, skip_features, storage_options) -> None:
     click.echo(json.dumps(report.to_dict(), indent=1) if as_json else report.summary())
     if not report.ok:
         sys.exit(1)
+
+
+@main.command("import-release")
+@click.argument("src", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(), help="Output store (a new directory, or one to resume).")
+@click.option("--feature-dtype", default="float16", show_default=True, type=click.Choice(["float16", "int8"]),
+              help="How the release's float32 tokens are stored: float16, or 8-bit codes with a scale per token "
+                   "and channel (as build --feature-dtype int8). The cast error is printed and kept in "
+                   "build_report.json.")
+@click.option("--frames-per-shard", default=32, show_default=True, type=click.IntRange(min=1),
+              help="Frames per shard of the new store.")
+@click.option("--trust-pickle", is_flag=True,
+              help="Read the release's v1 layout, gzip pickles: loading a pickle runs any code its writer put in "
+                   "it, so only for a cache you trust. Not needed for the sharded layout (safetensors + Parquet).")
+@click.option("--workers", default=None, type=click.IntRange(min=1),
+              help="Processes that check, read, convert and write shards, one writer per shard (default: CPUs - 1, "
+                   "at most 8).")
+def import_release_cmd(src, out, feature_dtype, frames_per_shard, trust_pickle, workers) -> None:
+    """Convert a cache written by the public Latent-WAM release (SRC) into a cache of ours (--out), resumable
+    like a build; the result passes `wam-cache verify`.
+
+    \b
+    Layouts read:
+      sharded  manifest.json, schema.json, meta/*.parquet, images/ and geometry/ safetensors shards; every
+               file is checked against the manifest's SHA-256 before it is used
+      v1       LOG/TOKEN/latent_wam_features_v1.gz + latent_wam_targets_v1.gz gzip pickles (--trust-pickle);
+               raw frames are cut by our own resize + crop, frames shared by samples stored once (keyed by
+               the SHA-256 of their image and geometry bytes)
+
+    Features are the release's tokens 7.. (its 7 special tokens dropped). What the release does not hold is
+    not made up: camera calibration (intrinsics, cam2ego) and ego poses are stored as NaN, frames' log
+    indices as -1, and for v1 the timestamps are each frame's rank in its log and frames other than a
+    sample's current one are named v1-<content SHA-256>; the store's `source` attribute (not_in_release)
+    lists each. There is no --data-root: nothing is read from NAVSIM logs (docs/import_release.md)."""
+    import os
+
+    from .import_release import ImportOptions, import_release
+
+    if workers is None:
+        workers = max(1, min(8, (os.cpu_count() or 2) - 1))
+    import_release(ImportOptions(src=src, out=out, feature_dtype=feature_dtype, frames_per_shard=frames_per_shard,
+                                 trust_pickle=trust_pickle, workers=workers))
 
 
 @main.command("needed-images")

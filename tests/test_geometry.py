@@ -117,6 +117,22 @@ def test_dots_land_where_adjusted_intrinsics_project_them(cfg, camera, tmp_path)
     assert np.abs(err.mean(axis=0)).max() < 0.1, f"bias {err.mean(axis=0)} px"
 
 
+@pytest.mark.slow
+def test_pil_bicubic_crops_are_the_releases_image_processor_output(tmp_path):
+    """``interpolation: pil_bicubic``: the crop of a raw 1920x1080 frame is, pixel for pixel, Pillow's bicubic
+    resize to 455x256 then the centre crop at (3, 16), which is what the Hugging Face DINOv2 processor of the
+    public release makes of the frame; and the dots still land where K' projects them."""
+    from PIL import Image
+
+    cfg = PreprocessConfig(interpolation="pil_bicubic")
+    img = np.random.default_rng(3).integers(0, 256, (1080, 1920, 3), dtype=np.uint8)
+    ref = np.asarray(Image.fromarray(img).resize((455, 256), Image.BICUBIC))[16:240, 3:451]
+    np.testing.assert_array_equal(preprocess_image(img, cfg), ref)
+    assert not np.array_equal(preprocess_image(img, PreprocessConfig()), ref)  # area is another filter
+    err, *_ = _dot_case(cfg, "CAM_F0", tmp_path)
+    assert np.abs(err).max() < 0.5 and np.abs(err.mean(axis=0)).max() < 0.1, err
+
+
 def test_dot_test_detects_half_pixel_offset_error(tmp_path):
     """Subtracting the paper's literal Delta_x = 3.5 instead of the 3 px actually cut is visibly wrong."""
     cfg = PreprocessConfig()

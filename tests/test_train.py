@@ -65,7 +65,8 @@ def test_release_lr_schedule_is_torchs_linear_lr_then_cosine_annealing():
             torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, total - warmup), eta_min=cfg.min_lr),
         ], milestones=[warmup])
         for step in range(total):
-            assert lr_at(step, total, cfg) == pytest.approx(opt.param_groups[0]["lr"], rel=1e-9, abs=1e-15), (total, step)
+            want = opt.param_groups[0]["lr"]
+            assert lr_at(step, total, cfg) == pytest.approx(want, rel=1e-9, abs=1e-15), (total, step)
             opt.step()
             sched.step()
     assert lr_at(0, 100, TrainConfig(lr_schedule="release")) == pytest.approx(2e-6)  # 0.01 x lr, not lr / 10

@@ -10,7 +10,7 @@ Paper: Latent-WAM (arXiv 2603.24581), §3 method, §4.1 implementation details, 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Literal
 
 from cache.sample import CAMERAS, CROP_HW, FRAME_OFFSETS, NUM_COMMANDS, NUM_EGO_STATUS, NUM_TRAJECTORY_POSES
@@ -202,9 +202,80 @@ class EmaConfig:
 
 
 @dataclass
+class ReleasedConfig:
+    """The public Latent-WAM release's own architecture values (``model.variant: released``).
+
+    The released variant also reads, with their usual meaning: latent_dim, num_cameras, encoder.backbone /
+    pretrained_weights / depth / embed_dim / num_heads / mlp_ratio / crop_hw / num_scene_queries,
+    geometry.mode (distill) and teacher_feature_dim, world_model.frame_offsets / num_layers / num_heads /
+    ffn_dim / dropout, trajectory.num_layers / num_heads / ffn_dim / dropout / num_candidates / num_poses,
+    ego.status_dim / num_commands, and the ema section. The paper variant's other options do not apply to it.
+    """
+
+    projector_hidden_dim: int = 1024
+    """Hidden width of the release's dino_projector (D_e -> 1024 -> LN -> GELU -> D_l -> LN)."""
+    geometry_hidden_dim: int = 1024
+    """Hidden width of the release's geometry_projector (D_l -> 1024 -> LN -> GELU -> D_g)."""
+    head_hidden_dim: int = 1024
+    """Hidden width of the release's trajectory-head MLPs and of its mode encoder."""
+    ego_head_hidden_dim: int = 1024
+    """Hidden width of the release's command / velocity / acceleration decoders."""
+    rope_bases: tuple[float, ...] = (10.0, 10.0, 100.0)
+    """The release's 3D-RoPE bases for (time, view, token) (its time base is 10, not the paper's 50)."""
+    rope_dims: tuple[int, ...] = (8, 8, 16)
+    """The release's split of the 32-d world-model head into (time, view, token) parts, rotated separately."""
+    key_time_indices: tuple[int, ...] = (1, 4, 8)
+    """RoPE time of the key/value frames 0..T-2: the release uses NAVSIM frame index + 1 in 0.5 s steps."""
+    query_time_indices: tuple[int, ...] = (4, 8, 12)
+    """RoPE time of the future-query blocks (predicting frames 1..T-1), same convention."""
+    attention_mask: Literal["block_diagonal", "block_causal"] = "block_diagonal"
+    """World-model mask: the released weights were trained block_diagonal (block i sees only frame i);
+    block_causal (blocks <= i) is a later option of the release."""
+    image_transform: Literal["none", "hf_processor"] = "none"
+    """none: /255 and ImageNet mean/std of the cached crop. The release's Hugging Face DINOv2 processor turns a
+    raw 1920x1080 frame into exactly such a crop (Pillow bicubic to 455x256, centre crop 448x224: a cache built
+    with ``--resize-filter pil_bicubic``), and its v1 cache, the released weights' one, holds raw frames.
+    hf_processor: that processor applied to the crop itself, as the release's model code does to whatever it
+    is given (Pillow resize of the short side to 256, crop back: the middle 392x196 zoomed 8/7); for a parity
+    check against the release's forward on crops, not for the released weights."""
+
+    def __post_init__(self) -> None:
+        for name in ("projector_hidden_dim", "geometry_hidden_dim", "head_hidden_dim", "ego_head_hidden_dim"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"must be >= 1, got {getattr(self, name)}", key=f"model.released.{name}")
+        if len(self.rope_bases) != 3 or any(b <= 0.0 for b in self.rope_bases):
+            raise ConfigError(f"expected 3 positive bases for (time, view, token), got {list(self.rope_bases)}",
+                              key="model.released.rope_bases")
+        self.rope_bases = tuple(float(b) for b in self.rope_bases)
+        if len(self.rope_dims) != 3 or any(d % 2 or d < 2 for d in self.rope_dims):
+            raise ConfigError(f"expected 3 even sizes >= 2 for (time, view, token), got {list(self.rope_dims)}",
+                              key="model.released.rope_dims")
+        if len(self.key_time_indices) != len(self.query_time_indices):
+            raise ConfigError(f"key_time_indices {list(self.key_time_indices)} and query_time_indices "
+                              f"{list(self.query_time_indices)} must have one entry per predicted frame each",
+                              key="model.released.query_time_indices")
+
+
+# Options of the paper variant that the released variant does not have (its own are under model.released).
+PAPER_ONLY_FIELDS: dict[str, tuple[str, ...]] = {
+    "encoder": ("use_scene_queries", "projection_hidden_dim", "shared_projection", "lora_rank", "lora_alpha",
+                "lora_targets"),
+    "geometry": ("projector_hidden_dim", "projector_depth"),
+    "world_model": ("enabled", "norm_first", "rope_bases", "rope_dims", "query_time_index"),
+    "ego": ("activation", "supervision", "decoder_hidden_dim"),
+    "trajectory": ("norm_first", "head_hidden_dim", "pose_scale"),
+}
+RELEASED_FRAME_OFFSETS = (-3, 0, 4, 8)
+"""The release's frames (-1.5, 0, +2, +4 s); its RoPE time indices are defined for exactly these."""
+
+
+@dataclass
 class ModelConfig:
     """The whole Latent-WAM model."""
 
+    variant: Literal["paper", "released"] = "paper"
+    """paper: the model built from the paper alone; released: the public Latent-WAM release's architecture
+    (loads its weights; its own options are under model.released)."""
     latent_dim: int = 256
     """D_l (§4.1), the width of scene tokens, ego token, DLWM and trajectory decoder."""
     num_cameras: int = len(CAMERAS)
@@ -215,8 +286,13 @@ class ModelConfig:
     ego: EgoConfig = field(default_factory=EgoConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     ema: EmaConfig = field(default_factory=EmaConfig)
+    released: ReleasedConfig = field(default_factory=ReleasedConfig)
 
     def __post_init__(self) -> None:
+        self._check_variant_options()
+        if self.variant == "released":
+            self._check_released()
+            return
         wm = self.world_model
         offsets = wm.frame_offsets
         if 0 not in offsets:
@@ -248,6 +324,56 @@ class ModelConfig:
         if self.trajectory.num_candidates != self.ego.num_commands:
             raise ConfigError(f"num_candidates {self.trajectory.num_candidates} must equal the number of driving "
                               f"commands {self.ego.num_commands} (one candidate per command, §3.4)",
+                              key="model.trajectory.num_candidates")
+
+    def _check_variant_options(self) -> None:
+        """Each variant's options are at their defaults under the other variant (compared with the dataclass
+        defaults), so that a setting never silently does nothing."""
+        if self.variant == "released":
+            for section, names in PAPER_ONLY_FIELDS.items():
+                value, default = getattr(self, section), type(getattr(self, section))()
+                for name in names:
+                    if getattr(value, name) != getattr(default, name):
+                        raise ConfigError(
+                            f"{getattr(value, name)!r} is an option of the paper variant; the released variant has its "
+                            "own options under model.released (remove it, or set model.variant=paper)",
+                            key=f"model.{section}.{name}")
+            return
+        default_released = ReleasedConfig()
+        for f in fields(ReleasedConfig):
+            if getattr(self.released, f.name) != getattr(default_released, f.name):
+                raise ConfigError(f"{getattr(self.released, f.name)!r} is used only by the released variant; set "
+                                  "model.variant=released or remove it", key=f"model.released.{f.name}")
+
+    def _check_released(self) -> None:
+        """Cross-field checks of the released variant (the release's architecture fixes these)."""
+        rel, wm = self.released, self.world_model
+        if self.geometry.mode != "distill":
+            raise ConfigError(f"the released variant always distils the teacher's features (got "
+                              f"{self.geometry.mode!r}); set model.geometry.mode=distill", key="model.geometry.mode")
+        if self.encoder.backbone.endswith("_reg4"):
+            raise ConfigError(f"the release's backbone is a Hugging Face Dinov2Model without register tokens; "
+                              f"use a plain variant (e.g. vitb14), not {self.encoder.backbone!r}",
+                              key="model.encoder.backbone")
+        if tuple(wm.frame_offsets) != RELEASED_FRAME_OFFSETS:
+            raise ConfigError(f"the released variant's RoPE time indices are defined for frame offsets "
+                              f"{list(RELEASED_FRAME_OFFSETS)}, got {list(wm.frame_offsets)}; set "
+                              f"model.world_model.frame_offsets to {list(RELEASED_FRAME_OFFSETS)}",
+                              key="model.world_model.frame_offsets")
+        if len(rel.key_time_indices) != self.num_frames - 1:
+            raise ConfigError(f"expected {self.num_frames - 1} time indices (one per predicted frame), got "
+                              f"{list(rel.key_time_indices)}", key="model.released.key_time_indices")
+        for name, dec in (("world_model", wm), ("trajectory", self.trajectory)):
+            if self.latent_dim % dec.num_heads:
+                raise ConfigError(f"latent_dim {self.latent_dim} is not divisible by num_heads {dec.num_heads}",
+                                  key=f"model.{name}.num_heads")
+        head_dim = self.latent_dim // wm.num_heads
+        if sum(rel.rope_dims) != head_dim:
+            raise ConfigError(f"rope_dims {list(rel.rope_dims)} must sum to the world model's head dim {head_dim} "
+                              f"(latent_dim / model.world_model.num_heads)", key="model.released.rope_dims")
+        if self.trajectory.num_candidates != self.ego.num_commands:
+            raise ConfigError(f"num_candidates {self.trajectory.num_candidates} must equal the number of driving "
+                              f"commands {self.ego.num_commands} (the command selects the candidate)",
                               key="model.trajectory.num_candidates")
 
     @property

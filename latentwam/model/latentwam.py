@@ -18,12 +18,13 @@ import torch
 from torch import nn
 
 from latentwam.teacher_features import teacher_features
-from wamcore.nn.dinov2 import Block
+from wamcore.nn.dinov2 import Block, DinoVisionTransformer
 
 from .blocks import MLP
 from .config import EmaConfig, ModelConfig
 from .encoder import SceneEncoder
 from .errors import ModelInputError
+from .released import ReleasedLatentWAM
 from .trajectory import TrajectoryDecoder
 from .world_model import DynamicLatentWorldModel, EgoDecoders, EgoEncoder
 
@@ -63,6 +64,16 @@ class LatentWAM(nn.Module):
             self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
             self.target_ego_encoder = copy.deepcopy(self.ego_encoder).requires_grad_(False)
         self.trajectory_decoder = TrajectoryDecoder(config.trajectory, latent_dim=d)
+
+    @property
+    def backbone(self) -> DinoVisionTransformer:
+        """The DINOv2 backbone of the online encoder (both variants have one: visualize counts its blocks)."""
+        return self.encoder.backbone
+
+    @property
+    def predicts_ego_status(self) -> bool:
+        """Whether ``forward`` returns the ego decoders' outputs (``ego_command_logits``, ...)."""
+        return self.ego_decoders is not None
 
     # ------------------------------------------------------------------------------------------------ input
 
@@ -300,12 +311,18 @@ def ema_momentum(step: int, total_steps: int, config: EmaConfig) -> float:
     return m1 - (m1 - m0) * (math.cos(math.pi * frac) + 1.0) / 2.0
 
 
+# Either variant (``model.variant``): the trainer, evaluation and the agent use only their shared interface.
+LatentWAMModel = LatentWAM | ReleasedLatentWAM
+
+
 def build_model(config: ModelConfig, *, device: str | torch.device | None = None,
-                load_weights: bool = True) -> LatentWAM:
-    """Build the model on ``device`` ("meta" builds instantly without memory or weights, for summaries)."""
+                load_weights: bool = True) -> LatentWAMModel:
+    """Build the model of ``config.variant`` (paper: ``LatentWAM``; released: ``ReleasedLatentWAM``) on
+    ``device`` ("meta" builds instantly without memory or weights, for summaries)."""
     if device is not None and torch.device(device).type == "meta":
         load_weights = False
+    cls = ReleasedLatentWAM if config.variant == "released" else LatentWAM
     if device is None:
-        return LatentWAM(config, load_weights=load_weights)
+        return cls(config, load_weights=load_weights)
     with torch.device(device):
-        return LatentWAM(config, load_weights=load_weights)
+        return cls(config, load_weights=load_weights)

@@ -11,6 +11,8 @@ Two formats, detected from the tensor names (not the file extension):
   q / k / v are stored separately and fused into our ``qkv``; ``layer_scale{1,2}.lambda1`` ->
   ``ls{1,2}.gamma``. Both the hub names (``attention.attention.query``, ``attention.output.dense``) and
   transformers 5's runtime names (``attention.q_proj`` ... ``o_proj``) are accepted.
+  ``huggingface_to_ours`` / ``ours_to_huggingface`` are the name conversion alone, both ways (the
+  latter writes the hub names), for files that hold a DINOv2 inside a larger model.
 
 Position-embedding interpolation differs between the sources for the same weights: the facebookresearch
 hub models use ``scale_factor = (h + 0.1) / 37`` without antialias (plain) or size-based bicubic with
@@ -207,7 +209,14 @@ _HF_TOP = {
 
 
 def _from_huggingface(path: Path, sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    sd = _strip_prefix(sd, "embeddings.patch_embeddings.projection.weight")
+    return huggingface_to_ours(_strip_prefix(sd, "embeddings.patch_embeddings.projection.weight"), source=path)
+
+
+def huggingface_to_ours(sd: Mapping[str, torch.Tensor], *, source: str | Path) -> dict[str, torch.Tensor]:
+    """Hugging Face ``Dinov2Model`` names (no prefix: ``embeddings.*``, ``encoder.layer.{i}.*``, ``layernorm.*``)
+    -> ours; q / k / v are concatenated into ``qkv`` ([3D, D] and [3D]). A name with no counterpart is kept as
+    ``<unmapped:NAME>`` (reported as unexpected under the file's own name); a layer with only some of q / k / v
+    is a DinoV2WeightsError naming ``source``."""
     out: dict[str, torch.Tensor] = {}
     qkv: dict[tuple[int, str], dict[int, torch.Tensor]] = {}
     for k, v in sd.items():
@@ -230,8 +239,40 @@ def _from_huggingface(path: Path, sd: dict[str, torch.Tensor]) -> dict[str, torc
     for (i, leaf), parts in sorted(qkv.items()):
         if sorted(parts) != [0, 1, 2]:
             have = [("query", "key", "value")[j] for j in sorted(parts)]
-            raise DinoV2WeightsError(path, f"encoder.layer.{i}: attention {leaf} has only {have} of query/key/value")
+            raise DinoV2WeightsError(source, f"encoder.layer.{i}: attention {leaf} has only {have} of "
+                                     "query/key/value")
         out[f"blocks.{i}.attn.qkv.{leaf}"] = torch.cat([parts[0], parts[1], parts[2]], dim=0)
+    return out
+
+
+# The reverse of the tables above, to the hub names (transformers 4.x ``Dinov2Model.state_dict()``).
+_OURS_TOP = {ours: hf for hf, ours in _HF_TOP.items()}
+_OURS_BLOCK_NAMES = {ours: hf for hf, ours in _HF_BLOCK_NAMES.items() if not hf.startswith("attention.o_proj")}
+_OURS_BLOCK = re.compile(r"^blocks\.(\d+)\.(.*)$")
+_HUB_QKV = ("attention.attention.query", "attention.attention.key", "attention.attention.value")
+
+
+def ours_to_huggingface(sd: Mapping[str, torch.Tensor], *, source: str | Path) -> dict[str, torch.Tensor]:
+    """Our names -> the Hugging Face hub names of ``Dinov2Model`` (the reverse of :func:`huggingface_to_ours`);
+    ``qkv`` ([3D, D] / [3D]) is split into query, key, value ([D, D] / [D] each, views of the input: clone
+    them to store them apart). A name with no Hugging Face counterpart (LoRA factors, a chunked block) is a
+    DinoV2WeightsError naming ``source`` and the names."""
+    out: dict[str, torch.Tensor] = {}
+    unmapped = []
+    for k, v in sd.items():
+        m = _OURS_BLOCK.match(k)
+        if k in _OURS_TOP:
+            out[_OURS_TOP[k]] = v
+        elif m is not None and m.group(2) in _OURS_BLOCK_NAMES:
+            out[f"encoder.layer.{m.group(1)}.{_OURS_BLOCK_NAMES[m.group(2)]}"] = v
+        elif m is not None and m.group(2) in ("attn.qkv.weight", "attn.qkv.bias"):
+            leaf = m.group(2).rpartition(".")[2]
+            for part, piece in zip(_HUB_QKV, v.chunk(3, dim=0)):
+                out[f"encoder.layer.{m.group(1)}.{part}.{leaf}"] = piece
+        else:
+            unmapped.append(k)
+    if unmapped:
+        raise DinoV2WeightsError(source, f"no Hugging Face DINOv2 name for {unmapped[:12]}")
     return out
 
 

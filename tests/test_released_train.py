@@ -1,0 +1,73 @@
+"""The released variant (configs/released.yaml, the public Latent-WAM release's architecture and recipe) trains
+on our caches with our trainer: a short CPU run on the session's tiny demo cache gives finite values of every
+loss term, and a paused run resumes to the uninterrupted run's weights bit for bit."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from _trainer_cache import FAST
+from latentwam.checkpoint import load_checkpoint, load_trained_model
+from latentwam.config import load_experiment
+from latentwam.evaluate import evaluate
+from latentwam.model import ReleasedLatentWAM
+from latentwam.train import run
+
+REPO = Path(__file__).resolve().parents[1]
+
+# configs/released.yaml at the demo cache's sizes (teacher features of 64 channels) and a tiny backbone: every
+# architecture and recipe choice of the release is kept, only widths and depths shrink.
+TINY_RELEASED = [
+    "model.latent_dim=64", "model.encoder.backbone=vits14", "model.encoder.depth=2", "model.encoder.embed_dim=64",
+    "model.encoder.num_heads=2", "model.encoder.mlp_ratio=2.0", "model.encoder.num_scene_queries=4",
+    "model.geometry.teacher_feature_dim=64", "model.world_model.num_layers=2", "model.world_model.num_heads=2",
+    "model.world_model.ffn_dim=128", "model.trajectory.num_layers=2", "model.trajectory.num_heads=2",
+    "model.trajectory.ffn_dim=128", "model.released.projector_hidden_dim=64",
+    "model.released.geometry_hidden_dim=64", "model.released.head_hidden_dim=64",
+    "model.released.ego_head_hidden_dim=64", "train.precision=fp32",
+]
+
+
+def _experiment(test_logs, *extra):
+    return load_experiment(REPO / "configs/released.yaml",
+                           [*TINY_RELEASED, *FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3",
+                            *extra])
+
+
+@pytest.mark.slow
+def test_the_released_variant_trains_with_its_recipe_and_resumes_bit_identically(trainer_cache, tmp_path):
+    path, _, test_logs = trainer_cache
+    whole = run(_experiment(test_logs), path, tmp_path / "whole", progress=False)
+    assert whole.finished and whole.step == 3
+    rows = [json.loads(line) for line in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    steps = [r for r in rows if "loss" in r]
+    assert [r["step"] for r in steps] == [1, 2, 3]
+    for r in steps:  # every term of the release's objective, finite, on every step
+        for term in ("loss", "loss/traj", "loss/align", "loss/wm", "loss/ego"):
+            assert math.isfinite(r[term]), (term, r)
+    # The release's schedule: warm-up from 0.01 x lr (max(1, int(0.1 x 3)) = 1 step), then cosine.
+    assert steps[0]["lr"] == pytest.approx(2e-4 * 0.01)
+    assert math.isfinite(whole.val["val/l2_4s"])
+
+    part = run(_experiment(test_logs, "train.pause_after_step=1"), path, tmp_path / "part", progress=False)
+    assert not part.finished and part.step == 1
+    resumed = run(_experiment(test_logs), path, tmp_path / "part", resume=True, progress=False)
+    assert resumed.finished and resumed.step == 3
+    a, b = load_checkpoint(whole.checkpoint), load_checkpoint(resumed.checkpoint)
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+    # What every command loads: the checkpoint's recorded config builds the released variant again.
+    # eval's ego-status path runs the released variant's training forward (its status-token decoders).
+    report = evaluate(str(whole.checkpoint), str(path), batch_size=4, vision_check=False, fit_ego_baseline=False)
+    ego = report["model"]["ego_status"]
+    assert ego is not None and math.isfinite(report["model"]["l2_4s"]), report["model"]
+    model, experiment, _ = load_trained_model(whole.checkpoint)
+    assert isinstance(model, ReleasedLatentWAM) and experiment.model.variant == "released"
+    assert experiment.loss.traj_mode_selection == "winner_take_all" and experiment.loss.align_cosine_axis == "time"
