@@ -34,7 +34,7 @@ from typing import Any, Iterable, Mapping
 import torch
 from torch import nn
 
-from cache.preprocess import PreprocessConfig, preprocess_record
+from cache.preprocess import PIL_BICUBIC, PreprocessConfig, preprocess_record
 from cache.sample import CAMERAS, FRAME_INTERVAL_S
 from latentwam.checkpoint import (
     FORMAT_VERSION,
@@ -405,11 +405,12 @@ def release_config_json(experiment: ExperimentConfig, *, unused_from: Mapping[st
 # ------------------------------------------------------------------------------------------------ import / export
 def release_inputs_record() -> dict[str, Any]:
     """The ``trained_on`` record of an imported release (what the NAVSIM agent and eval check inputs against):
-    the release's camera order and NAVSIM resize + crop (1920x1080 -> 455x256 -> 448x224). The release resized
-    with an anti-aliased bicubic filter; our cache's filters are area and linear, and area (the default of
-    ``wam-cache build``, also anti-aliased) is the nearer one. No teacher is recorded: the release's features
-    are not one of our caches' teachers, so none is compared."""
-    return {"cameras": list(CAMERAS), "preprocess": preprocess_record(PreprocessConfig()), "teacher": None}
+    the release's camera order and NAVSIM resize + crop (1920x1080 -> 455x256 -> 448x224) with Pillow's bicubic,
+    as its Hugging Face image processor resizes a raw frame (``wam-cache build --resize-filter pil_bicubic``
+    cuts the same crops, bit for bit). No teacher is recorded: the release's features are not one of our
+    caches' teachers, so none is compared."""
+    return {"cameras": list(CAMERAS), "preprocess": preprocess_record(PreprocessConfig(interpolation=PIL_BICUBIC)),
+            "teacher": None}
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,7 @@ from cache.finalize import finalize, is_finalized, remove_stale_temporaries
 from cache.index import SampleTable
 from cache.location import CacheLocation, as_location
 from cache.plan import CachePlan, FrameStatus
-from cache.preprocess import PreprocessConfig, preprocess_image, preprocess_record
+from cache.preprocess import PIL_BICUBIC, PreprocessConfig, preprocess_image, preprocess_record
 from cache.quant import dequantize, quantize
 from cache.sample import (CAMERAS, COMMAND_NAMES, COMMAND_SLICE, CROP_HW, EGO_STATUS_FIELDS, FRAME_INTERVAL_S,
                           NUM_EGO_STATUS, NUM_TRAJECTORY_POSES, command_index)
@@ -914,10 +914,10 @@ def _plan_v1(src: Path, opts: ImportOptions) -> ReleasePlan:
     table = _sample_table([s.token for s in samples], [s.log for s in samples], fi,
                           np.stack([s.trajectory for s in samples]), (tokens, logs, ego), offsets, src)
     content = hashlib.sha256(canonical_json([[s.token, s.log, list(s.keys)] for s in samples])).hexdigest()
-    pp = PreprocessConfig(source_hw=first.image_hw)
+    pp = PreprocessConfig(source_hw=first.image_hw, interpolation=PIL_BICUBIC)
     preprocess = {**preprocess_record(pp), "teacher_pose_input": "unknown: a v1 cache records none",
-                  "features_computed_on": "the release's own crops of the same raw frames (its resize filter is not "
-                                          "ours: docs/import_release.md)"}
+                  "features_computed_on": "the release's own crops of the same raw frames, cut as these are (its "
+                                          "image processor's Pillow bicubic resize and centre crop)"}
     return ReleasePlan(
         kind=LAYOUT_V1, frame_tokens=tokens, frame_logs=logs, timestamp=rank, ego_status=ego,
         frame_refs=[(frames[k].unit, frames[k].row) for k in keys], units=dict(enumerate(s.path for s in samples)),
@@ -1010,7 +1010,8 @@ class _PickleSource:
     def __init__(self, job: _ConvertJob):
         assert job.source_hw is not None
         self.units, self.keys, self.order = job.units, job.unit_keys, list(job.camera_order)
-        self.pp = PreprocessConfig(source_hw=job.source_hw)
+        # Pillow's bicubic, as the release's Hugging Face image processor cut these frames for its model.
+        self.pp = PreprocessConfig(source_hw=job.source_hw, interpolation=PIL_BICUBIC)
 
     def frames(self, unit: int, rows: list[int]) -> tuple[np.ndarray, np.ndarray]:
         path = Path(self.units[unit])

@@ -315,7 +315,7 @@ def test_v1_pickles_import_with_trust_pickle(world, v1_src, tmp_path):
     assert len(ftable) == 10  # the 2 frames log-a's samples share are stored once
     by_content = {ir.frame_key(f.raw, f.geometry): f for f in frames.values()}
     currents = {s.frames[OFFSETS.index(0)] for s in samples}
-    pp = PreprocessConfig(source_hw=RAW_HW)
+    pp = PreprocessConfig(source_hw=RAW_HW, interpolation="pil_bicubic")  # as the release's processor cut them
     for i, token in enumerate(ftable.token):
         if token.startswith(ir.V1_FRAME_PREFIX):
             f = next(f for k, f in by_content.items() if token == f"{ir.V1_FRAME_PREFIX}{k[:32]}")
@@ -329,7 +329,7 @@ def test_v1_pickles_import_with_trust_pickle(world, v1_src, tmp_path):
         _check_ego(g["ego_status"][i], f)
     assert [ftable.timestamp[i] for i in range(len(ftable)) if ftable.log[i] == "log-b"] == [0, 1, 2, 3]
     _check_samples(out, frames, samples)
-    assert g.attrs["preprocess"]["interpolation"] == "area" and g.attrs["teacher"]["weights_sha256"] is None
+    assert g.attrs["preprocess"]["interpolation"] == "pil_bicubic" and g.attrs["teacher"]["weights_sha256"] is None
     assert set(g.attrs["source"]["not_in_release"]) == set(ir.NOT_IN_RELEASE) | set(ir.NOT_IN_V1)
 
 

@@ -8,15 +8,22 @@ import json
 import math
 from pathlib import Path
 
+import cv2
+
 import pytest
 import torch
+from click.testing import CliRunner
 
 from _trainer_cache import FAST
+from cache.reader import CacheReader
 from latentwam.checkpoint import load_checkpoint, load_trained_model
+from latentwam.cli import main as cli
 from latentwam.config import load_experiment
 from latentwam.evaluate import evaluate
 from latentwam.model import ReleasedLatentWAM
+from latentwam.submission import pickle_globals
 from latentwam.train import run
+from latentwam.visualize import render_attention
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -68,6 +75,17 @@ def test_the_released_variant_trains_with_its_recipe_and_resumes_bit_identically
     report = evaluate(str(whole.checkpoint), str(path), batch_size=4, vision_check=False, fit_ego_baseline=False)
     ego = report["model"]["ego_status"]
     assert ego is not None and math.isfinite(report["model"]["l2_4s"]), report["model"]
+    # The submission export and the attention-map pictures run from it too.
+    sub = tmp_path / "submission.pkl"
+    r = CliRunner().invoke(cli, ["predict", "--checkpoint", str(tmp_path / "whole"), "--cache", str(path), "--out",
+                                 str(sub), "--batch-size", "4"], prog_name="wam-train")
+    assert r.exit_code == 0, r.output
+    data = sub.read_bytes()
+    assert ("navsim.common.dataclasses", "Trajectory") in pickle_globals(data)
+    assert all(t.encode() in data for t in CacheReader(path).tokens)  # a trajectory for every token
+    png = render_attention(whole.checkpoint, path, tmp_path / "attention.png", samples=[0, 1], num_layers=2)
+    picture = cv2.imread(str(png))
+    assert picture is not None and picture.shape[0] > 224 and picture.std() > 0
     model, experiment, _ = load_trained_model(whole.checkpoint)
     assert isinstance(model, ReleasedLatentWAM) and experiment.model.variant == "released"
     assert experiment.loss.traj_mode_selection == "winner_take_all" and experiment.loss.align_cosine_axis == "time"

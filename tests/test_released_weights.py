@@ -132,8 +132,9 @@ def _model_summary(*args: str) -> str:
 
 @pytest.mark.slow
 def test_model_summary_of_configs_released_counts_the_releases_parameters():
-    assert "100,494,860" in _model_summary()  # the text report
-    summary = json.loads(_model_summary("--json"))
+    summary = json.loads(_model_summary("--json"))  # the installed command, in its own process
+    text = CliRunner().invoke(cli, ["model-summary", "--config", str(RELEASED)], prog_name="wam-train")
+    assert text.exit_code == 0 and "100,494,860" in text.output, text.output  # the text report
     # The release's 100,494,860 values count the world model's one shared layer (1,053,440 values) four times,
     # as its file stores it; counted once per tensor: 100,494,860 - 3 x 1,053,440. The EMA copy of the encoder
     # (86,580,480, not in the file) is in neither.
@@ -378,6 +379,7 @@ def test_the_default_inputs_record_is_the_releases_navsim_preprocessing(tiny, tr
     assert recorded["cameras"] == ["CAM_L0", "CAM_F0", "CAM_R0"]
     pp = recorded["preprocess"]
     assert (pp["source_size_wh"], pp["resize_size_wh"], pp["crop_size_wh"]) == ([1920, 1080], [455, 256], [448, 224])
+    assert pp["interpolation"] == "pil_bicubic"  # the release's processor resizes raw frames with Pillow's bicubic
     with pytest.raises(ValueError, match="preprocessing of the training cache"):  # 480x270 synthetic images
         predict(str(tmp_path / "run"), str(trainer_cache[0]))
 
