@@ -67,6 +67,7 @@ from wamcore.progress import Progress
 from wamcore.version import code_version_string
 
 from .errors import PipelineError
+from .interrupt import BuildInterrupted, interrupted
 
 logger = logging.getLogger(__name__)
 
@@ -160,20 +161,6 @@ class ReleaseFormatError(ReleaseImportError):
 
 class UntrustedPickleError(ReleaseImportError):
     """A v1 cache of gzip pickles was given without ``--trust-pickle``."""
-
-
-class ImportInterrupted(KeyboardInterrupt):
-    """Ctrl-C stopped an import; the done shards are kept and the same command resumes from them."""
-
-    def __init__(self, out: str, shards_done: int | None, shards_total: int | None):
-        super().__init__(out, shards_done, shards_total)
-        self.out, self.shards_done, self.shards_total = out, shards_done, shards_total
-
-    def __str__(self) -> str:
-        if self.shards_total is None:
-            return f"before the store {self.out} was created; run the same command again to start"
-        return (f"{self.shards_done}/{self.shards_total} shards of {self.out} are done and kept; run the same "
-                "command again to resume")
 
 
 # ---- options and result ----------------------------------------------------------------------------------
@@ -1121,19 +1108,14 @@ def _run_parallel(fn: Callable[[_T], _R], items: Sequence[_T], opts: ImportOptio
 
 # ---- the driver ------------------------------------------------------------------------------------------
 def import_release(opts: ImportOptions) -> ImportResult:
-    """Plan, create, convert the shards not done and finalize (module doc). Ctrl-C raises ImportInterrupted,
-    which says how many shards are done and kept."""
+    """Plan, create, convert the shards not done and finalize (module doc). Ctrl-C raises BuildInterrupted
+    (pipeline.interrupt), which says how many shards are done and kept."""
     try:
         return _import(opts)
-    except ImportInterrupted:
+    except BuildInterrupted:
         raise
     except KeyboardInterrupt:
-        out = as_location(opts.out)
-        try:
-            writer = CacheWriter(out)
-        except (ValueError, OSError):  # no store yet
-            raise ImportInterrupted(out.display(), None, None) from None
-        raise ImportInterrupted(out.display(), len(writer.done_shards()), writer.num_shards) from None
+        raise interrupted(as_location(opts.out)) from None
 
 
 def _import(opts: ImportOptions) -> ImportResult:
