@@ -3,7 +3,8 @@
 
 from .config import ModelConfig
 from .errors import ModelInputError
-from .latentwam import LatentWAM, LatentWAMModel, build_model, check_current_index, ema_momentum
+from .batch_contract import check_current_index
+from .latentwam import LatentWAM, LatentWAMModel, build_model, ema_momentum
 from .released import ReleasedLatentWAM
 from .summary import format_summary, parameter_summary, summarize
 

@@ -20,6 +20,7 @@ from torch import nn
 from latentwam.teacher_features import teacher_features
 from wamcore.nn.dinov2 import Block, DinoVisionTransformer
 
+from .batch_contract import check_batch_shapes, check_current_index
 from .blocks import MLP
 from .config import EmaConfig, ModelConfig
 from .encoder import SceneEncoder
@@ -88,35 +89,8 @@ class LatentWAM(nn.Module):
         check_current_index(batch, self.config)
 
     def _check_batch(self, batch: dict, *, need_features: bool) -> None:
-        """Keys and shapes only (tensor metadata): no host read, so ``forward`` queues work at once and traces
-        without a graph break (torch.compile fullgraph)."""
-        cfg = self.config
-        for key in ("images", "ego_status", "command", "current_index", "frame_mask"):
-            if key not in batch:
-                raise ModelInputError(key, "present", "missing")
-        images = batch["images"]
-        if images.ndim != 6:
-            raise ModelInputError("images", "(B, T, M, H, W, 3)", str(tuple(images.shape)))
-        b, t = images.shape[:2]
-        if t != cfg.num_frames:
-            raise ModelInputError("images",
-                                  f"T = {cfg.num_frames} frames (offsets {list(cfg.world_model.frame_offsets)})",
-                                  f"T = {t}", "set model.world_model.frame_offsets to the cache's offsets")
-        if tuple(batch["ego_status"].shape) != (b, t, cfg.ego.status_dim):
-            raise ModelInputError("ego_status", str((b, t, cfg.ego.status_dim)), str(tuple(batch["ego_status"].shape)))
-        if tuple(batch["frame_mask"].shape) != (b, t):
-            raise ModelInputError("frame_mask", str((b, t)), str(tuple(batch["frame_mask"].shape)))
-        if tuple(batch["current_index"].shape) != (b,):
-            raise ModelInputError("current_index", str((b,)), str(tuple(batch["current_index"].shape)))
-        if need_features:
-            if "features" not in batch:
-                raise ModelInputError("features", "present (geometry mode needs teacher features)", "missing")
-            f = batch["features"]
-            gh, gw = cfg.encoder.grid_hw
-            want = (b, t, cfg.num_cameras, gh * gw, cfg.geometry.teacher_feature_dim)
-            if tuple(f.shape) != want:
-                raise ModelInputError("features", f"{want} (B, T, M, S, D_g)", str(tuple(f.shape)),
-                                      "set model.geometry.teacher_feature_dim to the cache's teacher feature size")
+        """Keys and shapes only (``batch_contract.check_batch_shapes``: tensor metadata, no host read)."""
+        check_batch_shapes(batch, self.config, need_features=need_features)
 
     def _world_status(self, enc: dict, ego_status: torch.Tensor, ego_encoder: EgoEncoder) -> torch.Tensor:
         """Encoder outputs of B*T' frames + ego status (B, T', 8) -> world status (B, T', L, D_l)."""
@@ -287,16 +261,6 @@ class LatentWAM(nn.Module):
             tokenish = any(s in name for s in ("pos_embed", "cls_token", "register_tokens", "queries"))
             (no_decay if p.ndim < 2 or tokenish else decay).append(p)
         return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-def check_current_index(batch: dict, config: ModelConfig) -> None:
-    """Every sample's ``current_index`` is the model's (offset 0 of its frame offsets): a host read of the
-    batch's values, so callers do it on the CPU batch, before it goes to the device."""
-    ci = batch["current_index"]
-    if not bool((ci == config.current_index).all()):
-        raise ModelInputError("current_index",
-                              f"{config.current_index} (offset 0 in {list(config.world_model.frame_offsets)})",
-                              str(ci.tolist()), "set model.world_model.frame_offsets to the cache's offsets")
 
 
 def ema_momentum(step: int, total_steps: int, config: EmaConfig) -> float:

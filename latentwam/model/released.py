@@ -40,6 +40,7 @@ from wamcore.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoVisionTran
 from wamcore.nn.dinov2_weights import load_dinov2_weights
 from wamcore.nn.pil_resize import center_crop_box, resize_planar, shortest_edge_size
 
+from .batch_contract import check_batch_shapes, check_current_index
 from .config import ModelConfig
 from .errors import ModelInputError
 
@@ -357,40 +358,12 @@ class ReleasedLatentWAM(nn.Module):
         """The whole input contract of ``forward`` (``training``) or ``plan``, including the values of
         ``current_index`` (a host read: call it on the CPU batch, as ``LatentWAM.check_batch``)."""
         self._check_batch(batch, need_features=training)
-        ci = batch["current_index"]
-        cfg = self.config
-        if not bool((ci == cfg.current_index).all()):  # latentwam.check_current_index's contract
-            raise ModelInputError("current_index",
-                                  f"{cfg.current_index} (offset 0 in {list(cfg.world_model.frame_offsets)})",
-                                  str(ci.tolist()), "set model.world_model.frame_offsets to the cache's offsets")
+        check_current_index(batch, self.config)
 
     def _check_batch(self, batch: dict, *, need_features: bool) -> None:
-        """Keys and shapes only (tensor metadata, no host read), as ``LatentWAM._check_batch``."""
-        cfg = self.config
-        for key in ("images", "ego_status", "command", "current_index", "frame_mask"):
-            if key not in batch:
-                raise ModelInputError(key, "present", "missing")
-        images = batch["images"]
-        if images.ndim != 6:
-            raise ModelInputError("images", "(B, T, M, H, W, 3)", str(tuple(images.shape)))
-        b, t = images.shape[:2]
-        if t != cfg.num_frames:
-            offsets = list(cfg.world_model.frame_offsets)
-            raise ModelInputError("images", f"T = {cfg.num_frames} frames (offsets {offsets})", f"T = {t}",
-                                  "set model.world_model.frame_offsets to the cache's offsets")
-        self._check_views(images.flatten(0, 1), any_size=False)
-        want = {"ego_status": (b, t, cfg.ego.status_dim), "frame_mask": (b, t), "current_index": (b,), "command": (b,)}
-        for key, shape in want.items():
-            if tuple(batch[key].shape) != shape:
-                raise ModelInputError(key, str(shape), str(tuple(batch[key].shape)))
-        if need_features:
-            if "features" not in batch:
-                raise ModelInputError("features", "present (geometry mode needs teacher features)", "missing")
-            gh, gw = cfg.encoder.grid_hw
-            shape = (b, t, cfg.num_cameras, gh * gw, cfg.geometry.teacher_feature_dim)
-            if tuple(batch["features"].shape) != shape:
-                raise ModelInputError("features", f"{shape} (B, T, M, S, D_g)", str(tuple(batch["features"].shape)),
-                                      "set model.geometry.teacher_feature_dim to the cache's teacher feature size")
+        """Keys and shapes (``batch_contract.check_batch_shapes``) and the views (tensor metadata only)."""
+        check_batch_shapes(batch, self.config, need_features=need_features)
+        self._check_views(batch["images"].flatten(0, 1), any_size=False)
 
     def _check_views(self, images: torch.Tensor, *, any_size: bool) -> None:
         """uint8 (F, M, H, W, 3) in the model's camera count; H, W = crop_hw unless ``any_size`` (the
