@@ -34,6 +34,7 @@ from latentwam.model.released import (
 from wamcore.config import ConfigError, from_dict, to_dict
 from wamcore.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD
 from wamcore.nn.pil_resize import pil_resize, resize_planar, vertical_first
+from test_model import make_batch  # a batch shaped like CacheReader.get_batch
 
 Image = pytest.importorskip("PIL.Image")
 # Pillow 13 changed the pass order of some downscales (wamcore/nn/pil_resize.py): reproduce the installed one.
@@ -54,26 +55,6 @@ def tiny_config(crop_hw: tuple[int, int] = (56, 112), **released) -> ModelConfig
         trajectory=TrajectoryConfig(num_layers=2, num_heads=2, ffn_dim=128),
         released=ReleasedConfig(**rel),
     )
-
-
-def make_batch(cfg: ModelConfig, b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
-    """A batch shaped like CacheReader.get_batch (docs/design.md), the command one-hot in ego_status."""
-    g = torch.Generator().manual_seed(seed)
-    t, m = cfg.num_frames, cfg.num_cameras
-    h, w = cfg.encoder.crop_hw
-    gh, gw = cfg.encoder.grid_hw
-    cmd = torch.randint(0, 4, (b, t), generator=g)
-    ego = torch.randn(b, t, 8, generator=g)
-    ego[..., :4] = torch.nn.functional.one_hot(cmd, 4).float()
-    cur = cfg.current_index
-    return {
-        "images": torch.randint(0, 256, (b, t, m, h, w, 3), generator=g, dtype=torch.uint8),
-        "features": torch.randn(b, t, m, gh * gw, cfg.geometry.teacher_feature_dim, generator=g).half(),
-        "ego_status": ego,
-        "frame_mask": torch.ones(b, t, dtype=torch.bool),
-        "command": cmd[:, cur].clone(),
-        "current_index": torch.full((b,), cur, dtype=torch.long),
-    }
 
 
 @pytest.fixture(scope="module")
