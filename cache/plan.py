@@ -148,13 +148,36 @@ def _plain(value: Any) -> Any:
     return json.loads(schema.canonical_json(value))
 
 
+# Build options an earlier record kept that change no byte of the store they describe (a store records the
+# build_config of the code that created it: these keys in it do not make a resume a different build).
+RETIRED_RECORD_KEYS: dict[str, str] = {
+    "batch_size": "a teacher-less build's batch size (no teacher runs, so nothing is batched)",
+}
+
+
+def _same_but_a_retired_record(attrs: dict[str, Any], plan: CachePlan) -> bool:
+    """True when the store's plan equals ``plan`` in every fingerprint field but ``build_config``, and its
+    build_config differs only by ``RETIRED_RECORD_KEYS`` that this build does not record (a teacher-less store
+    created by code that still recorded its batch size)."""
+    theirs = attrs.get(schema.ATTR_PLAN_FIELDS)
+    stored = attrs.get(schema.ATTR_BUILD_CONFIG)
+    if not isinstance(theirs, dict) or not isinstance(stored, dict):
+        return False
+    ours = plan.fingerprint_fields()
+    if {k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k)} != {"build_config"}:
+        return False
+    asked = _plain(plan.build_config)
+    extra = set(stored) - set(asked)
+    return bool(extra) and extra <= set(RETIRED_RECORD_KEYS) and {k: stored.get(k) for k in asked} == asked
+
+
 def check_plan(path: str | Path | CacheLocation, plan: CachePlan) -> None:
     """Raise CachePlanMismatchError naming the differing fields if the store was created from another plan."""
     loc = as_location(path)
     group = open_root(loc, mode="r")
     attrs = group.attrs.asdict()
     stored_sha256 = read_attr(group, schema.ATTR_PLAN_SHA256, str)
-    if stored_sha256 == plan.fingerprint():
+    if stored_sha256 == plan.fingerprint() or _same_but_a_retired_record(attrs, plan):
         return
     # The per-field fingerprint is optional in a store (not in REQUIRED_ATTRS): without it no field is named.
     theirs = read_attr(group, schema.ATTR_PLAN_FIELDS, dict) if schema.ATTR_PLAN_FIELDS in attrs else {}

@@ -144,7 +144,11 @@ zarr's event-loop thread and torch's thread pools in an undefined state and can 
         return self.teacher != NO_TEACHER
 
     def plan_config(self) -> dict[str, Any]:
-        """The fields that determine the stored bytes (recorded as the ``build_config`` attribute)."""
+        """The fields that determine the stored bytes (recorded as the ``build_config`` attribute): a resume, a
+        Slurm array task or a Ray driver is refused when one of them differs, and only then. Options that
+        change no byte are not recorded: workers, device, the decode queue, the executor, the progress bar,
+        and a teacher-less build's batch size (with a teacher it stays: the batch is the teacher's GEMM shape,
+        whose blocking can change the features' float rounding)."""
         split_file = None
         if self.split_file:  # by name and content, not path: every machine of a Slurm array must agree
             p = Path(self.split_file)
@@ -155,7 +159,7 @@ zarr's event-loop thread and torch's thread pools in an undefined state and can 
             "data_split": self.data_split,
             "teacher": self.teacher,
             "teacher_options": dict(sorted(self.teacher_options.items())),
-            "batch_size": self.batch_size,
+            **({"batch_size": self.batch_size} if self.has_teacher else {}),
             "frames_per_shard": self.frames_per_shard,
             "feature_dtype": self.feature_dtype,
             # Only an int8 build records its scheme: a float build's record (and fingerprint) stays as before.
