@@ -7,6 +7,11 @@ Metrics on the (x, y) of the 8 poses at 0.5..4.0 s, in metres, local to the curr
 * ``ade`` (mean over all 8 poses), ``fde`` (the last pose); ``heading_error`` (mean absolute wrapped
   heading difference over all poses, rad) and ``heading_error_4s``.
 * ``per_command``: the same per driving command (left, forward, right, unknown) with sample counts.
+* ``by_scene_kind``: the same ``trajectory_metrics`` of the model and of every baseline and variant below, per
+  kind of the ground-truth future (stopping, starting, turning, lateral, steady: ``latentwam.scene_kinds``,
+  from the targets and current ego status only) and per driving command, with sample counts; a group with
+  fewer than ``min_samples`` samples reports its count only (``too_few_samples``). Its ``thresholds`` and
+  ``precedence`` say how the kinds were drawn.
 * For the model, ``ego_status``: accuracy of the world model's ego-status decoders on the future frames it
   predicts (command accuracy, velocity and acceleration mean absolute error), where those frames exist.
 
@@ -39,12 +44,13 @@ from wamcore.device import resolve_device
 from wamcore.progress import Progress
 from wamcore.rigid import wrap_angle
 
-from latentwam import ego_baseline
+from latentwam import ego_baseline, scene_kinds
 from latentwam.checkpoint import load_trained_model
 from latentwam.cache_fit import check_cache_compatible
 from latentwam.dataset import CacheDataset, build_loader
 from latentwam.model import check_current_index
 from latentwam.sampling import split_by_log
+from latentwam.scene_kinds import DEFAULT_THRESHOLDS, KINDS, SceneKindThresholds
 
 HORIZONS_S = (1, 2, 3, 4)
 """Seconds ahead at which the L2 displacement is reported."""
@@ -100,6 +106,32 @@ def metrics_by_command(pred: np.ndarray, gt: np.ndarray, command: np.ndarray) ->
             per[name] = trajectory_metrics(pred[sel], gt[sel])
     out["per_command"] = per
     return out
+
+
+def metrics_by_scene_kind(plans: dict[str, np.ndarray], gt: np.ndarray, command: np.ndarray, status: np.ndarray,
+                          thresholds: SceneKindThresholds = DEFAULT_THRESHOLDS) -> dict[str, Any]:
+    """``trajectory_metrics`` of each planner in ``plans`` (name -> (N, P, 3) plans of the same samples) per
+    scene kind of the (N, P, 3) targets ``gt`` (classified with the (N, 8) current ego status ``status``) and
+    per (N,) ``command``. Every kind and command is listed, each with ``num_samples`` (the kinds' counts, like
+    the commands', add up to N) and ``too_few_samples``; a group of at least ``thresholds.min_samples``
+    samples has one metrics dict per planner besides."""
+    kind = scene_kinds.classify(gt, status, thresholds)  # (N,)
+    groups = {"kinds": {name: kind == k for k, name in enumerate(KINDS)},
+              "commands": {name: command == c for c, name in enumerate(COMMAND_NAMES)}}
+    out: dict[str, Any] = {"thresholds": thresholds.as_dict(), "precedence": list(KINDS)}
+    for section, masks in groups.items():
+        out[section] = {name: _group_metrics(plans, gt, sel, thresholds.min_samples) for name, sel in masks.items()}
+    return out
+
+
+def _group_metrics(plans: dict[str, np.ndarray], gt: np.ndarray, sel: np.ndarray, min_samples: int) -> dict[str, Any]:
+    """One group of ``metrics_by_scene_kind``: its count, and each planner's metrics on ``sel`` (an (N,) bool
+    mask) when it has at least ``min_samples`` samples."""
+    n = int(sel.sum())
+    if n < min_samples:
+        return {"num_samples": n, "too_few_samples": True}
+    return {"num_samples": n, "too_few_samples": False,
+            **{name: trajectory_metrics(pred[sel], gt[sel]) for name, pred in plans.items()}}
 
 
 @dataclass
@@ -279,7 +311,8 @@ def vision_reliance(model_l2_4s: float, shuffled_l2_4s: float) -> float | None:
 def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: int = 8,
              device: str | torch.device = "cpu", num_workers: int = 0, ego_status: bool = True,
              vision_check: bool = True, ego_baseline_cache: str | None = None,
-             fit_ego_baseline: bool = True) -> dict[str, Any]:
+             fit_ego_baseline: bool = True,
+             scene_kind_thresholds: SceneKindThresholds = DEFAULT_THRESHOLDS) -> dict[str, Any]:
     """Open-loop metrics of the checkpoint's planner and of the constant-velocity baseline on the same
     samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics). ``device``: auto, cpu,
     cuda or cuda:N (wamcore.device).
@@ -291,7 +324,8 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     ``ego_baseline_cache`` fits ``ego_mlp`` on that cache's samples
     (ego status, command and targets only) and adds its metrics on the same samples; without it (and with
     ``fit_ego_baseline``) the checkpoint's own training cache is used where it is on this machine, so every
-    evaluation shows the model beside constant velocity and the ego-status MLP."""
+    evaluation shows the model beside constant velocity and the ego-status MLP. ``by_scene_kind`` splits all of
+    them by the kind of the ground-truth future and by command (``scene_kind_thresholds``)."""
     device = resolve_device(str(device))  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
     if experiment.model.geometry.mode == "concat":
@@ -314,6 +348,7 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     with torch.no_grad(), Progress(len(indices), "eval", unit="samples") as bar:
         c = _run_loader(loader, model, experiment, device, source, use_ego, ego, bar)
     gt, cmd, status = (np.concatenate(x) for x in (c.gts, c.cmds, c.status))
+    plans = {"model": np.concatenate(c.preds), "constant_velocity": constant_velocity_trajectory(status)}
     result: dict[str, Any] = {
         "checkpoint": info["path"],
         "step": info["step"],
@@ -321,13 +356,14 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
         "subset": subset_desc,
         "num_samples": int(len(gt)),
         "skipped_without_target": c.skipped,
-        "model": metrics_by_command(np.concatenate(c.preds), gt, cmd),
-        "constant_velocity": metrics_by_command(constant_velocity_trajectory(status), gt, cmd),
+        "model": metrics_by_command(plans["model"], gt, cmd),
+        "constant_velocity": metrics_by_command(plans["constant_velocity"], gt, cmd),
     }
     result["model"]["ego_status"] = ego.result() if use_ego else None
     if vision_check:
         result["vision_check"] = {"seed": VISION_CHECK_SEED, "batch_size": batch_size}
-    _add_variants(result, c, gt, cmd, status, ego_fit, ego_baseline_cache, vision_check)
+    plans.update(_add_variants(result, c, gt, cmd, status, ego_fit, ego_baseline_cache, vision_check))
+    result["by_scene_kind"] = metrics_by_scene_kind(plans, gt, cmd, status, scene_kind_thresholds)
     return result
 
 
@@ -338,24 +374,29 @@ def _training_cache_if_here(info: dict[str, Any]) -> str | None:
 
 
 def _add_variants(result: dict[str, Any], c: PlansAndTargets, gt, cmd, status, ego_fit, ego_cache,
-                  vision_check) -> None:
+                  vision_check) -> dict[str, np.ndarray]:
     """The vision-check variants and the ego-status MLP, each with the keys of ``result["model"]``
-    (``ego_status``: the world model's decoders, not measured for these: null)."""
+    (``ego_status``: the world model's decoders, not measured for these: null). Returns their plans by
+    result key ((N, P, 3) each; only those reported)."""
+    plans: dict[str, np.ndarray] = {}
     if vision_check:
-        result["images_grey"] = {**metrics_by_command(np.concatenate(c.grey), gt, cmd), "ego_status": None}
+        plans["images_grey"] = np.concatenate(c.grey)
+        result["images_grey"] = {**metrics_by_command(plans["images_grey"], gt, cmd), "ego_status": None}
         shuffled = None
         if c.shuffled:
-            shuffled = {**metrics_by_command(np.concatenate(c.shuffled), gt, cmd), "ego_status": None}
+            plans["images_shuffled"] = np.concatenate(c.shuffled)
+            shuffled = {**metrics_by_command(plans["images_shuffled"], gt, cmd), "ego_status": None}
         result["images_shuffled"] = shuffled  # null with fewer than 2 samples: no other sample's crops
         m4, s4 = result["model"].get("l2_4s"), (shuffled or {}).get("l2_4s")
         result["vision_reliance"] = vision_reliance(m4, s4) if m4 is not None and s4 is not None else None
     result["ego_mlp"] = None
     if ego_fit is not None:
-        pred = ego_baseline.predict(ego_fit, status, cmd)
+        plans["ego_mlp"] = pred = ego_baseline.predict(ego_fit, status, cmd)
         result["ego_mlp"] = {**metrics_by_command(pred, gt, cmd), "ego_status": None}
         result["ego_mlp_fit"] = {"cache": str(ego_cache), "num_samples": ego_fit.num_samples,
                                  "final_loss": ego_fit.final_loss, "hidden": ego_baseline.HIDDEN,
                                  "steps": ego_baseline.STEPS}
+    return plans
 
 
 def _vision_line(r: dict[str, Any]) -> str | None:
@@ -372,6 +413,33 @@ def _vision_line(r: dict[str, Any]) -> str | None:
     gword = "worse" if grey >= 0 else "better"
     return (f"without its cameras (crops of other samples) the planner's L2@4s is {abs(change):.1%} {word} "
             f"(vision_reliance {r['vision_reliance']:.2f}); with grey crops {abs(grey):.1%} {gword}")
+
+
+SCENE_KIND_COLUMNS = (("model", "model"), ("constant_velocity", "CV"), ("ego_mlp", "ego MLP"),
+                      ("images_grey", "grey"), ("images_shuffled", "others'"))
+"""(result key, column title) of the planners in the text report's scene-kind table, in the main table's order."""
+
+
+def _scene_kind_lines(r: dict[str, Any]) -> list[str]:
+    """The text report's scene-kind table: per kind and per command its count and every planner's L2@4s
+    (``too few samples`` instead of numbers for a group under ``min_samples``); [] without ``by_scene_kind``."""
+    sk = r.get("by_scene_kind")
+    if not sk:
+        return []
+    t = sk["thresholds"]
+    cols = [(k, title) for k, title in SCENE_KIND_COLUMNS if r.get(k)]
+    lines = [f"scene kinds of the targets, first match of: stopping (< {t['stop_speed_mps']:g} m/s from above), "
+             f"starting (rest to >= {t['move_off_speed_mps']:g} m/s), turning (> {t['turn_heading_deg']:g} deg), "
+             f"lateral (> {t['lateral_offset_m']:g} m off the arc, heading within {t['settled_heading_deg']:g} "
+             "deg), steady",
+             f"{'L2@4s [m] by kind':22s}{'n':>6s}" + "".join(f"{title:>10s}" for _, title in cols)]
+    groups = [*sk["kinds"].items(), *((f"command {c}", g) for c, g in sk["commands"].items())]
+    for name, g in groups:
+        if g["too_few_samples"]:
+            lines.append(f"  {name:20s}{g['num_samples']:6d}  too few samples (< {t['min_samples']})")
+        else:
+            lines.append(f"  {name:20s}{g['num_samples']:6d}" + "".join(f"{g[k]['l2_4s']:10.3f}" for k, _ in cols))
+    return lines
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -400,6 +468,7 @@ def format_report(r: dict[str, Any]) -> str:
             mm, cc = r["model"]["per_command"][c], r["constant_velocity"]["per_command"][c]
             lines.append(row(f"  {c} (n={mm['num_samples']}) model", mm))
             lines.append(row(f"  {c} (n={mm['num_samples']}) CV", cc))
+    lines.extend(_scene_kind_lines(r))
     ego = r["model"].get("ego_status")
     if ego:
         lines.append(f"ego-status decoders ({ego['num_frames']} future frames): command accuracy "
