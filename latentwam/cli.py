@@ -110,7 +110,7 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
               help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 @click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader workers.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, "
-              "images_grey, images_shuffled, vision_reliance, ego_mlp, num_samples).")
+              "images_grey, images_shuffled, vision_reliance, ego_mlp, num_samples, by_scene_kind).")
 @click.option("--no-vision-check", is_flag=True, help="Skip the planner's runs with grey crops and with other "
               "samples' crops (images_grey, images_shuffled, vision_reliance).")
 @click.option("--fit-ego-baseline", "ego_cache", type=click.Path(), default=None, metavar="TRAIN_CACHE",
