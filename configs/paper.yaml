@@ -103,5 +103,6 @@ train:
   val_every: 2000                     # only when data.val_logs / val_fraction hold logs out
   val_batches: null
   find_unused_parameters: false
+  init_from: null                     # or a checkpoint to start from (fine-tuning; its model config must be this one)
   allow_missing_supervision: false  # true: train even when a weighted loss term covers no sample
   trace_samples: false

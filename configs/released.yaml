@@ -104,5 +104,6 @@ train:
   val_every: 2000
   val_batches: null
   find_unused_parameters: true        # the release's DDP setting: its mode-logit MLP gets no gradient (paper: false)
+  init_from: null                     # e.g. runs/released (import-released) to fine-tune the release's weights
   allow_missing_supervision: false
   trace_samples: false

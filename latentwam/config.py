@@ -146,6 +146,11 @@ class TrainConfig:
     (found_inf), so the step needs no host read; auto = on for CUDA. Off: the foreach AdamW, whose non-finite
     check reads the gradient norm on the host once per step (the CPU runs' numbers were measured with it). A
     runtime field: it changes rounding, not the maths."""
+    init_from: str | None = None
+    """Start a new run from the weights of this checkpoint (a file, or a run directory: its latest), e.g. one
+    written by ``wam-train import-released`` to fine-tune the public release's weights. Its recorded model
+    config must equal this run's (the differing keys are named); the optimiser, schedules and data order start
+    fresh and the EMA target from the loaded weights. A ``--resume`` restores the run's own checkpoint instead."""
     allow_missing_supervision: bool = False
     """Start even when a loss term with non-zero weight has no training sample to be computed on (e.g. L_wm on
     a cache whose future frames have no images); by default the trainer refuses, naming the term."""
@@ -183,6 +188,8 @@ class TrainConfig:
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ConfigError(f"must be >= 1 or null, got {v}", key=f"train.{name}")
+        if self.init_from == "":
+            raise ConfigError("must be null or a checkpoint path", key="train.init_from")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ConfigError(f"must be > 0 or null, got {self.grad_clip}", key="train.grad_clip")
 

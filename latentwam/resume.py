@@ -1,5 +1,6 @@
 """Continuing a run: which checkpoint a ``--resume`` continues, what may differ from it, and putting its state
-back (weights, optimiser, this rank's RNG streams, the position in the data)."""
+back (weights, optimiser, this rank's RNG streams, the position in the data); and a new run that starts from
+another checkpoint's weights (``train.init_from``)."""
 
 from __future__ import annotations
 
@@ -9,9 +10,10 @@ from typing import Any
 import torch
 
 from latentwam.checkpoint import CheckpointManager, load_checkpoint, restore_rng_state
+from latentwam.config import experiment_from_dict, migrate_recorded, to_dict
 from latentwam.distributed import RankContext
 from latentwam.errors import TrainingError
-from latentwam.model import LatentWAMModel
+from latentwam.model import LatentWAMModel, ModelConfig
 
 
 # Fields that may differ between an interrupted run and its --resume (they do not change the maths).
@@ -51,7 +53,7 @@ def read_resume_checkpoint(manager: CheckpointManager, out: Path, cache: str, re
         kind = (state.get("source") or {}).get("kind", "another tool")
         raise TrainingError(f"--resume: {latest} holds weights only (written by {kind}: no optimiser, schedule or "
                             "data-order state), so there is no run to continue; evaluate, predict or export it, "
-                            "or train a new --out")
+                            f"or fine-tune it in a new --out with --set train.init_from={latest}")
     diffs = [k for k in config_diff(state["config"], resolved) if k not in RUNTIME_FIELDS]
     if diffs:
         raise TrainingError(
@@ -70,3 +72,24 @@ def restore(model: LatentWAMModel, optimizer: torch.optim.Optimizer, state: dict
     optimizer.load_state_dict(state["optimizer"])
     restore_rng_state(state["rng"][rank])
     return state["step"], state["sampler"]["epoch"], state["sampler"]["position"]
+
+
+def init_weights(model: LatentWAMModel, path: str, model_config: ModelConfig) -> None:
+    """Load the weights of the checkpoint ``path`` (``train.init_from``) into a new run's model, strictly, and
+    reset the EMA target to them. Its recorded model config must be this run's."""
+    state = load_checkpoint(path)
+    try:
+        recorded = experiment_from_dict(migrate_recorded(state["config"])).model
+    except ValueError as exc:
+        raise TrainingError(f"train.init_from: {state['path']}: its recorded config does not load: {exc}") from exc
+    diffs = config_diff(to_dict(recorded), to_dict(model_config), "model")
+    if diffs:
+        raise TrainingError(f"train.init_from: {state['path']} holds a model of another config (differs in "
+                            f"{diffs}); set the run's model section to the checkpoint's")
+    weights = state["model"]
+    if set(weights) != set(model.state_dict()):
+        raise TrainingError(f"train.init_from: {state['path']}: its weights do not fit the model (missing "
+                            f"{sorted(set(model.state_dict()) - set(weights))[:5]}, unexpected "
+                            f"{sorted(set(weights) - set(model.state_dict()))[:5]})")
+    model.load_state_dict(weights)
+    model.reset_target()

@@ -53,7 +53,7 @@ from latentwam.model import LatentWAMModel, build_model, ema_momentum
 from latentwam.model.flops import training_flops_per_sample
 from latentwam.precision import autocast
 from latentwam.prefetch import Copier, DevicePrefetcher, copier_for
-from latentwam.resume import read_resume_checkpoint, restore
+from latentwam.resume import init_weights, read_resume_checkpoint, restore
 from latentwam.train_data import TrainData, load_data
 from latentwam.validation import validate
 
@@ -233,6 +233,8 @@ def setup(experiment: ExperimentConfig, cache: str, out: Path, ranks: RankContex
     if state is not None and str(state.get("cache")) != cache and ranks.is_main:  # a cache it was checked to fit
         logger.info("note: resuming on cache %s (checkpoint trained on %s)", cache, state.get("cache"))
     model, optimizer = build_model_and_optimizer(experiment, ranks)
+    if state is None and cfg.init_from is not None:  # a new run from another checkpoint's weights
+        init_weights(model, cfg.init_from, experiment.model)
     loss_fn = compiled_regions(model, cfg, ranks.device)
     random.seed(cfg.seed + ranks.rank)
     np.random.seed((cfg.seed + ranks.rank) % 2**32)

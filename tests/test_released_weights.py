@@ -404,3 +404,28 @@ def test_the_files_vision_encoder_is_a_transformers_dinov2_with_our_outputs(tiny
         ref = hf.eval()(pixel_values=x).last_hidden_state  # (2, 1 + 512, 64)
         got = model.vision_encoder.forward_tokens(x)
     assert got.shape == ref.shape and (got - ref).abs().max().item() < 1e-4
+
+
+@pytest.mark.slow
+def test_a_new_run_starts_from_an_imported_checkpoints_weights(imported_run, trainer_cache, trained_run, tmp_path):
+    """``train.init_from``: fine-tuning the release's weights. A new run loads them (step 1 at a vanishing LR
+    keeps them to 1e-6; the seeded init a run without init_from starts from is elsewhere), and a checkpoint of
+    another model config is refused naming the keys."""
+    from wamcore.config import apply_overrides
+
+    from latentwam.config import experiment_from_dict
+    from latentwam.train import TrainingError, run
+
+    state = load_checkpoint(imported_run)
+    settings = ["train.global_batch_size=4", "train.micro_batch_size=2", "data.num_workers=0", "train.max_steps=1",
+                "train.lr=1e-12", "train.min_lr=0.0", "train.precision=fp32", "train.checkpoint_every=1000"]
+    experiment = experiment_from_dict(apply_overrides(state["config"], [*settings, f"train.init_from={imported_run}"]))
+    tuned = load_checkpoint(run(experiment, trainer_cache[0], tmp_path / "tuned", progress=False).checkpoint)
+    for k, v in state["model"].items():
+        torch.testing.assert_close(tuned["model"][k], v, rtol=0, atol=1e-6, msg=k)
+    torch.manual_seed(experiment.train.seed)  # what a run without init_from starts from: the seeded init
+    seeded = build_model(experiment.model, load_weights=False).state_dict()
+    assert not torch.allclose(seeded["dino_projector.0.weight"], state["model"]["dino_projector.0.weight"])
+    wrong = experiment_from_dict(apply_overrides(state["config"], [*settings, f"train.init_from={trained_run}"]))
+    with pytest.raises(TrainingError, match=r"train\.init_from: .*another config .*model\.variant"):
+        run(wrong, trainer_cache[0], tmp_path / "wrong", progress=False)
