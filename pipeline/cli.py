@@ -253,7 +253,7 @@ def import_release_cmd(src, out, feature_dtype, frames_per_shard, trust_pickle, 
     not made up: camera calibration (intrinsics, cam2ego) and ego poses are stored as NaN, frames' log
     indices as -1, and for v1 the timestamps are each frame's rank in its log and frames other than a
     sample's current one are named v1-<content SHA-256>; the store's `source` attribute (not_in_release)
-    lists each. There is no --data-root: nothing is read from NAVSIM logs (docs/import_release.md)."""
+    lists each. There is no --data-root: nothing is read from NAVSIM logs (docs/release_caches.md)."""
     import os
 
     from .import_release import ImportOptions, import_release

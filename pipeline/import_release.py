@@ -1,6 +1,6 @@
 """``wam-cache import-release``: a cache written by the public Latent-WAM release -> a cache of ours.
 
-The public release writes its caches in one of two layouts (docs/import_release.md has both in full):
+The public release writes its caches in one of two layouts (docs/release_caches.md has both in full):
 
 * **sharded**: ``manifest.json`` (status, fingerprint, a SHA-256 file record of every file), ``schema.json``,
   ``meta/frames.parquet`` and ``meta/samples.parquet``, and per release shard ``images/shard-%06d.safetensors``
@@ -408,7 +408,7 @@ def _read_table(src: Path, record: Any, what: str, columns: Sequence[str]) -> pa
     return table
 
 
-def canonical_json(obj: Any) -> bytes:
+def release_canonical_json(obj: Any) -> bytes:
     """The release's canonical JSON (what its ``fingerprint_sha256`` is taken over): sorted keys, no spaces,
     non-ASCII kept, UTF-8."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
@@ -417,7 +417,8 @@ def canonical_json(obj: Any) -> bytes:
 def _tokens_digest_ok(tokens: list[str], digest: str) -> bool:
     """Whether ``digest`` is the SHA-256 of the JSON list ``tokens``: the release does not document that JSON's
     spacing, so its canonical (compact) spelling and Python's default one are both taken."""
-    spellings = (canonical_json(tokens), json.dumps(tokens).encode(), json.dumps(tokens, ensure_ascii=False).encode())
+    spellings = (release_canonical_json(tokens), json.dumps(tokens).encode(),
+                 json.dumps(tokens, ensure_ascii=False).encode())
     return any(hashlib.sha256(s).hexdigest() == digest for s in spellings)
 
 
@@ -541,7 +542,7 @@ def _read_manifest(src: Path) -> dict[str, Any]:
         raise ReleaseFormatError("the release build that wrote this cache did not finish (manifest status)", path=path,
                                  expected=RELEASE_COMPLETE, actual=manifest.get("status"))
     fp = _get(manifest, "fingerprint", dict, "manifest", path)
-    digest = hashlib.sha256(canonical_json(fp)).hexdigest()
+    digest = hashlib.sha256(release_canonical_json(fp)).hexdigest()
     if digest != _get(manifest, "fingerprint_sha256", str, "manifest", path):
         raise ReleaseChecksumError("manifest fingerprint_sha256 is not the SHA-256 of its fingerprint", path=path,
                                    expected=manifest["fingerprint_sha256"], actual=digest)
@@ -900,7 +901,7 @@ def _plan_v1(src: Path, opts: ImportOptions) -> ReleasePlan:
     fi = np.array([[index_of[k] for k in s.keys] for s in samples], np.int32)
     table = _sample_table([s.token for s in samples], [s.log for s in samples], fi,
                           np.stack([s.trajectory for s in samples]), (tokens, logs, ego), offsets, src)
-    content = hashlib.sha256(canonical_json([[s.token, s.log, list(s.keys)] for s in samples])).hexdigest()
+    content = schema.sha256_bytes(schema.canonical_json([[s.token, s.log, list(s.keys)] for s in samples]))
     pp = PreprocessConfig(source_hw=first.image_hw, interpolation=PIL_BICUBIC)
     preprocess = {**preprocess_record(pp), "teacher_pose_input": "unknown: a v1 cache records none",
                   "features_computed_on": "the release's own crops of the same raw frames, cut as these are (its "

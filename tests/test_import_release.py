@@ -127,7 +127,7 @@ def write_sharded_release(root: Path, frames: dict[str, Frame], samples: list[Sa
                           "interpolation": "torch_bicubic_antialias"},
         "worldmirror": {"model_id": ir.WORLDMIRROR_MODEL_ID, "weights_sha256": WEIGHTS_SHA, "patch_start_index": 7},
         "geometry": {"shape_per_frame": [3, TOKENS, D], "dtype": "float32"}}
-    fp_sha = hashlib.sha256(ir.canonical_json(fingerprint)).hexdigest()
+    fp_sha = hashlib.sha256(ir.release_canonical_json(fingerprint)).hexdigest()
     shards = []
     for k, group in enumerate(groups):
         (root / "images").mkdir(parents=True, exist_ok=True)
@@ -138,7 +138,7 @@ def write_sharded_release(root: Path, frames: dict[str, Frame], samples: list[Sa
                                      "ego_status": torch.from_numpy(np.stack([f.ego for f in group]))}, root / geo)
         n, tokens = len(group), [f.token for f in group]
         shards.append({"id": k, "frame_count": n, "cache_fingerprint_sha256": fp_sha,
-                       "frame_tokens_sha256": hashlib.sha256(ir.canonical_json(tokens)).hexdigest(),
+                       "frame_tokens_sha256": hashlib.sha256(ir.release_canonical_json(tokens)).hexdigest(),
                        "first_frame_token": tokens[0], "last_frame_token": tokens[-1],
                        "images": _record(root, img, [n, 3, 224, 448, 3], "uint8"),
                        "geometry": _record(root, geo, [n, 3, TOKENS, D], "float32"),

@@ -4,8 +4,9 @@
 from .config import ModelConfig
 from .errors import ModelInputError
 from .batch_contract import check_current_index
-from .latentwam import LatentWAM, LatentWAMModel, build_model, ema_momentum
+from .latentwam import LatentWAM, LatentWAMModel, build_model
 from .released import ReleasedLatentWAM
+from .trainable import ema_momentum
 from .summary import format_summary, parameter_summary, summarize
 
 __all__ = [

@@ -312,15 +312,23 @@ class ModelConfig:
             raise ConfigError("ego supervision decodes the world model's predicted ego tokens; set "
                               "model.ego.supervision=false or model.world_model.enabled=true",
                               key="model.ego.supervision")
-        for name, dec in (("world_model", wm), ("trajectory", self.trajectory)):
-            if self.latent_dim % dec.num_heads:
-                raise ConfigError(f"latent_dim {self.latent_dim} is not divisible by num_heads {dec.num_heads}",
-                                  key=f"model.{name}.num_heads")
+        self._check_heads()
         head_dim = self.latent_dim // wm.num_heads
         dims = self.rope_dims()
         if sum(dims) != head_dim or any(d % 2 or d < 2 for d in dims):
             raise ConfigError(f"rope_dims {list(dims)} must be three even sizes >= 2 summing to the head dim "
                               f"{head_dim} (latent_dim / num_heads)", key="model.world_model.rope_dims")
+        self._check_candidates()
+
+    def _check_heads(self) -> None:
+        """Both variants: the latent width splits into each decoder's heads."""
+        for name, dec in (("world_model", self.world_model), ("trajectory", self.trajectory)):
+            if self.latent_dim % dec.num_heads:
+                raise ConfigError(f"latent_dim {self.latent_dim} is not divisible by num_heads {dec.num_heads}",
+                                  key=f"model.{name}.num_heads")
+
+    def _check_candidates(self) -> None:
+        """Both variants: one trajectory candidate per driving command (§3.4; the command selects the plan)."""
         if self.trajectory.num_candidates != self.ego.num_commands:
             raise ConfigError(f"num_candidates {self.trajectory.num_candidates} must equal the number of driving "
                               f"commands {self.ego.num_commands} (one candidate per command, §3.4)",
@@ -363,18 +371,12 @@ class ModelConfig:
         if len(rel.key_time_indices) != self.num_frames - 1:
             raise ConfigError(f"expected {self.num_frames - 1} time indices (one per predicted frame), got "
                               f"{list(rel.key_time_indices)}", key="model.released.key_time_indices")
-        for name, dec in (("world_model", wm), ("trajectory", self.trajectory)):
-            if self.latent_dim % dec.num_heads:
-                raise ConfigError(f"latent_dim {self.latent_dim} is not divisible by num_heads {dec.num_heads}",
-                                  key=f"model.{name}.num_heads")
+        self._check_heads()
         head_dim = self.latent_dim // wm.num_heads
         if sum(rel.rope_dims) != head_dim:
             raise ConfigError(f"rope_dims {list(rel.rope_dims)} must sum to the world model's head dim {head_dim} "
                               f"(latent_dim / model.world_model.num_heads)", key="model.released.rope_dims")
-        if self.trajectory.num_candidates != self.ego.num_commands:
-            raise ConfigError(f"num_candidates {self.trajectory.num_candidates} must equal the number of driving "
-                              f"commands {self.ego.num_commands} (the command selects the candidate)",
-                              key="model.trajectory.num_candidates")
+        self._check_candidates()
 
     @property
     def current_index(self) -> int:

@@ -11,21 +11,21 @@ index 1, the DLWM reads frames 0..2 and predicts frames 1..3.
 from __future__ import annotations
 
 import copy
-import math
 from itertools import chain
 
 import torch
 from torch import nn
 
 from latentwam.teacher_features import teacher_features
-from wamcore.nn.dinov2 import Block, DinoVisionTransformer
+from wamcore.nn.dinov2 import DinoVisionTransformer
 
 from .batch_contract import check_batch_shapes, check_current_index
 from .blocks import MLP
-from .config import EmaConfig, ModelConfig
+from .config import ModelConfig
 from .encoder import SceneEncoder
 from .errors import ModelInputError
 from .released import ReleasedLatentWAM
+from .trainable import compile_vit_blocks, decay_param_groups, ema_update_
 from .trajectory import TrajectoryDecoder
 from .world_model import DynamicLatentWorldModel, EgoDecoders, EgoEncoder
 
@@ -220,17 +220,13 @@ class LatentWAM(nn.Module):
         target: list[torch.Tensor] = list(chain(target_encoder.parameters(), target_ego_encoder.parameters()))
         return target, online
 
-    @torch.no_grad()
     def update_ema(self, momentum: float) -> None:
         """target <- momentum * target + (1 - momentum) * online, for the SCWE and the ego encoder.
 
         Call after each optimiser step; a no-op without world model (there is no target)."""
         if self.target_encoder is None:
             return
-        if not 0.0 <= momentum <= 1.0:
-            raise ValueError(f"EMA momentum must be in [0, 1], got {momentum}")
-        target, online = self._ema_pairs()
-        torch._foreach_lerp_(target, online, 1.0 - momentum)
+        ema_update_(*self._ema_pairs(), momentum)
 
     @torch.no_grad()
     def reset_target(self) -> None:
@@ -241,38 +237,16 @@ class LatentWAM(nn.Module):
         torch._foreach_copy_(target, online)
 
     def compile_blocks(self, *, backend: str = "inductor") -> None:
-        """torch.compile every ViT block in place (regional compilation: the blocks share one code object, so
-        one compiled graph, per grad mode and shape, serves the online and the EMA encoders' blocks), fullgraph
-        so that a graph break is an error, not a silent slow path."""
-        for module in self.modules():
-            if isinstance(module, Block):
-                module.compile(backend=backend, fullgraph=True)
+        """torch.compile every ViT block in place, fullgraph (``trainable.compile_vit_blocks``)."""
+        compile_vit_blocks(self, backend=backend)
 
     # ----------------------------------------------------------------------------------------- optimisation
 
     def optimizer_param_groups(self, weight_decay: float) -> list[dict]:
-        """Trainable parameters in two AdamW groups: matrices decayed; biases, norms, position embedding and
-        learnable tokens/queries not decayed (the usual ViT / DINOv2 practice)."""
-        decay: list[nn.Parameter] = []
-        no_decay: list[nn.Parameter] = []
-        for name, p in self.named_parameters():
-            if not p.requires_grad:
-                continue
-            tokenish = any(s in name for s in ("pos_embed", "cls_token", "register_tokens", "queries"))
-            (no_decay if p.ndim < 2 or tokenish else decay).append(p)
-        return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-def ema_momentum(step: int, total_steps: int, config: EmaConfig) -> float:
-    """EMA momentum at optimiser step ``step`` of ``total_steps``: from momentum_start (step 0) to
-    momentum_end (last step), cosine (BYOL), linear (I-JEPA) or constant."""
-    m0, m1 = config.momentum_start, config.momentum_end
-    if config.schedule == "constant" or total_steps <= 0:
-        return m0
-    frac = min(max(step / total_steps, 0.0), 1.0)
-    if config.schedule == "linear":
-        return m0 + (m1 - m0) * frac
-    return m1 - (m1 - m0) * (math.cos(math.pi * frac) + 1.0) / 2.0
+        """Trainable parameters in two AdamW groups (``trainable.decay_param_groups``): position embedding,
+        learnable tokens and queries not decayed."""
+        return decay_param_groups(self.named_parameters(), weight_decay,
+                                  ("pos_embed", "cls_token", "register_tokens", "queries"))
 
 
 # Either variant (``model.variant``): the trainer, evaluation and the agent use only their shared interface.

@@ -36,12 +36,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from wamcore.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoVisionTransformer, build_dinov2
+from wamcore.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD, DinoVisionTransformer, build_dinov2
 from wamcore.nn.dinov2_weights import load_dinov2_weights
 from wamcore.nn.pil_resize import center_crop_box, resize_planar, shortest_edge_size
 
 from .batch_contract import check_batch_shapes, check_current_index
 from .config import ModelConfig
+from .trainable import compile_vit_blocks, decay_param_groups, ema_update_
 from .errors import ModelInputError
 
 HF_SHORTEST_EDGE = 256
@@ -582,13 +583,9 @@ class ReleasedLatentWAM(nn.Module):
     def _ema_pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         return list(self.target_vision_encoder.parameters()), list(self.vision_encoder.parameters())
 
-    @torch.no_grad()
     def update_ema(self, momentum: float) -> None:
         """target <- momentum * target + (1 - momentum) * online, for the backbone only (the release's EMA)."""
-        if not 0.0 <= momentum <= 1.0:
-            raise ValueError(f"EMA momentum must be in [0, 1], got {momentum}")
-        target, online = self._ema_pairs()
-        torch._foreach_lerp_(target, online, 1.0 - momentum)
+        ema_update_(*self._ema_pairs(), momentum)
 
     @torch.no_grad()
     def reset_target(self) -> None:
@@ -598,21 +595,13 @@ class ReleasedLatentWAM(nn.Module):
         torch._foreach_copy_(target, online)
 
     def compile_blocks(self, *, backend: str = "inductor") -> None:
-        """torch.compile every ViT block in place, fullgraph (as ``LatentWAM.compile_blocks``)."""
-        for module in self.modules():
-            if isinstance(module, Block):
-                module.compile(backend=backend, fullgraph=True)
+        """torch.compile every ViT block in place, fullgraph (``trainable.compile_vit_blocks``)."""
+        compile_vit_blocks(self, backend=backend)
 
     # ----------------------------------------------------------------------------------------- optimisation
 
     def optimizer_param_groups(self, weight_decay: float) -> list[dict]:
-        """Trainable parameters in two AdamW groups, ``LatentWAM``'s rule: matrices decayed; biases, norms,
+        """Trainable parameters in two AdamW groups, ``LatentWAM``'s rule (``trainable.decay_param_groups``):
         position embedding and learnable tokens / queries / embeddings not decayed."""
-        decay: list[nn.Parameter] = []
-        no_decay: list[nn.Parameter] = []
-        tokenish = ("pos_embed", "cls_token", "scene_embeds", "queries", "waypoint_mode_ref", "keyval_embedding")
-        for name, p in self.named_parameters():
-            if not p.requires_grad:
-                continue
-            (no_decay if p.ndim < 2 or any(s in name for s in tokenish) else decay).append(p)
-        return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+        return decay_param_groups(self.named_parameters(), weight_decay, (
+            "pos_embed", "cls_token", "scene_embeds", "queries", "waypoint_mode_ref", "keyval_embedding"))
