@@ -1,7 +1,8 @@
 """Writing the demo world's logs in OpenScene's on-disk format: per log, the camera images
-(``sensor_blobs/demo/<log>/CAM_*/<id>.jpg``) and the log pickle (``navsim_logs/demo/<log>.pkl``, per-frame
-dicts with every key of an OpenScene log entry, written last and atomically), one :class:`LogJob` each, in a
-process pool when asked (:func:`write_logs`).
+(``sensor_blobs/demo/<log>/CAM_*/<id>.jpg``), its world record (``world_records/demo/<log>.json``: road,
+stop lines and scene labels, the map facts NAVSIM would take from the nuPlan map; ``navsim_io.world_records``)
+and the log pickle (``navsim_logs/demo/<log>.pkl``, per-frame dicts with every key of an OpenScene log entry,
+written last and atomically), one :class:`LogJob` each, in a process pool when asked (:func:`write_logs`).
 """
 
 from __future__ import annotations
@@ -17,13 +18,14 @@ import cv2
 import numpy as np
 
 from navsim_io.logs import ALL_CAMERAS
+from navsim_io.world_records import StopLine, WorldRecord, world_record_path, write_world_record
 from wamcore.progress import Progress
 
-from .ego import EgoFrame, ego_frame, event_truth, future_event
+from .ego import FUTURE_EVENTS, EgoFrame, ego_frame, event_truth, future_event
 from .errors import DemoDataError
 from .render import render_frame_views, sky_background
 from .rig import RigCamera, navsim_like_rig
-from .world import START_S, World, event_boxes, make_world, traffic_lights
+from .world import ROAD_HALF_WIDTH_M, START_S, World, event_boxes, make_world, traffic_lights
 
 DATA_SPLIT = "demo"
 MAP_LOCATION = "demo-synthetic"
@@ -104,8 +106,26 @@ def write_log(job: LogJob) -> DemoLog:
         anns = _annotations(ctx, rng, ego)
         frames.append(_frame_record(ctx, i, ego, cams, anns))
         egos.append(ego)
+    log = _demo_log(ctx, job.role, egos, data_paths)
+    write_world_record(world_record_path(ctx.out, DATA_SPLIT, ctx.log_name), _world_record(ctx, log))
     _save_log_pickle(ctx, frames)
-    return _demo_log(ctx, job.role, egos, data_paths)
+    return log
+
+
+_CENTERLINE_STEP = 4  # every 4th point of the road's 0.25 m grid: a 1 m polyline (deviation < 1 mm on its curves)
+
+
+def _world_record(ctx: _LogContext, log: DemoLog) -> WorldRecord:
+    """The log's road (centre line and half width), each gate's stop line across the road, and each frame's
+    future-event label, in global coordinates."""
+    road, origin = ctx.world.road, ctx.origin[:2]
+    stops = []
+    for gate in ctx.world.events.gates:
+        (a, b), _ = road.at(np.array([gate.s_line, gate.s_line]), np.array([-ROAD_HALF_WIDTH_M, ROAD_HALF_WIDTH_M]))
+        stops.append(StopLine(gate.gate_id, origin + a, origin + b))
+    return WorldRecord(log_name=ctx.log_name, centerline=origin + road.xy[::_CENTERLINE_STEP],
+                       half_width_m=ROAD_HALF_WIDTH_M, stop_lines=tuple(stops),
+                       scene_labels=dict(zip(ctx.tokens, log.future_event)), labels=FUTURE_EVENTS)
 
 
 def _log_context(rng: np.random.Generator, job: LogJob) -> _LogContext:

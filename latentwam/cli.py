@@ -110,15 +110,23 @@ def run_cmd(config_path, cache, out, overrides, resume, quiet, device) -> None:
               help="auto (cuda when torch sees a GPU), cpu, cuda, cuda:N.")
 @click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader workers.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (model, constant_velocity, "
-              "images_grey, images_shuffled, vision_reliance, ego_mlp, num_samples, by_scene_kind).")
+              "images_grey, images_shuffled, vision_reliance, ego_mlp, num_samples, by_scene_kind, navsim_style).")
 @click.option("--no-vision-check", is_flag=True, help="Skip the planner's runs with grey crops and with other "
               "samples' crops (images_grey, images_shuffled, vision_reliance).")
 @click.option("--fit-ego-baseline", "ego_cache", type=click.Path(), default=None, metavar="TRAIN_CACHE",
               help="Fit the ego-status MLP baseline on this (training) cache and report it (ego_mlp) "
                    "[default: the checkpoint's training cache, where it is on this machine].")
 @click.option("--no-ego-baseline", is_flag=True, help="Skip the ego-status MLP baseline.")
+@click.option("--metric-cache", type=click.Path(file_okay=False), default=None,
+              help="Metric cache of the same split (`wam-cache metric-cache`): adds the NAVSIM-style score and "
+                   "its sub-scores for every planner (navsim_style), per scene kind and, on the embedded world, "
+                   "per world event (docs/driving_score.md).")
+@click.option("--render-worst", default=0, show_default=True, type=click.IntRange(min=0), metavar="N",
+              help="Draw the model's N worst samples of every scene kind (and world event) into --out: crops, a "
+                   "bird's-eye view with every planner's trajectory and the map, the sub-scores.")
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Folder of the --render-worst pictures.")
 def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json, no_vision_check, ego_cache,
-             no_ego_baseline) -> None:
+             no_ego_baseline, metric_cache, render_worst, out) -> None:
     """Open-loop L2 at 1-4 s, ADE/FDE, heading error, per command and ego-status decoder accuracy, beside the
     constant-velocity baseline and an ego-status-only MLP on the same samples; how much worse the planner gets
     without its cameras."""
@@ -128,8 +136,11 @@ def eval_cmd(checkpoint, cache, subset, batch_size, device, workers, as_json, no
 
     r = evaluate(checkpoint, cache, subset=subset, batch_size=batch_size, device=device, num_workers=workers,
                  vision_check=not no_vision_check, ego_baseline_cache=ego_cache,
-                 fit_ego_baseline=not no_ego_baseline)
+                 fit_ego_baseline=not no_ego_baseline, metric_cache=metric_cache, render_worst=render_worst,
+                 render_out=out)
     click.echo(json.dumps(r, indent=1) if as_json else format_report(r))
+    if render_worst and not as_json:
+        click.echo(f"{len(r['render_worst'])} pictures of the worst samples in {out}", err=True)
 
 
 @main.command("predict")

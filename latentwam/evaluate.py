@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from cache.index import read_samples_table
+from cache.metric_cache import MetricCache, read_metric_cache
 from cache.reader import CacheReader
 from cache.sample import (ACCELERATION_SLICE, COMMAND_NAMES, COMMAND_SLICE, NUM_TRAJECTORY_POSES, POSE_INTERVAL_S,
                           VELOCITY_SLICE)
@@ -44,10 +45,11 @@ from wamcore.device import resolve_device
 from wamcore.progress import Progress
 from wamcore.rigid import wrap_angle
 
-from latentwam import ego_baseline, scene_kinds
+from latentwam import driving_score, ego_baseline, failure_pictures, scene_kinds
 from latentwam.checkpoint import load_trained_model
 from latentwam.cache_fit import check_cache_compatible
 from latentwam.dataset import CacheDataset, build_loader
+from latentwam.driving_score import DEFAULT_CONFIG as DEFAULT_SCORE_CONFIG, DrivingScoreConfig
 from latentwam.model import check_current_index
 from latentwam.sampling import split_by_log
 from latentwam.scene_kinds import DEFAULT_THRESHOLDS, KINDS, SceneKindThresholds
@@ -108,30 +110,58 @@ def metrics_by_command(pred: np.ndarray, gt: np.ndarray, command: np.ndarray) ->
     return out
 
 
+@dataclass(frozen=True)
+class WorldTruth:
+    """What a metric cache adds to ``metrics_by_scene_kind``: each planner's ``driving_score.score_plans``
+    arrays and, from world records, the (N,) scene labels and the world's label names (None without them)."""
+
+    scores: dict[str, dict[str, np.ndarray]]
+    labels: np.ndarray | None
+    label_names: tuple[str, ...]
+    metric_cache: MetricCache | None = None
+    rows: np.ndarray | None = None  # (N,) each sample's row in ``metric_cache``
+
+
 def metrics_by_scene_kind(plans: dict[str, np.ndarray], gt: np.ndarray, command: np.ndarray, status: np.ndarray,
-                          thresholds: SceneKindThresholds = DEFAULT_THRESHOLDS) -> dict[str, Any]:
+                          thresholds: SceneKindThresholds = DEFAULT_THRESHOLDS,
+                          truth: WorldTruth | None = None) -> dict[str, Any]:
     """``trajectory_metrics`` of each planner in ``plans`` (name -> (N, P, 3) plans of the same samples) per
     scene kind of the (N, P, 3) targets ``gt`` (classified with the (N, 8) current ego status ``status``) and
     per (N,) ``command``. Every kind and command is listed, each with ``num_samples`` (the kinds' counts, like
     the commands', add up to N) and ``too_few_samples``; a group of at least ``thresholds.min_samples``
-    samples has one metrics dict per planner besides."""
+    samples has one metrics dict per planner besides, with its ``navsim_style`` score summary when ``truth``
+    holds scores. ``world_events`` groups the samples by the world's own labels where ``truth`` has them
+    (else it is None and ``world_events_unavailable`` says why)."""
     kind = scene_kinds.classify(gt, status, thresholds)  # (N,)
     groups = {"kinds": {name: kind == k for k, name in enumerate(KINDS)},
               "commands": {name: command == c for c, name in enumerate(COMMAND_NAMES)}}
     out: dict[str, Any] = {"thresholds": thresholds.as_dict(), "precedence": list(KINDS)}
+    if truth is not None and truth.labels is not None:
+        groups["world_events"] = {name: truth.labels == name for name in truth.label_names}
+    else:
+        out["world_events"] = None
+        out["world_events_unavailable"] = ("no metric cache given" if truth is None else
+                                           "the metric cache has no world records (not the embedded world)")
+    scores = truth.scores if truth is not None else {}
     for section, masks in groups.items():
-        out[section] = {name: _group_metrics(plans, gt, sel, thresholds.min_samples) for name, sel in masks.items()}
+        out[section] = {name: _group_metrics(plans, gt, sel, thresholds.min_samples, scores)
+                        for name, sel in masks.items()}
     return out
 
 
-def _group_metrics(plans: dict[str, np.ndarray], gt: np.ndarray, sel: np.ndarray, min_samples: int) -> dict[str, Any]:
+def _group_metrics(plans: dict[str, np.ndarray], gt: np.ndarray, sel: np.ndarray, min_samples: int,
+                   scores: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
     """One group of ``metrics_by_scene_kind``: its count, and each planner's metrics on ``sel`` (an (N,) bool
-    mask) when it has at least ``min_samples`` samples."""
+    mask) when it has at least ``min_samples`` samples (with its score summary where ``scores`` has it)."""
     n = int(sel.sum())
     if n < min_samples:
         return {"num_samples": n, "too_few_samples": True}
-    return {"num_samples": n, "too_few_samples": False,
-            **{name: trajectory_metrics(pred[sel], gt[sel]) for name, pred in plans.items()}}
+    out: dict[str, Any] = {"num_samples": n, "too_few_samples": False}
+    for name, pred in plans.items():
+        out[name] = trajectory_metrics(pred[sel], gt[sel])
+        if name in scores:
+            out[name]["navsim_style"] = driving_score.summarize(scores[name], sel)
+    return out
 
 
 @dataclass
@@ -266,6 +296,7 @@ class PlansAndTargets:
     gts: list[np.ndarray]
     cmds: list[np.ndarray]
     status: list[np.ndarray]
+    samples: list[np.ndarray]  # (B',) cache sample indices
     skipped: int = 0
 
 
@@ -273,7 +304,7 @@ def _run_loader(loader, model, experiment, device, source: np.ndarray | None, us
                 ego: EgoStatusAccumulator, bar: Progress) -> PlansAndTargets:
     """Plan every batch (and the vision-check variants when ``source`` is given: read positions in
     ``shuffled_crop_sources`` order); each batch is read from the cache once."""
-    c = PlansAndTargets([], [], [], [], [], [])
+    c = PlansAndTargets([], [], [], [], [], [], [])
     start, previous = 0, None
     for batch in loader:
         valid = batch["trajectory_valid"].numpy().astype(bool)
@@ -292,6 +323,7 @@ def _run_loader(loader, model, experiment, device, source: np.ndarray | None, us
         c.status.append(batch["ego_status"].numpy()[np.arange(b), cur][valid])  # (B', 8) current frame
         c.gts.append(batch["trajectory"].numpy()[valid])
         c.cmds.append(batch["command"].numpy()[valid])
+        c.samples.append(batch["sample_index"].numpy()[valid])
         c.skipped += int((~valid).sum())
         if use_ego:
             out = model(batch_d)
@@ -312,7 +344,9 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
              device: str | torch.device = "cpu", num_workers: int = 0, ego_status: bool = True,
              vision_check: bool = True, ego_baseline_cache: str | None = None,
              fit_ego_baseline: bool = True,
-             scene_kind_thresholds: SceneKindThresholds = DEFAULT_THRESHOLDS) -> dict[str, Any]:
+             scene_kind_thresholds: SceneKindThresholds = DEFAULT_THRESHOLDS, metric_cache: str | None = None,
+             score_config: DrivingScoreConfig = DEFAULT_SCORE_CONFIG, render_worst: int = 0,
+             render_out: str | None = None) -> dict[str, Any]:
     """Open-loop metrics of the checkpoint's planner and of the constant-velocity baseline on the same
     samples of ``cache`` (JSON-ready dict; see the module docstring for the metrics). ``device``: auto, cpu,
     cuda or cuda:N (wamcore.device).
@@ -325,7 +359,15 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     (ego status, command and targets only) and adds its metrics on the same samples; without it (and with
     ``fit_ego_baseline``) the checkpoint's own training cache is used where it is on this machine, so every
     evaluation shows the model beside constant velocity and the ego-status MLP. ``by_scene_kind`` splits all of
-    them by the kind of the ground-truth future and by command (``scene_kind_thresholds``)."""
+    them by the kind of the ground-truth future and by command (``scene_kind_thresholds``). ``metric_cache``
+    (``wam-cache metric-cache`` of the same split) adds ``navsim_style``: every planner's NAVSIM-style score
+    and sub-scores (``latentwam.driving_score``), also per group of ``by_scene_kind``, which then groups by the
+    world's own scene labels too (``world_events``) where the metric cache has world records. ``render_worst``
+    N > 0 draws the model's N worst samples of every scene kind and world event into ``render_out``
+    (``latentwam.failure_pictures``; worst by the NAVSIM-style score where there is one, else L2@4s) and lists
+    the pictures under ``render_worst``."""
+    if render_worst and not render_out:
+        raise ValueError("render_worst needs an output folder (--out DIR)")
     device = resolve_device(str(device))  # first: a GPU this machine cannot give fails before the checkpoint loads
     model, experiment, info = load_trained_model(checkpoint, device=device)
     if experiment.model.geometry.mode == "concat":
@@ -363,8 +405,72 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     if vision_check:
         result["vision_check"] = {"seed": VISION_CHECK_SEED, "batch_size": batch_size}
     plans.update(_add_variants(result, c, gt, cmd, status, ego_fit, ego_baseline_cache, vision_check))
-    result["by_scene_kind"] = metrics_by_scene_kind(plans, gt, cmd, status, scene_kind_thresholds)
+    truth = None
+    if metric_cache is not None:
+        tokens = reader.tokens
+        truth, result["navsim_style"] = world_truth(metric_cache, [tokens[i] for i in np.concatenate(c.samples)],
+                                                    plans, gt, score_config)
+    else:
+        result["navsim_style"] = {"available": False, "reason": "no --metric-cache given (make one with "
+                                                                "`wam-cache metric-cache` for the same split)"}
+    result["by_scene_kind"] = metrics_by_scene_kind(plans, gt, cmd, status, scene_kind_thresholds, truth)
+    if render_worst:
+        samples = np.concatenate(c.samples)
+        result["render_worst"] = _render_worst(str(render_out), render_worst, cache, samples,
+                                               [reader.tokens[i] for i in samples], plans, gt, status,
+                                               scene_kind_thresholds, truth)
     return result
+
+
+def _render_worst(out: str, n: int, cache: str, samples: np.ndarray, tokens: list[str], plans, gt, status,
+                  thresholds: SceneKindThresholds, truth: WorldTruth | None) -> list[dict]:
+    """The model's ``n`` worst samples per scene kind and world event, drawn (``failure_pictures``)."""
+    kind = scene_kinds.classify(gt, status, thresholds)
+    groups = {name: kind == k for k, name in enumerate(KINDS)}
+    model_l2 = np.linalg.norm(plans["model"][:, -1, :2] - gt[:, -1, :2], axis=-1)  # (N,) L2@4s
+    badness, name, subs = model_l2, "L2@4s [m]", None
+    if truth is not None:
+        subs = truth.scores["model"]
+        if not np.isnan(subs["score"]).any():
+            badness, name = 1.0 - subs["score"], "1 - NAVSIM-style score"
+        if truth.labels is not None:
+            groups.update({f"world {label}": truth.labels == label for label in truth.label_names})
+    return failure_pictures.render_worst(
+        out, n, cache=cache, sample_index=samples, tokens=tokens, plans=plans, gt=gt, groups=groups,
+        badness=badness, badness_name=name, sub_scores=subs,
+        metric_cache=truth.metric_cache if truth is not None else None,
+        rows=truth.rows if truth is not None else None)
+
+
+TARGET_MATCH_M = 1e-3
+"""How far the metric cache's logged trajectory may be from the cache's target (float32 of the same float64
+poses: ~1e-5 m at 40 m) before they count as other samples."""
+
+
+def world_truth(path: str, tokens: list[str], plans: dict[str, np.ndarray], gt: np.ndarray,
+                cfg: DrivingScoreConfig) -> tuple[WorldTruth, dict[str, Any]]:
+    """Score ``plans`` of the evaluated samples (their ``tokens``; ``gt`` their (N, 8, 3) targets) against the
+    metric cache at ``path``: the WorldTruth for ``metrics_by_scene_kind`` and the report's ``navsim_style``.
+    ValueError naming the metric cache when it lacks samples or holds other trajectories for them."""
+    mc = read_metric_cache(path)
+    rows = mc.positions(tokens)
+    missing = [t for t, r in zip(tokens, rows) if r < 0]
+    if missing:
+        raise ValueError(f"{path}: {len(missing)} of the {len(tokens)} evaluated samples have no metric-cache entry "
+                         f"(e.g. token {missing[0]}); make the metric cache from the split this cache was built from")
+    diff = np.nan_to_num(mc.arrays["human_trajectory"][rows], nan=np.inf) - gt  # (N, 8, 3)
+    diff[..., 2] = wrap_angle(diff[..., 2])
+    far = np.abs(diff).max(initial=0.0)
+    if far > TARGET_MATCH_M:
+        raise ValueError(f"{path}: its logged trajectories differ from the cache's targets by up to {far:.3g} m "
+                         "(another data root?); make the metric cache from the logs this cache was built from")
+    scores = driving_score.score_plans(plans, mc, rows, cfg)
+    labels = mc.arrays["scene_label"][rows] if mc.labels else None
+    report = {"available": True, "name": driving_score.SCORE_NAME, "differences": list(driving_score.DIFFERENCES),
+              "metric_cache": str(path), "config": cfg.as_dict(),
+              "samples_with_map": int(mc.arrays["has_map"][rows].sum()),
+              **{name: driving_score.summarize(s) for name, s in scores.items()}}
+    return WorldTruth(scores, labels, mc.labels, mc, rows), report
 
 
 def _training_cache_if_here(info: dict[str, Any]) -> str | None:
@@ -433,12 +539,55 @@ def _scene_kind_lines(r: dict[str, Any]) -> list[str]:
              f"lateral (> {t['lateral_offset_m']:g} m off the arc, heading within {t['settled_heading_deg']:g} "
              "deg), steady",
              f"{'L2@4s [m] by kind':22s}{'n':>6s}" + "".join(f"{title:>10s}" for _, title in cols)]
-    groups = [*sk["kinds"].items(), *((f"command {c}", g) for c, g in sk["commands"].items())]
+    groups = [*sk["kinds"].items(), *((f"command {c}", g) for c, g in sk["commands"].items()),
+              *((f"world {n}", g) for n, g in (sk.get("world_events") or {}).items())]
     for name, g in groups:
         if g["too_few_samples"]:
             lines.append(f"  {name:20s}{g['num_samples']:6d}  too few samples (< {t['min_samples']})")
         else:
             lines.append(f"  {name:20s}{g['num_samples']:6d}" + "".join(f"{g[k]['l2_4s']:10.3f}" for k, _ in cols))
+    return lines
+
+
+SCORE_COLUMNS = (("no_at_fault_collisions", "NC"), ("drivable_area_compliance", "DAC"),
+                 ("traffic_light_compliance", "TLC"), ("ego_progress", "EP"), ("time_to_collision_within_bound", "TTC"),
+                 ("comfort", "C"), ("score", "score"))
+"""(sub-score, column title) of the text report's NAVSIM-style score table."""
+
+SCORE_ROWS = (("model", "Latent-WAM"), ("constant_velocity", "constant velocity"), ("ego_mlp", "ego-status MLP"),
+              ("images_grey", "model, grey crops"), ("images_shuffled", "model, others' crops"),
+              ("human", "logged trajectory"))
+
+
+def _score_lines(r: dict[str, Any]) -> list[str]:
+    """The NAVSIM-style score: its name and what differs from NAVSIM, a row per planner, and the score per
+    world event and scene kind ("n/a" where unavailable)."""
+    ns = r.get("navsim_style")
+    if not ns:
+        return []
+    if not ns.get("available"):
+        return [f"NAVSIM-style score: unavailable ({ns['reason']})"]
+
+    def cell(v):
+        return f"{v:7.3f}" if v is not None else f"{'n/a':>7s}"
+
+    lines = [ns["name"], "  differs from NAVSIM's scorer: " + "; ".join(ns["differences"]),
+             f"{'':22s}" + "".join(f"{t:>7s}" for _, t in SCORE_COLUMNS)]
+    for key, title in SCORE_ROWS:
+        if ns.get(key):
+            lines.append(f"{title:22s}" + "".join(cell(ns[key][m]) for m, _ in SCORE_COLUMNS))
+    if ns["model"]["unavailable"]:
+        lines.append(f"  unavailable without world records: {', '.join(ns['model']['unavailable'])}")
+    cols = [(k, t) for k, t in SCENE_KIND_COLUMNS if ns.get(k)]
+    lines.append(f"{'score by group':22s}{'n':>6s}" + "".join(f"{t:>10s}" for _, t in cols))
+    sk = r["by_scene_kind"]
+    groups = [*((f"world {n}", g) for n, g in (sk.get("world_events") or {}).items()), *sk["kinds"].items()]
+    for name, g in groups:
+        if g["too_few_samples"]:
+            lines.append(f"  {name:20s}{g['num_samples']:6d}  too few samples")
+        else:
+            lines.append(f"  {name:20s}{g['num_samples']:6d}" + "".join(
+                f"{cell(g[k]['navsim_style']['score']):>10s}" for k, _ in cols))
     return lines
 
 
@@ -469,6 +618,7 @@ def format_report(r: dict[str, Any]) -> str:
             lines.append(row(f"  {c} (n={mm['num_samples']}) model", mm))
             lines.append(row(f"  {c} (n={mm['num_samples']}) CV", cc))
     lines.extend(_scene_kind_lines(r))
+    lines.extend(_score_lines(r))
     ego = r["model"].get("ego_status")
     if ego:
         lines.append(f"ego-status decoders ({ego['num_frames']} future frames): command accuracy "

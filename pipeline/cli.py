@@ -312,6 +312,23 @@ def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, mis
     click.echo(format_summary(result), err=True)
 
 
+@main.command("metric-cache")
+@_split_options
+@click.option("--out", type=click.Path(file_okay=False), required=True,
+              help="Folder of the metric cache (metric_cache.npz + manifest.json).")
+def metric_cache_cmd(split, split_file, data_split, data_root, devkit_root, out) -> None:
+    """Write the metric cache of a split: per sample, the logged future poses, the annotated boxes and the
+    traffic-light states over the next 4 s and, where the data root has world records (the demo world), the
+    road, stop lines and scene labels. `wam-train eval --metric-cache` scores plans against it
+    (docs/driving_score.md)."""
+    from .metric_cache import build_metric_cache
+
+    m = build_metric_cache(out, split=split, split_file=split_file, data_split=data_split, data_root=data_root,
+                           devkit_root=devkit_root, progress=True)
+    click.echo(f"wrote {out}: {m['num_samples']} samples from {m['num_logs']} logs "
+               f"({m['logs_with_world_record']} with a world record)")
+
+
 @main.command("demo-data")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--logs", "num_logs", type=click.IntRange(min=2), default=4, show_default=True, help="Number of logs.")
