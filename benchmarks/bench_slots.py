@@ -24,8 +24,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from _common import (TimedLoader, build_demo_cache, describe_machine, finish, loader_arguments, scratch,
-                     time_interleaved, trainer_loader_config)
+from _common import (TimedLoader, build_demo_cache, describe_machine, finish, loader_arguments, parse_image_size,
+                     scratch, time_interleaved, trainer_loader_config)
 from latentwam.dataset import CacheDataset
 from latentwam.shared_slots import SlotPlan, slot_bytes, slots_needed
 
@@ -68,10 +68,14 @@ def print_slots_table(r: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = loader_arguments(__doc__).parse_args(argv)
+    ap = loader_arguments(__doc__)
+    ap.add_argument("--image-size", default="1920x1080", help="source images WxH (the crops are 224x448 anyway)")
+    args = ap.parse_args(argv)
+    image_wh = parse_image_size(ap, args.image_size)
     report: dict = {"machine": describe_machine(("zarr", "numpy")), "torch_threads": torch.get_num_threads()}
     with scratch(args.work, "bench_slots_") as work:
-        cache = build_demo_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim)
+        cache = build_demo_cache(work / "loader", args.logs, args.frames_per_log, args.feature_dim,
+                                 image_size=image_wh)
         os.sync()
         report["slots_table"] = slots_table_benchmark(cache, args)
         print_slots_table(report["slots_table"])

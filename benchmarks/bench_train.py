@@ -10,7 +10,7 @@ checkpoint at the end) on it in a subprocess per run and reads the run's ``metri
 * ``int8_compiled``: int8 cache (codes + scales, dequantised on the device), compiled; eager if that fails;
 * ``model_only`` (not run by default): the model's training step alone (bf16 autocast forward + losses,
   backward, AdamW, EMA; eager) on one random micro-batch (``--micro-batch``) of the config's shapes, no cache
-  and no loader: 3 warm-up steps, then the mean of ``--steps`` steps, in a subprocess too.
+  and no loader: ``--warmup`` (3) warm-up steps, then the mean of ``--steps`` steps, in a subprocess too.
 
 Per run: samples/s over the steady steps (the first logged interval, which holds compilation and warm-up, is
 left out), the data-wait fraction, MFU and peak memory where the trainer logs them (CUDA), and the
@@ -69,6 +69,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--global-batch", type=int, help="train.global_batch_size (default 32 on CUDA, 2 on CPU)")
     ap.add_argument("--micro-batch", type=int, help="train.micro_batch_size (default 16 on CUDA, 1 on CPU)")
     ap.add_argument("--log-every", type=int, default=1, help="train.log_every")
+    ap.add_argument("--warmup", type=int, default=3, help="model_only: untimed steps before the timed ones")
     ap.add_argument("--workers", type=int, help="data.num_workers (default: the config's)")
     ap.add_argument("--compile-backend", help="train.compile_backend (default inductor on CUDA, aot_eager on CPU)")
     ap.add_argument("--runs", default=",".join(RUNS), help=f"comma-separated, of {', '.join([*RUNS, MODEL_ONLY])}")
@@ -300,7 +301,8 @@ def random_batch(exp: Any, dev: Any, b: int) -> dict[str, Any]:
 
 def model_only_step(args: argparse.Namespace) -> dict[str, Any]:
     """In the child: the model's training step alone (bf16 autocast forward + losses, backward, AdamW, EMA) on
-    one random micro-batch of ``args.micro_batch`` samples: 3 warm-up steps, then ``args.steps`` timed (mean)."""
+    one random micro-batch of ``args.micro_batch`` samples: ``args.warmup`` warm-up steps, then ``args.steps``
+    timed (mean)."""
     import torch
 
     from latentwam.config import load_experiment
@@ -328,7 +330,7 @@ def model_only_step(args: argparse.Namespace) -> dict[str, Any]:
 
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    for _ in range(3):
+    for _ in range(args.warmup):
         step()
     sync()
     t0 = time.perf_counter()
@@ -336,8 +338,8 @@ def model_only_step(args: argparse.Namespace) -> dict[str, Any]:
         step()
     sync()
     step_s = (time.perf_counter() - t0) / args.steps
-    return {"micro_batch": args.micro_batch, "warmup_steps": 3, "steps": args.steps, "steady_step_time_s": step_s,
-            "samples_per_s": args.micro_batch / step_s,
+    return {"micro_batch": args.micro_batch, "warmup_steps": args.warmup, "steps": args.steps,
+            "steady_step_time_s": step_s, "samples_per_s": args.micro_batch / step_s,
             "peak_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if dev.type == "cuda" else None}
 
 
@@ -347,7 +349,8 @@ def model_only_run(args: argparse.Namespace, budget: Budget) -> dict[str, Any]:
     if budget.left() < MIN_RUN_S:
         return {"mode": "eager", "error": f"not run: {budget.left():.0f} s of --budget-s left"}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--model-only-child", "--config", str(args.config),
-           "--device", args.device, "--steps", str(args.steps), "--micro-batch", str(args.micro_batch)]
+           "--device", args.device, "--steps", str(args.steps), "--micro-batch", str(args.micro_batch),
+           "--warmup", str(args.warmup)]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
     t0 = time.perf_counter()
     rc, output = run_group(cmd, env, budget.timeout())

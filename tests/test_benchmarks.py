@@ -66,16 +66,17 @@ def test_benchmarks_use_only_the_public_modules_and_methods_of_the_project(tmp_p
 @pytest.mark.slow
 def test_model_only_run_of_the_train_benchmark_times_the_models_step_on_cpu(tmp_path):
     """bench_train's ``model_only`` run (the model's training step alone on random batches, no cache): on CPU
-    with the demo config it times its steps in a child process and builds no cache."""
+    with the demo config it times its steps in a child process and builds no cache. (One warm-up step: its
+    default 3 only make the timing steadier.)"""
     out = tmp_path / "r.json"
     r = subprocess.run([sys.executable, "benchmarks/bench_train.py", "--device", "cpu", "--config", "configs/demo.yaml",
-                        "--runs", "model_only", "--steps", "1", "--json", str(out)], cwd=REPO, capture_output=True,
-                       text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+                        "--runs", "model_only", "--steps", "1", "--warmup", "1", "--json", str(out)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads(out.read_text())
     assert res["caches"] == {} and list(res["runs"]) == ["model_only"]
     run = res["runs"]["model_only"]
-    assert run["mode"] == "eager" and run["micro_batch"] == 1 and run["steps"] == 1 and run["warmup_steps"] == 3
+    assert run["mode"] == "eager" and run["micro_batch"] == 1 and run["steps"] == 1 and run["warmup_steps"] == 1
     assert run["steady_step_time_s"] > 0 and run["samples_per_s"] == pytest.approx(1 / run["steady_step_time_s"])
     assert run["wall_s"] > run["steady_step_time_s"] and run["peak_mem_gib"] is None  # CUDA only
     assert "model_only: eager, model only:" in r.stdout
@@ -94,9 +95,11 @@ def test_gpu_checks_script_refuses_a_machine_without_cuda(tmp_path):
 
 @pytest.mark.slow
 def test_slots_benchmark_times_every_slot_count_and_the_fallback(tmp_path):
+    """A small run of benchmarks/bench_slots.py (its world's source images small: the cache holds the same
+    224x448 crops whatever their size)."""
     out = tmp_path / "r.json"
-    r = subprocess.run([sys.executable, "benchmarks/bench_slots.py", "--logs", "2",
-                        "--frames-per-log", "20", "--feature-dim", "64", "--epochs", "1", "--json", str(out)],
+    r = subprocess.run([sys.executable, "benchmarks/bench_slots.py", "--logs", "2", "--frames-per-log", "20",
+                        "--feature-dim", "64", "--image-size", "480x270", "--epochs", "1", "--json", str(out)],
                        cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     table = json.loads(out.read_text())["slots_table"]

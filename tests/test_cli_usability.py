@@ -260,7 +260,7 @@ def test_ctrl_c_during_build_keeps_the_done_shards_and_the_rerun_resumes(demo_da
 def test_ctrl_c_during_training_names_the_checkpoint_and_resume_continues(cache, tmp_path):
     path, test_logs = cache
     out = tmp_path / "run"
-    settings = ["train.global_batch_size=4", "train.micro_batch_size=2", "train.log_every=1",
+    settings = ["train.global_batch_size=1", "train.micro_batch_size=1", "train.log_every=1",
                 "train.checkpoint_every=1", "train.keep_checkpoints=0", "data.num_workers=1",
                 f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=1000"]
     sets = [a for s in settings for a in ("--set", s)]
@@ -275,9 +275,10 @@ def test_ctrl_c_during_training_names_the_checkpoint_and_resume_continues(cache,
     assert m, line
     assert int(m[1]) >= ckpt_step and m[2] == str(ckpt) and int(m[3]) == ckpt_step
     assert (m[4], m[5]) == (str(path), str(out))
-    # The printed command continues from that checkpoint (here for one more step).
+    # The printed command continues from that checkpoint (here for one more step, read without a worker:
+    # data.num_workers may change on --resume).
     resumed = cli(TRAIN_CLI, "run", "--resume", "--cache", m[4], "--out", m[5], "--quiet",
-                  "--set", f"train.pause_after_step={ckpt_step + 1}")
+                  "--set", f"train.pause_after_step={ckpt_step + 1}", "--set", "data.num_workers=0")
     assert resumed.returncode == 0, resumed.stderr
     assert f"stopped at step {ckpt_step + 1}" in resumed.stderr
     assert list_checkpoints(out / "checkpoints")[-1][0] == ckpt_step + 1

@@ -113,8 +113,8 @@ def layout_arrays(reader: CacheReader) -> tuple[str, ...]:
 @pytest.mark.slow
 def test_training_runs_on_an_int8_cache_through_shared_slots(caches, tmp_path):
     _, int8, test_logs = caches
-    sets = [*FAST, "data.num_workers=1", "data.shared_batches=true", f"data.val_logs={json.dumps(test_logs)}",
-            "train.max_steps=2"]
+    sets = [*FAST, "train.global_batch_size=2", "train.micro_batch_size=1", "data.num_workers=1",
+            "data.shared_batches=true", f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=2"]
     r = CliRunner().invoke(train_cli, ["run", "--config", str(REPO / "configs/demo.yaml"), "--cache", str(int8),
                                        "--out", str(tmp_path / "run"), "--quiet",
                                        *[a for s in sets for a in ("--set", s)]], prog_name="wam-train")

@@ -218,22 +218,23 @@ def test_finalize_removes_the_temp_files_of_killed_writers(built):
 
 @pytest.mark.slow
 def test_checkpoint_rotation_removes_temp_files_of_killed_saves(demo_dataset, tmp_path_factory, tmp_path):
-    path, _, test_logs = ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
+    """Temp files of saves by a process that has ended (current and old names) are gone once the run's
+    checkpoints rotate, a live writer's stays. One run of two 1-sample steps: the files are there before
+    its first save, each save rotates."""
+    path, _, _ = ensure_trainer_cache(demo_dataset, tmp_path_factory.getbasetemp())
     out = tmp_path / "run"
-    settings = ["train.global_batch_size=4", "train.micro_batch_size=2", "data.num_workers=0",
-                "train.checkpoint_every=1", "train.keep_checkpoints=2", f"data.val_logs={json.dumps(test_logs)}",
-                "train.max_steps=2"]
-    sets = [a for s in settings for a in ("--set", s)]
-    r = _cli(TRAIN_CLI, "run", "--config", REPO / "configs/demo.yaml", "--cache", path, "--out", out, "--quiet",
-             *sets, "--set", "train.pause_after_step=1")
-    assert r.returncode == 0, r.stderr
     ckpts = out / "checkpoints"
+    ckpts.mkdir(parents=True)
     dead, host = _dead_pid(), socket.gethostname()
     stale = [ckpts / f".step-00000002.pt.tmp{dead}@{host}", ckpts / f".step-00000002.pt.tmp{dead}"]  # old name
     live = ckpts / f".step-00000002.pt.tmp{os.getpid()}@{host}"
     for p in (*stale, live):
         p.write_bytes(b"half a checkpoint")
-    r = _cli(TRAIN_CLI, "run", "--resume", "--cache", path, "--out", out, "--quiet")  # saves step 2 and rotates
+    settings = ["train.global_batch_size=1", "train.micro_batch_size=1", "data.num_workers=0",
+                "train.checkpoint_every=1", "train.keep_checkpoints=2", "train.max_steps=2"]
+    sets = [a for s in settings for a in ("--set", s)]
+    r = _cli(TRAIN_CLI, "run", "--config", REPO / "configs/demo.yaml", "--cache", path, "--out", out, "--quiet",
+             *sets)  # saves steps 1 and 2, rotating after each
     assert r.returncode == 0, r.stderr
     assert [s for s, _ in list_checkpoints(ckpts)] == [1, 2]
     assert [p for p in stale if p.exists()] == [] and live.exists()

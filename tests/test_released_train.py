@@ -41,9 +41,10 @@ TINY_RELEASED = [
 
 
 def _experiment(test_logs, *extra):
+    # Steps of 2 samples, accumulated over 2 micro-batches of 1 as FAST's 4 over 2 of 2: half the work.
     return load_experiment(REPO / "configs/released.yaml",
-                           [*TINY_RELEASED, *FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3",
-                            *extra])
+                           [*TINY_RELEASED, *FAST, "train.global_batch_size=2", "train.micro_batch_size=1",
+                            f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3", *extra])
 
 
 @pytest.mark.slow

@@ -36,7 +36,42 @@ REPO = Path(__file__).resolve().parents[1]
 def _experiment(test_logs, *extra):
     # Hold the test log out by name, as NAVSIM holds its val_logs out of navtrain.
     return load_experiment(REPO / "configs/demo.yaml",
-                           [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=5", *extra])
+                           [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=4", *extra])
+
+
+class _Records(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record):
+        self.records.append(record)
+
+
+@pytest.fixture(scope="module")
+def whole_run(trainer_cache, tmp_path_factory):
+    """(run directory, RunResult, warnings it logged) of ``_experiment`` trained uninterrupted (4 steps, the
+    held-out log validated at the end), made once for the tests of this module that compare with it or read
+    its validation: the resume, the loader workers, eval's metrics. Treat it as read-only."""
+    path, _, test_logs = trainer_cache
+    out = tmp_path_factory.mktemp("whole") / "whole"
+    handler = _Records()
+    logging.getLogger().addHandler(handler)
+    try:
+        result = run(_experiment(test_logs), path, out, progress=False)
+    finally:
+        logging.getLogger().removeHandler(handler)
+    return out, result, [r.getMessage() for r in handler.records]
+
+
+@pytest.fixture(scope="module")
+def paused_run(trainer_cache, tmp_path_factory):
+    """A run directory of ``_experiment`` with 2 steps planned, paused after the first (checkpoint of step 1),
+    for the tests that check what a resume or a reader refuses. Treat it as read-only."""
+    path, _, test_logs = trainer_cache
+    out = tmp_path_factory.mktemp("paused") / "r"
+    run(_experiment(test_logs, "train.max_steps=2", "train.pause_after_step=1"), path, out, progress=False)
+    return out
 
 
 def test_lr_schedule_warmup_then_cosine_to_min():
@@ -84,14 +119,14 @@ def test_global_batch_split_names_the_field_and_fix():
 
 
 @pytest.mark.slow
-def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path):
+def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, whole_run, tmp_path):
     path, _, test_logs = trainer_cache
-    # 14 training samples / 4 per step = 3 steps per epoch: stopping at step 2 is mid-epoch, 5 crosses an epoch.
-    whole = run(_experiment(test_logs), path, tmp_path / "whole", progress=False)
-    assert whole.finished and whole.step == 5
-    rows = [json.loads(line) for line in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    # 14 training samples / 4 per step = 3 steps per epoch: stopping at step 2 is mid-epoch, 4 crosses an epoch.
+    whole_dir, whole, _ = whole_run
+    assert whole.finished and whole.step == 4
+    rows = [json.loads(line) for line in (whole_dir / "metrics.jsonl").read_text().splitlines()]
     steps = [r for r in rows if "event" not in r]
-    assert [r["step"] for r in steps] == [1, 2, 3, 4, 5]
+    assert [r["step"] for r in steps] == [1, 2, 3, 4]
     for r in steps:  # the share of the batch each loss term was computed on
         fracs = [r[f"valid_frac_{t}"] for t in ("traj", "align", "wm", "ego")]
         assert all(0.0 <= f <= 1.0 for f in fracs), r
@@ -99,7 +134,7 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path
     assert not part.finished and part.step == 2
     assert [s for s, _ in list_checkpoints(tmp_path / "part" / "checkpoints")] == [2]
     resumed = run(_experiment(test_logs), path, tmp_path / "part", resume=True, progress=False)
-    assert resumed.finished and resumed.step == 5
+    assert resumed.finished and resumed.step == 4
     a, b = load_checkpoint(whole.checkpoint), load_checkpoint(resumed.checkpoint)
     assert a["model"].keys() == b["model"].keys()
     for k in a["model"]:
@@ -109,8 +144,8 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path
     assert a["sampler"] == b["sampler"]
     # The metrics log of the resumed run has each step once, with the same losses as the whole run.
     steps = lambda p: [r for r in map(json.loads, (p / "metrics.jsonl").read_text().splitlines()) if "loss" in r]
-    ra, rb = steps(tmp_path / "whole"), steps(tmp_path / "part")
-    assert [r["step"] for r in rb] == [1, 2, 3, 4, 5]
+    ra, rb = steps(whole_dir), steps(tmp_path / "part")
+    assert [r["step"] for r in rb] == [1, 2, 3, 4]
     assert [r["loss"] for r in ra] == [r["loss"] for r in rb]
     for key in ("loss/traj", "loss/align", "loss/wm", "loss/ego", "lr", "samples_per_s", "data_wait_frac"):
         assert key in ra[0]
@@ -122,8 +157,8 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path
         acc.Reload()
         return [(e.step, e.value) for e in acc.Scalars(tag)]
 
-    tb_whole, tb_part = scalars(tmp_path / "whole", "loss"), scalars(tmp_path / "part", "loss")
-    assert [st for st, _ in tb_part] == [1, 2, 3, 4, 5] and tb_part == tb_whole
+    tb_whole, tb_part = scalars(whole_dir, "loss"), scalars(tmp_path / "part", "loss")
+    assert [st for st, _ in tb_part] == [1, 2, 3, 4] and tb_part == tb_whole
     assert tb_whole == [(r["step"], pytest.approx(r["loss"], rel=1e-6)) for r in ra]
     assert len(list((tmp_path / "part" / "tensorboard").glob("events.out.tfevents.*"))) == 2  # two runs, one log
     # Validation on the held-out log ran at the end.
@@ -131,11 +166,11 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(trainer_cache, tmp_path
 
 
 @pytest.mark.slow
-def test_validation_reports_the_metrics_evaluation_reports_on_the_same_samples(trainer_cache, tmp_path):
+def test_validation_reports_the_metrics_evaluation_reports_on_the_same_samples(trainer_cache, whole_run):
     """val/l2_{t}s during training is latentwam.evaluate.trajectory_metrics over the held-out samples, the
     function `wam-train eval --subset val` reports: a user reads one metric, not two definitions of it."""
-    path, _, test_logs = trainer_cache
-    result = run(_experiment(test_logs, "train.max_steps=2"), path, tmp_path / "r", progress=False)
+    path, _, _ = trainer_cache
+    _, result, _ = whole_run
     assert result.val is not None and result.checkpoint is not None
     ev = evaluate(result.checkpoint, str(path), subset="val", vision_check=False, fit_ego_baseline=False,
                   ego_status=False)
@@ -147,20 +182,21 @@ def test_validation_reports_the_metrics_evaluation_reports_on_the_same_samples(t
 
 
 @pytest.mark.slow
-def test_workers_with_shared_slots_train_exactly_as_the_main_process(trainer_cache, tmp_path, caplog, monkeypatch):
+def test_workers_with_shared_slots_train_exactly_as_the_main_process(trainer_cache, whole_run, tmp_path, caplog,
+                                                                      monkeypatch):
     """The training loop on a forkserver worker filling shared batch slots (validation too) sees the same
-    batches as reading in the main process: identical losses and weights after 4 steps across an epoch. So
-    does a run whose /dev/shm budget holds no slots: it trains on the DataLoader's own transfer and says so in
-    one line, for its train and val loaders together."""
+    batches as reading in the main process (``whole_run``): identical losses and weights after 4 steps across an
+    epoch. So does a run whose /dev/shm budget holds no slots: it trains on the DataLoader's own transfer and
+    says so in one line, for its train and val loaders together."""
     import latentwam.shared_slots as shared_slots
 
     monkeypatch.setattr(shared_slots, "_WARNED", set())
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     path, _, test_logs = trainer_cache
-    ref = run(_experiment(test_logs, "train.max_steps=4"), path, tmp_path / "main", progress=False)
-    workers = ("train.max_steps=4", "data.num_workers=1", "data.shared_batches=true", "data.prefetch_factor=1")
+    main_dir, ref, ref_warnings = whole_run
+    workers = ("data.num_workers=1", "data.shared_batches=true", "data.prefetch_factor=1")
     got = run(_experiment(test_logs, *workers), path, tmp_path / "workers", progress=False)
-    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert not ref_warnings and not [r for r in caplog.records if r.levelno >= logging.WARNING]
     small = run(_experiment(test_logs, *workers, "data.shm_budget_gb=0.000001"), path, tmp_path / "small",
                 progress=False)
     warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
@@ -173,7 +209,7 @@ def test_workers_with_shared_slots_train_exactly_as_the_main_process(trainer_cac
         b = load_checkpoint(res.checkpoint)
         for k in a["model"]:
             assert torch.equal(a["model"][k], b["model"][k]), (name, k)
-        assert losses(tmp_path / "main") == losses(tmp_path / name) and len(losses(tmp_path / name)) == 4
+        assert losses(main_dir) == losses(tmp_path / name) and len(losses(tmp_path / name)) == 4
         assert ref.val == res.val
 
 
@@ -181,11 +217,12 @@ def test_workers_with_shared_slots_train_exactly_as_the_main_process(trainer_cac
 def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(trainer_cache, tmp_path):
     """SIGKILL (wamcore.faults) between writing the step-2 checkpoint's temp file and its rename, i.e. the
     newest checkpoint is lost at the worst moment: the resume starts from the checkpoint before it (step 1),
-    ends with the uninterrupted run's weights, bit for bit, and leaves no temp file."""
-    path, _, test_logs = trainer_cache
+    ends with the uninterrupted run's weights, bit for bit, and leaves no temp file. (Steps of one sample
+    and no held-out log to validate on: what is compared is the checkpoints, so the runs do no more.)"""
+    path, _, _ = trainer_cache
     train_bin = str(Path(sys.executable).with_name("wam-train"))
-    sets = [*FAST, f"data.val_logs={json.dumps(test_logs)}", "train.max_steps=3", "train.checkpoint_every=1",
-            "train.keep_checkpoints=3"]
+    sets = [*FAST, "train.global_batch_size=1", "train.micro_batch_size=1", "train.max_steps=3",
+            "train.checkpoint_every=1", "train.keep_checkpoints=3"]
 
     def args(out, *extra):
         return [train_bin, "run", "--config", str(REPO / "configs/demo.yaml"), "--cache", str(path), "--out",
@@ -212,11 +249,10 @@ def test_kill_at_a_checkpoint_write_then_resume_is_bit_identical(trainer_cache, 
 
 
 @pytest.mark.slow
-def test_resume_refuses_a_changed_config_naming_the_field(trainer_cache, tmp_path):
+def test_resume_refuses_a_changed_config_naming_the_field(trainer_cache, paused_run):
     path, _, test_logs = trainer_cache
-    run(_experiment(test_logs, "train.pause_after_step=1", "train.max_steps=2"), path, tmp_path / "r", progress=False)
     with pytest.raises(RuntimeError, match=r"train\.lr"):
-        run(_experiment(test_logs, "train.max_steps=2", "train.lr=0.5"), path, tmp_path / "r", resume=True,
+        run(_experiment(test_logs, "train.max_steps=2", "train.lr=0.5"), path, paused_run, resume=True,
             progress=False)
 
 
@@ -241,7 +277,7 @@ def _build_variant(demo_dataset, base: Path, name: str, **build) -> Path:
 
 @pytest.mark.slow
 def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_preprocessing(trainer_cache, demo_dataset,
-                                                                                          tmp_path):
+                                                                                          paused_run, tmp_path):
     """The model config records only the camera count and crop size; the checkpoint records the training
     cache's camera order and preprocessing, so a cache with the same shapes but swapped views (the planner
     would read its left camera as its right one) or another resize filter is refused, naming both values."""
@@ -249,25 +285,24 @@ def test_a_checkpoint_refuses_caches_whose_views_come_in_another_order_or_prepro
     from latentwam.visualize import render_attention
     from pipeline.splits import SampleConfig
 
-    path, _, test_logs = trainer_cache
-    run(_experiment(test_logs, "train.max_steps=2", "train.pause_after_step=1"), path, tmp_path / "r", progress=False)
+    _, _, test_logs = trainer_cache
     same = _build_variant(demo_dataset, tmp_path, "same", preprocess=demo_dataset.preprocess_config())
-    assert evaluate(str(tmp_path / "r"), str(same))["model"]["num_samples"] > 0  # same contract: accepted
+    assert evaluate(str(paused_run), str(same))["model"]["num_samples"] > 0  # same contract: accepted
     swapped = _build_variant(demo_dataset, tmp_path, "swapped", preprocess=demo_dataset.preprocess_config(),
                              sample=SampleConfig(cameras=("CAM_R0", "CAM_F0", "CAM_L0")))
     linear = _build_variant(demo_dataset, tmp_path, "linear",
                             preprocess=demo_dataset.preprocess_config(interpolation="linear"))
     views = (r"cameras of the training cache: model \['CAM_L0', 'CAM_F0', 'CAM_R0'\], "
              r"cache \['CAM_R0', 'CAM_F0', 'CAM_L0'\]")
-    for call in (lambda c: evaluate(str(tmp_path / "r"), str(c)), lambda c: predict(str(tmp_path / "r"), str(c)),
-                 lambda c: render_attention(tmp_path / "r", c, tmp_path / "a.png")):
+    for call in (lambda c: evaluate(str(paused_run), str(c)), lambda c: predict(str(paused_run), str(c)),
+                 lambda c: render_attention(paused_run, c, tmp_path / "a.png")):
         with pytest.raises(CacheMismatchError, match=views):
             call(swapped)
         with pytest.raises(CacheMismatchError, match=r"preprocessing of the training cache: .*'interpolation': 'area'"
                                                       r".*'interpolation': 'linear'"):
             call(linear)
     with pytest.raises(CacheMismatchError, match=views):  # a resumed run goes on with the views it learnt
-        run(_experiment(test_logs, "train.max_steps=2"), swapped, tmp_path / "r", resume=True, progress=False)
+        run(_experiment(test_logs, "train.max_steps=2"), swapped, paused_run, resume=True, progress=False)
 
 
 @pytest.mark.slow
