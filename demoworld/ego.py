@@ -135,3 +135,24 @@ def future_event(world: World, sigma0: float, ego: EgoFrame) -> str:
     if np.abs(np.interp(s, path.s, path.curvature) - ego.kappa_lane).max() > 0.01:
         return "curve"
     return "none"
+
+
+SCENE_LABELS = ("red_gate_ahead", "moving_off", "trailer_ahead", "passing_trailer", "green_gate", "curve",
+                "nothing")
+"""The world records' scene labels (what ``wam-train eval`` groups by as ``world_events``): ``future_event``'s,
+with a red gate's speed change split into slowing for it (``red_gate_ahead``) and moving off once it opened, and
+a lane change into the one out to pass a trailer ahead and the one back after passing it."""
+
+EVENT_LABEL = {"green_gate": "green_gate", "curve": "curve", "none": "nothing"}
+
+
+def scene_label(world: World, sigma0: float, ego: EgoFrame, event: str) -> str:
+    """The frame's scene label (SCENE_LABELS) given its ``future_event``."""
+    if event == "stop_gate":
+        taus = ego.t + np.arange(0.0, _HORIZON_S + 1e-9, 0.1)
+        slows = min(world.speed.v(tau) for tau in taus) < ego.v - 0.1
+        return "red_gate_ahead" if slows else "moving_off"
+    if event == "lane_change":
+        s_end = world.path.s_of(sigma0 + world.speed.dist(ego.t + _HORIZON_S))
+        return "trailer_ahead" if float(world.path.offset.value(s_end)) > ego.offset else "passing_trailer"
+    return EVENT_LABEL[event]

@@ -21,11 +21,11 @@ from navsim_io.logs import ALL_CAMERAS
 from navsim_io.world_records import StopLine, WorldRecord, world_record_path, write_world_record
 from wamcore.progress import Progress
 
-from .ego import FUTURE_EVENTS, EgoFrame, ego_frame, event_truth, future_event
+from .ego import SCENE_LABELS, EgoFrame, ego_frame, event_truth, future_event, scene_label
 from .errors import DemoDataError
 from .render import render_frame_views, sky_background
 from .rig import RigCamera, navsim_like_rig
-from .world import ROAD_HALF_WIDTH_M, START_S, World, event_boxes, make_world, traffic_lights
+from .world import ASPHALT_HALF_WIDTH_M, ROAD_HALF_WIDTH_M, START_S, World, event_boxes, make_world, traffic_lights
 
 DATA_SPLIT = "demo"
 MAP_LOCATION = "demo-synthetic"
@@ -107,7 +107,7 @@ def write_log(job: LogJob) -> DemoLog:
         frames.append(_frame_record(ctx, i, ego, cams, anns))
         egos.append(ego)
     log = _demo_log(ctx, job.role, egos, data_paths)
-    write_world_record(world_record_path(ctx.out, DATA_SPLIT, ctx.log_name), _world_record(ctx, log))
+    write_world_record(world_record_path(ctx.out, DATA_SPLIT, ctx.log_name), _world_record(ctx, log, egos))
     _save_log_pickle(ctx, frames)
     return log
 
@@ -115,17 +115,20 @@ def write_log(job: LogJob) -> DemoLog:
 _CENTERLINE_STEP = 4  # every 4th point of the road's 0.25 m grid: a 1 m polyline (deviation < 1 mm on its curves)
 
 
-def _world_record(ctx: _LogContext, log: DemoLog) -> WorldRecord:
-    """The log's road (centre line and half width), each gate's stop line across the road, and each frame's
-    future-event label, in global coordinates."""
+def _world_record(ctx: _LogContext, log: DemoLog, egos: list[EgoFrame]) -> WorldRecord:
+    """The log's road (centre line and the asphalt's half width: the edge lines and their shoulders), each
+    gate's stop line across the road between the edge lines, and each frame's scene label
+    (``ego.SCENE_LABELS``), in global coordinates."""
     road, origin = ctx.world.road, ctx.origin[:2]
     stops = []
     for gate in ctx.world.events.gates:
         (a, b), _ = road.at(np.array([gate.s_line, gate.s_line]), np.array([-ROAD_HALF_WIDTH_M, ROAD_HALF_WIDTH_M]))
         stops.append(StopLine(gate.gate_id, origin + a, origin + b))
     return WorldRecord(log_name=ctx.log_name, centerline=origin + road.xy[::_CENTERLINE_STEP],
-                       half_width_m=ROAD_HALF_WIDTH_M, stop_lines=tuple(stops),
-                       scene_labels=dict(zip(ctx.tokens, log.future_event)), labels=FUTURE_EVENTS)
+                       half_width_m=ASPHALT_HALF_WIDTH_M, stop_lines=tuple(stops),
+                       scene_labels={token: scene_label(ctx.world, ctx.sigma0, ego, event)
+                                     for token, ego, event in zip(ctx.tokens, egos, log.future_event)},
+                       labels=SCENE_LABELS)
 
 
 def _log_context(rng: np.random.Generator, job: LogJob) -> _LogContext:

@@ -13,7 +13,7 @@ import numpy as np
 from wamcore.rigid import cam2ego_matrix, rigid_inverse
 
 from .rig import RigCamera
-from .world import ROAD_HALF_WIDTH_M, Box, Road, World, event_boxes, to_rgb
+from .world import ASPHALT_HALF_WIDTH_M, ROAD_HALF_WIDTH_M, Box, Road, World, event_boxes, to_rgb
 
 
 def _frustum_planes(k: np.ndarray, size: tuple[int, int], margin: float = 0.5, near: float = 0.2) -> np.ndarray:
@@ -142,7 +142,7 @@ def render_frame_views(world: World, ego_s: float, ego_to_world: np.ndarray, t: 
     for poly, rgb in world.patches:
         if np.linalg.norm(poly[0] - ego_xy) < 120.0:
             flat.append((np.concatenate([poly, np.full((len(poly), 1), 0.005)], axis=1), rgb))
-    flat.append((_strip(road, s_road, hw + 0.3, -(hw + 0.3), 0.01), (78, 78, 82)))  # asphalt incl. shoulders
+    flat.append((_strip(road, s_road, ASPHALT_HALF_WIDTH_M, -ASPHALT_HALF_WIDTH_M, 0.01), (78, 78, 82)))  # asphalt
     for side in (-1.0, 1.0):  # solid edge lines
         flat.append((_strip(road, s_road, side * (hw - 0.1), side * (hw - 0.25), 0.02), (235, 235, 230)))
     for s0 in world.dash_s[(world.dash_s > s_lo) & (world.dash_s < s_hi - 3.0)]:

@@ -21,6 +21,8 @@ from .events import (CRUISE_SPEED_RANGE, EgoPath, Events, LaneOffset, StopGo, ob
 
 LANE_WIDTH_M = 3.6
 ROAD_HALF_WIDTH_M = LANE_WIDTH_M  # two lanes
+SHOULDER_M = 0.3  # asphalt beyond each edge line
+ASPHALT_HALF_WIDTH_M = ROAD_HALF_WIDTH_M + SHOULDER_M  # the drivable surface (the world record's road width)
 EGO_LANE_OFFSET_M = -LANE_WIDTH_M / 2  # right lane (y is left)
 START_S = 80.0  # centre-line arc length where the ego starts (road behind it for the rear cameras)
 _DS = 0.25  # centre-line sampling [m]

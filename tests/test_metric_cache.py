@@ -16,6 +16,7 @@ from click.testing import CliRunner
 from cache.errors import CacheNotFoundError, CacheValueError, CacheVersionError
 from cache.metric_cache import MANIFEST_FILE, ARRAYS_FILE, NUM_STEPS, read_metric_cache, write_metric_cache
 from cache.reader import CacheReader
+from demoworld.ego import SCENE_LABELS
 from latentwam import driving_score
 from latentwam.evaluate import evaluate, format_report, metrics_by_scene_kind, world_truth
 from navsim_io.annotations import frame_boxes
@@ -51,7 +52,9 @@ def test_metric_cache_holds_the_generator_s_ground_truth(metric_cache_dir, demo_
     a = mc.arrays
     reader = CacheReader(trainer_cache[0], images=False, features=False)
     assert sorted(a["token"]) == sorted(reader.tokens)  # the split's samples, keyed as the feature cache keys them
-    assert a["has_map"].all() and mc.labels == ("stop_gate", "lane_change", "green_gate", "curve", "none")
+    assert a["has_map"].all() and mc.labels == SCENE_LABELS
+    refines = {"stop_gate": {"red_gate_ahead", "moving_off"}, "lane_change": {"trailer_ahead", "passing_trailer"},
+               "green_gate": {"green_gate"}, "curve": {"curve"}, "none": {"nothing"}}
     checked_obstacles = checked_lights = 0
     for i, token in enumerate(a["token"]):
         log = demo_dataset.logs[str(a["log_name"][i])]
@@ -59,7 +62,7 @@ def test_metric_cache_holds_the_generator_s_ground_truth(metric_cache_dir, demo_
         # the logged future equals the cache's target (the score's EP and human filter read it)
         target = reader[reader.tokens.index(token)]["trajectory"]
         np.testing.assert_allclose(a["human_trajectory"][i], target, atol=1e-4)
-        assert a["scene_label"][i] == log.future_event[cur]
+        assert a["scene_label"][i] in refines[log.future_event[cur]]  # the generator's label, refined
         rows = mc.rows("box", i)
         for event in log.events:
             rel = absolute_to_relative_se2(np.array([*event["xy"], 0.0]), log.poses[cur])
