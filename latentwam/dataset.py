@@ -10,6 +10,7 @@ pinning and prefetch, and the shared batch slots of ``latentwam.shared_slots`` w
 from __future__ import annotations
 
 import functools
+import multiprocessing
 import os
 from typing import Any, Callable, Sequence, cast
 
@@ -78,6 +79,19 @@ def _as_is(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return batch
 
 
+FORKSERVER_PRELOAD = ("__main__", "torch")
+"""What the forkserver imports once, before it forks any DataLoader worker: Python's default (the main module)
+and torch, so that a worker starts without importing torch again (~1.3 s of CPU each on a small VM). torch's
+import starts no threads, so forking from the server stays as safe as without it; zarr, whose I/O thread must
+never be forked, is not preloaded (each worker opens its own store)."""
+
+
+def preload_torch_in_forkserver() -> None:
+    """Ask for ``FORKSERVER_PRELOAD`` in the forkserver; no effect once this process's forkserver runs (it then
+    serves as it was started)."""
+    multiprocessing.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+
+
 def build_loader(dataset: Dataset, sampler: Sampler | Sequence[int] | None, *, batch_size: int, cfg: DataConfig,
                  device: torch.device, seed: int = 0, drop_last: bool = True,
                  plan: SlotPlan | None = None) -> DataLoader | CheckedLoader:
@@ -107,6 +121,8 @@ def build_loader(dataset: Dataset, sampler: Sampler | Sequence[int] | None, *, b
             dataset.slots = slots
     kwargs: dict[str, Any] = {}
     if workers > 0:
+        if cfg.start_method == "forkserver":
+            preload_torch_in_forkserver()
         kwargs = dict(multiprocessing_context=cfg.start_method, prefetch_factor=prefetch,
                       persistent_workers=cfg.persistent_workers,
                       worker_init_fn=functools.partial(_worker_init, owner_pid=os.getpid()))

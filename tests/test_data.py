@@ -300,3 +300,51 @@ def test_cache_built_for_another_config_is_refused_naming_the_field(trainer_cach
             check_cache_compatible(str(path), reader.layout, bad.model)
         assert [f[0] for f in exc.value.fields] == [field]
         assert f"cache {cache_value}" in str(exc.value)
+
+
+_FORKSERVER_PROBE = '''
+import os, sys
+import torch
+from latentwam.config import DataConfig
+from latentwam.dataset import build_loader
+from probe_dataset import Ones
+
+
+def forkserver_maps():
+    """The memory maps of this process's forkserver (its child whose command line names forkserver_main)."""
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = open(f"/proc/{pid}/stat").read()
+            cmdline = open(f"/proc/{pid}/cmdline").read()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and "forkserver" in cmdline:
+            return open(f"/proc/{pid}/maps").read()
+    raise SystemExit("no forkserver child found")
+
+
+if __name__ == "__main__":
+    cfg = DataConfig(num_workers=1, start_method="forkserver", persistent_workers=False, pin_memory=False)
+    loader = build_loader(Ones(), None, batch_size=2, cfg=cfg, device=torch.device("cpu"), drop_last=False)
+    assert next(iter(loader))["x"].shape == (2, 1)
+    print("libtorch" in forkserver_maps())
+'''
+
+
+@pytest.mark.slow
+def test_the_forkserver_has_torch_loaded_before_it_forks_a_worker(tmp_path):
+    """A DataLoader worker forked from the forkserver finds torch already imported (it would otherwise import
+    it again, ~1.3 s each): the forkserver process itself has libtorch mapped."""
+    import subprocess
+    import sys
+
+    (tmp_path / "probe_dataset.py").write_text(
+        "import numpy as np\nimport torch\n\n\nclass Ones(torch.utils.data.Dataset):  # batches as CacheDataset's\n"
+        "    def __len__(self):\n        return 4\n\n"
+        "    def __getitems__(self, indices):\n        return {'x': np.ones((len(indices), 1), np.float32)}\n")
+    (tmp_path / "probe.py").write_text(_FORKSERVER_PROBE)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, str(tmp_path / "probe.py")], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "True"
