@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from cache.metric_cache import NUM_STEPS, write_metric_cache
-from navsim_io.annotations import BOX_CLASSES, frame_boxes, frame_traffic_lights
-from navsim_io.logs import load_log, parse_frame, resolve_data_root
+from navsim_io.annotations import BOX_CLASSES, FrameBoxes, frame_boxes, frame_traffic_lights
+from navsim_io.logs import FrameRecord, load_log, parse_frame, resolve_data_root
 from navsim_io.world_records import WorldRecord, read_world_record, world_record_path
 from wamcore.progress import Progress
 from wamcore.rigid import absolute_to_relative_se2
@@ -83,27 +83,44 @@ def _world_record(root: Path, data_split: str, log_path: Path) -> WorldRecord | 
     return read_world_record(path) if path.is_file() else None
 
 
+@dataclass(frozen=True)
+class _LogFrame:
+    """One log entry as the metric cache reads it, parsed once however many samples use it."""
+
+    record: FrameRecord
+    boxes: FrameBoxes  # in the frame's own ego frame
+    box_world: np.ndarray  # (K, 3) the boxes' centres and yaws in global coordinates
+    lights: dict[int, bool]  # traffic-light id -> red
+
+
+def _log_frame(raw: dict, log_path: Path, index: int) -> _LogFrame:
+    record = parse_frame(raw, log_path=log_path, cameras=(), index=index)
+    boxes = frame_boxes(raw, path=log_path)
+    x, y, yaw = record.pose
+    c, s = np.cos(yaw), np.sin(yaw)
+    world = np.stack([x + c * boxes.pose[:, 0] - s * boxes.pose[:, 1], y + s * boxes.pose[:, 0] + c * boxes.pose[:, 1],
+                      yaw + boxes.pose[:, 2]], axis=-1)
+    return _LogFrame(record, boxes, world, frame_traffic_lights(raw, path=log_path))
+
+
 def _add_log(rows: _Rows, log_path: Path, scenes: list[Scene], record: WorldRecord | None) -> None:
     """Append the rows of every scene of one log."""
     raw = load_log(log_path)
     step = SampleConfig().trajectory_step  # log frames per trajectory pose (0.5 s)
-    poses, frames = {}, {}
+    frames: dict[int, _LogFrame] = {}
     for scene in scenes:
-        idx = [scene.current_index + k * step for k in range(NUM_STEPS)]
-        for i in (i for i in idx if i < len(raw) and i not in frames):
-            frames[i] = parse_frame(raw[i], log_path=log_path, cameras=(), index=i)
-            poses[i] = frames[i].pose
-        present = [i for i in idx if i < len(raw)]
-        current = frames[scene.current_index]
-        _add_sample(rows, scene, current, [(k, raw[i], poses[i]) for k, i in enumerate(present)], log_path, record)
+        idx = [i for i in (scene.current_index + k * step for k in range(NUM_STEPS)) if i < len(raw)]
+        for i in (i for i in idx if i not in frames):
+            frames[i] = _log_frame(raw[i], log_path, i)
+        _add_sample(rows, scene, [(k, frames[i]) for k, i in enumerate(idx)], record)
 
 
-def _add_sample(rows: _Rows, scene: Scene, current, steps: list[tuple[int, dict, np.ndarray]], log_path: Path,
-                record: WorldRecord | None) -> None:
-    """One sample's rows: ``steps`` holds (step, raw log entry, global pose) for the steps inside the log."""
+def _add_sample(rows: _Rows, scene: Scene, steps: list[tuple[int, _LogFrame]], record: WorldRecord | None) -> None:
+    """One sample's rows: ``steps`` holds (step, log frame) for the steps inside the log (step 0: current)."""
+    current = steps[0][1].record
     origin = current.pose  # (3,) global rear axle
     human = np.full((NUM_STEPS - 1, 3), np.nan)
-    future = [p for k, _r, p in steps if k > 0]
+    future = [f.record.pose for k, f in steps if k > 0]
     if future:
         human[:len(future)] = absolute_to_relative_se2(np.stack(future), origin)
     ps = rows.per_sample
@@ -113,23 +130,20 @@ def _add_sample(rows: _Rows, scene: Scene, current, steps: list[tuple[int, dict,
     ps["ego_acceleration"].append(current.acceleration)
     ps["human_trajectory"].append(human)
     ps["human_valid"].append(len(future) == NUM_STEPS - 1)
-    _add_boxes(rows, steps, origin, log_path)
-    _add_map(rows, scene, steps, origin, log_path, record)
+    _add_boxes(rows, steps, origin)
+    _add_map(rows, scene, steps, origin, record)
 
 
-def _add_boxes(rows: _Rows, steps: list[tuple[int, dict, np.ndarray]], origin: np.ndarray, log_path: Path) -> None:
+def _add_boxes(rows: _Rows, steps: list[tuple[int, _LogFrame]], origin: np.ndarray) -> None:
     """Every annotated box of the sample's steps, in the current ego frame, tracks numbered per sample."""
     tracks: dict[str, int] = {}
     count = 0
-    for k, raw, pose in steps:
-        b = frame_boxes(raw, path=log_path)
+    for k, f in steps:
+        b = f.boxes
         if not len(b.pose):
             continue
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        world = np.stack([pose[0] + c * b.pose[:, 0] - s * b.pose[:, 1],
-                          pose[1] + s * b.pose[:, 0] + c * b.pose[:, 1], pose[2] + b.pose[:, 2]], axis=-1)
         rows.ragged["box_step"].append(np.full(len(b.pose), k, np.int8))
-        rows.ragged["box_pose"].append(absolute_to_relative_se2(world, origin))
+        rows.ragged["box_pose"].append(absolute_to_relative_se2(f.box_world, origin))
         rows.ragged["box_size"].append(b.size)
         rows.ragged["box_class"].append(b.class_index)
         rows.ragged["box_track"].append(np.array([tracks.setdefault(t, len(tracks)) for t in b.track], np.int32))
@@ -137,8 +151,8 @@ def _add_boxes(rows: _Rows, steps: list[tuple[int, dict, np.ndarray]], origin: n
     rows.counts["box"].append(count)
 
 
-def _add_map(rows: _Rows, scene: Scene, steps: list[tuple[int, dict, np.ndarray]], origin: np.ndarray,
-             log_path: Path, record: WorldRecord | None) -> None:
+def _add_map(rows: _Rows, scene: Scene, steps: list[tuple[int, _LogFrame]], origin: np.ndarray,
+             record: WorldRecord | None) -> None:
     """The road near the ego, the stop lines with their lights' states, the scene label (all empty without a
     world record)."""
     ps = rows.per_sample
@@ -157,15 +171,14 @@ def _add_map(rows: _Rows, scene: Scene, steps: list[tuple[int, dict, np.ndarray]
     rows.counts["road"].append(int(keep.sum()))
     ps["road_half_width"].append(record.half_width_m)
     ps["scene_label"].append(record.scene_labels.get(scene.token, ""))
-    lights = [frame_traffic_lights(raw, path=log_path) for _k, raw, _p in steps]
     n = 0
     for stop in record.stop_lines:
         a, b = _local_points(np.stack([stop.a, stop.b]), origin)
         if min(np.linalg.norm(a), np.linalg.norm(b)) > STOP_LINE_RANGE_M:
             continue
         red = np.zeros(NUM_STEPS, bool)
-        for (k, _raw, _p), state in zip(steps, lights):
-            red[k] = state.get(stop.lane_connector_id, False)  # a light the frame does not list: not red
+        for k, f in steps:
+            red[k] = f.lights.get(stop.lane_connector_id, False)  # a light the frame does not list: not red
         rows.ragged["stop_line"].append(np.concatenate([a, b])[None])
         rows.ragged["stop_red"].append(red[None])
         n += 1
