@@ -62,6 +62,9 @@ MULTIPLIERS = ("no_at_fault_collisions", "drivable_area_compliance", "traffic_li
 WEIGHTED = ("ego_progress", "time_to_collision_within_bound", "comfort")
 SUB_SCORES = (*MULTIPLIERS, *WEIGHTED)
 NEEDS_MAP = ("drivable_area_compliance", "traffic_light_compliance", "ego_progress")
+ABBREVIATIONS = {"no_at_fault_collisions": "NC", "drivable_area_compliance": "DAC", "traffic_light_compliance": "TLC",
+                 "ego_progress": "EP", "time_to_collision_within_bound": "TTC", "comfort": "C", "score": "score"}
+"""Short names of the sub-scores and the aggregate, in ``SUB_SCORES`` order (NAVSIM's own abbreviations)."""
 
 # nuPlan's object classes (cache.metric_cache's box_classes) that NAVSIM counts as agents: an at-fault
 # collision with one scores 0; with anything else (static objects: cones, barriers, signs, generic objects) 0.5.
@@ -223,10 +226,7 @@ class Objects:
     agent: np.ndarray  # (J,) bool: vehicle / pedestrian / bicycle
     exists: np.ndarray
     moving: np.ndarray  # (J, S) bool: faster than the stopped speed
-
-    def corners(self) -> np.ndarray:  # (J, S, 4, 2)
-        p = self.pose
-        return box_corners(p[..., 0], p[..., 1], p[..., 2], self.size[:, None, 0], self.size[:, None, 1])
+    corners: np.ndarray  # (J, S, 4, 2) the boxes' corners, made once for NC and TTC (box_corners of pose, size)
 
 
 def sample_objects(mc: MetricCache, row: int, num_states: int, cfg: DrivingScoreConfig = DEFAULT_CONFIG) -> Objects:
@@ -254,7 +254,8 @@ def sample_objects(mc: MetricCache, row: int, num_states: int, cfg: DrivingScore
         agent[j] = bool(np.isin(cls[order[0]], agents))
     speed = np.linalg.norm(np.gradient(out_pose[..., :2], cfg.step_s, axis=1), axis=-1) if num_states > 1 else \
         np.zeros_like(exists, float)
-    return Objects(out_pose, sizes, agent, exists, speed > cfg.stopped_speed_mps)
+    corners = box_corners(out_pose[..., 0], out_pose[..., 1], out_pose[..., 2], sizes[:, None, 0], sizes[:, None, 1])
+    return Objects(out_pose, sizes, agent, exists, speed > cfg.stopped_speed_mps, corners)
 
 
 # ---------------------------------------------------------------------------------------------- comfort
@@ -380,7 +381,7 @@ def _no_at_fault_collisions(states, corners, speed, offroad, objects: Objects, c
     the ego is off the road. At fault: 0 for an agent, 0.5 for a static object."""
     if not len(objects.size):
         return 1.0, set()
-    hit = convex_overlap(corners[None], objects.corners()) & objects.exists  # (J, S)
+    hit = convex_overlap(corners[None], objects.corners) & objects.exists  # (J, S)
     ignore = set(np.flatnonzero(hit[:, 0]).tolist())
     score = 1.0
     for s, j in zip(*np.nonzero(hit.T)):
@@ -390,7 +391,7 @@ def _no_at_fault_collisions(states, corners, speed, offroad, objects: Objects, c
         if speed[s] <= cfg.stopped_speed_mps:
             continue
         stopped = not objects.agent[j] or not objects.moving[j, s]
-        front = convex_overlap(corners[s, [0, 3]], objects.corners()[j, s])
+        front = convex_overlap(corners[s, [0, 3]], objects.corners[j, s])
         behind = _bearing_deg(states[s], objects.pose[j, s, :2]) > cfg.behind_deg
         if stopped or (not behind and (front or offroad[s])):
             score = min(score, 0.0 if objects.agent[j] else 0.5)
@@ -405,7 +406,7 @@ def _time_to_collision(states, corners, speed, offroad, objects: Objects, ignore
     if not len(objects.size):
         return 1.0
     ignore = set(ignore)
-    boxes = objects.corners()  # (J, S, 4, 2)
+    boxes = objects.corners  # (J, S, 4, 2)
     n = len(states)
     for s in range(min(cfg.ttc_last_state, n - 1) + 1):
         if speed[s] < cfg.ttc_stopped_speed_mps:

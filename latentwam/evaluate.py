@@ -122,6 +122,18 @@ class WorldTruth:
     rows: np.ndarray | None = None  # (N,) each sample's row in ``metric_cache``
 
 
+def scene_groups(gt: np.ndarray, command: np.ndarray, status: np.ndarray, thresholds: SceneKindThresholds,
+                 truth: WorldTruth | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """The (N,) masks ``by_scene_kind`` reports, by section: ``kinds`` (of the targets), ``commands`` and, where
+    ``truth`` has the world's labels, ``world_events``."""
+    kind = scene_kinds.classify(gt, status, thresholds)  # (N,)
+    groups = {"kinds": {name: kind == k for k, name in enumerate(KINDS)},
+              "commands": {name: command == c for c, name in enumerate(COMMAND_NAMES)}}
+    if truth is not None and truth.labels is not None:
+        groups["world_events"] = {name: truth.labels == name for name in truth.label_names}
+    return groups
+
+
 def metrics_by_scene_kind(plans: dict[str, np.ndarray], gt: np.ndarray, command: np.ndarray, status: np.ndarray,
                           thresholds: SceneKindThresholds = DEFAULT_THRESHOLDS,
                           truth: WorldTruth | None = None) -> dict[str, Any]:
@@ -132,13 +144,9 @@ def metrics_by_scene_kind(plans: dict[str, np.ndarray], gt: np.ndarray, command:
     samples has one metrics dict per planner besides, with its ``navsim_style`` score summary when ``truth``
     holds scores. ``world_events`` groups the samples by the world's own labels where ``truth`` has them
     (else it is None and ``world_events_unavailable`` says why)."""
-    kind = scene_kinds.classify(gt, status, thresholds)  # (N,)
-    groups = {"kinds": {name: kind == k for k, name in enumerate(KINDS)},
-              "commands": {name: command == c for c, name in enumerate(COMMAND_NAMES)}}
+    groups = scene_groups(gt, command, status, thresholds, truth)
     out: dict[str, Any] = {"thresholds": thresholds.as_dict(), "precedence": list(KINDS)}
-    if truth is not None and truth.labels is not None:
-        groups["world_events"] = {name: truth.labels == name for name in truth.label_names}
-    else:
+    if "world_events" not in groups:
         out["world_events"] = None
         out["world_events_unavailable"] = ("no metric cache given" if truth is None else
                                            "the metric cache has no world records (not the embedded world)")
@@ -416,27 +424,24 @@ def evaluate(checkpoint: str, cache: str, *, subset: str = "all", batch_size: in
     result["by_scene_kind"] = metrics_by_scene_kind(plans, gt, cmd, status, scene_kind_thresholds, truth)
     if render_worst:
         samples = np.concatenate(c.samples)
+        groups = scene_groups(gt, cmd, status, scene_kind_thresholds, truth)
         result["render_worst"] = _render_worst(str(render_out), render_worst, cache, samples,
-                                               [reader.tokens[i] for i in samples], plans, gt, status,
-                                               scene_kind_thresholds, truth)
+                                               [reader.tokens[i] for i in samples], plans, gt, groups, truth)
     return result
 
 
-def _render_worst(out: str, n: int, cache: str, samples: np.ndarray, tokens: list[str], plans, gt, status,
-                  thresholds: SceneKindThresholds, truth: WorldTruth | None) -> list[dict]:
-    """The model's ``n`` worst samples per scene kind and world event, drawn (``failure_pictures``)."""
-    kind = scene_kinds.classify(gt, status, thresholds)
-    groups = {name: kind == k for k, name in enumerate(KINDS)}
-    model_l2 = np.linalg.norm(plans["model"][:, -1, :2] - gt[:, -1, :2], axis=-1)  # (N,) L2@4s
-    badness, name, subs = model_l2, "L2@4s [m]", None
+def _render_worst(out: str, n: int, cache: str, samples: np.ndarray, tokens: list[str], plans, gt,
+                  groups: dict[str, dict[str, np.ndarray]], truth: WorldTruth | None) -> list[dict]:
+    """The model's ``n`` worst samples per scene kind and world event (``scene_groups``' masks), drawn
+    (``failure_pictures``)."""
+    drawn = {**groups["kinds"], **{f"world {label}": m for label, m in groups.get("world_events", {}).items()}}
+    badness, name, subs = failure_pictures.l2_at_4s(plans["model"], gt), "L2@4s [m]", None  # (N,)
     if truth is not None:
         subs = truth.scores["model"]
         if not np.isnan(subs["score"]).any():
             badness, name = 1.0 - subs["score"], "1 - NAVSIM-style score"
-        if truth.labels is not None:
-            groups.update({f"world {label}": truth.labels == label for label in truth.label_names})
     return failure_pictures.render_worst(
-        out, n, cache=cache, sample_index=samples, tokens=tokens, plans=plans, gt=gt, groups=groups,
+        out, n, cache=cache, sample_index=samples, tokens=tokens, plans=plans, gt=gt, groups=drawn,
         badness=badness, badness_name=name, sub_scores=subs,
         metric_cache=truth.metric_cache if truth is not None else None,
         rows=truth.rows if truth is not None else None)
@@ -549,9 +554,7 @@ def _scene_kind_lines(r: dict[str, Any]) -> list[str]:
     return lines
 
 
-SCORE_COLUMNS = (("no_at_fault_collisions", "NC"), ("drivable_area_compliance", "DAC"),
-                 ("traffic_light_compliance", "TLC"), ("ego_progress", "EP"), ("time_to_collision_within_bound", "TTC"),
-                 ("comfort", "C"), ("score", "score"))
+SCORE_COLUMNS = tuple(driving_score.ABBREVIATIONS.items())
 """(sub-score, column title) of the text report's NAVSIM-style score table."""
 
 SCORE_ROWS = (("model", "Latent-WAM"), ("constant_velocity", "constant velocity"), ("ego_mlp", "ego-status MLP"),

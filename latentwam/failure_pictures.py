@@ -33,6 +33,7 @@ from cache.metric_cache import MetricCache
 from cache.reader import CacheReader
 from cache.sample import NUM_TRAJECTORY_POSES
 
+from latentwam.driving_score import ABBREVIATIONS, DEFAULT_CONFIG, box_corners
 from latentwam.errors import LatentWAMError
 
 # Bird's-eye view: 70 m (x = -10..60) over BEV_HEIGHT_PX rows, 50 m (y = +-25) over BEV_WIDTH_PX columns.
@@ -44,9 +45,6 @@ BEV_WIDTH_PX = int(round(2 * BEV_Y_HALF_M / BEV_M_PER_PX))  # 320
 GRID_STEP_M = 10.0
 TEXT_PANEL_MIN_WIDTH_PX = 480
 CAPTION_HEIGHT_PX = 18
-
-# The ego's box in its rear-axle frame (the NAVSIM vehicle: a Pacifica).
-EGO_LENGTH_M, EGO_WIDTH_M, EGO_REAR_AXLE_TO_CENTER_M = 5.176, 2.297, 1.461
 
 # Colours (BGR), each used for one thing only.
 BGR = tuple[int, int, int]
@@ -79,9 +77,6 @@ MAP_LEGEND: tuple[_Line, ...] = (
     ("road edge", (ROAD_EDGE_BGR,)), ("stop line, light red / green", (STOP_RED_BGR, STOP_GREEN_BGR)),
     ("vehicle", (VEHICLE_BGR,)), ("trailer (generic_object)", (TRAILER_BGR,)),
     ("barrier (gate doors)", (BARRIER_BGR,)), ("other box / ego", (OTHER_BOX_BGR, EGO_BOX_BGR)))
-SUB_SCORE_ABBREVIATIONS = {"no_at_fault_collisions": "NC", "drivable_area_compliance": "DAC",
-                           "traffic_light_compliance": "TLC", "ego_progress": "EP",
-                           "time_to_collision_within_bound": "TTC", "comfort": "C", "score": "score"}
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _LINE_PX = 20
@@ -210,7 +205,8 @@ def bev_panel(plans: dict[str, np.ndarray], gt: np.ndarray, metric_cache: Metric
     if metric_cache is not None and row >= 0:
         _draw_map(img, metric_cache, row)
         _draw_boxes(img, metric_cache, row)
-    _draw_box(img, np.array([EGO_REAR_AXLE_TO_CENTER_M, 0.0, 0.0]), EGO_LENGTH_M, EGO_WIDTH_M, EGO_BOX_BGR)
+    ego = DEFAULT_CONFIG  # the score's own ego box (nuPlan's Pacifica), its centre ahead of the rear axle
+    _draw_box(img, np.array([ego.rear_axle_to_center_m, 0.0, 0.0]), ego.ego_length_m, ego.ego_width_m, EGO_BOX_BGR)
     _draw_trajectory(img, gt, GT_BGR)
     for name, (colour, _label) in PLANNER_STYLE.items():
         if name in plans:
@@ -263,15 +259,14 @@ def _draw_boxes(img: np.ndarray, mc: MetricCache, row: int) -> None:
 
 
 def _draw_box(img: np.ndarray, pose: np.ndarray, length: float, width: float, colour: BGR) -> None:
-    """A rotated rectangle: centre and yaw ``pose`` (3,), ``length`` along the yaw, ``width`` across; a line
-    from the centre to the front edge shows the heading."""
+    """A rotated rectangle (the score's ``box_corners``): centre and yaw ``pose`` (3,), ``length`` along the
+    yaw, ``width`` across; a line from the centre to the front edge shows the heading."""
     if not np.all(np.isfinite(pose)) or not np.isfinite(length * width):
         return
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]  # (4, 2) box frame
-    corners = pose[:2] + half @ np.array([[c, s], [-s, c]])  # (4, 2) ego frame
-    cv2.polylines(img, [to_bev_px(corners)], True, colour, 1, cv2.LINE_8)
-    p = to_bev_px(np.stack([pose[:2], pose[:2] + [c * length / 2, s * length / 2]]))
+    cv2.polylines(img, [to_bev_px(box_corners(pose[0], pose[1], pose[2], length, width))], True, colour, 1,
+                  cv2.LINE_8)
+    front = pose[:2] + [np.cos(pose[2]) * length / 2, np.sin(pose[2]) * length / 2]
+    p = to_bev_px(np.stack([pose[:2], front]))
     cv2.line(img, (int(p[0, 0]), int(p[0, 1])), (int(p[1, 0]), int(p[1, 1])), colour, 1, cv2.LINE_8)
 
 
@@ -285,9 +280,11 @@ def _draw_trajectory(img: np.ndarray, poses: np.ndarray, colour: BGR) -> None:
         cv2.circle(img, (int(c), int(r)), 3, colour, -1, cv2.LINE_8)
 
 
-def l2_at_4s(plan: np.ndarray, gt: np.ndarray) -> float:
-    """Distance (m) between the last (4 s) positions of ``plan`` (8, 3) and ``gt`` (8, 3); NaN if unknown."""
-    return float(np.linalg.norm(np.asarray(plan, np.float64)[-1, :2] - np.asarray(gt, np.float64)[-1, :2]))
+def l2_at_4s(plan: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Distance (m) between the last (4 s) positions of ``plan`` and ``gt`` (..., 8, 3) -> (...); NaN if
+    unknown."""
+    return np.linalg.norm(np.asarray(plan, np.float64)[..., -1, :2] - np.asarray(gt, np.float64)[..., -1, :2],
+                          axis=-1)
 
 
 def _fmt(v: float) -> str:
@@ -302,9 +299,8 @@ def _title_lines(group: str, rank: int, token: str, sample: int, badness: float,
                           (f"{badness_name} = {_fmt(badness)}", ())]
     if mc is not None and row >= 0 and str(mc.arrays["scene_label"][row]):
         lines.append((f"world label: {mc.arrays['scene_label'][row]}", ()))
-    scores = [f"{SUB_SCORE_ABBREVIATIONS.get(k, k)} {_fmt(float(sub_scores[k]))}"
-              for k in [*SUB_SCORE_ABBREVIATIONS, *(k for k in sub_scores if k not in SUB_SCORE_ABBREVIATIONS)]
-              if k in sub_scores]
+    scores = [f"{ABBREVIATIONS.get(k, k)} {_fmt(float(sub_scores[k]))}"
+              for k in [*ABBREVIATIONS, *(k for k in sub_scores if k not in ABBREVIATIONS)] if k in sub_scores]
     for start in range(0, len(scores), 4):
         lines.append(("  ".join(scores[start:start + 4]), ()))
     lines.append(("L2@4s vs ground truth:", ()))
@@ -312,7 +308,7 @@ def _title_lines(group: str, rank: int, token: str, sample: int, badness: float,
     for name in [*PLANNER_STYLE, *sorted(k for k in plans if k not in PLANNER_STYLE)]:
         if name in plans:
             colour, label = PLANNER_STYLE[name] if name in PLANNER_STYLE else (None, name)
-            lines.append((f"{label}  {_fmt(l2_at_4s(plans[name], gt))} m", (colour,) if colour else ()))
+            lines.append((f"{label}  {_fmt(float(l2_at_4s(plans[name], gt)))} m", (colour,) if colour else ()))
     if mc is not None and row >= 0:
         lines.extend(MAP_LEGEND)
     return lines

@@ -23,7 +23,7 @@ from navsim_io.annotations import BOX_CLASSES, FrameBoxes, frame_boxes, frame_tr
 from navsim_io.logs import FrameRecord, load_log, parse_frame, resolve_data_root
 from navsim_io.world_records import WorldRecord, read_world_record, world_record_path
 from wamcore.progress import Progress
-from wamcore.rigid import absolute_to_relative_se2
+from wamcore.rigid import absolute_to_relative_se2, relative_to_absolute_se2
 from wamcore.version import code_version
 
 from .errors import PipelineError
@@ -96,10 +96,7 @@ class _LogFrame:
 def _log_frame(raw: dict, log_path: Path, index: int) -> _LogFrame:
     record = parse_frame(raw, log_path=log_path, cameras=(), index=index)
     boxes = frame_boxes(raw, path=log_path)
-    x, y, yaw = record.pose
-    c, s = np.cos(yaw), np.sin(yaw)
-    world = np.stack([x + c * boxes.pose[:, 0] - s * boxes.pose[:, 1], y + s * boxes.pose[:, 0] + c * boxes.pose[:, 1],
-                      yaw + boxes.pose[:, 2]], axis=-1)
+    world = relative_to_absolute_se2(boxes.pose, record.pose)  # (K, 3)
     return _LogFrame(record, boxes, world, frame_traffic_lights(raw, path=log_path))
 
 
