@@ -68,6 +68,7 @@ from wamcore.version import code_version_string
 
 from .errors import PipelineError
 from .interrupt import BuildInterrupted, interrupted
+from .teachers.worldmirror_license import LICENSE_NAME, LICENSE_NOTICE, SOURCE
 
 logger = logging.getLogger(__name__)
 
@@ -102,14 +103,8 @@ V1_TARGETS = "latent_wam_targets_v1.gz"
 V1_SCHEMA_VERSION = 1
 V1_TIME_OFFSETS_S = (-1.5, 0.0, 2.0, 4.0)  # a v1 pickle without ``time_offsets_s`` holds these frames
 V1_FRAME_PREFIX = "v1-"
-WORLDMIRROR_MODEL_ID = "tencent/HunyuanWorld-Mirror"
-# The same text as pipeline.teachers.worldmirror's (a test holds them equal): importing that module would load
-# torch, which converting the sharded layout never needs.
-WORLDMIRROR_LICENSE_NAME = "Tencent HunyuanWorld-Mirror Community License Agreement"
-WORLDMIRROR_LICENSE_NOTICE = (
-    "excludes the EU, the UK and South Korea, and counts a model distilled from WorldMirror's outputs as a "
-    "Model Derivative (§1(g), §5(b)): check its terms before training or distributing a student"
-)
+# The teacher's own record (pipeline.teachers.worldmirror_license: torch-free, as converting never loads it).
+WORLDMIRROR_MODEL_ID, WORLDMIRROR_LICENSE_NAME, WORLDMIRROR_LICENSE_NOTICE = SOURCE, LICENSE_NAME, LICENSE_NOTICE
 IMPORTER = "wam-cache import-release"
 MAX_SAFETENSORS_HEADER = 100 << 20
 

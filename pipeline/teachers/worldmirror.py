@@ -23,16 +23,11 @@ from .base import Range, TeacherError, register_teacher
 from .checkpoint import checkpoint_teacher_info, load_prefixed_weights, locate_checkpoint, read_config_json
 from .geometry_teacher import GeometryTeacher
 from .geometry_transformer import GeometryTransformerConfig, VisualGeometryTransformer
+from .worldmirror_license import LICENSE_NAME, LICENSE_NOTICE, SOURCE
 
 NAME = "worldmirror"
-SOURCE = "tencent/HunyuanWorld-Mirror"
 PREFIX = "visual_geometry_transformer."
 HEAD_PREFIXES = ("cam_head.", "pts_head.", "depth_head.", "norm_head.", "gs_head.", "gs_renderer.")
-LICENSE_NAME = "Tencent HunyuanWorld-Mirror Community License Agreement"
-LICENSE_NOTICE = (
-    "excludes the EU, the UK and South Korea, and counts a model distilled from WorldMirror's outputs as a "
-    "Model Derivative (§1(g), §5(b)): check its terms before training or distributing a student"
-)
 DEFAULT_COND_FLAGS = (1, 0, 1)  # [pose, depth, intrinsics], Latent-WAM's setting
 
 # DINOv2 patch-embedding variants of VGGT / WorldMirror: name -> (width, depth, heads).
