@@ -31,6 +31,10 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from _common import describe_machine
+
 BIN = Path(sys.executable).parent
 MARGIN = 0.25  # issue 25's acceptance: a 25% lead over the ego-status MLP on camera-only scenes
 CAMERA_SCENES = ("red_gate_ahead", "trailer_ahead")  # the futures only the cameras show
@@ -172,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--out", type=Path, default=Path("bench_seeds"))
-    ap.add_argument("--json", type=Path, default=None, help="write every seed's row (and times) here")
+    ap.add_argument("--json", type=Path, default=None, help="write the machine and every seed's row (and times) here")
     ap.add_argument("--md", type=Path, default=None, help="write the markdown tables here")
     args = ap.parse_args(argv)
     results = []
@@ -182,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"seed {seed}: {results[-1]['times']}", file=sys.stderr, flush=True)
     rows = [seed_row(r) for r in results]
     if args.json:
-        args.json.write_text(json.dumps([{**row, "times": r["times"]} for row, r in zip(rows, results)], indent=1))
+        args.json.write_text(json.dumps({"machine": describe_machine(("torch",)),
+                                         "seeds": [{**row, "times": r["times"]} for row, r in zip(rows, results)]},
+                                        indent=1))
     text = markdown(rows)
     if args.md:
         args.md.write_text(text)
