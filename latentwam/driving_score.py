@@ -162,12 +162,16 @@ def box_corners(x, y, yaw, length, width) -> np.ndarray:
     return np.stack([np.stack([x + a * hl * c - b * hw * s, y + a * hl * s + b * hw * c], -1) for a, b in signs], -2)
 
 
+def ego_centre(states: np.ndarray, cfg: DrivingScoreConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """(..., 3) rear-axle states -> (..., 2) centres of the ego box (``rear_axle_to_center_m`` ahead)."""
+    d = cfg.rear_axle_to_center_m
+    return states[..., :2] + d * np.stack([np.cos(states[..., 2]), np.sin(states[..., 2])], -1)
+
+
 def ego_corners(states: np.ndarray, cfg: DrivingScoreConfig = DEFAULT_CONFIG) -> np.ndarray:
     """(..., 3) rear-axle states -> (..., 4, 2) corners of the ego box."""
-    d = cfg.rear_axle_to_center_m
-    cx = states[..., 0] + d * np.cos(states[..., 2])
-    cy = states[..., 1] + d * np.sin(states[..., 2])
-    return box_corners(cx, cy, states[..., 2], cfg.ego_length_m, cfg.ego_width_m)
+    c = ego_centre(states, cfg)
+    return box_corners(c[..., 0], c[..., 1], states[..., 2], cfg.ego_length_m, cfg.ego_width_m)
 
 
 # ---------------------------------------------------------------------------------------------- geometry
@@ -348,9 +352,7 @@ def score_states(states: np.ndarray, world: SampleWorld, cfg: DrivingScoreConfig
         offroad = (dist >= world.half_width).any(-1)  # strictly inside, as NAVSIM's contains
         out["drivable_area_compliance"] = float(not offroad.any())
         out["traffic_light_compliance"] = _traffic_light_compliance(corners, world, cfg)
-        d = cfg.rear_axle_to_center_m
-        centre = states[[0, -1], :2] + d * np.stack([np.cos(states[[0, -1], 2]), np.sin(states[[0, -1], 2])], -1)
-        _, arc = polyline_distance(centre, world.centerline)
+        _, arc = polyline_distance(ego_centre(states[[0, -1]], cfg), world.centerline)  # box centre at 0 and 4 s
         out["progress"] = float(max(arc[1] - arc[0], 0.0))
     else:
         offroad = np.zeros(len(states), bool)
