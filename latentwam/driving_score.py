@@ -5,12 +5,11 @@ drivable-area compliance (DAC), traffic-light compliance (TLC, NAVSIM v2), ego p
 collision within bound (TTC) and comfort (C). This module computes those sub-scores with NAVSIM's names and,
 as far as a metric cache holds what they need, NAVSIM's definitions, and aggregates them with NAVSIM's
 weights: ``score = NC * DAC * TLC * (5 EP + 5 TTC + 2 C) / 12`` (PDMS v1's weights, with v2's TLC as a
-third multiplier). It is **not** NAVSIM's PDMS and must not be called that; what differs (``DIFFERENCES``,
-docs/driving_score.md):
+third multiplier). As in NAVSIM, the plan is not scored as drawn: the current pose and the 8 planned poses,
+interpolated to 41 reference poses (every 0.1 s over 4 s), are tracked by NAVSIM's LQR controller on a
+kinematic bicycle model (``latentwam.ego_tracking``), and every sub-score reads the 41 simulated states. It is
+**not** NAVSIM's PDMS and must not be called that; what differs (``DIFFERENCES``, docs/driving_score.md):
 
-* no LQR tracking or bicycle model: the ego states (41, every 0.1 s from 0 to 4 s) are a cubic spline through
-  the current pose and the 8 planned poses, leaving the current pose at the current velocity; their speeds
-  and accelerations are the spline's derivatives;
 * the map is the metric cache's: a road (centre line and half width) and stop lines instead of nuPlan's
   roadblock, lane and lane-connector polygons. DAC asks every corner of the ego box to lie inside the road;
   TLC fails when the ego box touches the stop line of a light that is red at that step (NAVSIM: the red lane
@@ -40,11 +39,10 @@ from cache.metric_cache import NUM_STEPS, MetricCache
 from cache.sample import NUM_TRAJECTORY_POSES, POSE_INTERVAL_S
 from wamcore.rigid import wrap_angle
 
+from latentwam.ego_tracking import AX, AY, DEFAULT_TRACKER, VX, VY, YAW_ACCEL, YAW_RATE, TrackerConfig, track
 from latentwam.errors import LatentWAMError
 
 DIFFERENCES: tuple[str, ...] = (
-    "no LQR tracking or bicycle model: the 41 ego states are a cubic spline through the current pose (left at the "
-    "current velocity) and the 8 planned poses",
     "the map is the metric cache's road (centre line and half width) and stop lines, not nuPlan's roadblock, lane "
     "and lane-connector polygons: TLC fails when the ego box touches a red light's stop line; 'in multiple lanes "
     "or an intersection' (NC's lateral rule, TTC) is read as 'off the road'",
@@ -55,8 +53,8 @@ DIFFERENCES: tuple[str, ...] = (
 )
 """What this score does differently from NAVSIM's scorer (the report's header repeats them)."""
 
-SCORE_NAME = "NAVSIM-style score (not NAVSIM's PDMS: no LQR tracking, the metric cache's road and stop lines "\
-             "instead of a nuPlan map, EP against the logged trajectory)"
+SCORE_NAME = "NAVSIM-style score (not NAVSIM's PDMS: the metric cache's road and stop lines instead of a nuPlan map, "\
+             "EP against the logged trajectory)"
 
 MULTIPLIERS = ("no_at_fault_collisions", "drivable_area_compliance", "traffic_light_compliance")
 WEIGHTED = ("ego_progress", "time_to_collision_within_bound", "comfort")
@@ -79,7 +77,6 @@ class DrivingScoreError(LatentWAMError):
 class DrivingScoreConfig:
     """The score's constants; each is NAVSIM's (or nuPlan's) value unless its comment says otherwise."""
 
-    step_s: float = 0.1  # NAVSIM scores 41 states every 0.1 s over the 4-s horizon
     ego_length_m: float = 5.176  # nuPlan's Pacifica (NAVSIM's ego): length, width, box centre ahead of the rear axle
     ego_width_m: float = 2.297
     rear_axle_to_center_m: float = 1.461
@@ -102,6 +99,12 @@ class DrivingScoreConfig:
     yaw_window: int = 5
     weights: tuple[float, float, float] = (5.0, 5.0, 2.0)  # EP, TTC, comfort (NAVSIM's PDMS weights)
     human_penalty_filter: bool = True  # NAVSIM's: a sub-score the logged trajectory fails is 1 for the plan
+    tracker: TrackerConfig = DEFAULT_TRACKER  # how a plan becomes the scored states
+
+    @property
+    def step_s(self) -> float:
+        """The time between scored states (the tracker's step: NAVSIM's 0.1 s)."""
+        return self.tracker.step_s
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -110,47 +113,7 @@ class DrivingScoreConfig:
 DEFAULT_CONFIG = DrivingScoreConfig()
 
 
-# ---------------------------------------------------------------------------------------------- ego states
-
-
-def ego_states(poses: np.ndarray, velocity: np.ndarray, cfg: DrivingScoreConfig = DEFAULT_CONFIG) -> np.ndarray:
-    """(N, 8, 3) planned poses (x, y, heading at 0.5..4 s, current rear-axle frame) and (N, 2) current velocity
-    -> (N, S, 3) states every ``cfg.step_s`` from 0 to 4 s (S = 41): per coordinate a cubic spline through the
-    current pose (the origin) and the poses, x and y leaving the origin at the current velocity (clamped) and
-    ending without curvature (natural), the heading (unwrapped) natural at both ends."""
-    n = len(poses)
-    knots_t = POSE_INTERVAL_S * np.arange(NUM_TRAJECTORY_POSES + 1)  # (9,)
-    values = np.concatenate([np.zeros((n, 1, 3)), poses.astype(np.float64)], axis=1)  # (N, 9, 3)
-    values[..., 2] = np.unwrap(values[..., 2], axis=1)
-    t = np.arange(0, round(knots_t[-1] / cfg.step_s) + 1) * cfg.step_s  # (S,)
-    out = np.empty((n, len(t), 3))
-    for c in range(3):
-        start = velocity[:, c].astype(np.float64) if c < 2 else None
-        out[..., c] = _cubic_spline(knots_t, values[..., c], t, start)
-    return out
-
-
-def _cubic_spline(knots: np.ndarray, y: np.ndarray, t: np.ndarray, start_slope: np.ndarray | None) -> np.ndarray:
-    """(N, K) values at uniform ``knots`` -> (N, len(t)) cubic spline values; the first derivative at the first
-    knot is ``start_slope`` (N,) (clamped) or the second derivative is 0 there (natural); natural at the end."""
-    k, h = len(knots), knots[1] - knots[0]
-    a = np.zeros((k, k))
-    rhs = np.zeros((len(y), k))
-    if start_slope is None:
-        a[0, 0] = 1.0
-    else:
-        a[0, :2] = (2.0, 1.0)
-        rhs[:, 0] = 6.0 / h * ((y[:, 1] - y[:, 0]) / h - start_slope)
-    for i in range(1, k - 1):
-        a[i, i - 1:i + 2] = (1.0, 4.0, 1.0)
-        rhs[:, i] = 6.0 / h ** 2 * (y[:, i + 1] - 2.0 * y[:, i] + y[:, i - 1])
-    a[-1, -1] = 1.0
-    m = np.linalg.solve(a, rhs.T).T  # (N, K) second derivatives at the knots
-    i = np.clip(np.floor(t / h + 1e-9).astype(int), 0, k - 2)  # (len(t),) segment of each time
-    u = t - knots[i]
-    w = h - u
-    return (m[:, i] * w ** 3 / (6 * h) + m[:, i + 1] * u ** 3 / (6 * h)
-            + (y[:, i] / h - m[:, i] * h / 6) * w + (y[:, i + 1] / h - m[:, i + 1] * h / 6) * u)
+# ---------------------------------------------------------------------------------------------- ego box
 
 
 def box_corners(x, y, yaw, length, width) -> np.ndarray:
@@ -282,26 +245,23 @@ def savgol_matrix(n: int, window: int, order: int, deriv: int, delta: float) -> 
 
 
 def comfort(states: np.ndarray, cfg: DrivingScoreConfig = DEFAULT_CONFIG) -> np.ndarray:
-    """(N, S, 3) states -> (N,) 1.0 where every state is within all six of nuPlan's comfort bounds, else 0.0.
-    Velocity and acceleration are central differences of the states, in the ego's own frame at each state;
-    the filters are NAVSIM's (Savitzky-Golay: accelerations smoothed over ``accel_window``, jerks over
-    ``jerk_window``, yaw rate and acceleration over ``yaw_window``)."""
+    """(N, S, 11) simulated states -> (N,) 1.0 where every state is within all six of nuPlan's comfort bounds,
+    else 0.0. The signals are NAVSIM's: the bicycle model's acceleration moved from the rear axle to the box
+    centre (with the states' yaw rate and yaw acceleration) and smoothed over ``accel_window``; jerks its
+    derivative over ``jerk_window``; yaw rate and yaw acceleration derivatives of the heading over
+    ``yaw_window`` (Savitzky-Golay filters throughout)."""
     n_states, dt = states.shape[1], cfg.step_s
     heading = np.unwrap(states[..., 2], axis=1)
-    vel = np.gradient(states[..., :2], dt, axis=1)  # (N, S, 2) world
-    acc = np.gradient(vel, dt, axis=1)
-    c, s = np.cos(heading), np.sin(heading)
-    a_lon = acc[..., 0] * c + acc[..., 1] * s
-    a_lat = -acc[..., 0] * s + acc[..., 1] * c
     smooth = savgol_matrix(n_states, cfg.accel_window, 2, 0, dt)
     d1 = savgol_matrix(n_states, cfg.jerk_window, 2, 1, dt)
     yaw_rate = heading @ savgol_matrix(n_states, cfg.yaw_window, 2, 1, dt).T
     yaw_accel = heading @ savgol_matrix(n_states, cfg.yaw_window, 3, 2, dt).T
-    # NAVSIM's comfort metrics move the longitudinal acceleration to the box centre this way.
-    lon = (a_lon + cfg.rear_axle_to_center_m * (yaw_rate ** 2 + yaw_accel)) @ smooth.T
-    lat = a_lat @ smooth.T
+    # NAVSIM moves the longitudinal acceleration to the box centre this way (and leaves the lateral one).
+    d = cfg.rear_axle_to_center_m
+    lon = (states[..., AX] + d * (states[..., YAW_RATE] ** 2 + states[..., YAW_ACCEL])) @ smooth.T
+    lat = states[..., AY] @ smooth.T
     lon_jerk = lon @ d1.T
-    mag_jerk = (np.hypot(a_lon, a_lat) @ smooth.T) @ d1.T
+    mag_jerk = (np.hypot(states[..., AX], states[..., AY]) @ smooth.T) @ d1.T
     ok = ((lon > cfg.min_lon_accel) & (lon < cfg.max_lon_accel) & (np.abs(lat) < cfg.max_abs_lat_accel)
           & (np.abs(mag_jerk) < cfg.max_abs_mag_jerk) & (np.abs(lon_jerk) < cfg.max_abs_lon_jerk)
           & (np.abs(yaw_accel) < cfg.max_abs_yaw_accel) & (np.abs(yaw_rate) < cfg.max_abs_yaw_rate))
@@ -342,17 +302,17 @@ def sample_world(mc: MetricCache, row: int, num_states: int, cfg: DrivingScoreCo
 
 def score_states(states: np.ndarray, world: SampleWorld, cfg: DrivingScoreConfig = DEFAULT_CONFIG
                  ) -> dict[str, float]:
-    """(S, 3) ego states of one sample -> its raw sub-scores (no EP normalisation, no human filter) and
-    ``progress`` (m along the centre line, >= 0); the map's sub-scores NaN without a map."""
-    corners = ego_corners(states, cfg)  # (S, 4, 2)
-    speed = np.linalg.norm(np.gradient(states[:, :2], cfg.step_s, axis=0), axis=-1)  # (S,)
+    """(S, 11) simulated ego states of one sample -> its raw sub-scores (no EP normalisation, no human filter)
+    and ``progress`` (m along the centre line, >= 0); the map's sub-scores NaN without a map."""
+    corners = ego_corners(states[:, :3], cfg)  # (S, 4, 2)
+    speed = np.hypot(states[:, VX], states[:, VY])  # (S,) as NAVSIM: the state's speed
     out: dict[str, float] = {}
     if world.centerline is not None:
         dist, _ = polyline_distance(corners, world.centerline)  # (S, 4)
         offroad = (dist >= world.half_width).any(-1)  # strictly inside, as NAVSIM's contains
         out["drivable_area_compliance"] = float(not offroad.any())
         out["traffic_light_compliance"] = _traffic_light_compliance(corners, world, cfg)
-        _, arc = polyline_distance(ego_centre(states[[0, -1]], cfg), world.centerline)  # box centre at 0 and 4 s
+        _, arc = polyline_distance(ego_centre(states[[0, -1], :3], cfg), world.centerline)  # box centre at 0 and 4 s
         out["progress"] = float(max(arc[1] - arc[0], 0.0))
     else:
         offroad = np.zeros(len(states), bool)
@@ -446,8 +406,8 @@ def score_plans(plans: dict[str, np.ndarray], mc: MetricCache, rows: np.ndarray,
     human_ok = a["human_valid"][rows]
     human = np.where(human_ok[:, None, None], np.nan_to_num(a["human_trajectory"][rows]), 0.0)
     every = {"human": human, **plans}
-    vel = a["ego_velocity"][rows]
-    states = {k: ego_states(p, vel, cfg) for k, p in every.items()}  # (N, S, 3) each
+    vel, acc = a["ego_velocity"][rows], a["ego_acceleration"][rows]
+    states = {k: track(p, vel, acc, cfg.tracker) for k, p in every.items()}  # (N, S, 11) each
     num_states = next(iter(states.values())).shape[1]
     raw = {k: {m: np.full(len(rows), np.nan) for m in (*MULTIPLIERS, "time_to_collision_within_bound",
                                                        "progress")} for k in every}

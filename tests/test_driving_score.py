@@ -1,7 +1,7 @@
 """The NAVSIM-style score (latentwam.driving_score) on constructed scenes: each sub-score passes the plan that
 keeps its rule and fails the one that breaks it, and each test also flips the scene's one fact the rule reads
 (the light's colour, the object's class, the road's width...) to show that the verdict comes from that fact.
-Also: the ego states, the Savitzky-Golay derivatives, the aggregate, the human-penalty filter and a metric
+Also: the Savitzky-Golay derivatives, the aggregate, the human-penalty filter and a metric
 cache without a map."""
 
 from __future__ import annotations
@@ -36,8 +36,9 @@ def straight(speed: float, stop_at: float | None = None, y: float = 0.0) -> np.n
 def scene(*, boxes=(), stop_lines=(), half_width=3.6, has_map=True, human=None, speed=8.0) -> MetricCache:
     """A one-sample metric cache on a straight road along x (centre line y = 0 from -20 to 150 m): ``boxes``
     as (class, x, y, yaw, length, width, [vx]) present at every step (moving at vx m/s along x when given),
-    ``stop_lines`` as (x, red) across the road, the human trajectory (default: a gentle stop 12 m ahead, which
-    keeps every rule in these scenes, so that the human-penalty filter forgives the plan nothing)."""
+    ``stop_lines`` as (x, red) across the road, the human trajectory (default: a stop 12 m ahead, which
+    keeps every rule in these scenes but comfort (tracked from the scene's zero acceleration, it brakes with more
+    jerk than nuPlan's bound), so that the human-penalty filter forgives the plan nothing but comfort)."""
     if human is None:
         human = straight(speed, stop_at=12.0) if speed > 0 else np.zeros((8, 3))
     box_rows = []
@@ -123,9 +124,9 @@ def test_drivable_area_fails_when_a_corner_leaves_the_road():
 
 
 def test_time_to_collision_fails_when_closing_in_on_an_object_it_does_not_hit():
-    box = ("generic_object", 21.5, 0.0, 0.0, 2.0, 2.4)  # rear face at 20.5 m
-    plan = straight(8.0, stop_at=16.0)  # front bumper stops at 20.05 m: no contact, but at 2 m/s 1.5 m short at
-    # 3 s, which 0.9 s at that speed closes
+    box = ("generic_object", 21.0, 0.0, 0.0, 2.0, 2.4)  # rear face at 20.0 m
+    plan = straight(8.0, stop_at=14.0)  # tracked, the ego lags the plan: its front bumper reaches 19.7 m at 4 s
+    # (no contact), still at 0.4 m/s; at 3 s it is 0.6 m short at 0.8 m/s, which 0.9 s at that speed closes
     s = score(scene(boxes=[box]), plan)
     assert s["no_at_fault_collisions"] == 1.0
     assert s["time_to_collision_within_bound"] == 0.0
@@ -135,20 +136,27 @@ def test_time_to_collision_fails_when_closing_in_on_an_object_it_does_not_hit():
 
 def test_ego_progress_is_relative_to_the_logged_trajectory_and_one_below_five_metres():
     mc = scene(speed=8.0, human=straight(8.0))  # the human drives 32 m
-    half = score(mc, straight(4.0) + np.array([0.0, 0.0, 0.0]))
-    # a plan starting at 8 m/s but covering 16 m: EP = 16 / 32 (both measured at the box centre)
-    assert half["ego_progress"] == pytest.approx(0.5, abs=0.02)
+    out = ds.score_plans({"plan": straight(4.0)[None]}, mc, np.array([0]))
+    # a plan slowing from 8 m/s to cover 16 m: tracked, the ego lags the deceleration and makes ~20 m; EP is its
+    # progress over the human's (both of the box centre along the road)
+    plan, human = out["plan"], out["human"]
+    assert human["progress"][0] == pytest.approx(32.0, abs=0.01)
+    assert plan["ego_progress"][0] == pytest.approx(plan["progress"][0] / human["progress"][0])
+    assert 0.55 < plan["ego_progress"][0] < 0.7
     assert score(mc, straight(8.0))["ego_progress"] == pytest.approx(1.0)
     crawl = scene(speed=1.0, human=straight(1.0))  # the human makes 4 m: below NAVSIM's 5 m, every EP is 1
     assert score(crawl, straight(0.5))["ego_progress"] == 1.0
 
 
 def test_comfort_fails_a_hard_brake_and_passes_cruising():
-    assert score(scene(), straight(8.0))["comfort"] == 1.0
-    hard = straight(8.0, stop_at=4.0)  # 8 m/s to rest in 4 m: 8 m/s^2, beyond nuPlan's -4.05
-    assert score(scene(), hard)["comfort"] == 0.0
+    cfg = ds.DrivingScoreConfig(human_penalty_filter=False)  # the scene's human fails comfort (see ``scene``)
+    assert score(scene(), straight(8.0), cfg)["comfort"] == 1.0
+    hard = straight(8.0, stop_at=4.0)  # 8 m/s to rest in 4 m: tracked, -5.4 m/s^2, beyond nuPlan's -4.05
+    assert score(scene(), hard, cfg)["comfort"] == 0.0
     gentle = straight(8.0, stop_at=20.0)  # 1.6 m/s^2
-    assert score(scene(), gentle)["comfort"] == 1.0
+    assert score(scene(), gentle, cfg)["comfort"] == 1.0
+    # with the filter, the human's own failure forgives the hard brake (NAVSIM's human-penalty filter)
+    assert score(scene(), hard)["comfort"] == 1.0
 
 
 def test_human_penalty_filter_forgives_what_the_logged_trajectory_fails_too():
@@ -179,16 +187,6 @@ def test_plans_for_samples_the_metric_cache_lacks_are_refused():
 
 
 # ---------------------------------------------------------------------------------------------- the parts
-
-
-def test_ego_states_pass_through_the_poses_and_leave_at_the_current_velocity():
-    poses = straight(8.0, y=2.0)[None]
-    states = ds.ego_states(poses, np.array([[8.0, 0.0]]))  # (1, 41, 3)
-    assert states.shape == (1, 41, 3)
-    np.testing.assert_allclose(states[0, 5::5], poses[0], atol=1e-9)  # every 0.5 s: the planned pose
-    np.testing.assert_allclose(states[0, 0], 0.0, atol=1e-12)
-    # the first 0.1 s at ~8 m/s forward, as the current velocity says (clamped spline)
-    assert states[0, 1, 0] / 0.1 == pytest.approx(8.0, rel=0.02)
 
 
 def test_savgol_matrix_is_exact_on_polynomials_of_its_order():
