@@ -8,7 +8,6 @@
 # submission pickle and an attention-map picture.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-unset PYTHONDONTWRITEBYTECODE  # each step is a new Python process: let them share the bytecode cache (scripts/test.sh)
 bash scripts/setup_env.sh
 export PATH="$PWD/.venv/bin:$PATH"
 OUT=${WAM_DEMO_OUT:-demo_out}

@@ -8,15 +8,8 @@
 # fixtures are made once) and each torch on one thread. Most of the suite's time is single-threaded Python and
 # process start-up (run in one process it kept ~1.1 of 2 cores busy), so two workers fill both cores; a later
 # `-n N` or `-n 0` (one process) overrides it.
-#
-# Python caches each module's bytecode (__pycache__) on first import, unless PYTHONDONTWRITEBYTECODE is set, as
-# many container images set it. The suite starts a few hundred Python processes that import torch; without the
-# cache each compiles torch's modules from source again (on a fresh clone on 2 cores the suite took 7:54 with
-# the variable set, against 6:24 with the cache; docs/benchmarks.md "The test suite"), so this script lets
-# Python write it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-unset PYTHONDONTWRITEBYTECODE
 bash scripts/setup_env.sh test
 .venv/bin/python -m ruff check --quiet .
 .venv/bin/python -m mypy
