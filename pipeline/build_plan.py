@@ -25,14 +25,16 @@ from cache.plan import CachePlan, FrameStatus
 from cache.preprocess import PreprocessConfig, adjust_intrinsics, preprocess_record
 from navsim_io.errors import FrameError, ImagePathError, LogReadError, MissingCameraError
 from navsim_io.logs import FrameRecord, load_log, logs_dir, parse_frame_parts, resolve_data_root, sensor_root
+from wamcore.faults import fault_point
 from wamcore.progress import Progress
 from wamcore.rigid import cam2ego_matrix
 from wamcore.version import code_version_string
 
 from .build_config import BuildConfig
 from .errors import BuildInputError, PipelineError, SampleError
-from .splits import (Scene, SampleSpec, build_sample, filter_scenes, resolve_split, resolve_split_file,
-                     sample_timestamp_problem)
+from .log_pool import map_logs
+from .splits import (SampleConfig, Scene, SampleSpec, build_sample, filter_scenes, resolve_split,
+                     resolve_split_file, sample_timestamp_problem)
 from .teachers import NO_TEACHER
 
 
@@ -215,25 +217,39 @@ class SamplePlan:
 def plan_samples(cfg: BuildConfig, scenes: list[Scene]) -> SamplePlan:
     """Every scene's sample and the frames it references (key per offset, None past the log's start), logs
     in name order and scenes in log order; each referenced frame planned once. Scenes whose sample window
-    has a timestamp step off the log's are excluded (``SamplePlan.excluded``), their frames not planned."""
+    has a timestamp step off the log's are excluded (``SamplePlan.excluded``), their frames not planned.
+    The logs are planned in ``cfg.workers`` processes (pipeline.log_pool) and merged in name order: the plan
+    is the same for any number."""
     by_log: dict[Path, list[Scene]] = {}
     for sc in scenes:
         by_log.setdefault(sc.log_path, []).append(sc)
+    jobs = [_LogPlanJob(p, by_log[p], cfg.sample) for p in sorted(by_log, key=lambda p: p.name)]
     plan = SamplePlan({}, [], [])
-    with Progress(len(by_log), "plan", unit="logs", enabled=cfg.progress) as bar:
-        for log_path in sorted(by_log, key=lambda p: p.name):
-            _plan_log(log_path, by_log[log_path], cfg, plan)
+    with Progress(len(jobs), "plan", unit="logs", enabled=cfg.progress) as bar:
+        for part in map_logs(_plan_log, jobs, workers=cfg.workers, mp_context=cfg.mp_context):
+            plan.frames.update(part.frames)  # keys are (log, index): no two logs share one
+            plan.samples.extend(part.samples)
+            plan.excluded.extend(part.excluded)
             bar.update(1)
     return plan
 
 
-def _plan_log(log_path: Path, scenes: list[Scene], cfg: BuildConfig, plan: SamplePlan) -> None:
-    """The samples of one log's scenes into ``plan``, with the frames they reference."""
-    scfg = cfg.sample
+@dataclass(frozen=True)
+class _LogPlanJob:
+    log_path: Path
+    scenes: list[Scene]
+    sample: SampleConfig
+
+
+def _plan_log(job: _LogPlanJob) -> SamplePlan:
+    """The samples of one log's scenes, with the frames they reference."""
+    scfg, log_path = job.sample, job.log_path
+    fault_point(f"plan_log:{log_path}")
     entries = _parse_log(log_path, scfg.cameras)
     records = [e.record for e in entries]
     log_name = log_path.name.removesuffix(".pkl")
-    for sc in sorted(scenes, key=lambda s: s.current_index):
+    plan = SamplePlan({}, [], [])
+    for sc in sorted(job.scenes, key=lambda s: s.current_index):
         try:
             spec = build_sample(records, sc.current_index, scfg)
         except SampleError as exc:
@@ -258,6 +274,7 @@ def _plan_log(log_path: Path, scenes: list[Scene], cfg: BuildConfig, plan: Sampl
                 plan.frames[key].needs_images = True
             keys.append(key)
         plan.samples.append((spec, keys))
+    return plan
 
 
 def _frame_arrays(ordered: list[PlannedFrame], cameras: Sequence[str], preprocess: PreprocessConfig):
@@ -321,7 +338,8 @@ def resolve_inputs(cfg: BuildConfig):
 
 def scan_scenes(cfg: BuildConfig, data_root: Path, data_split: str, scene_filter) -> list[Scene]:
     logs = logs_dir(data_root, data_split)
-    scenes = filter_scenes(logs, scene_filter, data_split=data_split, progress=cfg.progress)
+    scenes = filter_scenes(logs, scene_filter, data_split=data_split, progress=cfg.progress, workers=cfg.workers,
+                           mp_context=cfg.mp_context)
     if not scenes:
         raise PipelineError("the split selects no scenes", path=logs)
     return scenes

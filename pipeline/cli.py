@@ -58,6 +58,13 @@ _storage_option = click.option(
          "FSSPEC_S3_*).")
 
 
+def default_workers() -> int:
+    """Worker processes when ``--workers`` is not given: one core left for the main process, at most 8."""
+    import os
+
+    return max(1, min(8, (os.cpu_count() or 2) - 1))
+
+
 def _parse_wxh(value: str) -> tuple[int, int]:
     """A user's ``WIDTHxHEIGHT`` (how image sizes are usually written) as the (height, width) code uses."""
     w, sep, h = value.lower().partition("x")
@@ -94,7 +101,9 @@ def _split_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @click.option("--device", default="auto", show_default=True,
               help="Teacher device: auto (cuda when torch sees a GPU, else cpu), cpu, cuda or cuda:N.")
 @click.option("--batch-size", default=8, show_default=True, type=int, help="Frames per teacher call.")
-@click.option("--workers", default=None, type=int, help="Decode worker processes (default: CPUs - 1, at most 8).")
+@click.option("--workers", default=None, type=int,
+              help="Worker processes that scan and plan the logs, then decode the images (default: CPUs - 1, at "
+                   "most 8).")
 @click.option("--num-shards", default=1, show_default=True, type=int,
               help="Number of cooperating build processes (e.g. a Slurm array's size).")
 @click.option("--shard-index", default=0, show_default=True, type=int,
@@ -135,7 +144,6 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
     """Build (or resume) a feature cache: plan, create, fill this process's shards, finalize when all are done.
     --out may be a directory or an object-store URL (s3://bucket/prefix/name.zarr). Exit status 1 when shards
     kept failing (they are listed; re-run to retry them)."""
-    import os
 
     from pipeline.build import run_build
     from pipeline.build_config import BuildConfig, RayConfig
@@ -146,7 +154,7 @@ def build_cmd(split, split_file, data_split, data_root, devkit_root, out, teache
 
         out = default_cache_path(teacher, split=split, split_file=split_file)
     if workers is None:
-        workers = max(1, min(8, (os.cpu_count() or 2) - 1))
+        workers = default_workers()
     pp = PreprocessConfig(interpolation=resize_filter, **({} if source_size is None else
                                                           {"source_hw": _parse_wxh(source_size)}))
     cfg = BuildConfig(
@@ -254,12 +262,11 @@ def import_release_cmd(src, out, feature_dtype, frames_per_shard, trust_pickle, 
     indices as -1, and for v1 the timestamps are each frame's rank in its log and frames other than a
     sample's current one are named v1-<content SHA-256>; the store's `source` attribute (not_in_release)
     lists each. There is no --data-root: nothing is read from NAVSIM logs (docs/release_caches.md)."""
-    import os
 
     from .import_release import ImportOptions, import_release
 
     if workers is None:
-        workers = max(1, min(8, (os.cpu_count() or 2) - 1))
+        workers = default_workers()
     import_release(ImportOptions(src=src, out=out, feature_dtype=feature_dtype, frames_per_shard=frames_per_shard,
                                  trust_pickle=trust_pickle, workers=workers))
 
@@ -267,12 +274,14 @@ def import_release_cmd(src, out, feature_dtype, frames_per_shard, trust_pickle, 
 @main.command("needed-images")
 @_split_options
 @click.option("--missing-only", is_flag=True, help="List only the images absent under the data root.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Worker processes that scan and plan the logs (default: CPUs - 1, at most 8).")
 @click.option("--out", type=click.Path(dir_okay=False),
               help="Write the list to this file instead of stdout: plain member paths, one a line, for tar -T.")
 @click.option("--archive-prefix", default="openscene-v1.1/sensor_blobs/", show_default=True,
               help="Prefix of every path in --out: the folder OpenScene's sensor archives hold the data splits in "
                    "(check with tar -tzf ARCHIVE | head -1); '' writes paths relative to sensor_blobs/.")
-def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, missing_only, out,
+def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, missing_only, workers, out,
                       archive_prefix) -> None:
     """List the camera images the split's Latent-WAM samples need (cameras L0/F0/R0 at every frame offset,
     -3, 0, +4, +8), sorted, each once, and which are absent under the data root.
@@ -296,7 +305,8 @@ def needed_images_cmd(split, split_file, data_split, data_root, devkit_root, mis
     from .needed_images import format_summary, needed_images, write_list
 
     result = needed_images(split=split, split_file=split_file, data_split=data_split, data_root=data_root,
-                           devkit_root=devkit_root, progress=True)
+                           devkit_root=devkit_root, progress=True,
+                           workers=default_workers() if workers is None else workers)
     listed = result.missing if missing_only else result.images
     if out is not None:
         write_list(out, listed, archive_prefix)

@@ -9,6 +9,7 @@ frames, images) are ``navsim_io.errors``'s.
 * ``SampleError``    a sample whose trajectory frames are not in the log
 * ``BuildInputError`` ``--strict``: a bad input frame stops the build
 * ``DecodeWorkerError`` a decode worker process died mid-build (names it; a re-run resumes)
+* ``PlanWorkerError`` a worker of the split's scan or the planning died (a re-run plans again)
 """
 
 from __future__ import annotations
@@ -43,3 +44,8 @@ class DecodeWorkerError(PipelineError):
                  workers: tuple[tuple[int, int], ...] = ()):
         super().__init__(message, path=path)
         self.workers = workers
+
+
+class PlanWorkerError(PipelineError):
+    """A worker process of the split's scan or of the planning died (killed, e.g. by the OOM killer, or crashed):
+    nothing was written yet, so re-running the same command plans again."""

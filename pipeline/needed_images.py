@@ -74,17 +74,17 @@ class NeededImages:
 
 def needed_images(*, split: str | None = None, split_file: str | Path | None = None, data_split: str | None = None,
                   data_root: str | Path | None = None, devkit_root: str | Path | None = None,
-                  sample: SampleConfig = SampleConfig(), progress: bool = False) -> NeededImages:
+                  sample: SampleConfig = SampleConfig(), progress: bool = False, workers: int = 1) -> NeededImages:
     """The images the samples of ``split`` (or the scene filter ``split_file``) need, as the cache build makes
     them. Raises the pipeline's typed errors: SplitError for an unknown split, DataRootError for a missing data
     root or log folder, LogReadError for absent or unreadable logs. A missing sensor folder is not an error:
-    every image is then missing."""
+    every image is then missing. ``workers`` processes scan and plan the logs (the result is the same)."""
     root = resolve_data_root(data_root)
     # The build's own configuration: its split checks, scene scan and sample planning decide the samples.
     cfg = BuildConfig(out="", split=split, split_file=str(split_file) if split_file is not None else None,
                       data_split=data_split, data_root=str(root),
                       devkit_root=str(devkit_root) if devkit_root is not None else None,
-                      sample=sample, progress=progress)
+                      sample=sample, progress=progress, workers=workers)
     resolved_split, scene_filter = _resolve(cfg, root)
     check_logs_exist(logs_dir(root, resolved_split), scene_filter.log_names)
     scenes = scan_scenes(cfg, root, resolved_split, scene_filter)

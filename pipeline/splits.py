@@ -36,6 +36,7 @@ from wamcore.progress import Progress
 from wamcore.rigid import absolute_to_relative_se2
 
 from .errors import SampleError, SplitError
+from .log_pool import map_logs
 
 __all__ = ["DEVKIT_ROOT_ENV", "SPLIT_CONFIG_DIR", "SceneFilter", "load_scene_filter", "resolve_devkit_root",
            "available_splits", "resolve_split", "find_data_split", "resolve_split_file", "Scene", "filter_scenes",
@@ -137,41 +138,71 @@ def filter_scenes(
     *,
     data_split: str | None = None,
     progress: bool = False,
+    workers: int = 1,
+    mp_context: str = "forkserver",
 ) -> list[Scene]:
     """NAVSIM's ``filter_scenes`` over ``logs_dir`` (= navsim_logs/<data_split>), as Scene index windows.
 
     ``data_split`` is recorded in every Scene. Raises DataRootError for a missing folder, LogReadError for
     a bad pickle, FrameError for a frame without ``token`` / ``roadblock_ids`` and DuplicateTokenError (naming
     both entries) when two frames of the logs read share a token: NAVSIM keys scenes by token, so one of the
-    two would silently replace the other.
+    two would silently replace the other. ``workers`` processes read the logs (pipeline.log_pool); the scenes,
+    the errors and where ``max_scenes`` stops are the same for any number.
     """
     log_files = _wanted_log_files(Path(logs_dir), scene_filter)
-    tokens = set(scene_filter.tokens) if scene_filter.tokens is not None else None
+    tokens = frozenset(scene_filter.tokens) if scene_filter.tokens is not None else None
     scenes: dict[str, Scene] = {}  # by token (unique: checked below)
     seen: dict[str, tuple[Path, int]] = {}  # every token of the logs read -> (log, index) of its entry
-    bar = Progress(len(log_files), "scan logs", unit="logs") if progress else None
-    try:
-        for log_path in log_files:
-            frames = load_log(log_path)
-            check_unique_tokens(seen, log_path, frames)
-            full = _add_log_scenes(scenes, log_path, frames, scene_filter, tokens, data_split)
-            if bar is not None:
-                bar.update(1)
-            if full:
-                break
-    finally:
-        if bar is not None:
-            bar.close()
+    jobs = [_LogScanJob(p, scene_filter, tokens, data_split) for p in log_files]
+    with Progress(len(log_files), "scan logs", unit="logs", enabled=progress) as bar:
+        for scan in map_logs(_scan_log, jobs, workers=workers, mp_context=mp_context, what="log scan"):
+            check_unique_tokens(seen, scan.log_path, scan.tokens)
+            for sc in scan.scenes:
+                scenes[sc.token] = sc
+                if scene_filter.max_scenes is not None and len(scenes) >= scene_filter.max_scenes:
+                    return list(scenes.values())
+            if scan.error is not None:
+                raise scan.error
+            bar.update(1)
     return list(scenes.values())
 
 
-def check_unique_tokens(seen: dict[str, tuple[Path, int]], log_path: Path, frames: list[dict]) -> None:
-    """Add the tokens of one log's entries to ``seen``; DuplicateTokenError naming both entries when a token
-    is there already (in this log or an earlier one). Entries without a string token are left to the frame
-    checks."""
-    for i, frame in enumerate(frames):
-        token = frame.get("token")
-        if not isinstance(token, str):
+@dataclass(frozen=True)
+class _LogScanJob:
+    log_path: Path
+    scene_filter: SceneFilter
+    tokens: frozenset[str] | None  # the filter's tokens (all when None)
+    data_split: str | None
+
+
+@dataclass(frozen=True)
+class _LogScan:
+    """One log's part of the scan: its entries' tokens (None where not a string), its scenes in window order
+    and the error that stopped it after those scenes (raised only if the merge gets that far)."""
+
+    log_path: Path
+    tokens: list[str | None]
+    scenes: list[Scene]
+    error: FrameError | None
+
+
+def _scan_log(job: _LogScanJob) -> _LogScan:
+    frames = load_log(job.log_path)
+    tokens = [f.get("token") if isinstance(f.get("token"), str) else None for f in frames]
+    scenes: list[Scene] = []
+    try:
+        _add_log_scenes(scenes, job.log_path, frames, job.scene_filter, job.tokens, job.data_split)
+    except FrameError as exc:
+        return _LogScan(job.log_path, tokens, scenes, exc)
+    return _LogScan(job.log_path, tokens, scenes, None)
+
+
+def check_unique_tokens(seen: dict[str, tuple[Path, int]], log_path: Path, tokens: Sequence[str | None]) -> None:
+    """Add the tokens of one log's entries (None where an entry has no string token: left to the frame checks)
+    to ``seen``; DuplicateTokenError naming both entries when a token is there already (in this log or an
+    earlier one)."""
+    for i, token in enumerate(tokens):
+        if token is None:
             continue
         first = seen.setdefault(token, (log_path, i))
         if first != (log_path, i):
@@ -189,10 +220,10 @@ def _wanted_log_files(logs_dir: Path, scene_filter: SceneFilter) -> list[Path]:
     return log_files
 
 
-def _add_log_scenes(scenes: dict[str, Scene], log_path: Path, frames: list[dict], scene_filter: SceneFilter,
-                    tokens: set[str] | None, data_split: str | None) -> bool:
-    """Add the scenes of one log (those whose token is in ``tokens``, all when None) to ``scenes``; True once
-    ``scene_filter.max_scenes`` is reached."""
+def _add_log_scenes(scenes: list[Scene], log_path: Path, frames: list[dict], scene_filter: SceneFilter,
+                    tokens: frozenset[str] | None, data_split: str | None) -> None:
+    """Append the scenes of one log (those whose token is in ``tokens``, all when None) to ``scenes``, in window
+    order."""
     log_name = log_path.name.replace(".pkl", "")
     num_frames = scene_filter.num_frames
     cur = scene_filter.current_window_index
@@ -213,17 +244,14 @@ def _add_log_scenes(scenes: dict[str, Scene], log_path: Path, frames: list[dict]
             ) from exc
         if tokens is not None and token not in tokens:
             continue
-        scenes[token] = Scene(
+        scenes.append(Scene(
             token=token,
             log_name=log_name,
             log_path=log_path,
             frame_indices=tuple(range(start, start + num_frames)),
             current_index=start + cur,
             data_split=data_split,
-        )
-        if scene_filter.max_scenes is not None and len(scenes) >= scene_filter.max_scenes:
-            return True
-    return False
+        ))
 
 
 def resolve_scenes(

@@ -20,3 +20,15 @@ class LocatedInputError(ValueError):
         self.path = str(path) if path is not None else None
         self.token = token
         self.detail = message
+
+    def __reduce__(self):
+        # Raised in a worker process (the split's scan, planning, decoding) and pickled back to the parent: rebuilt
+        # as it was (message and attributes) without calling __init__, whose signature differs between subclasses.
+        return _rebuild, (type(self), self.args, self.__dict__)
+
+
+def _rebuild(cls: type[LocatedInputError], args: tuple, state: dict) -> LocatedInputError:
+    err = cls.__new__(cls)
+    err.args = args
+    err.__dict__.update(state)
+    return err
