@@ -166,9 +166,19 @@ def _as_array(value: Any, shape: tuple[int, ...], what: str, *, path, token, cam
         raise FrameError(
             f"expected {what} of shape {shape}, got {arr.shape}", path=path, token=token, camera=camera
         )
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise FrameError(f"non-finite {what}: {arr.tolist()}", path=path, token=token, camera=camera)
     return arr
+
+
+def _close(a: np.ndarray, b: np.ndarray, atol: float = 1e-8) -> bool:
+    """``np.allclose(a, b, atol=atol)`` (rtol 1e-5) for finite arrays, without its handling of inf, NaN and
+    dtypes: it runs for every camera of every log entry, where np.allclose was a third of the planning time."""
+    return bool((np.abs(a - b) <= atol + 1e-5 * np.abs(b)).all())
+
+
+_PINHOLE_ROW = np.array([0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
 
 
 def _parse_camera(name: str, raw: Any, *, path, token) -> CameraRecord:
@@ -188,13 +198,13 @@ def _parse_camera(name: str, raw: Any, *, path, token) -> CameraRecord:
     if outside:
         raise ImagePathError(outside, path=path, token=token, camera=name)
     k = _as_array(raw["cam_intrinsic"], (3, 3), "K (cam_intrinsic)", path=path, token=token, camera=name)
-    if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], [0.0, 0.0, 1.0]):
+    if k[0, 0] <= 0 or k[1, 1] <= 0 or not _close(k[2], _PINHOLE_ROW):
         raise FrameError(
             f"K (cam_intrinsic) is not a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0: {k.tolist()}",
             path=path, token=token, camera=name,
         )
     rot = _as_array(raw["sensor2lidar_rotation"], (3, 3), "sensor2lidar_rotation", path=path, token=token, camera=name)
-    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+    if not _close(rot.T @ rot, _EYE3, atol=1e-4) or np.linalg.det(rot) < 0:
         raise FrameError(
             f"sensor2lidar_rotation is not a rotation matrix: {rot.tolist()}", path=path, token=token, camera=name
         )

@@ -257,6 +257,25 @@ def test_bad_calibration(raw_frame, demo_dataset):
     bad["cams"]["CAM_L0"]["sensor2lidar_rotation"] = 2 * np.eye(3)
     with pytest.raises(FrameError, match="CAM_L0.*not a rotation"):
         _parse(bad, demo_dataset)
+    # the tolerances: R^T R within 1e-4 of I (float32 calibrations pass), K's last row (0, 0, 1) to 1e-5 relative
+    rot = np.asarray(raw_frame["cams"]["CAM_L0"]["sensor2lidar_rotation"], np.float64)
+    for r, ok in ((rot * (1 + 2e-5), True), (rot * (1 + 1e-3), False), (rot @ np.diag([1.0, 1.0, -1.0]), False)):
+        bad = copy.deepcopy(raw_frame)
+        bad["cams"]["CAM_L0"]["sensor2lidar_rotation"] = r
+        if ok:
+            _parse(bad, demo_dataset)
+        else:
+            with pytest.raises(FrameError, match="CAM_L0.*not a rotation"):
+                _parse(bad, demo_dataset)
+    k = np.asarray(raw_frame["cams"]["CAM_F0"]["cam_intrinsic"], np.float64)
+    for last, ok in (((0.0, 0.0, 1.0 + 1e-6), True), ((0.0, 1e-3, 1.0), False), ((0.0, 0.0, 2.0), False)):
+        bad = copy.deepcopy(raw_frame)
+        bad["cams"]["CAM_F0"]["cam_intrinsic"] = np.vstack([k[:2], last])
+        if ok:
+            _parse(bad, demo_dataset)
+        else:
+            with pytest.raises(FrameError, match="CAM_F0.*not a pinhole"):
+                _parse(bad, demo_dataset)
 
 
 def test_bad_command_and_missing_keys(raw_frame, demo_dataset):
