@@ -32,7 +32,7 @@ from wamcore.version import code_version_string
 
 from .build_config import BuildConfig
 from .errors import BuildInputError, PipelineError, SampleError
-from .log_pool import map_logs
+from .log_pool import LogPool
 from .splits import (SampleConfig, Scene, SampleSpec, build_sample, filter_scenes, resolve_split,
                      resolve_split_file, sample_timestamp_problem)
 from .teachers import NO_TEACHER
@@ -160,9 +160,10 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
                inputs: tuple | None = None) -> BuildPlan:
     """Read the split's logs and make the frame/sample plan (no image is opened here)."""
     data_root, data_split, scene_filter = inputs if inputs is not None else resolve_inputs(cfg)
-    scenes = scan_scenes(cfg, data_root, data_split, scene_filter)
+    with LogPool(cfg.workers, cfg.mp_context) as pool:  # the scan's processes plan the logs too
+        scenes = scan_scenes(cfg, data_root, data_split, scene_filter, pool)
+        sample_plan = plan_samples(cfg, scenes, pool)
     sensors = sensor_root(data_root, data_split)
-    sample_plan = plan_samples(cfg, scenes)
     frames, samples = sample_plan.frames, sample_plan.samples
     if not samples:
         raise PipelineError(f"none of the split's {len(scenes)} scenes gives a sample: all are excluded "
@@ -214,19 +215,19 @@ class SamplePlan:
     excluded: list[dict[str, str]]  # scenes left without a sample: {token, log, reason, detail}
 
 
-def plan_samples(cfg: BuildConfig, scenes: list[Scene]) -> SamplePlan:
+def plan_samples(cfg: BuildConfig, scenes: list[Scene], pool: LogPool | None = None) -> SamplePlan:
     """Every scene's sample and the frames it references (key per offset, None past the log's start), logs
     in name order and scenes in log order; each referenced frame planned once. Scenes whose sample window
     has a timestamp step off the log's are excluded (``SamplePlan.excluded``), their frames not planned.
-    The logs are planned in ``cfg.workers`` processes (pipeline.log_pool) and merged in name order: the plan
-    is the same for any number."""
+    The logs are planned in ``pool``'s processes (pipeline.log_pool; default: this process) and merged in name
+    order: the plan is the same for any number."""
     by_log: dict[Path, list[Scene]] = {}
     for sc in scenes:
         by_log.setdefault(sc.log_path, []).append(sc)
     jobs = [_LogPlanJob(p, by_log[p], cfg.sample) for p in sorted(by_log, key=lambda p: p.name)]
     plan = SamplePlan({}, [], [])
     with Progress(len(jobs), "plan", unit="logs", enabled=cfg.progress) as bar:
-        for part in map_logs(_plan_log, jobs, workers=cfg.workers, mp_context=cfg.mp_context):
+        for part in (pool or LogPool()).map(_plan_log, jobs):
             plan.frames.update(part.frames)  # keys are (log, index): no two logs share one
             plan.samples.extend(part.samples)
             plan.excluded.extend(part.excluded)
@@ -336,10 +337,10 @@ def resolve_inputs(cfg: BuildConfig):
     return data_root, data_split, scene_filter
 
 
-def scan_scenes(cfg: BuildConfig, data_root: Path, data_split: str, scene_filter) -> list[Scene]:
+def scan_scenes(cfg: BuildConfig, data_root: Path, data_split: str, scene_filter, pool: LogPool | None = None
+                ) -> list[Scene]:
     logs = logs_dir(data_root, data_split)
-    scenes = filter_scenes(logs, scene_filter, data_split=data_split, progress=cfg.progress, workers=cfg.workers,
-                           mp_context=cfg.mp_context)
+    scenes = filter_scenes(logs, scene_filter, data_split=data_split, progress=cfg.progress, pool=pool)
     if not scenes:
         raise PipelineError("the split selects no scenes", path=logs)
     return scenes

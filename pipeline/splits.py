@@ -36,7 +36,7 @@ from wamcore.progress import Progress
 from wamcore.rigid import absolute_to_relative_se2
 
 from .errors import SampleError, SplitError
-from .log_pool import map_logs
+from .log_pool import LogPool
 
 __all__ = ["DEVKIT_ROOT_ENV", "SPLIT_CONFIG_DIR", "SceneFilter", "load_scene_filter", "resolve_devkit_root",
            "available_splits", "resolve_split", "find_data_split", "resolve_split_file", "Scene", "filter_scenes",
@@ -138,16 +138,15 @@ def filter_scenes(
     *,
     data_split: str | None = None,
     progress: bool = False,
-    workers: int = 1,
-    mp_context: str = "forkserver",
+    pool: LogPool | None = None,
 ) -> list[Scene]:
     """NAVSIM's ``filter_scenes`` over ``logs_dir`` (= navsim_logs/<data_split>), as Scene index windows.
 
     ``data_split`` is recorded in every Scene. Raises DataRootError for a missing folder, LogReadError for
     a bad pickle, FrameError for a frame without ``token`` / ``roadblock_ids`` and DuplicateTokenError (naming
     both entries) when two frames of the logs read share a token: NAVSIM keys scenes by token, so one of the
-    two would silently replace the other. ``workers`` processes read the logs (pipeline.log_pool); the scenes,
-    the errors and where ``max_scenes`` stops are the same for any number.
+    two would silently replace the other. ``pool``'s processes read the logs (pipeline.log_pool; default: this
+    process); the scenes, the errors and where ``max_scenes`` stops are the same for any number.
     """
     log_files = _wanted_log_files(Path(logs_dir), scene_filter)
     tokens = frozenset(scene_filter.tokens) if scene_filter.tokens is not None else None
@@ -155,7 +154,7 @@ def filter_scenes(
     seen: dict[str, tuple[Path, int]] = {}  # every token of the logs read -> (log, index) of its entry
     jobs = [_LogScanJob(p, scene_filter, tokens, data_split) for p in log_files]
     with Progress(len(log_files), "scan logs", unit="logs", enabled=progress) as bar:
-        for scan in map_logs(_scan_log, jobs, workers=workers, mp_context=mp_context, what="log scan"):
+        for scan in (pool or LogPool()).map(_scan_log, jobs, what="log scan"):
             check_unique_tokens(seen, scan.log_path, scan.tokens)
             for sc in scan.scenes:
                 scenes[sc.token] = sc

@@ -1,10 +1,11 @@
 """The split's scan and the build's planning in several worker processes (issue 26 item 2): the scenes, the plan
 and the cache's bytes are one process's; a bad log gives the same error, naming the same file, and a scene
-filter's ``max_scenes`` stops at the same scene without reading past it; a killed planning worker stops the
+filter's ``max_scenes`` stops at the same scene, an error of a log past it not raised; a killed planning worker stops the
 command in one line that says a re-run plans again.
 
-The world: the demo dataset's first log cloned into 17 logs (new log names and tokens, the same images), enough
-for two worker processes of ``pipeline.log_pool.MIN_LOGS_PER_WORKER`` logs each."""
+The world: the demo dataset's first log cloned into 33 logs (new log names and tokens, the same images), enough
+for two worker processes of ``pipeline.log_pool.MIN_LOGS_PER_WORKER`` logs each; the scan and the planning
+share one pool."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from navsim_io.errors import DuplicateTokenError, FrameError
 from pipeline.build import run_build
 from pipeline.build_config import BuildConfig
 from pipeline.build_plan import plan_samples
-from pipeline.log_pool import MIN_LOGS_PER_WORKER
+from pipeline.log_pool import MIN_LOGS_PER_WORKER, LogPool
 from pipeline.splits import filter_scenes
 from wamcore import faults
 from wamcore.scene_filter import SceneFilter
@@ -70,6 +71,11 @@ def same(a, b) -> bool:
     return type(a) is type(b) and a == b
 
 
+def scan(logs: Path, scene_filter: SceneFilter, workers: int):
+    with LogPool(workers) as pool:
+        return filter_scenes(logs, scene_filter, pool=pool)
+
+
 def _config(world, out: Path, workers: int, **kw) -> BuildConfig:
     root, split = world
     return BuildConfig(out=str(out), split_file=str(split), data_root=str(root), teacher="none", frames_per_shard=8,
@@ -80,11 +86,12 @@ def test_scan_and_plan_in_worker_processes_are_one_process_s(world, demo_dataset
     root, _ = world
     logs = root / "navsim_logs" / demo_dataset.data_split
     f = SceneFilter(**SPLIT_FILTER)
-    one, three = (filter_scenes(logs, f, workers=w) for w in (1, 3))
+    one, three = (scan(logs, f, w) for w in (1, 3))
     assert one == three and len({s.log_name for s in one}) == NUM_LOGS
     cfg = _config(world, tmp_path / "x", 1, preprocess=demo_dataset.preprocess_config())
     plan1 = plan_samples(cfg, one)
-    plan3 = plan_samples(dataclasses.replace(cfg, workers=3), one)
+    with LogPool(3) as pool:
+        plan3 = plan_samples(cfg, one, pool)
     assert list(plan1.frames) == list(plan3.frames)  # the same frames, in the same order
     # everything the plan holds: samples with their poses, frames with their records, exclusions
     assert same(plan1, plan3)
@@ -124,7 +131,7 @@ def test_a_bad_log_gives_the_same_error_with_workers_and_max_scenes_stops_before
     messages = []
     for workers in (1, 3):
         with pytest.raises(DuplicateTokenError) as exc:
-            filter_scenes(logs, f, workers=workers)
+            scan(logs, f, workers)
         messages.append(str(exc.value))
         assert exc.value.other_path.endswith("clone012.pkl") and exc.value.other_index == 0
     assert messages[0] == messages[1]
@@ -133,10 +140,10 @@ def test_a_bad_log_gives_the_same_error_with_workers_and_max_scenes_stops_before
     logs2 = _broken_copy(world, tmp_path / "b", 14, lambda frames: frames[3].pop("roadblock_ids"))
     for workers in (1, 3):
         with pytest.raises(FrameError, match=r"clone014\.pkl.*frame 3 has no 'roadblock_ids'"):
-            filter_scenes(logs2, f, workers=workers)
+            scan(logs2, f, workers)
     per_log = len(filter_scenes(logs2, SceneFilter(**{**SPLIT_FILTER, "log_names": ["clone000"]})))
     capped = SceneFilter(**{**SPLIT_FILTER, "max_scenes": 14 * per_log})
-    got = [filter_scenes(logs2, capped, workers=w) for w in (1, 3)]
+    got = [scan(logs2, capped, w) for w in (1, 3)]
     assert got[0] == got[1] and len(got[0]) == 14 * per_log
 
 
