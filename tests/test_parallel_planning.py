@@ -1,7 +1,7 @@
 """The split's scan and the build's planning in several worker processes (issue 26 item 2): the scenes, the plan
 and the cache's bytes are one process's; a bad log gives the same error, naming the same file, and a scene
-filter's ``max_scenes`` stops at the same scene, an error of a log past it not raised; a killed planning worker stops the
-command in one line that says a re-run plans again.
+filter's ``max_scenes`` stops at the same scene, an error of a log past it not raised; a killed planning worker
+stops the command in one line that says a re-run plans again.
 
 The world: the demo dataset's first log cloned into 33 logs (new log names and tokens, the same images), enough
 for two worker processes of ``pipeline.log_pool.MIN_LOGS_PER_WORKER`` logs each; the scan and the planning
