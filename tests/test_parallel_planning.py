@@ -82,6 +82,7 @@ def _config(world, out: Path, workers: int, **kw) -> BuildConfig:
                        workers=workers, progress=False, **kw)
 
 
+@pytest.mark.slow
 def test_scan_and_plan_in_worker_processes_are_one_process_s(world, demo_dataset, tmp_path):
     root, _ = world
     logs = root / "navsim_logs" / demo_dataset.data_split
@@ -123,6 +124,7 @@ def _broken_copy(world, tmp_path: Path, k: int, break_log) -> Path:
     return logs
 
 
+@pytest.mark.slow
 def test_a_bad_log_gives_the_same_error_with_workers_and_max_scenes_stops_before_it(world, tmp_path):
     # a duplicate token: log 12 reuses log 3's first token; both entries named, as in one process
     first_of_3 = pickle.loads(sorted((world[0] / "navsim_logs").glob("*/*.pkl"))[3].read_bytes())[0]["token"]
@@ -147,6 +149,7 @@ def test_a_bad_log_gives_the_same_error_with_workers_and_max_scenes_stops_before
     assert got[0] == got[1] and len(got[0]) == 14 * per_log
 
 
+@pytest.mark.slow
 def test_a_killed_planning_worker_stops_the_command_in_one_line(world):
     root, split = world
     r = subprocess.run([WAM, "needed-images", "--split-file", str(split), "--data-root", str(root), "--workers", "2"],
