@@ -33,8 +33,7 @@ frame) is NAVSIM's: the column constants below name it.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -74,9 +73,6 @@ class TrackerConfig:
     @property
     def num_steps(self) -> int:
         return round(self.horizon_s / self.step_s)
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 DEFAULT_TRACKER = TrackerConfig()

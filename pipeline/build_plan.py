@@ -160,9 +160,7 @@ def plan_build(cfg: BuildConfig, teacher_info: dict[str, Any], *, num_patches: i
                inputs: tuple | None = None) -> BuildPlan:
     """Read the split's logs and make the frame/sample plan (no image is opened here)."""
     data_root, data_split, scene_filter = inputs if inputs is not None else resolve_inputs(cfg)
-    with LogPool(cfg.workers, cfg.mp_context) as pool:  # the scan's processes plan the logs too
-        scenes = scan_scenes(cfg, data_root, data_split, scene_filter, pool)
-        sample_plan = plan_samples(cfg, scenes, pool)
+    scenes, sample_plan = scan_and_plan(cfg, data_root, data_split, scene_filter)
     sensors = sensor_root(data_root, data_split)
     frames, samples = sample_plan.frames, sample_plan.samples
     if not samples:
@@ -335,6 +333,15 @@ def resolve_inputs(cfg: BuildConfig):
     sensor_root(data_root, data_split)
     check_logs_exist(logs, scene_filter.log_names)
     return data_root, data_split, scene_filter
+
+
+def scan_and_plan(cfg: BuildConfig, data_root: Path, data_split: str, scene_filter
+                  ) -> tuple[list[Scene], SamplePlan]:
+    """The split's scenes and their sample plan, the logs read by one pool of ``cfg.workers`` processes (the
+    scan's processes plan the logs too)."""
+    with LogPool(cfg.workers, cfg.mp_context) as pool:
+        scenes = scan_scenes(cfg, data_root, data_split, scene_filter, pool)
+        return scenes, plan_samples(cfg, scenes, pool)
 
 
 def scan_scenes(cfg: BuildConfig, data_root: Path, data_split: str, scene_filter, pool: LogPool | None = None

@@ -25,8 +25,7 @@ from typing import Sequence
 from navsim_io.logs import logs_dir, resolve_data_root
 
 from .build_config import BuildConfig
-from .build_plan import plan_samples, check_logs_exist, scan_scenes
-from .log_pool import LogPool
+from .build_plan import check_logs_exist, scan_and_plan
 from .errors import SplitError
 from .splits import SampleConfig, SceneFilter, resolve_split, resolve_split_file
 
@@ -88,9 +87,7 @@ def needed_images(*, split: str | None = None, split_file: str | Path | None = N
                       sample=sample, progress=progress, workers=workers)
     resolved_split, scene_filter = _resolve(cfg, root)
     check_logs_exist(logs_dir(root, resolved_split), scene_filter.log_names)
-    with LogPool(workers, cfg.mp_context) as pool:  # the scan's processes plan the logs too
-        scenes = scan_scenes(cfg, root, resolved_split, scene_filter, pool)
-        sample_plan = plan_samples(cfg, scenes, pool)
+    _, sample_plan = scan_and_plan(cfg, root, resolved_split, scene_filter)
     frames, samples = sample_plan.frames, sample_plan.samples
     offsets_of: dict[str, set[int]] = {}
     unusable: set[tuple[str, int]] = set()

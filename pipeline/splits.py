@@ -187,7 +187,7 @@ class _LogScan:
 
 def _scan_log(job: _LogScanJob) -> _LogScan:
     frames = load_log(job.log_path)
-    tokens = [f.get("token") if isinstance(f.get("token"), str) else None for f in frames]
+    tokens = [t if isinstance(t := f.get("token"), str) else None for f in frames]
     scenes: list[Scene] = []
     try:
         _add_log_scenes(scenes, job.log_path, frames, job.scene_filter, job.tokens, job.data_split)
